@@ -1,0 +1,5 @@
+import sys
+
+from event_log.service import main
+
+sys.exit(main())

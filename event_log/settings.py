@@ -1,0 +1,29 @@
+"""Settings of the event log (env prefix STEERPOSER_LOG_)."""
+from __future__ import annotations
+
+from pydantic_settings import SettingsConfigDict
+
+from steerposer.settings import CommonSettings
+
+
+class EventLogSettings(CommonSettings):
+    model_config = SettingsConfigDict(env_prefix="STEERPOSER_LOG_", extra="ignore")
+
+    #: Roll the WAL into Parquet after this many events in a segment...
+    roll_events: int = 50_000
+    #: ...or when the segment is this old (seconds), whichever comes first.
+    roll_seconds: float = 5.0
+    #: Group commit: at most this many events per fsync.
+    batch_max: int = 5000
+    #: How long a batch waits for more events before its fsync (ms). Small: latency.
+    batch_wait_ms: float = 1.0
+    #: A query is interrupted after this many seconds.
+    query_timeout: float = 30.0
+    #: fsync the WAL. Off only for benchmarks that measure the cost of it.
+    fsync: bool = True
+
+    @classmethod
+    def load(cls) -> "EventLogSettings":
+        # Shared STEERPOSER_* settings (data dir, router) come from CommonSettings.
+        common = CommonSettings()
+        return cls(**{**common.model_dump(), **cls().model_dump(exclude_unset=True)})

@@ -1,0 +1,341 @@
+"""Typed events: the contracts between SteerPoser's services.
+
+Every event is a pydantic model in one discriminated union on ``type``. The wire
+format is JSON (``event.model_dump_json()``); :func:`parse_event` turns bytes back
+into the right model or raises :class:`EventError` saying exactly what is wrong.
+
+``event_id`` is the idempotency key: the event log stores an id once, however often
+a producer retries. Unknown fields are rejected (``extra="forbid"``) so a typo in a
+producer fails loudly instead of silently dropping data.
+"""
+
+from __future__ import annotations
+
+import json
+import uuid
+from datetime import datetime, timezone
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    field_validator,
+)
+
+SCHEMA_VERSION = 1
+
+# Names are what a user types: letters, digits, '_', '-', '.', at most 64 chars.
+# They also appear in Zenoh key expressions and file names, so no '/', '*', '$', '?', '#'.
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
+UserId = Annotated[str, Field(pattern=NAME_PATTERN)]
+ConceptName = Annotated[str, Field(pattern=NAME_PATTERN)]
+EpisodeId = Annotated[str, Field(pattern=NAME_PATTERN)]
+
+#: The range alpha is meaningful in (paper III.D); services may configure narrower.
+ALPHA_LIMIT = 2.0
+Alpha = Annotated[float, Field(ge=-ALPHA_LIMIT, le=ALPHA_LIMIT, allow_inf_nan=False)]
+
+
+def new_id() -> str:
+    return uuid.uuid4().hex
+
+
+def new_episode_id() -> str:
+    return "ep-" + uuid.uuid4().hex[:12]
+
+
+def utc_now() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+class EventError(ValueError):
+    """A payload that is not a valid event. ``str()`` is a precise, one-line reason."""
+
+
+class StrictModel(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=False, str_max_length=200_000)
+
+
+class EventBase(StrictModel):
+    event_id: str = Field(default_factory=new_id, min_length=8, max_length=64,
+                          pattern=r"^[A-Za-z0-9_\-]+$")
+    schema_version: int = Field(default=SCHEMA_VERSION, ge=1, le=SCHEMA_VERSION)
+    ts: datetime = Field(default_factory=utc_now)
+    source: str = Field(min_length=1, max_length=64, pattern=NAME_PATTERN)
+
+    @field_validator("ts")
+    @classmethod
+    def _ts_is_utc(cls, value: datetime) -> datetime:
+        if value.tzinfo is None:
+            raise ValueError("ts must carry a timezone (UTC)")
+        return value.astimezone(timezone.utc)
+
+    # --- what the log and the bus need to know about any event -----------------
+    @property
+    def routing_key(self) -> str:
+        """The last segment of ``steerposer/events/<type>/<key>``: episode, else user."""
+        return (getattr(self, "episode_id", None) or getattr(self, "user_id", None)
+                or getattr(self, "concept", None) or "_")
+
+    def user(self) -> str | None:
+        return getattr(self, "user_id", None)
+
+    def episode(self) -> str | None:
+        return getattr(self, "episode_id", None)
+
+
+# --------------------------------------------------------------------------------
+# Episodes: ask -> plan -> act -> outcome
+# --------------------------------------------------------------------------------
+class TaskRequested(EventBase):
+    """A user asked the robot something (``steerposer ask``)."""
+
+    type: Literal["task_requested"] = "task_requested"
+    episode_id: EpisodeId = Field(default_factory=new_episode_id)
+    user_id: UserId
+    instruction: str = Field(min_length=1, max_length=2000)
+    alpha_override: dict[ConceptName, Alpha] | None = None
+    scene_seed: int | None = Field(default=None, ge=0, le=2**31 - 1)
+    scene: str | None = Field(default=None, max_length=128)
+
+
+class LmpCodeGenerated(EventBase):
+    """One LMP call of the planner: what was asked, what came back, whether it ran."""
+
+    type: Literal["lmp_code_generated"] = "lmp_code_generated"
+    episode_id: EpisodeId
+    user_id: UserId | None = None
+    lmp: str = Field(max_length=64)
+    prompt_id: str = Field(max_length=128)
+    query: str = Field(max_length=8000)
+    code: str = Field(max_length=50_000)
+    steering: dict[ConceptName, float] = Field(default_factory=dict)
+    layers: list[int] = Field(default_factory=list)
+    prompt_tokens: int = Field(default=0, ge=0)
+    new_tokens: int = Field(default=0, ge=0)
+    seconds: float = Field(default=0.0, ge=0)
+    ran: bool = False
+    error: str | None = Field(default=None, max_length=4000)
+
+
+class Waypoint(StrictModel):
+    position: tuple[float, float, float]
+    orientation: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)  # xyzw
+    gripper_open: bool = True
+    speed: float | None = Field(default=None, gt=0, le=10)
+
+
+class TrajectoryPlanned(EventBase):
+    type: Literal["trajectory_planned"] = "trajectory_planned"
+    episode_id: EpisodeId
+    user_id: UserId | None = None
+    target_object: str | None = Field(default=None, max_length=128)
+    waypoints: list[Waypoint] = Field(max_length=10_000)
+    planning_seconds: float = Field(default=0.0, ge=0)
+
+
+class OutcomeRecorded(EventBase):
+    """What the simulated robot did with a trajectory (published by sim)."""
+
+    type: Literal["outcome_recorded"] = "outcome_recorded"
+    episode_id: EpisodeId
+    user_id: UserId | None = None
+    completed: bool
+    grasped_object: str | None = Field(default=None, max_length=128)
+    lifted: bool = False
+    reason: str | None = Field(default=None, max_length=2000)
+    sim_seconds: float = Field(default=0.0, ge=0)
+
+
+class EpisodeClosed(EventBase):
+    """The planner's summary of an episode; the row users rate and query."""
+
+    type: Literal["episode_closed"] = "episode_closed"
+    episode_id: EpisodeId
+    user_id: UserId
+    instruction: str = Field(max_length=2000)
+    chosen_object: str | None = Field(default=None, max_length=128)
+    grasped_object: str | None = Field(default=None, max_length=128)
+    success: bool
+    alpha: dict[ConceptName, float] = Field(default_factory=dict)
+    failure_mode: str | None = Field(default=None, max_length=64)
+    reason: str | None = Field(default=None, max_length=4000)
+    seconds: float = Field(default=0.0, ge=0)
+    recording: str | None = Field(default=None, max_length=1024)
+
+
+# --------------------------------------------------------------------------------
+# Preferences: ratings -> projections -> alpha
+# --------------------------------------------------------------------------------
+class RatingSubmitted(EventBase):
+    """A user's judgement of one interaction.
+
+    ``score`` is on ``scale``: binary is -1 (disliked) or +1 (liked); stars are 1..5
+    (3 is neutral). ``query``/``continuation`` hold the interaction's text (for an
+    episode, the request and what the robot did; for an import, the dataset pair).
+    """
+
+    type: Literal["rating_submitted"] = "rating_submitted"
+    user_id: UserId
+    episode_id: EpisodeId | None = None
+    scale: Literal["binary", "stars"] = "binary"
+    score: float = Field(allow_inf_nan=False)
+    query: str = Field(default="", max_length=8000)
+    continuation: str = Field(default="", max_length=8000)
+    origin: Literal["episode", "import"] = "episode"
+
+    @field_validator("score")
+    @classmethod
+    def _score_in_range(cls, value: float, info) -> float:
+        scale = info.data.get("scale", "binary")
+        if scale == "binary" and value not in (-1.0, 1.0):
+            raise ValueError("a binary score is -1 (dislike) or +1 (like)")
+        if scale == "stars" and not (1.0 <= value <= 5.0):
+            raise ValueError("a star score is between 1 and 5")
+        return value
+
+    @property
+    def weight(self) -> float:
+        """Signed weight in [-1, 1]: >0 liked, <0 disliked, 0 neutral."""
+        if self.scale == "binary":
+            return self.score
+        return (self.score - 3.0) / 2.0
+
+
+class LayerProjection(StrictModel):
+    layer: int = Field(ge=0)
+    first: float
+    second: float | None = None
+
+
+class ProjectionsComputed(EventBase):
+    """Hidden-state projections of one rated interaction onto a concept vector.
+
+    Recorded so a replay of the log rebuilds the calibrator without the model,
+    as long as the vector (``vector_id``) is unchanged.
+    """
+
+    type: Literal["projections_computed"] = "projections_computed"
+    user_id: UserId
+    rating_event_id: str = Field(max_length=64)
+    concept: ConceptName
+    vector_id: str = Field(max_length=128)
+    layers: list[LayerProjection] = Field(max_length=1024)
+
+
+class LayerAlpha(StrictModel):
+    layer: int
+    pos: float
+    neg: float
+    score: float
+    strength: float
+
+
+class AlphaUpdated(EventBase):
+    type: Literal["alpha_updated"] = "alpha_updated"
+    user_id: UserId
+    concept: ConceptName
+    alpha: float = Field(ge=-ALPHA_LIMIT, le=ALPHA_LIMIT)
+    layers: list[LayerAlpha] = Field(default_factory=list, max_length=1024)
+    n_ratings: int = Field(ge=0)
+    relevant: bool = True
+    vector_id: str | None = Field(default=None, max_length=128)
+
+
+class SteeringVectorTrained(EventBase):
+    type: Literal["steering_vector_trained"] = "steering_vector_trained"
+    concept: ConceptName
+    vector_id: str = Field(max_length=128)
+    path: str = Field(max_length=1024)
+    method: Literal["pca", "mean_diff"]
+    model_id: str = Field(max_length=512)
+    num_layers: int = Field(ge=1)
+    hidden_size: int = Field(ge=1)
+    token_position: str = Field(max_length=32)
+    dataset_hash: str = Field(max_length=128)
+    n_pairs: int = Field(ge=1)
+    explained_variance: list[float] = Field(default_factory=list, max_length=1024)
+
+
+# --------------------------------------------------------------------------------
+# Errors
+# --------------------------------------------------------------------------------
+class ErrorRaised(EventBase):
+    """Input that a service rejected. Nothing is dropped silently: this is the trace."""
+
+    type: Literal["error_raised"] = "error_raised"
+    code: str = Field(max_length=64)          # e.g. "malformed_event", "unknown_user"
+    message: str = Field(max_length=4000)
+    key_expr: str | None = Field(default=None, max_length=1024)
+    episode_id: EpisodeId | None = None
+    user_id: UserId | None = None
+    offending_event_id: str | None = Field(default=None, max_length=64)
+    payload_excerpt: str | None = Field(default=None, max_length=1000)
+
+
+Event = Annotated[
+    Union[
+        TaskRequested,
+        LmpCodeGenerated,
+        TrajectoryPlanned,
+        OutcomeRecorded,
+        EpisodeClosed,
+        RatingSubmitted,
+        ProjectionsComputed,
+        AlphaUpdated,
+        SteeringVectorTrained,
+        ErrorRaised,
+    ],
+    Field(discriminator="type"),
+]
+
+EVENT_ADAPTER: TypeAdapter[Event] = TypeAdapter(Event)
+EVENT_TYPES: dict[str, type[EventBase]] = {
+    m.model_fields["type"].default: m
+    for m in (TaskRequested, LmpCodeGenerated, TrajectoryPlanned, OutcomeRecorded,
+              EpisodeClosed, RatingSubmitted, ProjectionsComputed, AlphaUpdated,
+              SteeringVectorTrained, ErrorRaised)
+}
+
+MAX_EVENT_BYTES = 1_000_000
+
+
+def describe_validation_error(err: ValidationError) -> str:
+    parts = []
+    for e in err.errors()[:5]:
+        loc = ".".join(str(x) for x in e.get("loc", ())) or "<root>"
+        parts.append(f"{loc}: {e.get('msg')}")
+    more = "" if err.error_count() <= 5 else f" (+{err.error_count() - 5} more)"
+    return "; ".join(parts) + more
+
+
+def parse_event(data: bytes | str | dict[str, Any]) -> EventBase:
+    """Parse JSON bytes/str (or an already decoded dict) into its event model."""
+    if isinstance(data, (bytes, bytearray, memoryview)):
+        if len(data) > MAX_EVENT_BYTES:
+            raise EventError(f"event is {len(data)} bytes, over the {MAX_EVENT_BYTES} limit")
+        try:
+            data = bytes(data).decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise EventError(f"event is not UTF-8: {e}") from None
+    if isinstance(data, str):
+        if len(data) > MAX_EVENT_BYTES:
+            raise EventError(f"event is {len(data)} chars, over the {MAX_EVENT_BYTES} limit")
+        try:
+            data = json.loads(data)
+        except (json.JSONDecodeError, RecursionError) as e:
+            raise EventError(f"event is not valid JSON: {e}") from None
+    if not isinstance(data, dict):
+        raise EventError(f"event must be a JSON object, got {type(data).__name__}")
+    kind = data.get("type")
+    if kind not in EVENT_TYPES:
+        raise EventError(f"unknown event type {kind!r}; expected one of {sorted(EVENT_TYPES)}")
+    try:
+        return EVENT_ADAPTER.validate_python(data)
+    except ValidationError as e:
+        raise EventError(f"invalid {kind}: {describe_validation_error(e)}") from None
+    except RecursionError:
+        raise EventError("event is nested too deeply") from None

@@ -1,0 +1,1 @@
+"""SteerPoser's shared plumbing: settings, the Zenoh bus, the CLI."""

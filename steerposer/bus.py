@@ -1,0 +1,543 @@
+"""The bus: the one module through which every SteerPoser process talks Zenoh.
+
+No service touches raw Zenoh payloads. What this module gives:
+
+- :meth:`Bus.open` — a session from :class:`~steerposer.settings.CommonSettings`
+  (client of the router at ``STEERPOSER_ZENOH_ROUTER``, multicast and gossip scouting off,
+  loopback listen endpoints).
+- :meth:`Bus.publish` — *durable* publication of an event on
+  ``steerposer/events/<type>/<episode|user>``. Zenoh pub/sub is not durable, so every
+  event goes into an outbox and is re-sent until the event log acknowledges it on
+  ``steerposer/log/ack/<this session>``; the log dedups on ``event_id`` so retries are
+  harmless. :meth:`Bus.flush` waits for the outbox to drain.
+- :meth:`Bus.subscribe` — typed events delivered to a handler on a worker thread
+  (Zenoh's callback threads only enqueue).
+- :meth:`Bus.serve` / :meth:`Bus.request` — typed request/reply over queryables, with
+  error replies ``{"code", "message"}`` that become :class:`RequestFailed`.
+- :meth:`Bus.declare_alive` / :meth:`Bus.alive_services` — liveliness tokens on
+  ``steerposer/alive/<service>``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import signal
+import threading
+import time
+import traceback
+import uuid
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Iterator, Sequence, TypeVar
+
+import zenoh
+from pydantic import BaseModel, ValidationError
+
+from schemas.events import (
+    EVENT_TYPES,
+    EventBase,
+    EventError,
+    describe_validation_error,
+    parse_event,
+)
+from steerposer.settings import CommonSettings
+
+log = logging.getLogger("steerposer.bus")
+
+EVENTS_PREFIX = "steerposer/events"
+ACK_PREFIX = "steerposer/log/ack"
+ALIVE_PREFIX = "steerposer/alive"
+MAX_REQUEST_BYTES = 4_000_000
+
+M = TypeVar("M", bound=BaseModel)
+
+
+# --------------------------------------------------------------------------------------
+# Errors
+# --------------------------------------------------------------------------------------
+class BusError(Exception):
+    """Base of the bus's errors."""
+
+
+class Unavailable(BusError):
+    """Nobody serves the key expression (the service is down or not started)."""
+
+
+class RequestFailed(BusError):
+    """The service answered with an error reply."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+class ServiceError(Exception):
+    """Raised by a request handler for a clean, user-facing error reply."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+# --------------------------------------------------------------------------------------
+# Keys and config
+# --------------------------------------------------------------------------------------
+def event_key(event: EventBase) -> str:
+    return f"{EVENTS_PREFIX}/{event.type}/{event.routing_key}"
+
+
+def zenoh_config(settings: CommonSettings, mode: str | None = None,
+                 listen: Sequence[str] | None = None,
+                 connect: Sequence[str] | None = None) -> zenoh.Config:
+    """A Zenoh config that stays on the configured endpoints and never scouts."""
+    mode = mode or settings.zenoh_mode
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    if connect is None:
+        connect = [settings.zenoh_router] if mode != "router" else []
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if mode == "client":
+        # A client keeps trying to reach its router instead of failing at open, so
+        # services can start in any order (compose starts them concurrently).
+        conf.insert_json5("connect/timeout_ms", "-1")
+        conf.insert_json5("connect/exit_on_failure", "false")
+    if listen is None:
+        listen = [] if mode == "client" else settings.zenoh_listen
+    if mode != "client":
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if settings.zenoh_user and settings.zenoh_password:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(settings.zenoh_user))
+        conf.insert_json5("transport/auth/usrpwd/password",
+                          json.dumps(settings.zenoh_password))
+    return conf
+
+
+def _error_payload(code: str, message: str) -> bytes:
+    return json.dumps({"code": code, "message": message[:4000]}).encode()
+
+
+def _decode_error(payload: bytes) -> RequestFailed:
+    try:
+        body = json.loads(payload)
+        return RequestFailed(str(body.get("code", "error")), str(body.get("message", "")))
+    except (ValueError, AttributeError):
+        return RequestFailed("error", payload.decode("utf-8", "replace")[:4000])
+
+
+# --------------------------------------------------------------------------------------
+# The outbox: what makes publish durable
+# --------------------------------------------------------------------------------------
+@dataclass
+class _Pending:
+    key: str
+    payload: bytes
+    first_sent: float
+    last_sent: float
+    attempts: int
+
+
+class _Outbox:
+    """Events sent but not yet acknowledged by the event log, in publication order."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.items: OrderedDict[str, _Pending] = OrderedDict()
+        self.cond = threading.Condition()
+        self.rejected: dict[str, str] = {}
+
+    def add(self, event_id: str, item: _Pending, timeout: float | None) -> None:
+        with self.cond:
+            if not self.cond.wait_for(lambda: len(self.items) < self.capacity, timeout):
+                raise TimeoutError(
+                    f"outbox full ({self.capacity} unacknowledged events): is event_log up?")
+            self.items[event_id] = item
+
+    def ack(self, ok: Iterable[str], rejected: dict[str, str]) -> None:
+        with self.cond:
+            for eid in ok:
+                self.items.pop(eid, None)
+            for eid, why in rejected.items():
+                if self.items.pop(eid, None) is not None:
+                    self.rejected[eid] = why
+                    log.error("event %s rejected by event_log: %s", eid, why)
+            self.cond.notify_all()
+
+    def due(self, now: float, base: float, cap: float) -> list[tuple[str, _Pending]]:
+        with self.cond:
+            out = []
+            for eid, p in self.items.items():
+                wait = min(cap, base * (2 ** min(p.attempts - 1, 6)))
+                if now - p.last_sent >= wait:
+                    out.append((eid, p))
+            return out
+
+    def wait_empty(self, timeout: float | None) -> bool:
+        with self.cond:
+            return self.cond.wait_for(lambda: not self.items, timeout)
+
+    def __len__(self) -> int:
+        with self.cond:
+            return len(self.items)
+
+
+# --------------------------------------------------------------------------------------
+# The bus
+# --------------------------------------------------------------------------------------
+class Bus:
+    """A Zenoh session plus SteerPoser's conventions on top of it. Thread-safe."""
+
+    def __init__(self, session: zenoh.Session, service: str, settings: CommonSettings,
+                 *, durable: bool = True, retry_base: float = 0.5, retry_cap: float = 5.0,
+                 outbox_capacity: int = 200_000):
+        self.session = session
+        self.service = service
+        self.settings = settings
+        self.durable = durable
+        self.instance_id = f"{service}-{uuid.uuid4().hex[:10]}"
+        self.ack_key = f"{ACK_PREFIX}/{self.instance_id}"
+        self._outbox = _Outbox(outbox_capacity)
+        self._retry_base = retry_base
+        self._retry_cap = retry_cap
+        self._closing = threading.Event()
+        self._resources: list[Any] = []
+        self._threads: list[threading.Thread] = []
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._pub_lock = threading.Lock()
+        self._queriers: dict[str, zenoh.Querier] = {}
+        self._tokens: list[Any] = []
+        self._ack_sub = None
+        if durable:
+            self._ack_sub = session.declare_subscriber(self.ack_key, self._on_ack)
+            self._start_thread(self._retry_loop, "outbox-retry")
+
+    # -- construction ----------------------------------------------------------------
+    @classmethod
+    def open(cls, service: str, settings: CommonSettings | None = None, **kw) -> "Bus":
+        settings = settings or CommonSettings()
+        session = zenoh.open(zenoh_config(settings))
+        return cls(session, service, settings, **kw)
+
+    def _start_thread(self, target: Callable[[], None], name: str) -> threading.Thread:
+        t = threading.Thread(target=target, name=f"{self.service}-{name}", daemon=True)
+        t.start()
+        self._threads.append(t)
+        return t
+
+    # -- durable publication -----------------------------------------------------------
+    def publish(self, event: EventBase, *, wait: float | None = None) -> None:
+        """Publish ``event``; the outbox re-sends it until the event log acknowledges it.
+
+        ``wait``: seconds to block for the acknowledgement (``None``: don't wait;
+        use :meth:`flush` to wait for everything).
+        """
+        if not isinstance(event, EventBase):
+            raise TypeError(f"publish takes an event model, got {type(event).__name__}")
+        key = event_key(event)
+        payload = event.model_dump_json().encode()
+        now = time.monotonic()
+        if self.durable:
+            self._outbox.add(event.event_id, _Pending(key, payload, now, now, 1), timeout=60)
+        self._put(key, payload)
+        if wait is not None and not self.flush(wait):
+            raise TimeoutError(f"event {event.event_id} not acknowledged within {wait}s "
+                               "(is event_log running?)")
+
+    def publish_raw(self, key: str, payload: bytes) -> None:
+        """Put bytes on a key with no validation and no retry. For fault/fuzz tests only."""
+        self.session.put(key, payload, attachment=self.ack_key.encode())
+
+    def _put(self, key: str, payload: bytes) -> None:
+        with self._pub_lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                if len(self._publishers) > 4096:  # bounded: keys carry episode ids
+                    for p in self._publishers.values():
+                        p.undeclare()
+                    self._publishers.clear()
+                pub = self.session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.BLOCK)
+                self._publishers[key] = pub
+        pub.put(payload, attachment=self.ack_key.encode())
+
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        try:
+            body = json.loads(sample.payload.to_bytes())
+            self._outbox.ack(body.get("ok", []), body.get("rejected", {}))
+        except Exception:  # an ack we can't read is just not an ack
+            log.warning("unreadable ack on %s", sample.key_expr)
+
+    def _retry_loop(self) -> None:
+        while not self._closing.wait(0.1):
+            for eid, p in self._outbox.due(time.monotonic(), self._retry_base, self._retry_cap):
+                if self._closing.is_set():
+                    return
+                p.attempts += 1
+                p.last_sent = time.monotonic()
+                try:
+                    self._put(p.key, p.payload)
+                except Exception as e:  # session closing, keep the event pending
+                    log.debug("retry of %s failed: %s", eid, e)
+
+    def flush(self, timeout: float | None = 10.0) -> bool:
+        """Wait until every event published so far is acknowledged (True) or time out."""
+        return self._outbox.wait_empty(timeout)
+
+    @property
+    def pending(self) -> int:
+        return len(self._outbox)
+
+    @property
+    def rejected(self) -> dict[str, str]:
+        return dict(self._outbox.rejected)
+
+    # -- subscription ----------------------------------------------------------------------
+    def subscribe(self, types: Sequence[type[EventBase]] | None,
+                  handler: Callable[[EventBase], None], *,
+                  key_suffix: str = "**") -> None:
+        """Call ``handler(event)`` for every event of ``types`` (None: all), on one thread.
+
+        Malformed samples are logged and skipped (the event log records them as errors).
+        """
+        inbox: queue.Queue = queue.Queue()
+        names = [t.model_fields["type"].default for t in types] if types else [None]
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            inbox.put(sample.payload.to_bytes())
+
+        for name in names:
+            key = f"{EVENTS_PREFIX}/{name}/{key_suffix}" if name else f"{EVENTS_PREFIX}/**"
+            self._resources.append(self.session.declare_subscriber(key, on_sample))
+
+        def worker() -> None:
+            while not self._closing.is_set():
+                try:
+                    raw = inbox.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                try:
+                    event = parse_event(raw)
+                except EventError as e:
+                    log.warning("%s: skipped malformed event: %s", self.service, e)
+                    continue
+                try:
+                    handler(event)
+                except Exception:
+                    log.error("%s: handler failed on %s %s:\n%s", self.service, event.type,
+                              event.event_id, traceback.format_exc())
+
+        self._start_thread(worker, "subscriber")
+
+    # -- the event log's side of the protocol -------------------------------------------
+    def subscribe_raw_events(self, callback: Callable[[bytes, str, str | None], None]) -> None:
+        """``callback(payload, key_expr, ack_key)`` for every sample on steerposer/events/**.
+
+        Only the event log uses this: it must see malformed payloads to record them.
+        The callback runs on Zenoh's thread: it must only enqueue.
+        """
+        def on_sample(sample: zenoh.Sample) -> None:
+            att = sample.attachment
+            ack = att.to_bytes().decode("utf-8", "replace") if att is not None else None
+            callback(sample.payload.to_bytes(), str(sample.key_expr), ack)
+
+        self._resources.append(self.session.declare_subscriber(f"{EVENTS_PREFIX}/**",
+                                                               on_sample))
+
+    def send_ack(self, ack_key: str, ok: list[str], rejected: dict[str, str]) -> None:
+        """Tell a producer which of its events are stored (or rejected for good)."""
+        if not ack_key.startswith(ACK_PREFIX + "/") or "*" in ack_key or "$" in ack_key:
+            return  # not an ack key of ours: never put on arbitrary keys
+        self.session.put(ack_key, json.dumps({"ok": ok, "rejected": rejected}).encode())
+
+    def announce(self, event: EventBase) -> None:
+        """Put an already-stored event on its key for live subscribers (no outbox)."""
+        self.session.put(event_key(event), event.model_dump_json().encode())
+
+    # -- request / reply ---------------------------------------------------------------
+    def serve(self, key: str, request_model: type[M],
+              handler: Callable[[M], BaseModel | Iterable[BaseModel]], *,
+              workers: int = 1, stream: bool = False) -> None:
+        """Answer queries on ``key`` with ``handler``; errors become error replies.
+
+        ``stream=True``: the handler returns an iterable; each item is one reply.
+        ``workers``: how many queries are handled at once (1 = strictly in order).
+        """
+        inbox: queue.Queue = queue.Queue()
+        self._resources.append(self.session.declare_queryable(key, inbox.put))
+
+        def answer(query: zenoh.Query) -> None:
+            try:
+                raw = query.payload.to_bytes() if query.payload is not None else b"{}"
+                if len(raw) > MAX_REQUEST_BYTES:
+                    raise ServiceError("too_large", f"request is {len(raw)} bytes, over "
+                                       f"{MAX_REQUEST_BYTES}")
+                try:
+                    request = request_model.model_validate_json(raw or b"{}")
+                except ValidationError as e:
+                    raise ServiceError("bad_request", describe_validation_error(e)) from None
+                result = handler(request)
+                items = result if stream else [result]
+                for item in items:
+                    query.reply(key, item.model_dump_json().encode())
+            except ServiceError as e:
+                query.reply_err(_error_payload(e.code, e.message))
+            except Exception as e:  # never let a handler kill the service
+                log.error("%s: handler for %s failed:\n%s", self.service, key,
+                          traceback.format_exc())
+                query.reply_err(_error_payload("internal", f"{type(e).__name__}: {e}"))
+            finally:
+                query.drop()
+
+        def worker() -> None:
+            while not self._closing.is_set():
+                try:
+                    query = inbox.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                try:
+                    answer(query)
+                except Exception:  # replying itself failed (client gone): keep serving
+                    log.warning("%s: could not reply on %s", self.service, key)
+
+        for _ in range(max(1, workers)):
+            self._start_thread(worker, f"serve-{key.rsplit('/', 1)[-1]}")
+
+    def _querier(self, key: str, timeout: float) -> zenoh.Querier:
+        q = self._queriers.get(key)
+        if q is None:
+            q = self.session.declare_querier(
+                key, target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=timeout)
+            self._queriers[key] = q
+        return q
+
+    def _matching(self, key: str, grace: float) -> bool:
+        """Whether a queryable serves ``key``; waits up to ``grace`` for routes to settle."""
+        q = self._querier(key, self.settings.request_timeout)
+        deadline = time.monotonic() + grace
+        while True:
+            if q.matching_status.matching:
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.02)
+
+    def request_stream(self, key: str, request: BaseModel, reply_model: type[M], *,
+                       timeout: float | None = None, grace: float = 1.0) -> Iterator[M]:
+        """Send ``request`` and yield every reply, parsed as ``reply_model``."""
+        timeout = timeout or self.settings.request_timeout
+        if not self._matching(key, grace):
+            raise Unavailable(f"nobody serves {key} (is the service running? "
+                              "`steerposer status`)")
+        replies = self.session.get(key, payload=request.model_dump_json().encode(),
+                                   target=zenoh.QueryTarget.ALL,
+                                   consolidation=zenoh.ConsolidationMode.NONE,
+                                   timeout=timeout)
+        start = time.monotonic()
+        got = 0
+        for reply in replies:
+            if reply.ok is not None:
+                got += 1
+                raw = reply.ok.payload.to_bytes()
+                try:
+                    yield reply_model.model_validate_json(raw)
+                except ValidationError as e:
+                    raise RequestFailed("bad_reply", describe_validation_error(e)) from None
+            else:
+                err = reply.err.payload.to_bytes()
+                if b"Timeout" in err[:200] and not err.startswith(b"{"):
+                    raise TimeoutError(f"{key} did not answer within {timeout}s")
+                raise _decode_error(err)
+        if got == 0:
+            if time.monotonic() - start >= timeout * 0.9:
+                raise TimeoutError(f"{key} did not answer within {timeout}s")
+            raise Unavailable(f"nobody answered on {key}")
+
+    def request(self, key: str, request: BaseModel, reply_model: type[M], *,
+                timeout: float | None = None, grace: float = 1.0) -> M:
+        """Send ``request`` and return the first reply (see :meth:`request_stream`)."""
+        for item in self.request_stream(key, request, reply_model, timeout=timeout,
+                                        grace=grace):
+            return item
+        raise Unavailable(f"nobody answered on {key}")  # pragma: no cover
+
+    # -- liveliness ----------------------------------------------------------------------
+    def declare_alive(self, name: str | None = None) -> None:
+        token = self.session.liveliness().declare_token(f"{ALIVE_PREFIX}/{name or self.service}")
+        self._tokens.append(token)
+
+    def alive_services(self, timeout: float = 1.0) -> list[str]:
+        names = set()
+        for reply in self.session.liveliness().get(f"{ALIVE_PREFIX}/**", timeout=timeout):
+            if reply.ok is not None:
+                names.add(str(reply.ok.key_expr)[len(ALIVE_PREFIX) + 1:])
+        return sorted(names)
+
+    def is_alive(self, service: str, timeout: float = 1.0) -> bool:
+        for reply in self.session.liveliness().get(f"{ALIVE_PREFIX}/{service}",
+                                                   timeout=timeout):
+            if reply.ok is not None:
+                return True
+        return False
+
+    def wait_alive(self, service: str, timeout: float = 30.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.is_alive(service, timeout=0.5):
+                return True
+            time.sleep(0.1)
+        return False
+
+    # -- life cycle ----------------------------------------------------------------------
+    def run_forever(self, on_stop: Callable[[], None] | None = None) -> None:
+        """Block until SIGINT/SIGTERM, then close cleanly (flushing the outbox briefly)."""
+        stop = threading.Event()
+
+        def handle(signum, frame):  # noqa: ARG001
+            stop.set()
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, handle)
+        while not stop.wait(0.5):
+            pass
+        if on_stop:
+            on_stop()
+        self.close(flush_timeout=3.0)
+
+    def close(self, flush_timeout: float = 0.0) -> None:
+        if self._closing.is_set():
+            return
+        if flush_timeout and self.durable:
+            self.flush(flush_timeout)
+        self._closing.set()
+        for t in self._threads:
+            t.join(timeout=1.0)
+        for tok in self._tokens:
+            try:
+                tok.undeclare()
+            except Exception:
+                pass
+        try:
+            self.session.close()
+        except Exception:
+            pass
+
+    def __enter__(self) -> "Bus":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close(flush_timeout=5.0)
+
+
+def open_router(settings: CommonSettings | None = None,
+                listen: Sequence[str] | None = None) -> zenoh.Session:
+    """A Zenoh session in router mode: the local stand-in for the eclipse/zenoh router."""
+    settings = settings or CommonSettings()
+    endpoints = list(listen) if listen else [settings.zenoh_router]
+    return zenoh.open(zenoh_config(settings, mode="router", listen=endpoints, connect=[]))
