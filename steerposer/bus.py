@@ -212,6 +212,8 @@ class Bus:
         self._queriers: dict[str, zenoh.Querier] = {}
         self._tokens: list[Any] = []
         self._ack_sub = None
+        #: Called with the ids of events the log has just acknowledged (tests use it).
+        self.on_ack: Callable[[list[str]], None] | None = None
         if durable:
             self._ack_sub = session.declare_subscriber(self.ack_key, self._on_ack)
             self._start_thread(self._retry_loop, "outbox-retry")
@@ -269,6 +271,8 @@ class Bus:
         try:
             body = json.loads(sample.payload.to_bytes())
             self._outbox.ack(body.get("ok", []), body.get("rejected", {}))
+            if self.on_ack is not None:
+                self.on_ack(list(body.get("ok", [])))
         except Exception:  # an ack we can't read is just not an ack
             log.warning("unreadable ack on %s", sample.key_expr)
 

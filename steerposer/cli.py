@@ -1,0 +1,334 @@
+"""The ``steerposer`` command line.
+
+The spine's verbs live here (``up``, ``status``, ``query``, ``replay``); each other area
+adds its verbs in ``steerposer/commands/<area>.py`` with ``register(subparsers)``, loaded
+automatically. A verb returns an exit code or raises :class:`CliError`; argparse's own
+errors exit with 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import os
+import pkgutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from datetime import datetime
+from typing import Iterator
+
+from steerposer.cli_errors import CliError
+
+#: What `steerposer up` starts, in order (the event log first: others publish to it).
+SERVICES = ["event_log", "llm_steer", "sim", "calibrator", "planner"]
+
+
+def service_module(name: str) -> str:
+    return "event_log" if name == "event_log" else f"services.{name}"
+
+
+def service_exists(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(f"{service_module(name)}.__main__") is not None
+    except ModuleNotFoundError:
+        return False
+
+
+# --------------------------------------------------------------------------------------
+# Shared helpers for verbs
+# --------------------------------------------------------------------------------------
+@contextmanager
+def connect(service: str = "cli", durable: bool = True) -> Iterator["Bus"]:  # noqa: F821
+    """A bus for one CLI call; flushes published events before returning."""
+    from steerposer.bus import Bus
+
+    bus = Bus.open(service, durable=durable)
+    try:
+        yield bus
+    finally:
+        if durable and bus.pending:
+            if not bus.flush(timeout=float(os.environ.get("STEERPOSER_CLI_FLUSH", "10"))):
+                bus.close()
+                raise CliError(f"{bus.pending} event(s) not acknowledged by event_log "
+                               "(is it running? `steerposer status`)", 1)
+        bus.close()
+
+
+def require_alive(bus, service: str, timeout: float = 2.0) -> None:
+    if not bus.wait_alive(service, timeout=timeout):
+        raise CliError(f"{service} is not running (start everything with `steerposer up`, "
+                       f"or `python -m {service_module(service)}`)", 1)
+
+
+def call(bus, key: str, request, reply_model, timeout: float | None = None):
+    """bus.request with CLI-shaped errors."""
+    from steerposer.bus import RequestFailed, Unavailable
+
+    try:
+        return bus.request(key, request, reply_model, timeout=timeout)
+    except Unavailable as e:
+        raise CliError(str(e), 1) from None
+    except RequestFailed as e:
+        raise CliError(f"{e.code}: {e.message}", 1) from None
+    except TimeoutError as e:
+        raise CliError(f"timed out: {e}", 1) from None
+
+
+def print_json(obj) -> None:
+    print(json.dumps(obj, default=str))
+
+
+def print_table(columns: list[str], rows: list[list], title: str | None = None) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title)
+    for c in columns:
+        table.add_column(str(c))
+    for r in rows:
+        table.add_row(*["" if v is None else str(v) for v in r])
+    Console(width=max(100, min(250, os.get_terminal_size().columns
+                                  if sys.stdout.isatty() else 200))).print(table)
+
+
+# --------------------------------------------------------------------------------------
+# up / status
+# --------------------------------------------------------------------------------------
+def _router_answers(endpoint: str) -> bool:
+    try:
+        proto, addr = endpoint.split("/", 1)
+        host, port = addr.rsplit(":", 1)
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=0.5):
+            return True
+    except (ValueError, OSError):
+        return False
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from steerposer.settings import CommonSettings
+
+    settings = CommonSettings()
+    wanted = args.only or [s for s in SERVICES if s not in (args.without or [])]
+    unknown = [s for s in wanted if s not in SERVICES]
+    if unknown:
+        raise CliError(f"unknown service(s) {unknown}; known: {SERVICES}", 2)
+    procs: list[tuple[str, subprocess.Popen]] = []
+    if not _router_answers(settings.zenoh_router):
+        print(f"up: starting a Zenoh router on {settings.zenoh_router}", flush=True)
+        procs.append(("router", subprocess.Popen([sys.executable, "-m", "steerposer.router"])))
+        for _ in range(50):
+            if _router_answers(settings.zenoh_router):
+                break
+            time.sleep(0.1)
+        else:
+            raise CliError(f"the router did not come up on {settings.zenoh_router}", 1)
+    missing = []
+    for name in wanted:
+        if not service_exists(name):
+            missing.append(name)
+            continue
+        print(f"up: starting {name} (python -m {service_module(name)})", flush=True)
+        procs.append((name, subprocess.Popen([sys.executable, "-m", service_module(name)])))
+    if missing:
+        print(f"up: not built yet, not started: {', '.join(missing)}", flush=True)
+    print(f"up: data in {settings.data_dir.resolve()}; Ctrl-C stops everything", flush=True)
+
+    stopping = False
+
+    def stop(*_):
+        nonlocal stopping
+        stopping = True
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    code = 0
+    try:
+        while not stopping:
+            for name, p in procs:
+                if p.poll() is not None:
+                    print(f"up: {name} exited with {p.returncode}; stopping the rest",
+                          file=sys.stderr, flush=True)
+                    stopping, code = True, 1
+                    break
+            time.sleep(0.3)
+    finally:
+        for name, p in reversed(procs):  # services first, router last
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for name, p in reversed(procs):
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        print("up: stopped", flush=True)
+    return code
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    with connect(durable=False) as bus:
+        alive = bus.alive_services(timeout=args.timeout)
+        log_status = None
+        if "event_log" in alive:
+            from schemas.log import STATUS_KEY, LogStatus, StatusRequest
+            try:
+                log_status = call(bus, STATUS_KEY, StatusRequest(), LogStatus, timeout=5)
+            except CliError:
+                pass
+    rows = [[s, "alive" if s in alive else ("down" if service_exists(s) else "not built")]
+            for s in SERVICES]
+    rows += [[s, "alive"] for s in alive if s not in SERVICES]
+    if args.json:
+        print_json({"services": {r[0]: r[1] for r in rows},
+                    "event_log": log_status.model_dump() if log_status else None})
+    else:
+        print_table(["service", "state"], rows, title="steerposer status")
+        if log_status:
+            print(f"event log: {log_status.events} events ({log_status.wal_events} in the "
+                  f"WAL), {log_status.parquet_files} Parquet files, under "
+                  f"{log_status.data_dir}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------
+# query / replay
+# --------------------------------------------------------------------------------------
+def cmd_query(args: argparse.Namespace) -> int:
+    from schemas.log import QUERY_KEY, QueryReply, QueryRequest
+
+    with connect(durable=False) as bus:
+        require_alive(bus, "event_log")
+        reply = call(bus, QUERY_KEY, QueryRequest(sql=args.sql, max_rows=args.max_rows),
+                     QueryReply)
+    if args.json:
+        print_json({"columns": reply.columns, "types": reply.types,
+                    "rows": [dict(zip(reply.columns, r)) for r in reply.rows],
+                    "truncated": reply.truncated})
+    else:
+        print_table(reply.columns, reply.rows)
+        note = f" (truncated at {args.max_rows})" if reply.truncated else ""
+        print(f"{len(reply.rows)} row(s){note} in {reply.seconds * 1000:.1f} ms")
+    return 0
+
+
+def _iso(value: str) -> datetime:
+    try:
+        d = datetime.fromisoformat(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an ISO date/time: {value!r}") from None
+    if d.tzinfo is None:
+        from datetime import timezone
+        d = d.replace(tzinfo=timezone.utc)
+    return d
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from schemas.events import EVENT_TYPES, parse_event
+    from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
+    from steerposer.bus import RequestFailed, Unavailable
+
+    bad = [t for t in (args.type or []) if t not in EVENT_TYPES]
+    if bad:
+        raise CliError(f"unknown event type(s) {bad}; known: {sorted(EVENT_TYPES)}", 2)
+    try:
+        req = ReplayRequest(types=args.type, user_id=args.user, episode_id=args.episode,
+                            since=args.since, until=args.until, limit=args.limit)
+    except ValidationError as e:
+        raise CliError(f"bad replay filter: {e.errors()[0]['msg']}", 2) from None
+    events = []
+    with connect(durable=False) as bus:
+        require_alive(bus, "event_log")
+        try:
+            for chunk in bus.request_stream(REPLAY_KEY, req, ReplayChunk, timeout=60):
+                events.extend(chunk.events)
+        except (Unavailable, RequestFailed, TimeoutError) as e:
+            raise CliError(str(e), 1) from None
+    if args.json:
+        print_json({"events": [json.loads(e) for e in events]})
+        return 0
+    rows = []
+    for raw in events:
+        ev = parse_event(raw)
+        rows.append([ev.ts.strftime("%Y-%m-%d %H:%M:%S"), ev.type, ev.user() or "",
+                     ev.episode() or "", ev.source])
+    print_table(["ts", "type", "user", "episode", "source"], rows)
+    print(f"{len(rows)} event(s)")
+    return 0
+
+
+# --------------------------------------------------------------------------------------
+# main
+# --------------------------------------------------------------------------------------
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # argparse's default, but say where help is
+        self.print_usage(sys.stderr)
+        self.exit(2, f"{self.prog}: error: {message}\n(see `{self.prog} --help`)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="steerposer", description="Steer an LLM-driven robot towards what "
+                 "each of its users prefers.")
+    ap.add_argument("-v", "--verbose", action="store_true", help="log what happens")
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("up", help="start every service as local processes (Ctrl-C stops)")
+    p.add_argument("--only", nargs="+", metavar="SERVICE", help=f"of {SERVICES}")
+    p.add_argument("--without", nargs="+", metavar="SERVICE")
+    p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("status", help="which services are alive")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--timeout", type=float, default=1.0)
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("query", help="read-only SQL over the event log (view `events`)")
+    p.add_argument("sql")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--max-rows", type=int, default=1000)
+    p.set_defaults(func=cmd_query)
+
+    p = sub.add_parser("replay", help="events in log order, filtered")
+    p.add_argument("--type", action="append", help="event type (repeatable)")
+    p.add_argument("--user")
+    p.add_argument("--episode")
+    p.add_argument("--since", type=_iso, help="ISO time, UTC if no zone")
+    p.add_argument("--until", type=_iso)
+    p.add_argument("--limit", type=int)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_replay)
+
+    import steerposer.commands as commands
+
+    for mod in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"steerposer.commands.{mod.name}")
+        if hasattr(module, "register"):
+            module.register(sub)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        code = args.func(args)
+    except CliError as e:
+        print(f"steerposer {args.command}: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""Fixtures shared by every test: a real Zenoh router on a free loopback port, a data
+directory per test, and helpers to run services as real processes."""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Iterator
+
+import pytest
+
+os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATASETS = REPO.parent / "shared" / "datasets" / "steerposer"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def data_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    d = tmp_path / "data"
+    d.mkdir()
+    monkeypatch.setenv("STEERPOSER_DATA_DIR", str(d))
+    return d
+
+
+@pytest.fixture
+def zenoh_router(monkeypatch: pytest.MonkeyPatch, data_dir: Path) -> Iterator[str]:
+    """A Zenoh router (in this process) on a free 127.0.0.1 port; env points at it."""
+    from steerposer.bus import open_router
+    from steerposer.settings import CommonSettings
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    monkeypatch.setenv("STEERPOSER_ZENOH_ROUTER", endpoint)
+    session = open_router(CommonSettings(zenoh_router=endpoint))
+    yield endpoint
+    session.close()
+
+
+@pytest.fixture
+def bus(zenoh_router: str):
+    from steerposer.bus import Bus
+
+    b = Bus.open("test")
+    yield b
+    b.close()
+
+
+class ServiceProcess:
+    """A service run as ``python -m <module>`` with this test's environment."""
+
+    def __init__(self, module: str, env: dict[str, str] | None = None,
+                 log_path: Path | None = None):
+        self.module = module
+        self.env = {**os.environ, **(env or {})}
+        self.log_path = log_path
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> "ServiceProcess":
+        out = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL
+        self.proc = subprocess.Popen([sys.executable, "-m", self.module], env=self.env,
+                                     stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
+        return self
+
+    def kill9(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(10)
+
+    def stop(self, timeout: float = 15.0) -> int | None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        return self.proc.returncode if self.proc else None
+
+    @property
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def output(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path else ""
+
+
+@pytest.fixture
+def service(tmp_path: Path, zenoh_router: str):
+    """Factory: ``service("event_log", wait_alive=bus)`` starts a service process."""
+    started: list[ServiceProcess] = []
+
+    def start(module: str, *, env: dict[str, str] | None = None, alive: str | None = None,
+              bus=None, timeout: float = 60.0) -> ServiceProcess:
+        sp = ServiceProcess(module, env, tmp_path / f"{module.replace('.', '_')}.log").start()
+        started.append(sp)
+        if alive and bus is not None:
+            deadline = time.monotonic() + timeout
+            while not bus.is_alive(alive, timeout=0.5):
+                if not sp.alive:
+                    raise RuntimeError(f"{module} exited:\n{sp.output()[-3000:]}")
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"{module} not alive after {timeout}s:\n"
+                                       f"{sp.output()[-3000:]}")
+                time.sleep(0.1)
+        return sp
+
+    yield start
+    for sp in started:
+        sp.stop()

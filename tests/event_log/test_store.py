@@ -1,0 +1,153 @@
+"""EventStore on real files: WAL, Parquet, DuckDB. No bus."""
+import json
+import os
+from datetime import datetime, timedelta, timezone
+
+import duckdb
+import pyarrow.parquet as pq
+import pytest
+
+from event_log.store import EventStore, SqlRejected
+from schemas.events import RatingSubmitted, TaskRequested
+from schemas.log import ReplayRequest
+
+
+def raw(event):
+    return event.model_dump_json().encode(), f"steerposer/events/{event.type}/{event.routing_key}"
+
+
+def ratings(n, user="u1"):
+    return [RatingSubmitted(source="test", user_id=user, score=1 if i % 2 else -1,
+                            query=f"q{i}") for i in range(n)]
+
+
+def test_append_dedups_within_and_across_batches(tmp_path):
+    store = EventStore(tmp_path)
+    evs = ratings(10)
+    first = store.append([raw(e) for e in evs] + [raw(evs[0])])
+    assert [r.status for r in first] == ["ok"] * 10 + ["dup"]
+    again = store.append([raw(e) for e in evs[:3]])
+    assert [r.status for r in again] == ["dup"] * 3
+    assert store.query("select count(*), count(distinct event_id) from events").rows == [[10, 10]]
+
+
+def test_roll_writes_partitioned_parquet_and_deletes_wal(tmp_path):
+    store = EventStore(tmp_path)
+    store.append([raw(e) for e in ratings(5)])
+    store.append([raw(TaskRequested(source="test", user_id="u1", instruction="grab a snack"))])
+    assert store.roll() == 6
+    files = sorted(p.relative_to(store.events_dir).as_posix()
+                   for p in store.events_dir.rglob("*.parquet"))
+    today = datetime.now(timezone.utc).strftime("%Y-%m-%d")
+    assert {f.rsplit("/", 1)[0] for f in files} == {
+        f"date={today}/type=rating_submitted", f"date={today}/type=task_requested"}
+    assert not list(store.events_dir.rglob("*.tmp"))
+    assert all(os.path.getsize(p) == 0 for p in store.wal_dir.glob("*.jsonl"))
+    assert sum(pq.read_table(store.events_dir / f).num_rows for f in files) == 6
+    # Parquet and tail are one view
+    store.append([raw(e) for e in ratings(2, user="u2")])
+    assert store.query("select user_id, count(*) from events group by 1 order by 1").rows == [
+        ["u1", 6], ["u2", 2]]
+
+
+def test_recovery_after_crash_keeps_everything_once(tmp_path):
+    store = EventStore(tmp_path)
+    evs = ratings(20)
+    store.append([raw(e) for e in evs[:10]])
+    store.roll()
+    store.append([raw(e) for e in evs[10:]])
+    # no close(): as if killed. A torn last line is what a crash mid-write leaves.
+    wal = max(store.wal_dir.glob("wal-*.jsonl"))
+    with open(wal, "ab") as fh:
+        fh.write(b'99999\t{"type": "rating_sub')
+    reopened = EventStore(tmp_path)
+    assert reopened.query("select count(*), count(distinct event_id), max(seq) from events"
+                          ).rows == [[20, 20, 20]]
+    assert not wal.read_bytes().endswith(b"rating_sub")
+    # retries of stored events stay duplicates after recovery
+    assert {r.status for r in reopened.append([raw(e) for e in evs])} == {"dup"}
+
+
+def test_crash_between_parquet_rename_and_wal_delete(tmp_path):
+    store = EventStore(tmp_path)
+    evs = ratings(8)
+    store.append([raw(e) for e in evs])
+    wal = max(store.wal_dir.glob("wal-*.jsonl"))
+    kept = wal.read_bytes()
+    store.roll()
+    wal.write_bytes(kept)  # the segment "survived" the crash
+    reopened = EventStore(tmp_path)
+    assert reopened.query("select count(*), count(distinct event_id) from events").rows == [[8, 8]]
+
+
+def test_malformed_payloads_become_error_events(tmp_path):
+    store = EventStore(tmp_path)
+    bad = [(b"not json", "steerposer/events/rating_submitted/u"),
+           (b'{"type": "rating_submitted", "source": "x", "user_id": "u", "score": 9}',
+            "steerposer/events/rating_submitted/u"),
+           (raw(ratings(1)[0])[0], "steerposer/events/task_requested/u")]  # key lies
+    results = store.append(bad)
+    assert [r.status for r in results] == ["rejected"] * 3
+    assert "binary score" in results[1].reason
+    assert "key says type 'task_requested'" in results[2].reason
+    errors = store.query("select payload from events where type = 'error_raised'").rows
+    assert len(errors) == 3
+    # the same bad payload re-sent is one error, not two
+    store.append(bad[:1])
+    assert store.query("select count(*) from events where type='error_raised'").rows == [[3]]
+
+
+@pytest.mark.parametrize("sql", [
+    "insert into events select * from events",
+    "delete from events",
+    "drop view events",
+    "create table x as select 1",
+    "copy (select * from events) to '/tmp/steal.csv'",
+    "attach '/tmp/other.duckdb' as o",
+    "select * from read_csv('/etc/passwd')",
+    "select * from read_text('/etc/hostname')",
+    "install httpfs",
+    "set enable_external_access = true",
+    "pragma database_list",
+    "select 1; select 2",
+    "select * from glob('/*')",
+])
+def test_sql_that_is_not_a_read_of_the_log_is_rejected(tmp_path, sql):
+    store = EventStore(tmp_path)
+    with pytest.raises(SqlRejected):
+        store.query(sql)
+    assert not os.path.exists("/tmp/steal.csv")
+
+
+def test_sql_can_read_payload_json(tmp_path):
+    store = EventStore(tmp_path)
+    store.append([raw(e) for e in ratings(4)])
+    rows = store.query("select payload->>'$.query' q from events order by seq").rows
+    assert [r[0] for r in rows] == ["q0", "q1", "q2", "q3"]
+
+
+def test_replay_filters_and_orders(tmp_path):
+    store = EventStore(tmp_path)
+    a, b = ratings(5, "alice"), ratings(5, "bob")
+    for x, y in zip(a, b):
+        store.append([raw(x), raw(y)])
+    store.roll()
+    store.append([raw(e) for e in ratings(2, "alice")])
+    chunks = list(store.replay(ReplayRequest(user_id="alice", chunk=3)))
+    events = [json.loads(e) for c in chunks for e in c.events]
+    assert len(events) == 7 and {e["user_id"] for e in events} == {"alice"}
+    seqs = [s for c in chunks for s in (c.first_seq, c.last_seq)]
+    assert seqs == sorted(seqs)
+    assert chunks[-1].done
+    future = datetime.now(timezone.utc) + timedelta(days=1)
+    assert list(store.replay(ReplayRequest(since=future)))[0].events == []
+    assert len(list(store.replay(ReplayRequest(types=["task_requested"])))[0].events) == 0
+
+
+def test_duckdb_file_has_an_events_view(tmp_path):
+    store = EventStore(tmp_path)
+    store.append([raw(e) for e in ratings(3)])
+    store.roll()
+    store.close()
+    con = duckdb.connect(str(store.duckdb_path), read_only=True)
+    assert con.execute("select count(*) from events").fetchone() == (3,)

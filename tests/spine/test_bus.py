@@ -1,0 +1,119 @@
+"""The bus over a real router: request/reply, errors, liveliness, durable publish."""
+import threading
+import time
+
+import pytest
+from pydantic import BaseModel
+
+from schemas.events import AlphaUpdated, RatingSubmitted
+from steerposer.bus import Bus, RequestFailed, ServiceError, Unavailable
+
+
+class Double(BaseModel):
+    x: int
+
+
+class Doubled(BaseModel):
+    y: int
+
+
+def serve_double(bus):
+    def handler(req):
+        if req.x < 0:
+            raise ServiceError("negative", "x must be >= 0")
+        if req.x == 13:
+            raise RuntimeError("unlucky")
+        return Doubled(y=2 * req.x)
+
+    bus.serve("test/double", Double, handler)
+
+
+def test_request_reply_and_error_replies(zenoh_router):
+    server, client = Bus.open("server", durable=False), Bus.open("client", durable=False)
+    try:
+        serve_double(server)
+        assert client.request("test/double", Double(x=21), Doubled).y == 42
+        with pytest.raises(RequestFailed) as e:
+            client.request("test/double", Double(x=-1), Doubled)
+        assert e.value.code == "negative"
+        with pytest.raises(RequestFailed) as e:  # a crashing handler is an error reply
+            client.request("test/double", Double(x=13), Doubled)
+        assert e.value.code == "internal" and "unlucky" in e.value.message
+        # a malformed request never reaches the handler
+        from schemas.events import StrictModel
+
+        class Wrong(StrictModel):
+            x: str
+
+        with pytest.raises(RequestFailed) as e:
+            client.request("test/double", Wrong(x="nope"), Doubled)
+        assert e.value.code == "bad_request"
+        assert client.request("test/double", Double(x=2), Doubled).y == 4  # still serving
+    finally:
+        server.close()
+        client.close()
+
+
+def test_nobody_serving_is_unavailable_not_a_hang(bus):
+    t = time.monotonic()
+    with pytest.raises(Unavailable):
+        bus.request("test/nobody", Double(x=1), Doubled, grace=0.3)
+    assert time.monotonic() - t < 3
+
+
+def test_slow_handler_times_out(zenoh_router):
+    server, client = Bus.open("server", durable=False), Bus.open("client", durable=False)
+    try:
+        server.serve("test/slow", Double, lambda r: (time.sleep(3), Doubled(y=1))[1])
+        t = time.monotonic()
+        with pytest.raises(TimeoutError):
+            client.request("test/slow", Double(x=1), Doubled, timeout=0.5)
+        assert time.monotonic() - t < 2.5
+    finally:
+        server.close()
+        client.close()
+
+
+def test_liveliness_follows_the_session(zenoh_router):
+    watcher = Bus.open("watcher", durable=False)
+    svc = Bus.open("thing", durable=False)
+    svc.declare_alive()
+    assert watcher.wait_alive("thing", timeout=5)
+    assert "thing" in watcher.alive_services()
+    svc.close()
+    deadline = time.monotonic() + 5
+    while watcher.is_alive("thing") and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not watcher.is_alive("thing")
+    watcher.close()
+
+
+def test_typed_subscribe_skips_malformed_and_delivers_by_type(zenoh_router):
+    pub = Bus.open("pub", durable=False)
+    sub = Bus.open("sub", durable=False)
+    got, done = [], threading.Event()
+
+    def handler(ev):
+        got.append(ev)
+        if len(got) == 2:
+            done.set()
+
+    sub.subscribe([RatingSubmitted], handler)
+    time.sleep(0.3)
+    pub.publish_raw("steerposer/events/rating_submitted/u", b"{broken")
+    pub.publish(AlphaUpdated(source="pub", user_id="u", concept="healthiness", alpha=1.0,
+                             n_ratings=3))  # other type: not delivered
+    pub.publish(RatingSubmitted(source="pub", user_id="u", score=1))
+    pub.publish(RatingSubmitted(source="pub", user_id="u", score=-1))
+    assert done.wait(5)
+    assert [e.score for e in got] == [1, -1]
+    pub.close()
+    sub.close()
+
+
+def test_publish_without_a_log_stays_pending(bus):
+    bus.publish(RatingSubmitted(source="test", user_id="u", score=1))
+    assert not bus.flush(timeout=1.0)
+    assert bus.pending == 1
+    with pytest.raises(TimeoutError):
+        bus.publish(RatingSubmitted(source="test", user_id="u", score=1), wait=0.5)

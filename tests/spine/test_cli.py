@@ -1,0 +1,90 @@
+"""The CLI as users run it: the console script, real processes, exit codes."""
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from schemas.events import RatingSubmitted, TaskRequested
+
+
+STEERPOSER = str(Path(sys.executable).parent / "steerposer")  # the venv's console script
+
+
+def steerposer(*args, timeout=60):
+    return subprocess.run([STEERPOSER, *args], capture_output=True, text=True,
+                          timeout=timeout, env=os.environ.copy())
+
+
+@pytest.mark.parametrize("argv", [["bogus"], ["query"], ["replay", "--type", "nope"],
+                                  ["replay", "--since", "yesterday"], ["up", "--only", "nope"]])
+def test_bad_arguments_exit_2_with_a_message(zenoh_router, argv):
+    r = steerposer(*argv)
+    assert r.returncode == 2, r
+    assert r.stderr.strip()
+
+
+def test_query_without_the_log_says_so(zenoh_router):
+    r = steerposer("query", "select 1")
+    assert r.returncode == 1
+    assert "event_log is not running" in r.stderr
+
+
+def test_status_query_and_replay(bus, service):
+    service("event_log", alive="event_log", bus=bus)
+    task = TaskRequested(source="test", user_id="sammy", instruction="grab me a snack")
+    bus.publish(task)
+    bus.publish(RatingSubmitted(source="test", user_id="sammy", episode_id=task.episode_id,
+                                score=1))
+    assert bus.flush(10)
+
+    r = steerposer("status", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["services"]["event_log"] == "alive"
+
+    r = steerposer("query", "select type, user_id from events order by seq", "--json")
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(r.stdout)["rows"]
+    assert rows == [{"type": "task_requested", "user_id": "sammy"},
+                    {"type": "rating_submitted", "user_id": "sammy"}]
+
+    r = steerposer("query", "select count(*) as n from events")
+    assert r.returncode == 0 and "1 row(s)" in r.stdout and "2" in r.stdout
+
+    r = steerposer("query", "delete from events")
+    assert r.returncode == 1 and "only read queries" in r.stderr
+
+    r = steerposer("replay", "--episode", task.episode_id, "--json")
+    assert r.returncode == 0, r.stderr
+    assert [e["type"] for e in json.loads(r.stdout)["events"]] == ["task_requested",
+                                                                    "rating_submitted"]
+    r = steerposer("replay", "--type", "rating_submitted")
+    assert r.returncode == 0 and "1 event(s)" in r.stdout
+
+
+def test_up_starts_router_and_log_and_stops_on_ctrl_c(data_dir, monkeypatch):
+    from tests.conftest import free_port
+    import signal
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "STEERPOSER_ZENOH_ROUTER": endpoint}
+    up = subprocess.Popen([STEERPOSER, "up", "--only", "event_log"], env=env,
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        ok = False
+        for _ in range(100):
+            r = subprocess.run([STEERPOSER, "status", "--json"], capture_output=True,
+                               text=True, env=env)
+            if r.returncode == 0 and json.loads(r.stdout)["services"]["event_log"] == "alive":
+                ok = True
+                break
+            time.sleep(0.2)
+        assert ok, "event_log never came up"
+    finally:
+        up.send_signal(signal.SIGINT)
+        out, _ = up.communicate(timeout=30)
+    assert up.returncode == 0, out
+    assert "starting a Zenoh router" in out and "up: stopped" in out
