@@ -139,6 +139,7 @@ class EventStore:
         self._wal_file = None
         self._parquet_files = 0
         self.rejected = 0
+        self.duplicates = 0  # retries and re-sends that were already stored
 
         self._recover()
         self._open_segment(self._segment + 1)
@@ -194,6 +195,7 @@ class EventStore:
         if self._wal_file is not None:
             self._wal_file.close()
         self._segment = segno
+        self._segment_count = 0  # events appended to this segment
         self._wal_file = open(self.wal_dir / f"wal-{segno:08d}.jsonl", "ab")
         if self.fsync:
             _fsync_dir(self.wal_dir)
@@ -232,11 +234,14 @@ class EventStore:
                 else:
                     if event.event_id in self._ids or event.event_id in batch_ids:
                         results.append(AppendResult(event.event_id, "dup"))
+                        self.duplicates += 1
                         continue
                     results.append(AppendResult(event.event_id, "ok", event=event))
                 batch_ids.add(event.event_id)
                 self._seq += 1
-                payload = event.model_dump_json()
+                # what a Bus producer sent is already the canonical one-line JSON
+                payload = (raw.decode() if event.type != "error_raised" and b"\n" not in raw
+                           and raw.startswith(b'{"event_id"') else event.model_dump_json())
                 lines.append(f"{self._seq}\t{payload}\n".encode())
                 rows.append(_row(self._seq, event, payload))
             if lines:
@@ -247,16 +252,15 @@ class EventStore:
                 self._ids.update(batch_ids)
                 self._tail.extend(rows)
                 self._tail_segments.extend([self._segment] * len(rows))
+                self._segment_count += len(rows)
                 self._tail_table = None
         return results
 
     # -- rolling WAL -> Parquet --------------------------------------------------------
     def roll_due(self) -> bool:
         with self._lock:
-            n_current = sum(1 for s in self._tail_segments[-self.roll_events:]
-                            if s == self._segment) if self._tail_segments else 0
             age = time.monotonic() - self._segment_opened
-            return bool(self._tail) and (n_current >= self.roll_events
+            return bool(self._tail) and (self._segment_count >= self.roll_events
                                          or age >= self.roll_seconds)
 
     def roll(self) -> int:
@@ -438,7 +442,8 @@ class EventStore:
         with self._lock:
             return LogStatus(events=len(self._ids), wal_events=len(self._tail),
                              parquet_files=self._parquet_files, last_seq=self._seq,
-                             rejected=self.rejected, data_dir=str(self.root),
+                             rejected=self.rejected, duplicates=self.duplicates,
+                             data_dir=str(self.root),
                              duckdb_file=str(self.duckdb_path))
 
     def __contains__(self, event_id: str) -> bool:

@@ -148,6 +148,8 @@ class OutcomeRecorded(EventBase):
     lifted: bool = False
     reason: str | None = Field(default=None, max_length=2000)
     sim_seconds: float = Field(default=0.0, ge=0)
+    #: Why the trajectory was not completed: "unreachable", "collision" or "timeout".
+    failure: str | None = Field(default=None, max_length=64)
 
 
 class EpisodeClosed(EventBase):
@@ -317,6 +319,10 @@ def parse_event(data: bytes | str | dict[str, Any]) -> EventBase:
     if isinstance(data, (bytes, bytearray, memoryview)):
         if len(data) > MAX_EVENT_BYTES:
             raise EventError(f"event is {len(data)} bytes, over the {MAX_EVENT_BYTES} limit")
+        try:  # fast path: pydantic-core parses and validates in one go
+            return EVENT_ADAPTER.validate_json(data)
+        except (ValidationError, ValueError, RecursionError):
+            pass  # fall through for a precise message
         try:
             data = bytes(data).decode("utf-8")
         except UnicodeDecodeError as e:

@@ -58,5 +58,6 @@ class LogStatus(StrictModel):
     parquet_files: int
     last_seq: int
     rejected: int
+    duplicates: int = 0
     data_dir: str
     duckdb_file: str

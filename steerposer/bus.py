@@ -150,6 +150,7 @@ class _Outbox:
         self.items: OrderedDict[str, _Pending] = OrderedDict()
         self.cond = threading.Condition()
         self.rejected: dict[str, str] = {}
+        self.last_ack = 0.0
 
     def add(self, event_id: str, item: _Pending, timeout: float | None) -> None:
         with self.cond:
@@ -160,6 +161,7 @@ class _Outbox:
 
     def ack(self, ok: Iterable[str], rejected: dict[str, str]) -> None:
         with self.cond:
+            self.last_ack = time.monotonic()
             for eid in ok:
                 self.items.pop(eid, None)
             for eid, why in rejected.items():
@@ -169,10 +171,17 @@ class _Outbox:
             self.cond.notify_all()
 
     def due(self, now: float, base: float, cap: float) -> list[tuple[str, _Pending]]:
+        """Events to send again.
+
+        While acknowledgements are flowing the log is alive and just behind: re-sending
+        then only adds load, so only events unacknowledged for ``cap`` go again (a
+        sample lost while the log restarted). When acks stop, back off from ``base``.
+        """
         with self.cond:
+            acks_flowing = now - self.last_ack < base
             out = []
             for eid, p in self.items.items():
-                wait = min(cap, base * (2 ** min(p.attempts - 1, 6)))
+                wait = cap if acks_flowing else min(cap, base * (2 ** min(p.attempts - 1, 6)))
                 if now - p.last_sent >= wait:
                     out.append((eid, p))
             return out

@@ -1,0 +1,52 @@
+"""compose.yaml is accepted by `docker compose config` (the compose binary from the PyPI
+package compose-go validates without a Docker engine)."""
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import REPO
+
+
+def compose_binary() -> Path:
+    import compose  # the compose-go package; its Python wrapper exits 0 even on errors
+
+    return Path(compose.__file__).parent / "docker-compose"
+
+
+def config(path: Path):
+    return subprocess.run([str(compose_binary()), "-f", str(path), "config", "--format",
+                           "json"], capture_output=True, text=True, timeout=60)
+
+
+def test_compose_file_is_valid_and_wires_every_service_to_the_router():
+    r = config(REPO / "compose.yaml")
+    assert r.returncode == 0, r.stderr
+    cfg = json.loads(r.stdout)
+    services = cfg["services"]
+    assert services["router"]["image"].startswith("eclipse/zenoh")
+    assert any(p.get("target") == 7447 for p in services["router"]["ports"])
+    for name, module in [("event_log", "event_log"), ("llm_steer", "services.llm_steer"),
+                         ("sim", "services.sim"), ("calibrator", "services.calibrator"),
+                         ("planner", "services.planner")]:
+        svc = services[name]
+        assert svc["command"] == ["python", "-m", module]
+        assert svc["environment"]["STEERPOSER_ZENOH_ROUTER"] == "tcp/router:7447"
+        assert any(v["target"] == "/data" for v in svc["volumes"])
+    assert "steerposer-data" in cfg["volumes"]
+
+
+def test_the_validator_does_reject_a_broken_file(tmp_path):
+    broken = tmp_path / "compose.yaml"
+    broken.write_text("services:\n  x:\n    image: a\n    ports: {not: a list}\n")
+    assert config(broken).returncode != 0
+
+
+@pytest.mark.parametrize("module", ["event_log", "services.llm_steer", "services.sim",
+                                    "services.calibrator", "services.planner"])
+def test_every_service_in_compose_has_a_main(module):
+    path = REPO / Path(*module.split(".")) / "__main__.py"
+    if not path.exists():
+        pytest.xfail(f"{module} is not built yet")
+    assert path.read_text().strip()
