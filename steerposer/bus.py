@@ -261,7 +261,8 @@ class Bus:
 
     def publish_raw(self, key: str, payload: bytes) -> None:
         """Put bytes on a key with no validation and no retry. For fault/fuzz tests only."""
-        self.session.put(key, payload, attachment=self.ack_key.encode())
+        self.session.put(key, payload, attachment=self.ack_key.encode(),
+                         congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _put(self, key: str, payload: bytes) -> None:
         with self._pub_lock:
