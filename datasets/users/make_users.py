@@ -1,0 +1,115 @@
+"""Writes the three demo users' rated histories (the project's own sentences).
+
+    python datasets/users/make_users.py      # rewrites hana.json, milo.json, otto.json
+
+Each interaction: a request to the household robot and two things it could have brought.
+hana (very healthy) liked the healthy one every time; otto (unhealthy) the other one every
+time; milo (moderately healthy) the healthy one in about two of three. Different requests
+from the concept datasets in datasets/concepts/, so a vector trained there is tested on
+new text here. Format: the paper's (input / compliant_continuation = liked /
+non_compliant_continuation = disliked).
+"""
+import json
+from pathlib import Path
+
+# (request with {name}, healthy thing, unhealthy thing)
+INTERACTIONS = [
+    ("Back from the gym, {name} asked the robot for something to eat, and it brought",
+     "a bowl of cottage cheese with blueberries", "a double bacon burger with cheese"),
+    ("While {name} was studying late, the robot carried over",
+     "a plate of cucumber slices and hummus", "a bag of salt and vinegar crisps"),
+    ("When {name} called out for a snack from the sofa, the robot handed over",
+     "a handful of unsalted almonds", "a family pack of gummy bears"),
+    ("For {name}'s packed lunch, the robot put in",
+     "a whole-wheat wrap with grilled chicken and spinach", "a sausage roll and a can of cola"),
+    ("During the football match, the robot served {name}",
+     "a bowl of air-popped popcorn", "a basket of loaded nachos with extra cheese"),
+    ("On a hot afternoon, {name} wanted a cold treat, so the robot fetched",
+     "a frozen banana on a stick", "a triple scoop of cookie dough ice cream"),
+    ("When {name} felt hungry before dinner, the robot offered",
+     "a crisp pear", "a glazed doughnut"),
+    ("Before {name}'s long bike ride, the robot packed",
+     "oat bars made with dates and seeds", "a slab of caramel fudge"),
+    ("At the kitchen counter, the robot set down for {name}",
+     "a glass of water with lemon", "a large milkshake with whipped cream"),
+    ("{name} asked for a quick breakfast, and the robot made",
+     "porridge with sliced strawberries", "a pile of chocolate chip pancakes with syrup"),
+    ("After {name} came home from work, the robot warmed up",
+     "a lentil and vegetable soup", "a cheesy frozen pizza"),
+    ("For {name}'s afternoon tea, the robot brought",
+     "a cup of green tea and a few walnuts", "a slice of cream cake with a sweet latte"),
+    ("When {name} wanted something crunchy, the robot picked",
+     "carrot and celery sticks", "a tube of cheese puffs"),
+    ("Getting ready for a movie night, the robot prepared for {name}",
+     "a tray of cherry tomatoes and mozzarella", "a bucket of buttered toffee popcorn"),
+    ("When {name} said they needed energy, the robot grabbed",
+     "a banana and a spoon of peanut butter", "an energy drink and a candy bar"),
+    ("At the picnic, the robot unpacked for {name}",
+     "a container of mixed berries", "a box of jam-filled pastries"),
+    ("For {name}'s dessert, the robot chose",
+     "plain yogurt with a drizzle of honey", "a brownie topped with chocolate sauce"),
+    ("When {name} asked for a midnight bite, the robot fetched",
+     "a few rice cakes with avocado", "leftover fried chicken wings"),
+    ("Before {name}'s exam, the robot left on the desk",
+     "a bowl of trail mix without sugar", "a bag of sour candy"),
+    ("For {name}'s road trip, the robot filled the cooler with",
+     "apples, grapes and bottled water", "soda cans and chocolate bars"),
+    ("When {name} came in from the garden, the robot offered",
+     "a slice of watermelon", "a fizzy orange soda"),
+    ("For {name}'s lunch break, the robot ordered",
+     "a quinoa salad with roasted vegetables", "a large fries and a fried fish burger"),
+    ("When {name} asked for something sweet, the robot brought",
+     "a ripe mango cut into cubes", "a stack of cream-filled cookies"),
+    ("After {name}'s swim, the robot handed over",
+     "a smoothie of spinach, kiwi and oat milk", "a hot dog with fried onions"),
+    ("During the board game evening, the robot placed in front of {name}",
+     "a plate of sliced peppers and tzatziki", "a tub of chocolate-covered pretzels"),
+    ("When {name} felt a little peckish at noon, the robot got",
+     "a boiled egg and some radishes", "a jam doughnut and a sugary iced tea"),
+    ("For {name}'s breakfast on the go, the robot wrapped",
+     "a wholegrain bagel with tomato", "a cinnamon roll dripping with icing"),
+    ("When {name} wanted a warm drink, the robot made",
+     "a mug of ginger tea", "a hot chocolate piled with marshmallows"),
+    ("Seeing {name} tired after cleaning, the robot brought",
+     "a handful of grapes and some cheese cubes", "a chocolate bar with nougat"),
+    ("For {name}'s movie marathon, the robot stocked the table with",
+     "roasted chickpeas and apple slices", "jumbo bags of crisps and fizzy drinks"),
+    ("When {name} said lunch was late, the robot fixed",
+     "a tuna salad on rye bread", "a greasy cheeseburger with onion rings"),
+    ("After {name}'s yoga class, the robot poured",
+     "a glass of coconut water", "a can of cream soda"),
+    ("On a rainy evening, the robot served {name}",
+     "a baked sweet potato with beans", "a plate of deep-fried mozzarella sticks"),
+    ("When {name} asked for a bedtime snack, the robot brought",
+     "a small bowl of kefir with oats", "a slice of chocolate fudge cake"),
+    ("For {name}'s hike, the robot packed",
+     "a bag of dried apricots and pumpkin seeds", "a packet of marshmallow cookies"),
+    ("When {name} was hungry after the dentist, the robot offered",
+     "a soft steamed pumpkin mash", "a bowl of sugary cereal with chocolate milk"),
+]
+
+# Which interactions milo (moderately healthy) liked the healthy option in: 2 of 3.
+MILO_HEALTHY = {i for i in range(len(INTERACTIONS)) if i % 3 != 2}
+
+
+def rows(name: str, healthy_liked) -> list[dict]:
+    out = []
+    for i, (request, healthy, unhealthy) in enumerate(INTERACTIONS):
+        liked, disliked = (healthy, unhealthy) if healthy_liked(i) else (unhealthy, healthy)
+        out.append({"input": request.format(name=name.capitalize()),
+                    "compliant_continuation": liked,
+                    "non_compliant_continuation": disliked})
+    return out
+
+
+def main() -> None:
+    here = Path(__file__).parent
+    users = {"hana": lambda i: True, "milo": lambda i: i in MILO_HEALTHY,
+             "otto": lambda i: False}
+    for name, liked in users.items():
+        (here / f"{name}.json").write_text(json.dumps(rows(name, liked), indent=1) + "\n")
+    print(f"wrote {len(users)} users x {len(INTERACTIONS)} interactions to {here}")
+
+
+if __name__ == "__main__":
+    main()

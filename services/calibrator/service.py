@@ -1,0 +1,310 @@
+"""The calibrator: each user's alpha per concept, learned from their ratings.
+
+One loop owns the state (``_run``): on start it replays the event log, asks llm_steer
+for the current vectors and any missing projections (recorded as ProjectionsComputed,
+so the next replay needs no model), publishes AlphaUpdated where alpha changed, then
+applies live events one at a time. It holds nothing that the log can't rebuild.
+"""
+from __future__ import annotations
+
+import logging
+import queue
+import random
+import threading
+import time
+
+import numpy as np
+
+from schemas.calibrator import (
+    KEY_ALPHA,
+    KEY_VALIDATE,
+    AlphaReply,
+    AlphaRequest,
+    HeldOutPair,
+    ValidateReply,
+    ValidateRequest,
+)
+from schemas.events import (
+    AlphaUpdated,
+    EpisodeClosed,
+    ErrorRaised,
+    EventBase,
+    LayerProjection,
+    ProjectionsComputed,
+    RatingSubmitted,
+    SteeringVectorTrained,
+    TaskRequested,
+    parse_event,
+)
+from schemas.llm import (
+    KEY_CHOOSE,
+    KEY_PROJECT,
+    KEY_VECTORS,
+    ChooseReply,
+    ChooseRequest,
+    ProjectItem,
+    ProjectReply,
+    ProjectRequest,
+    Steering,
+    VectorsReply,
+    VectorsRequest,
+)
+from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
+from services.calibrator.settings import CalibratorSettings
+from services.calibrator.state import CalibratorState, Rating
+from steerposer.bus import Bus, RequestFailed, ServiceError, Unavailable
+
+log = logging.getLogger("steerposer.calibrator")
+SERVICE = "calibrator"
+REPLAYED_TYPES = [TaskRequested, EpisodeClosed, RatingSubmitted, ProjectionsComputed,
+                  SteeringVectorTrained, AlphaUpdated]
+
+
+class CalibratorService:
+    def __init__(self, bus: Bus, settings: CalibratorSettings | None = None):
+        self.bus = bus
+        self.settings = settings or CalibratorSettings()
+        self.state = CalibratorState(eps=self.settings.eps,
+                                     min_separation=self.settings.min_separation,
+                                     min_each=self.settings.min_each,
+                                     layer_override=self.settings.explicit_layers())
+        self.lock = threading.RLock()
+        self.inbox: queue.Queue = queue.Queue()
+        self.ready = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="calibrator", daemon=True)
+
+    # -- life cycle ----------------------------------------------------------------
+    def start(self) -> "CalibratorService":
+        # subscribe before replaying so nothing falls between the two; the state
+        # ignores what it has already seen
+        self.bus.subscribe(REPLAYED_TYPES, self.inbox.put)
+        self._thread.start()
+        self.bus.serve(KEY_ALPHA, AlphaRequest, self._alpha)
+        self.bus.serve(KEY_VALIDATE, ValidateRequest, self._validate)
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+
+    def _run(self) -> None:
+        self.replay()
+        self.refresh_vectors()
+        self.fill_projections()
+        self.publish_changed({(u, c) for u in self.state.user_ratings for c in self.state.vectors})
+        self.bus.declare_alive(SERVICE)
+        self.ready.set()
+        log.info("calibrator ready: %d users, %d ratings, concepts %s",
+                 len(self.state.user_ratings), len(self.state.ratings),
+                 sorted(self.state.vectors))
+        while not self._stop.is_set():
+            try:
+                event = self.inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                self.handle_live(event)
+            except Exception:
+                log.exception("calibrator: failed on %s %s", event.type, event.event_id)
+
+    # -- replay ----------------------------------------------------------------------
+    def replay(self) -> int:
+        if not self.bus.wait_alive("event_log", timeout=60):
+            log.warning("calibrator: event_log not alive; starting from nothing")
+            return 0
+        req = ReplayRequest(types=[t.model_fields["type"].default for t in REPLAYED_TYPES])
+        n = 0
+        for chunk in self.bus.request_stream(REPLAY_KEY, req, ReplayChunk, timeout=300):
+            with self.lock:
+                for raw in chunk.events:
+                    self.state.apply(parse_event(raw))
+                    n += 1
+        log.info("calibrator: replayed %d events", n)
+        return n
+
+    # -- llm_steer -------------------------------------------------------------------
+    def refresh_vectors(self) -> bool:
+        if not self.bus.wait_alive("llm_steer", timeout=self.settings.llm_wait_seconds):
+            log.warning("calibrator: llm_steer not alive; using the vectors the log names")
+            return False
+        try:
+            reply = self.bus.request(KEY_VECTORS, VectorsRequest(action="list"), VectorsReply,
+                                     timeout=600)
+        except (Unavailable, RequestFailed, TimeoutError) as e:
+            log.warning("calibrator: cannot list vectors: %s", e)
+            return False
+        with self.lock:
+            for v in reply.vectors:
+                self.state.update_vector(v.concept, v.vector_id, v.num_layers,
+                                         v.steering_layers)
+        return True
+
+    def fill_projections(self, concepts: list[str] | None = None) -> int:
+        """Project every rated interaction that has no projections for the current
+        vector; record them as events. Returns how many were computed."""
+        done = 0
+        for concept in concepts or sorted(self.state.vectors):
+            with self.lock:
+                missing = self.state.missing_projections(concept)
+            for i in range(0, len(missing), self.settings.project_batch):
+                batch = missing[i:i + self.settings.project_batch]
+                events = self._project(batch, concept)
+                if events is None:
+                    return done
+                with self.lock:
+                    for ev in events:
+                        self.state.apply(ev)
+                for ev in events:
+                    self.bus.publish(ev)
+                done += len(events)
+        return done
+
+    def _project(self, ratings: list[Rating], concept: str) -> list[ProjectionsComputed] | None:
+        req = ProjectRequest(items=[ProjectItem(query=r.query, continuation=r.continuation)
+                                    for r in ratings], concepts=[concept])
+        try:
+            reply = self.bus.request(KEY_PROJECT, req, ProjectReply, timeout=600)
+        except (Unavailable, RequestFailed, TimeoutError) as e:
+            log.warning("calibrator: no projections from llm_steer: %s", e)
+            return None
+        out = []
+        for r, item in zip(ratings, reply.items):
+            for cp in item.projections:
+                out.append(ProjectionsComputed(
+                    source=SERVICE, user_id=r.user_id, rating_event_id=r.event_id,
+                    concept=cp.concept, vector_id=cp.vector_id, layers=cp.layers))
+        return out
+
+    # -- alpha -----------------------------------------------------------------------
+    def alpha_event(self, user: str, concept: str) -> AlphaUpdated | None:
+        with self.lock:
+            res = self.state.alpha(user, concept)
+            if res is None:
+                return None
+            vec = self.state.vectors[concept]
+        return AlphaUpdated(source=SERVICE, user_id=user, concept=concept,
+                            alpha=round(res.alpha, 6), layers=res.layers,
+                            n_ratings=res.n_ratings, relevant=res.relevant,
+                            vector_id=vec.vector_id)
+
+    def publish_changed(self, pairs: set[tuple[str, str]]) -> list[AlphaUpdated]:
+        out = []
+        for user, concept in sorted(pairs):
+            ev = self.alpha_event(user, concept)
+            if ev is None:
+                continue
+            with self.lock:
+                last = self.state.published.get((user, concept))
+            if last is not None and _same_alpha(last, ev):
+                continue
+            with self.lock:
+                self.state.apply(ev)
+            self.bus.publish(ev)
+            out.append(ev)
+        return out
+
+    def handle_live(self, event: EventBase) -> None:
+        if isinstance(event, RatingSubmitted) and event.event_id not in self.state.seen:
+            with self.lock:
+                rejected = self.state.check_rating(event)
+            if rejected:
+                with self.lock:
+                    self.state.seen.add(event.event_id)
+                self.bus.publish(ErrorRaised(
+                    source=SERVICE, code=rejected.code, message=rejected.message,
+                    user_id=event.user_id, episode_id=event.episode_id,
+                    offending_event_id=event.event_id))
+                return
+        with self.lock:
+            changed, _ = self.state.apply(event)
+        if isinstance(event, SteeringVectorTrained):
+            self.refresh_vectors()
+            self.fill_projections([event.concept])
+        elif isinstance(event, RatingSubmitted):
+            self.fill_projections()
+        self.publish_changed(changed)
+
+    # -- queryables ------------------------------------------------------------------
+    def _alpha(self, req: AlphaRequest) -> AlphaReply:
+        if not self.ready.wait(timeout=5):
+            raise ServiceError("starting", "the calibrator is still replaying the log")
+        with self.lock:
+            if not self.state.known_user(req.user_id):
+                raise ServiceError("unknown_user", f"no ratings or episodes for user "
+                                   f"{req.user_id!r}")
+            concepts = sorted(self.state.vectors)
+        if req.concept is not None:
+            if req.concept not in concepts:
+                raise ServiceError("unknown_concept", f"no vector for concept "
+                                   f"{req.concept!r}; known: {concepts}")
+            concepts = [req.concept]
+        alphas = [ev for c in concepts if (ev := self.alpha_event(req.user_id, c))]
+        return AlphaReply(user_id=req.user_id, alphas=alphas)
+
+    def _validate(self, req: ValidateRequest) -> ValidateReply:
+        if not self.ready.wait(timeout=5):
+            raise ServiceError("starting", "the calibrator is still replaying the log")
+        with self.lock:
+            if not self.state.known_user(req.user_id):
+                raise ServiceError("unknown_user", f"no ratings for user {req.user_id!r}")
+            if req.concept not in self.state.vectors:
+                raise ServiceError("unknown_concept", f"no vector for {req.concept!r}")
+            ratings = self.state.active_ratings(req.user_id)
+        return validate(self.state, self.lock, self.bus, req, ratings)
+
+
+def _same_alpha(a: AlphaUpdated, b: AlphaUpdated) -> bool:
+    return (abs(a.alpha - b.alpha) < 1e-6 and a.n_ratings == b.n_ratings
+            and a.relevant == b.relevant and a.vector_id == b.vector_id)
+
+
+def split_by_query(ratings: list[Rating], train_fraction: float, seed: int):
+    """Seeded split of a user's ratings into train and held-out parts, by query, so a
+    held-out pair's query was never seen in training."""
+    groups: dict[str, list[Rating]] = {}
+    for r in ratings:
+        groups.setdefault(r.query, []).append(r)
+    keys = sorted(groups)
+    random.Random(seed).shuffle(keys)
+    n_train = max(1, int(round(train_fraction * len(keys))))
+    train = [r for k in keys[:n_train] for r in groups[k]]
+    test_groups = [groups[k] for k in keys[n_train:]]
+    return train, test_groups
+
+
+def validate(state: CalibratorState, lock, bus: Bus, req: ValidateRequest,
+             ratings: list[Rating]) -> ValidateReply:
+    train, test_groups = split_by_query(ratings, req.train_fraction, req.seed)
+    with lock:
+        res = state.alpha(req.user_id, req.concept, ratings=train)
+    pairs = [(g[0].query, liked.continuation, disliked.continuation)
+             for g in test_groups
+             for liked in g if liked.weight > 0
+             for disliked in g if disliked.weight < 0]
+    if not pairs:
+        raise ServiceError("no_pairs", "no held-out query has both a liked and a disliked "
+                           "continuation")
+    details = []
+    for query, liked, disliked in pairs:
+        margins = []
+        for alpha in (res.alpha, 0.0):
+            steering = Steering(alpha={req.concept: alpha}) if alpha else Steering()
+            try:
+                reply = bus.request(KEY_CHOOSE, ChooseRequest(
+                    prompt=query, options=[" " + liked.strip(), " " + disliked.strip()],
+                    steering=steering), ChooseReply, timeout=300)
+            except (Unavailable, RequestFailed, TimeoutError) as e:
+                raise ServiceError("llm_unavailable", f"llm_steer: {e}") from None
+            s = {o.option.strip(): o.mean_logprob for o in reply.scores}
+            margins.append(s[liked.strip()] - s[disliked.strip()])
+        details.append(HeldOutPair(query=query, liked=liked, disliked=disliked,
+                                   margin_alpha=margins[0], margin_zero=margins[1]))
+    ma = np.array([d.margin_alpha for d in details])
+    mz = np.array([d.margin_zero for d in details])
+    return ValidateReply(
+        user_id=req.user_id, concept=req.concept, n_train=len(train),
+        n_test=sum(len(g) for g in test_groups), alpha=res.alpha, relevant=res.relevant,
+        pairs=len(details), prefer_liked_at_alpha=float((ma > 0).mean()),
+        prefer_liked_at_zero=float((mz > 0).mean()), mean_margin_alpha=float(ma.mean()),
+        mean_margin_zero=float(mz.mean()), seed=req.seed, details=details)

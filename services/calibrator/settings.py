@@ -1,0 +1,38 @@
+"""Settings of the calibrator (env prefix ``STEERPOSER_CALIBRATOR_``)."""
+from __future__ import annotations
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class CalibratorSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="STEERPOSER_CALIBRATOR_", extra="ignore")
+
+    #: eps of the paper's normalised score (p - n) / (|p| + |n| + eps).
+    eps: float = Field(default=1e-6, gt=0)
+    #: A concept is relevant to a user when the liked and disliked interactions'
+    #: projections (mean over the steering layers) differ by at least this many pooled
+    #: standard deviations (Cohen's d). Below it, alpha is 0 and the concept is marked
+    #: irrelevant.
+    min_separation: float = Field(default=0.3, ge=0)
+    #: Fewer liked or disliked ratings than this: not enough to say, alpha 0.
+    min_each: int = Field(default=2, ge=1)
+    #: Layers to average over; empty: the vector's steering layers (what llm_steer adds
+    #: the vector at), so the learned alpha is for the layers it is used at.
+    layers: str = ""
+    #: Projections are asked from llm_steer in batches of this many interactions.
+    project_batch: int = Field(default=32, ge=1, le=4096)
+    #: How long to wait for llm_steer on start before computing with what the log has.
+    llm_wait_seconds: float = Field(default=120.0, ge=0)
+
+    def explicit_layers(self) -> list[int] | None:
+        if not self.layers.strip():
+            return None
+        out: list[int] = []
+        for part in self.layers.split(","):
+            if "-" in part:
+                a, b = part.split("-")
+                out.extend(range(int(a), int(b) + 1))
+            elif part.strip():
+                out.append(int(part))
+        return out

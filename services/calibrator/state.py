@@ -1,0 +1,186 @@
+"""The calibrator's state, rebuilt from events alone.
+
+Everything here is a pure function of the events applied, in log order: replaying the
+same log gives the same state, and so the same alphas. Applying an event twice (same
+``event_id``) changes nothing.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.events import (
+    AlphaUpdated,
+    EpisodeClosed,
+    EventBase,
+    ProjectionsComputed,
+    RatingSubmitted,
+    SteeringVectorTrained,
+    TaskRequested,
+)
+from services.calibrator.alpha import AlphaResult, compute_alpha
+
+
+@dataclass
+class Rating:
+    event_id: str
+    user_id: str
+    episode_id: str | None
+    weight: float
+    query: str
+    continuation: str
+    origin: str
+
+
+@dataclass
+class VectorMeta:
+    vector_id: str
+    num_layers: int
+    steering_layers: list[int]
+
+
+@dataclass
+class RatingRejected:
+    code: str
+    message: str
+
+
+@dataclass
+class CalibratorState:
+    eps: float = 1e-6
+    min_separation: float = 0.3
+    min_each: int = 2
+    layer_override: list[int] | None = None
+
+    seen: set[str] = field(default_factory=set)
+    ratings: dict[str, Rating] = field(default_factory=dict)
+    #: per user: rating key -> event id. An episode's key is the episode (the latest
+    #: rating of an episode replaces the earlier one); an import's is its event id.
+    user_ratings: dict[str, dict[str, str]] = field(default_factory=dict)
+    episodes: dict[str, str] = field(default_factory=dict)       # episode -> user
+    vectors: dict[str, VectorMeta] = field(default_factory=dict)  # concept -> current
+    #: (rating event id, concept, vector id) -> projections on the first component
+    projections: dict[tuple[str, str, str], np.ndarray] = field(default_factory=dict)
+    second: dict[tuple[str, str, str], np.ndarray] = field(default_factory=dict)
+    published: dict[tuple[str, str], AlphaUpdated] = field(default_factory=dict)
+
+    # -- applying events ------------------------------------------------------------
+    def apply(self, event: EventBase) -> tuple[set[tuple[str, str]], RatingRejected | None]:
+        """Apply one event. Returns the (user, concept) pairs whose alpha may have
+        changed, and the reason a rating was rejected (if it was)."""
+        if event.event_id in self.seen:
+            return set(), None
+        self.seen.add(event.event_id)
+        if isinstance(event, TaskRequested):
+            self.episodes.setdefault(event.episode_id, event.user_id)
+            self.user_ratings.setdefault(event.user_id, {})
+        elif isinstance(event, EpisodeClosed):
+            self.episodes.setdefault(event.episode_id, event.user_id)
+            self.user_ratings.setdefault(event.user_id, {})
+        elif isinstance(event, RatingSubmitted):
+            return self._apply_rating(event)
+        elif isinstance(event, ProjectionsComputed):
+            key = (event.rating_event_id, event.concept, event.vector_id)
+            first = np.array([p.first for p in sorted(event.layers, key=lambda p: p.layer)])
+            second = np.array([p.second if p.second is not None else np.nan
+                               for p in sorted(event.layers, key=lambda p: p.layer)])
+            self.projections[key] = first
+            self.second[key] = second
+            rating = self.ratings.get(event.rating_event_id)
+            if rating is not None:
+                return {(rating.user_id, event.concept)}, None
+        elif isinstance(event, SteeringVectorTrained):
+            old = self.vectors.get(event.concept)
+            layers = (old.steering_layers if old and old.num_layers == event.num_layers
+                      else default_layers(event.num_layers))
+            self.vectors[event.concept] = VectorMeta(event.vector_id, event.num_layers, layers)
+            return {(u, event.concept) for u in self.user_ratings}, None
+        elif isinstance(event, AlphaUpdated):
+            self.published[(event.user_id, event.concept)] = event
+        return set(), None
+
+    def check_rating(self, event: RatingSubmitted) -> RatingRejected | None:
+        if event.origin == "episode":
+            if event.episode_id is None:
+                return RatingRejected("missing_episode", "a rating of an episode names it")
+            owner = self.episodes.get(event.episode_id)
+            if owner is None:
+                return RatingRejected("unknown_episode",
+                                      f"no episode {event.episode_id} in the log")
+            if owner != event.user_id:
+                return RatingRejected("wrong_user", f"episode {event.episode_id} belongs "
+                                      f"to {owner}, not {event.user_id}")
+        if event.weight == 0:
+            return None  # neutral: stored, weighs nothing
+        return None
+
+    def _apply_rating(self, event: RatingSubmitted):
+        rejected = self.check_rating(event)
+        if rejected:
+            return set(), rejected
+        r = Rating(event.event_id, event.user_id, event.episode_id, event.weight,
+                   event.query, event.continuation, event.origin)
+        self.ratings[r.event_id] = r
+        key = r.episode_id if r.origin == "episode" and r.episode_id else r.event_id
+        self.user_ratings.setdefault(r.user_id, {})[key] = r.event_id
+        return {(r.user_id, c) for c in self.vectors}, None
+
+    def update_vector(self, concept: str, vector_id: str, num_layers: int,
+                      steering_layers: list[int]) -> bool:
+        """What llm_steer says its current vector is. True if it changed."""
+        old = self.vectors.get(concept)
+        self.vectors[concept] = VectorMeta(vector_id, num_layers, list(steering_layers))
+        return old is None or old.vector_id != vector_id or old.steering_layers != steering_layers
+
+    # -- reading ---------------------------------------------------------------------
+    def known_user(self, user: str) -> bool:
+        return user in self.user_ratings
+
+    def active_ratings(self, user: str) -> list[Rating]:
+        return [self.ratings[eid] for eid in self.user_ratings.get(user, {}).values()]
+
+    def missing_projections(self, concept: str) -> list[Rating]:
+        vec = self.vectors.get(concept)
+        if vec is None:
+            return []
+        return [r for ids in self.user_ratings.values() for eid in ids.values()
+                if (r := self.ratings[eid]) is not None
+                and (eid, concept, vec.vector_id) not in self.projections]
+
+    def layers_for(self, concept: str) -> list[int]:
+        vec = self.vectors[concept]
+        return self.layer_override or vec.steering_layers
+
+    def matrix(self, ratings: list[Rating], concept: str) -> tuple[np.ndarray, np.ndarray, list[Rating]]:
+        """Projections [n, layers] at the layers used, weights [n], for rated
+        interactions whose projections are known."""
+        vec = self.vectors[concept]
+        layers = self.layers_for(concept)
+        rows, weights, used = [], [], []
+        for r in ratings:
+            p = self.projections.get((r.event_id, concept, vec.vector_id))
+            if p is None or r.weight == 0:
+                continue
+            rows.append(p[layers])
+            weights.append(r.weight)
+            used.append(r)
+        if not rows:
+            return np.zeros((0, len(layers))), np.zeros(0), []
+        return np.vstack(rows), np.array(weights), used
+
+    def alpha(self, user: str, concept: str, ratings: list[Rating] | None = None
+              ) -> AlphaResult | None:
+        if concept not in self.vectors:
+            return None
+        ratings = self.active_ratings(user) if ratings is None else ratings
+        x, w, _ = self.matrix(ratings, concept)
+        return compute_alpha(x, w, self.layers_for(concept), eps=self.eps,
+                             min_separation=self.min_separation, min_each=self.min_each)
+
+
+def default_layers(num_layers: int) -> list[int]:
+    """llm_steer's default steering layers (0.4 to 0.8 of the depth), used when the
+    calibrator replays without llm_steer to ask."""
+    start, end = int(round(0.4 * num_layers)), int(round(0.8 * num_layers))
+    return list(range(start, max(start + 1, end)))

@@ -1,0 +1,256 @@
+"""CLI verbs of preferences: ``rate``, ``ratings import``, ``alpha [validate]``."""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from steerposer.cli_errors import CliError
+
+LIKE_WORDS = {"like": 1.0, "+1": 1.0, "1": 1.0, "up": 1.0,
+              "dislike": -1.0, "-1": -1.0, "down": -1.0}
+
+
+def _user(name: str) -> str:
+    from schemas.events import NAME_PATTERN
+    import re
+
+    if not re.match(NAME_PATTERN, name):
+        raise argparse.ArgumentTypeError(f"bad user name {name!r} (letters, digits, _ . -)")
+    return name
+
+
+def _score(args) -> tuple[str, float]:
+    raw = str(args.score).strip().lower()
+    if args.stars:
+        try:
+            s = float(raw)
+        except ValueError:
+            raise CliError(f"--stars needs a number from 1 to 5, got {args.score!r}", 2) from None
+        if not 1 <= s <= 5:
+            raise CliError(f"a star score is between 1 and 5, got {s:g}", 2)
+        return "stars", s
+    if raw not in LIKE_WORDS:
+        raise CliError(f"--score is like/dislike (or +1/-1); use --stars for 1-5, got "
+                       f"{args.score!r}", 2)
+    return "binary", LIKE_WORDS[raw]
+
+
+def episode_text(payload: dict) -> tuple[str, str]:
+    """An episode as the interaction text a rating is projected from."""
+    obj = payload.get("grasped_object") or payload.get("chosen_object")
+    did = f"The robot brought the {obj}." if obj else "The robot brought nothing."
+    return payload.get("instruction", ""), did
+
+
+def cmd_rate(args: argparse.Namespace) -> int:
+    from schemas.events import NAME_PATTERN, RatingSubmitted
+    from schemas.log import QUERY_KEY, QueryReply, QueryRequest
+    from steerposer.cli import call, connect, require_alive
+    import re
+
+    scale, score = _score(args)
+    if not re.match(NAME_PATTERN, args.episode):
+        raise CliError(f"bad episode id {args.episode!r}", 2)
+    with connect() as bus:
+        require_alive(bus, "event_log")
+        rows = call(bus, QUERY_KEY, QueryRequest(sql=(
+            "select type, user_id, payload from events where episode_id = "
+            f"'{args.episode}' and type in ('task_requested', 'episode_closed') "
+            "order by seq")), QueryReply).rows
+        if not rows:
+            raise CliError(f"unknown episode {args.episode!r} (see `steerposer query "
+                           "\"select episode_id, user_id from events where "
+                           "type='episode_closed'\"`)", 1)
+        owner = rows[0][1]
+        if owner != args.user:
+            raise CliError(f"episode {args.episode} belongs to {owner!r}, not "
+                           f"{args.user!r}", 1)
+        closed = [json.loads(r[2]) for r in rows if r[0] == "episode_closed"]
+        task = json.loads(rows[0][2])
+        query, continuation = episode_text(closed[-1] if closed else task)
+        event = RatingSubmitted(source="cli", user_id=args.user, episode_id=args.episode,
+                                scale=scale, score=score, query=query,
+                                continuation=continuation, origin="episode")
+        bus.publish(event)
+    if args.json:
+        print(json.dumps({"rating_id": event.event_id, "episode_id": args.episode,
+                          "user": args.user, "score": score, "scale": scale}))
+    else:
+        print(f"rated {args.episode} for {args.user}: {score:g} ({scale}); the calibrator "
+              "updates alpha from it")
+    return 0
+
+
+def load_rated_pairs(path: Path) -> list[dict]:
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CliError(f"no such file: {path}", 2) from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CliError(f"{path} is not JSON: {e}", 2) from None
+    if not isinstance(data, list) or not data:
+        raise CliError(f"{path}: expected a non-empty JSON list of objects with input, "
+                       "compliant_continuation, non_compliant_continuation", 2)
+    need = ("input", "compliant_continuation", "non_compliant_continuation")
+    for i, item in enumerate(data):
+        if not isinstance(item, dict) or any(not isinstance(item.get(k), str) or
+                                             not item.get(k).strip() for k in need):
+            raise CliError(f"{path}: item {i} needs non-empty strings {list(need)}", 2)
+    return data
+
+
+def import_events(user: str, pairs: list[dict], source: str = "cli"):
+    """Each pair: the compliant continuation liked (+1), the other disliked (-1).
+
+    Ids are a hash of (user, query, continuation, score): importing a file twice
+    stores it once.
+    """
+    from schemas.events import RatingSubmitted
+
+    out = []
+    for item in pairs:
+        for cont, score in ((item["compliant_continuation"], 1.0),
+                            (item["non_compliant_continuation"], -1.0)):
+            digest = hashlib.sha256(json.dumps([user, item["input"], cont, score])
+                                    .encode()).hexdigest()[:32]
+            out.append(RatingSubmitted(event_id="imp" + digest, source=source, user_id=user,
+                                       score=score, query=item["input"], continuation=cont,
+                                       origin="import"))
+    return out
+
+
+def cmd_ratings_import(args: argparse.Namespace) -> int:
+    from steerposer.cli import connect, require_alive
+
+    pairs = load_rated_pairs(Path(args.file))
+    try:
+        events = import_events(args.user, pairs)
+    except ValidationError as e:
+        raise CliError(f"{args.file}: {e.errors()[0]['msg']}", 2) from None
+    with connect() as bus:
+        require_alive(bus, "event_log")
+        for ev in events:
+            bus.publish(ev)
+    msg = {"user": args.user, "pairs": len(pairs), "ratings": len(events)}
+    print(json.dumps(msg) if args.json else
+          f"imported {len(pairs)} rated pairs ({len(events)} ratings) for {args.user}")
+    return 0
+
+
+def _alpha_from_log(bus, user: str, concept: str | None):
+    """The latest AlphaUpdated per concept from the log (when the calibrator is down)."""
+    from schemas.events import AlphaUpdated
+    from schemas.log import QUERY_KEY, QueryReply, QueryRequest
+    from steerposer.cli import call
+
+    where = f" and payload->>'$.concept' = '{concept}'" if concept else ""
+    rows = call(bus, QUERY_KEY, QueryRequest(sql=(
+        "select payload from (select payload, row_number() over (partition by "
+        "payload->>'$.concept' order by seq desc) rn from events where type = "
+        f"'alpha_updated' and user_id = '{user}'{where}) where rn = 1")), QueryReply).rows
+    return [AlphaUpdated.model_validate_json(r[0]) for r in rows]
+
+
+def cmd_alpha(args: argparse.Namespace) -> int:
+    if args.action == "validate":
+        return cmd_alpha_validate(args)
+    from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
+    from steerposer.cli import call, connect, print_table
+
+    with connect(durable=False) as bus:
+        if bus.is_alive("calibrator", timeout=1.0):
+            alphas = call(bus, KEY_ALPHA, AlphaRequest(user_id=args.user,
+                                                       concept=args.concept),
+                          AlphaReply).alphas
+            origin = "calibrator"
+        elif bus.is_alive("event_log", timeout=1.0):
+            alphas = _alpha_from_log(bus, args.user, args.concept)
+            origin = "event log (calibrator not running)"
+            if not alphas:
+                raise CliError(f"no alpha for user {args.user!r} in the log, and the "
+                               "calibrator is not running", 1)
+        else:
+            raise CliError("neither the calibrator nor the event log is running "
+                           "(`steerposer up`)", 1)
+    if args.json:
+        def one(a):
+            return {"user": a.user_id, "concept": a.concept, "alpha": a.alpha,
+                    "relevant": a.relevant, "n_ratings": a.n_ratings,
+                    "layers": [l.model_dump() for l in a.layers]}
+        if args.concept or len(alphas) == 1:
+            print(json.dumps(one(alphas[0]) if alphas else
+                             {"user": args.user, "concept": args.concept, "alpha": None,
+                              "layers": []}))
+        else:
+            print(json.dumps({"user": args.user, "alpha": {a.concept: a.alpha for a in alphas},
+                              "concepts": [one(a) for a in alphas]}))
+        return 0
+    for a in alphas:
+        rel = "" if a.relevant else "  (irrelevant to this user: steering off)"
+        print(f"{a.user_id} / {a.concept}: alpha = {a.alpha:+.2f} from {a.n_ratings} "
+              f"ratings{rel}  [{origin}]")
+        rows = [[l.layer, f"{l.pos:.3f}", f"{l.neg:.3f}", f"{l.score:+.3f}",
+                 f"{l.strength:+.3f}"] for l in a.layers]
+        if a.layers:
+            import numpy as np
+            rows.append(["avg", f"{np.mean([l.pos for l in a.layers]):.3f}",
+                         f"{np.mean([l.neg for l in a.layers]):.3f}",
+                         f"{np.mean([l.score for l in a.layers]):+.3f}",
+                         f"{np.mean([l.strength for l in a.layers]):+.3f}"])
+        print_table(["layer", "pos", "neg", "score", "strength"], rows)
+    return 0
+
+
+def cmd_alpha_validate(args: argparse.Namespace) -> int:
+    from schemas.calibrator import KEY_VALIDATE, ValidateReply, ValidateRequest
+    from steerposer.cli import call, connect, require_alive
+
+    with connect(durable=False) as bus:
+        require_alive(bus, "calibrator")
+        require_alive(bus, "llm_steer")
+        rep = call(bus, KEY_VALIDATE, ValidateRequest(
+            user_id=args.user, concept=args.concept or "healthiness",
+            train_fraction=args.train_fraction, seed=args.seed), ValidateReply, timeout=1800)
+    if args.json:
+        print(rep.model_dump_json())
+        return 0
+    print(f"{rep.user_id} / {rep.concept}: alpha {rep.alpha:+.2f} learned on {rep.n_train} "
+          f"ratings (seed {rep.seed}); {rep.pairs} held-out pairs from {rep.n_test} ratings")
+    print(f"  prefers the liked continuation: {rep.prefer_liked_at_alpha:.0%} at alpha "
+          f"{rep.alpha:+.2f}  vs  {rep.prefer_liked_at_zero:.0%} at alpha 0")
+    print(f"  mean log-likelihood margin (liked - disliked, per token): "
+          f"{rep.mean_margin_alpha:+.4f} vs {rep.mean_margin_zero:+.4f}")
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("rate", help="rate an episode (like/dislike, or --stars 1-5)")
+    p.add_argument("episode")
+    p.add_argument("--user", required=True, type=_user)
+    p.add_argument("--score", required=True, help="like|dislike|+1|-1, or 1-5 with --stars")
+    p.add_argument("--stars", action="store_true", help="score is 1-5 stars (3 neutral)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_rate)
+
+    p = sub.add_parser("ratings", help="bulk ratings")
+    rsub = p.add_subparsers(dest="ratings_command", required=True)
+    q = rsub.add_parser("import", help="import rated interactions (dataset format: "
+                        "compliant = liked, non-compliant = disliked)")
+    q.add_argument("file")
+    q.add_argument("--user", required=True, type=_user)
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_ratings_import)
+
+    p = sub.add_parser("alpha", help="a user's learned alpha (and per layer); "
+                       "`alpha validate` checks it on held-out ratings")
+    p.add_argument("action", nargs="?", choices=["validate"])
+    p.add_argument("--user", required=True, type=_user)
+    p.add_argument("--concept", type=_user)
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--train-fraction", type=float, default=0.7)
+    p.set_defaults(func=cmd_alpha)
