@@ -116,3 +116,28 @@ def service(tmp_path: Path, zenoh_router: str):
     yield start
     for sp in started:
         sp.stop()
+
+
+# --------------------------------------------------------------------------------------
+# The real default model, loaded once per session (shared by calibrator/planner tests).
+# The de-quantized model is cached in <repo>/data/models (git-ignored), so a fresh clone
+# pays the de-quantization once per machine.
+# --------------------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def model_cache_dir() -> Path:
+    return Path(os.environ.get("STEERPOSER_LLM_MODEL_CACHE_DIR") or REPO / "data" / "models")
+
+
+@pytest.fixture(scope="session")
+def steer_engine(tmp_path_factory, model_cache_dir):
+    """A SteerEngine on the default model with the built-in healthiness vector trained
+    into a session data dir (``steer_engine.vectors_dir``)."""
+    from services.llm_steer.engine import SteerEngine
+    from services.llm_steer.settings import LlmSteerSettings
+    from steerposer.settings import CommonSettings
+
+    data = tmp_path_factory.mktemp("engine_data")
+    settings = LlmSteerSettings(model_cache_dir=str(model_cache_dir))
+    eng = SteerEngine(settings=settings, common=CommonSettings(data_dir=data))
+    eng.train_builtin(["healthiness"], progress=False)
+    return eng

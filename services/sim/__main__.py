@@ -1,0 +1,85 @@
+"""``python -m services.sim``: the PyBullet tabletop behind the bus.
+
+Headless (PyBullet DIRECT) by default; ``--gui`` opens PyBullet's window. Every episode is
+recorded to ``<data_dir>/recordings/<episode_id>.sim.rrd``; ``--serve`` also streams the
+recordings to a local Rerun web viewer (bound to 127.0.0.1).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from pydantic import ValidationError
+
+from schemas.events import describe_validation_error
+from services.sim.recording import Recordings, WebViewer
+from services.sim.service import SERVICE, SimService
+from services.sim.settings import SimSettings
+from services.sim.world import SimError, SimWorld
+from steerposer.bus import Bus
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m services.sim", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--gui", action="store_true", help="show PyBullet's GUI window")
+    mode.add_argument("--headless", action="store_true",
+                      help="no window (PyBullet DIRECT; the default)")
+    ap.add_argument("--serve", action="store_true",
+                    help="stream recordings to a Rerun web viewer on 127.0.0.1")
+    ap.add_argument("--scene", help="default scene for resets that name none")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the scene built at start")
+    ap.add_argument("--no-record", action="store_true", help="write no Rerun recordings")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")
+
+    overrides = {}
+    if args.gui:
+        overrides["gui"] = True
+    if args.headless:
+        overrides["gui"] = False
+    if args.serve:
+        overrides["serve"] = True
+    if args.scene:
+        overrides["default_scene"] = args.scene
+    if args.no_record:
+        overrides["record"] = False
+    try:
+        settings = SimSettings(**overrides)
+    except ValidationError as e:
+        print(f"sim: bad settings (STEERPOSER_SIM_*): {describe_validation_error(e)}",
+              file=sys.stderr)
+        return 2
+
+    # --serve implies recording: the viewer shows the per-episode streams.
+    viewer = WebViewer(settings.web_port) if settings.serve else None
+    world = None
+    try:
+        if viewer is not None:
+            print(f"sim: Rerun web viewer at {viewer.web_url}", flush=True)
+        recordings = (Recordings(settings.common.data_dir, serve_url=viewer and viewer.url)
+                      if settings.record or viewer else None)
+        world = SimWorld(settings, recordings=recordings)
+        try:
+            world.reset(args.seed)  # a scene from the start, so observe works at once
+        except SimError as e:
+            print(f"sim: {e}", file=sys.stderr)
+            return 2
+        bus = Bus.open(SERVICE)
+        SimService(bus, world).register()
+        bus.declare_alive()
+        logging.info("serving steerposer/sim/{reset,observe,execute} (scene %s, %s)",
+                     settings.default_scene, "GUI" if settings.gui else "headless")
+        bus.run_forever()
+    finally:
+        if world is not None:
+            world.close()
+        if viewer is not None:
+            viewer.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

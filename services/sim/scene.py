@@ -1,0 +1,201 @@
+"""Scenes are data: a JSON file lists the objects and where they may be placed.
+
+A scene file (see ``services/sim/scenes/snacks.json``)::
+
+    {
+      "name": "snacks",
+      "description": "...",
+      "placement": {"x": [0.38, 0.62], "y": [-0.22, 0.22], "yaw": [-3.1416, 3.1416],
+                    "min_gap": 0.05},
+      "objects": [
+        {"name": "apple", "shape": "sphere", "size": [0.066, 0.066, 0.066],
+         "colour": [0.8, 0.1, 0.1, 1.0], "mass": 0.12,
+         "attributes": {"healthiness": 0.95}}
+      ]
+    }
+
+``size`` is always the object's own bounding-box extents (x, y, z); a sphere has three
+equal extents, a cylinder or capsule equal x and y (the diameter). :func:`sample_placements`
+turns a seed into poses that never overlap, the same poses for the same seed.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+from pydantic import Field, ValidationError, model_validator
+
+from schemas.events import StrictModel, describe_validation_error
+from schemas.sim import OBJECT_NAME_PATTERN, RESERVED_NAMES, SceneObject
+
+SCENES_DIR = Path(__file__).resolve().parent / "scenes"
+DEFAULT_SCENE = "snacks"
+
+#: The Panda's fingers open to 2 x 4 cm; a top-down grasp needs one horizontal extent
+#: below this (with a few millimetres to spare).
+GRIPPER_MAX_OPENING = 0.08
+
+
+class SceneError(ValueError):
+    """A scene that cannot be loaded; ``str()`` says which file and what is wrong."""
+
+
+class ObjectSpec(StrictModel):
+    name: str = Field(pattern=OBJECT_NAME_PATTERN)
+    shape: str = Field(pattern=r"^(box|cylinder|sphere|capsule)$")
+    size: tuple[float, float, float]
+    colour: tuple[float, float, float, float] = (0.6, 0.6, 0.6, 1.0)
+    mass: float = Field(default=0.1, gt=0, le=5.0)
+    #: Sliding friction of the object's surface (PyBullet ``lateralFriction``).
+    friction: float = Field(default=1.0, gt=0, le=5.0)
+    attributes: dict[str, float | int | bool | str] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _size_fits_shape(self) -> "ObjectSpec":
+        sx, sy, sz = self.size
+        if not all(math.isfinite(s) and 0.005 <= s <= 0.5 for s in self.size):
+            raise ValueError(f"{self.name}: every size must be between 0.005 and 0.5 m")
+        if self.shape == "sphere" and not (sx == sy == sz):
+            raise ValueError(f"{self.name}: a sphere's size has three equal extents")
+        if self.shape in ("cylinder", "capsule") and sx != sy:
+            raise ValueError(f"{self.name}: a {self.shape}'s x and y size are its diameter")
+        if self.shape == "capsule" and sz < sx:
+            raise ValueError(f"{self.name}: a capsule's length (z) includes its caps, >= diameter")
+        if not all(0.0 <= c <= 1.0 for c in self.colour):
+            raise ValueError(f"{self.name}: colour components are RGBA in [0, 1]")
+        if self.name in RESERVED_NAMES:
+            raise ValueError(f"{self.name!r} is reserved for the sim itself")
+        return self
+
+    @property
+    def footprint_radius(self) -> float:
+        """Radius of the circle holding the object's footprint at any yaw."""
+        return 0.5 * math.hypot(self.size[0], self.size[1])
+
+    def describe(self) -> SceneObject:
+        return SceneObject(name=self.name, shape=self.shape, size=self.size,  # type: ignore[arg-type]
+                           colour=self.colour, mass=self.mass, attributes=dict(self.attributes))
+
+
+class PlacementSpec(StrictModel):
+    """Where object centres may land on the table (world x, y), and their yaw range."""
+
+    x: tuple[float, float] = (0.38, 0.62)
+    y: tuple[float, float] = (-0.22, 0.22)
+    yaw: tuple[float, float] = (-math.pi, math.pi)
+    #: Minimum clearance between two objects' footprint circles, metres.
+    min_gap: float = Field(default=0.05, ge=0.0, le=0.5)
+
+    @model_validator(mode="after")
+    def _ranges_are_ordered(self) -> "PlacementSpec":
+        for label, (lo, hi) in (("x", self.x), ("y", self.y), ("yaw", self.yaw)):
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                raise ValueError(f"placement.{label} must be [low, high] with low <= high")
+        return self
+
+
+class SceneSpec(StrictModel):
+    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
+    description: str = ""
+    placement: PlacementSpec = Field(default_factory=PlacementSpec)
+    objects: list[ObjectSpec] = Field(min_length=1, max_length=32)
+
+    @model_validator(mode="after")
+    def _names_are_unique(self) -> "SceneSpec":
+        names = [o.name for o in self.objects]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise ValueError(f"object names must be unique; repeated: {dupes}")
+        return self
+
+    def object(self, name: str) -> ObjectSpec:
+        for spec in self.objects:
+            if spec.name == name:
+                return spec
+        raise KeyError(name)
+
+
+SCENE_NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_\-]{0,63}$")
+
+
+def scene_dirs(extra: Iterable[Path] = ()) -> list[Path]:
+    """Where scene names are looked up: the shipped scenes first, then ``extra``."""
+    return [SCENES_DIR, *[Path(d) for d in extra]]
+
+
+def list_scenes(extra_dirs: Iterable[Path] = ()) -> list[str]:
+    """Names of the scenes shipped with the sim (and in ``extra_dirs``)."""
+    return sorted({p.stem for d in scene_dirs(extra_dirs) if d.is_dir() for p in d.glob("*.json")})
+
+
+def is_scene_name(text: str) -> bool:
+    return bool(SCENE_NAME_PATTERN.match(text))
+
+
+def load_scene(name_or_path: str | Path | None = None,
+               extra_dirs: Iterable[Path] = ()) -> SceneSpec:
+    """Load a scene by name (shipped, or a ``<name>.json`` in ``extra_dirs``) or by path."""
+    key = str(name_or_path or DEFAULT_SCENE)
+    if is_scene_name(key):
+        for directory in scene_dirs(extra_dirs):
+            path = directory / f"{key}.json"
+            if path.is_file():
+                break
+        else:
+            raise SceneError(f"unknown scene {key!r}; known scenes: "
+                             f"{', '.join(list_scenes(extra_dirs))} (or give the path of a "
+                             "scene .json file)")
+    else:
+        path = Path(key)
+        if not path.is_file():
+            raise SceneError(f"scene file {path} does not exist")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise SceneError(f"scene file {path} is not readable JSON: {e}") from None
+    try:
+        return SceneSpec.model_validate(data)
+    except ValidationError as e:
+        raise SceneError(f"scene file {path}: {describe_validation_error(e)}") from None
+
+
+class Placement(StrictModel):
+    name: str
+    x: float
+    y: float
+    yaw: float
+
+
+def sample_placements(scene: SceneSpec, seed: int, max_tries: int = 2000) -> list[Placement]:
+    """Non-overlapping poses for the scene's objects, a pure function of ``seed``.
+
+    Rejection sampling of footprint circles (radius + ``min_gap``) in the placement
+    region; objects are placed largest first so crowded scenes still fit. Raises
+    :class:`SceneError` when the region cannot hold the objects.
+    """
+    rng = np.random.default_rng(seed)
+    region = scene.placement
+    order = sorted(range(len(scene.objects)), key=lambda i: -scene.objects[i].footprint_radius)
+    placed: dict[int, Placement] = {}
+    for index in order:
+        spec = scene.objects[index]
+        for _ in range(max_tries):
+            x = float(rng.uniform(*region.x))
+            y = float(rng.uniform(*region.y))
+            clear = all(
+                math.hypot(x - other.x, y - other.y)
+                >= spec.footprint_radius + scene.objects[j].footprint_radius + region.min_gap
+                for j, other in placed.items())
+            if clear:
+                yaw = float(rng.uniform(*region.yaw))
+                placed[index] = Placement(name=spec.name, x=x, y=y, yaw=yaw)
+                break
+        else:
+            raise SceneError(f"scene {scene.name!r}: no room for {spec.name!r} after "
+                             f"{max_tries} tries with seed {seed}; widen placement or "
+                             "lower min_gap")
+    return [placed[i] for i in range(len(scene.objects))]

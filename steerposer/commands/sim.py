@@ -1,0 +1,139 @@
+"""``steerposer sim ...``: look at and drive the running sim service.
+
+    steerposer sim scenes                 the shipped scenes and their objects (no service needed)
+    steerposer sim reset --seed 3         a new scene
+    steerposer sim observe apple gripper  what the cameras see
+    steerposer sim grasp apple            a scripted top-down grasp from the detection
+"""
+from __future__ import annotations
+
+import argparse
+
+from schemas.events import new_episode_id
+from steerposer.cli_errors import CliError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("sim", help="the PyBullet tabletop: scenes, reset, observe, grasp")
+    verbs = p.add_subparsers(dest="sim_verb", metavar="VERB", required=True)
+
+    s = verbs.add_parser("scenes", help="list the shipped scenes and their objects")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_scenes)
+
+    s = verbs.add_parser("reset", help="build a new scene from a seed")
+    s.add_argument("--seed", type=_seed, default=0)
+    s.add_argument("--scene", help="scene name: shipped, or <data_dir>/scenes/<name>.json (default: the sim's)")
+    s.add_argument("--episode", help="episode id (starts its Rerun recording)")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_reset)
+
+    s = verbs.add_parser("observe", help="detect objects (and 'gripper', 'table')")
+    s.add_argument("names", nargs="+")
+    s.add_argument("--max-points", type=int, default=0,
+                   help="points per object in the reply (default 0: summary only)")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_observe)
+
+    s = verbs.add_parser("grasp", help="pick an object up with a scripted top-down grasp")
+    s.add_argument("name")
+    s.add_argument("--episode", help="episode id (default: a new one)")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_grasp)
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a seed is a whole number, got {text!r}") from None
+    if not 0 <= value <= 2**31 - 1:
+        raise argparse.ArgumentTypeError(f"a seed is between 0 and {2**31 - 1}")
+    return value
+
+
+def cmd_scenes(args) -> int:
+    from services.sim.scene import list_scenes, load_scene
+    from steerposer.cli import print_json, print_table
+
+    scenes = [load_scene(name) for name in list_scenes()]
+    if args.json:
+        print_json({"scenes": [{"name": s.name, "description": s.description,
+                                "objects": [o.describe().model_dump() for o in s.objects]}
+                               for s in scenes]})
+        return 0
+    for scene in scenes:
+        print_table(["object", "shape", "size (m)", "mass (kg)", "attributes"],
+                    [[o.name, o.shape, " x ".join(f"{v:.3f}" for v in o.size), o.mass,
+                      ", ".join(f"{k}={v}" for k, v in o.attributes.items())]
+                     for o in scene.objects], title=f"{scene.name}: {scene.description}")
+    return 0
+
+
+def cmd_reset(args) -> int:
+    from schemas.sim import RESET_KEY, ResetReply, ResetRequest
+    from steerposer.cli import call, connect, print_json, print_table, require_alive
+
+    with connect(durable=False) as bus:
+        require_alive(bus, "sim")
+        reply = call(bus, RESET_KEY, ResetRequest(seed=args.seed, scene=args.scene,
+                                                  episode_id=args.episode), ResetReply)
+    if args.json:
+        print_json(reply.model_dump())
+    else:
+        print_table(["object", "shape", "attributes"],
+                    [[o.name, o.shape, ", ".join(f"{k}={v}" for k, v in o.attributes.items())]
+                     for o in reply.objects], title=f"scene {reply.scene}, seed {reply.seed}")
+    return 0
+
+
+def cmd_observe(args) -> int:
+    from schemas.sim import OBSERVE_KEY, ObserveReply, ObserveRequest
+    from steerposer.cli import call, connect, print_json, print_table, require_alive
+
+    if not 0 <= args.max_points <= 20_000:
+        raise CliError("--max-points must be between 0 and 20000", 2)
+    with connect(durable=False) as bus:
+        require_alive(bus, "sim")
+        reply = call(bus, OBSERVE_KEY, ObserveRequest(names=args.names,
+                                                      max_points=args.max_points), ObserveReply)
+    if args.json:
+        print_json(reply.model_dump())
+        return 0
+    print_table(["name", "position", "aabb min", "aabb max", "points", "voxels", "grasp yaw"],
+                [[o.name, _xyz(o.position), _xyz(o.aabb_min), _xyz(o.aabb_max), o.n_points,
+                  len(o.occupancy), "" if o.grasp_yaw is None else f"{o.grasp_yaw:.2f}"]
+                 for o in reply.objects], title=f"sim time {reply.sim_time:.2f} s")
+    g = reply.gripper
+    print(f"gripper at {_xyz(g.position)}, {'open' if g.is_open else 'closed'} "
+          f"({g.opening * 100:.1f} cm), holding {g.holding or 'nothing'}")
+    return 0
+
+
+def cmd_grasp(args) -> int:
+    from schemas.sim import (EXECUTE_KEY, OBSERVE_KEY, ExecuteReply, ExecuteRequest,
+                             ObserveReply, ObserveRequest)
+    from services.sim.grasping import top_down_grasp
+    from steerposer.cli import call, connect, print_json, require_alive
+
+    episode = args.episode or new_episode_id()
+    with connect(durable=False) as bus:
+        require_alive(bus, "sim")
+        seen = call(bus, OBSERVE_KEY, ObserveRequest(names=[args.name], max_points=2000,
+                                                     episode_id=episode), ObserveReply)
+        reply = call(bus, EXECUTE_KEY, ExecuteRequest(
+            episode_id=episode, waypoints=top_down_grasp(seen.objects[0],
+                                                         table_top=seen.table.top_z)),
+            ExecuteReply, timeout=120)
+    if args.json:
+        print_json(reply.model_dump(exclude={"ee_path"}))
+    else:
+        verdict = "completed" if reply.completed else f"failed ({reply.failure}: {reply.reason})"
+        print(f"{episode}: {verdict}; grasped {reply.grasped_object or 'nothing'}, "
+              f"lifted {'yes' if reply.lifted else 'no'}, {reply.sim_seconds:.1f} s simulated "
+              f"in {reply.wall_seconds:.1f} s")
+    return 0 if reply.completed and reply.grasped_object == args.name else 1
+
+
+def _xyz(v) -> str:
+    return "(" + ", ".join(f"{x:.3f}" for x in v) + ")"
