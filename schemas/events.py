@@ -23,6 +23,7 @@ from pydantic import (
     TypeAdapter,
     ValidationError,
     field_validator,
+    model_validator,
 )
 
 SCHEMA_VERSION = 1
@@ -225,7 +226,24 @@ class ProjectionsComputed(EventBase):
     rating_event_id: str = Field(max_length=64)
     concept: ConceptName
     vector_id: str = Field(max_length=128)
-    layers: list[LayerProjection] = Field(max_length=1024)
+    #: layer ids, and the projections on the first and second component at each.
+    #: Flat lists, not a list of objects: a replay parses 100,000s of these.
+    layer_ids: list[int] = Field(max_length=1024)
+    first: list[float] = Field(max_length=1024)
+    second: list[float | None] = Field(default_factory=list, max_length=1024)
+
+    @model_validator(mode="after")
+    def _aligned(self) -> "ProjectionsComputed":
+        if len(self.first) != len(self.layer_ids) or (
+                self.second and len(self.second) != len(self.layer_ids)):
+            raise ValueError("layer_ids, first and second must have the same length")
+        return self
+
+    @classmethod
+    def from_layers(cls, layers: list[LayerProjection], **kw) -> "ProjectionsComputed":
+        layers = sorted(layers, key=lambda p: p.layer)
+        return cls(layer_ids=[p.layer for p in layers], first=[p.first for p in layers],
+                   second=[p.second for p in layers], **kw)
 
 
 class LayerAlpha(StrictModel):

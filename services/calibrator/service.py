@@ -29,7 +29,6 @@ from schemas.events import (
     EpisodeClosed,
     ErrorRaised,
     EventBase,
-    LayerProjection,
     ProjectionsComputed,
     RatingSubmitted,
     SteeringVectorTrained,
@@ -171,9 +170,9 @@ class CalibratorService:
         out = []
         for r, item in zip(ratings, reply.items):
             for cp in item.projections:
-                out.append(ProjectionsComputed(
-                    source=SERVICE, user_id=r.user_id, rating_event_id=r.event_id,
-                    concept=cp.concept, vector_id=cp.vector_id, layers=cp.layers))
+                out.append(ProjectionsComputed.from_layers(
+                    cp.layers, source=SERVICE, user_id=r.user_id, rating_event_id=r.event_id,
+                    concept=cp.concept, vector_id=cp.vector_id))
         return out
 
     # -- alpha -----------------------------------------------------------------------

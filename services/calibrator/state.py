@@ -82,11 +82,14 @@ class CalibratorState:
             return self._apply_rating(event)
         elif isinstance(event, ProjectionsComputed):
             key = (event.rating_event_id, event.concept, event.vector_id)
-            first = np.array([p.first for p in sorted(event.layers, key=lambda p: p.layer)])
-            second = np.array([p.second if p.second is not None else np.nan
-                               for p in sorted(event.layers, key=lambda p: p.layer)])
+            # indexed by layer id (llm_steer sends all layers, in order)
+            first = np.full(max(event.layer_ids) + 1 if event.layer_ids else 0, np.nan)
+            first[event.layer_ids] = event.first
             self.projections[key] = first
-            self.second[key] = second
+            if event.second:
+                second = np.full(len(first), np.nan)
+                second[event.layer_ids] = [np.nan if v is None else v for v in event.second]
+                self.second[key] = second
             rating = self.ratings.get(event.rating_event_id)
             if rating is not None:
                 return {(rating.user_id, event.concept)}, None

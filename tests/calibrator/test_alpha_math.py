@@ -69,7 +69,7 @@ def _vec(concept="healthiness", vid="v1", layers=4):
 def _proj(rating, values, vid="v1"):
     return ProjectionsComputed(source="t", user_id=rating.user_id, rating_event_id=rating.event_id,
                                concept="healthiness", vector_id=vid,
-                               layers=[LayerProjection(layer=i, first=v) for i, v in enumerate(values)])
+                               layer_ids=list(range(len(values))), first=list(values))
 
 
 def history():
