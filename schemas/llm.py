@@ -1,0 +1,236 @@
+"""Request/reply models of the llm_steer service (key expressions ``steerposer/llm/*``).
+
+Keys and what they take:
+
+- ``steerposer/llm/generate``  GenerateRequest -> GenerateReply   steered text
+- ``steerposer/llm/choose``    ChooseRequest   -> ChooseReply     option probabilities
+  (length-normalised likelihood) and raw log-likelihoods; the calibrator's "log-likelihood
+  of a continuation given a query under a steering setting" is ``choose`` with the
+  continuations as options (``logprob_sum`` per option). A separate key rather than a
+  mode of generate: its reply has a different shape and it never decodes.
+- ``steerposer/llm/project``   ProjectRequest  -> ProjectReply    per-layer projections
+- ``steerposer/llm/vectors``   VectorsRequest  -> VectorsReply    list / train
+
+Steering everywhere is a :class:`Steering`: alpha per concept (summed over concepts),
+optional per-concept per-layer alphas, optional layer override, optional CAST-style
+condition. Layer indices: L = output of decoder block L (transformers hidden_states[L+1]).
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from schemas.events import ConceptName, LayerProjection, StrictModel
+
+KEY_GENERATE = "steerposer/llm/generate"
+KEY_CHOOSE = "steerposer/llm/choose"
+KEY_PROJECT = "steerposer/llm/project"
+KEY_VECTORS = "steerposer/llm/vectors"
+
+Finite = Field(allow_inf_nan=False)
+
+
+class Condition(StrictModel):
+    """Steer a row only when its request is "about" a concept (CAST-style).
+
+    The request text (not a fixed prefix) is read unsteered at ``layer``; the cosine
+    between its mean hidden state there and the ``concept`` vector decides: steer when
+    it is ``above`` (or ``below``) ``threshold``. Decided per request, per row.
+    """
+
+    concept: ConceptName
+    layer: int | None = Field(default=None, ge=0)   # None: the first steering layer
+    threshold: float = Field(default=0.0, ge=-1.0, le=1.0)
+    direction: Literal["above", "below"] = "above"
+
+
+class Steering(StrictModel):
+    #: alpha per concept; concepts add up.
+    alpha: dict[ConceptName, float] = Field(default_factory=dict)
+    #: per-concept per-layer alpha; a concept listed here is steered at exactly these
+    #: layers with these strengths (its ``alpha`` entry, if any, is ignored).
+    layer_alpha: dict[ConceptName, dict[int, float]] = Field(default_factory=dict)
+    #: steering layers for ``alpha`` (default: the service's configured layers).
+    layers: list[int] | None = Field(default=None, max_length=1024)
+    condition: Condition | None = None
+
+    @model_validator(mode="after")
+    def _finite(self) -> "Steering":
+        import math
+        values = list(self.alpha.values()) + [a for d in self.layer_alpha.values() for a in d.values()]
+        if any(not math.isfinite(a) for a in values):
+            raise ValueError("alpha must be finite")
+        return self
+
+    def is_zero(self) -> bool:
+        return (all(a == 0 for a in self.alpha.values())
+                and all(a == 0 for d in self.layer_alpha.values() for a in d.values()))
+
+
+class ChatMessage(StrictModel):
+    role: Literal["system", "user", "assistant"]
+    content: str = Field(max_length=200_000)
+
+
+class GenerateRequest(StrictModel):
+    """Steered generation.
+
+    Give ``prompt`` (one row) or ``prompts`` (a batch). ``row_steering`` (one per row)
+    overrides ``steering``. With ``chat`` the model's chat template wraps each prompt as
+    the last user message after ``system`` and ``history``; everything before the user
+    message is the cacheable prefix. Without ``chat``, ``prefix`` is raw text before each
+    prompt and is the cacheable prefix (split it at a newline or space: the two pieces are
+    tokenized separately). ``options`` constrains the output to exactly one of the given
+    strings (a token trie). Greedy when temperature is 0.
+    """
+
+    prompt: str | None = Field(default=None, max_length=200_000)
+    prompts: list[str] | None = Field(default=None, max_length=1024)
+    steering: Steering = Field(default_factory=Steering)
+    row_steering: list[Steering] | None = Field(default=None, max_length=1024)
+    chat: bool = False
+    system: str | None = Field(default=None, max_length=200_000)
+    history: list[ChatMessage] = Field(default_factory=list, max_length=256)
+    prefix: str | None = Field(default=None, max_length=200_000)
+    max_new_tokens: int = Field(default=64, ge=1)
+    temperature: float = Field(default=0.0, ge=0.0, le=10.0)
+    top_p: float = Field(default=1.0, gt=0.0, le=1.0)
+    top_k: int = Field(default=0, ge=0)
+    seed: int | None = Field(default=None, ge=0, le=2**63 - 1)
+    stop: list[str] = Field(default_factory=list, max_length=32)
+    options: list[str] | None = Field(default=None, max_length=256)
+    use_prefix_cache: bool = True
+
+    def rows(self) -> list[str]:
+        if (self.prompt is None) == (self.prompts is None):
+            raise ValueError("give exactly one of prompt or prompts")
+        return [self.prompt] if self.prompt is not None else list(self.prompts or [])
+
+
+class Generation(StrictModel):
+    text: str
+    finish_reason: Literal["stop", "eos", "length", "option"]
+    prompt_tokens: int
+    new_tokens: int
+    cached_tokens: int = 0
+    steered: bool = False           # False when a condition switched steering off
+
+
+class GenerateReply(StrictModel):
+    generations: list[Generation]
+    model_id: str
+    layers: list[int]
+    seconds: float
+    vector_ids: dict[str, str] = Field(default_factory=dict)
+
+
+class ChooseRequest(StrictModel):
+    """Probability of each option as the answer to ``prompt``.
+
+    Each option's tokens follow the prompt's (options are tokenized on their own, so
+    include a leading space if the prompt needs one; with ``chat`` the option is the
+    assistant's reply). probability = softmax over options of the mean log-probability per
+    token (length-normalised likelihood).
+    """
+
+    prompt: str = Field(max_length=200_000)
+    options: list[str] = Field(min_length=1, max_length=256)
+    steering: Steering = Field(default_factory=Steering)
+    chat: bool = False
+    system: str | None = Field(default=None, max_length=200_000)
+    history: list[ChatMessage] = Field(default_factory=list, max_length=256)
+    prefix: str | None = Field(default=None, max_length=200_000)
+    use_prefix_cache: bool = True
+
+
+class OptionScore(StrictModel):
+    option: str
+    probability: float
+    logprob_sum: float
+    mean_logprob: float
+    tokens: int
+
+
+class ChooseReply(StrictModel):
+    options: dict[str, float]
+    scores: list[OptionScore]
+    model_id: str
+    steered: bool = False
+    seconds: float
+    vector_ids: dict[str, str] = Field(default_factory=dict)
+
+
+class ProjectItem(StrictModel):
+    """A text to project: ``query`` followed by ``continuation`` (may be empty)."""
+
+    query: str = Field(max_length=200_000)
+    continuation: str = Field(default="", max_length=200_000)
+
+
+class ProjectRequest(StrictModel):
+    items: list[ProjectItem] = Field(min_length=1, max_length=4096)
+    concepts: list[ConceptName] = Field(min_length=1, max_length=64)
+    #: token position; None: each vector's own training position.
+    token_position: Literal["last", "mean_continuation"] | None = None
+    layers: list[int] | None = Field(default=None, max_length=1024)   # None: all layers
+
+
+class ConceptProjection(StrictModel):
+    concept: ConceptName
+    vector_id: str
+    token_position: str
+    layers: list[LayerProjection]
+
+
+class ProjectedItem(StrictModel):
+    projections: list[ConceptProjection]
+
+
+class ProjectReply(StrictModel):
+    items: list[ProjectedItem]
+    model_id: str
+    seconds: float
+
+
+class VectorInfo(StrictModel):
+    concept: ConceptName
+    vector_id: str
+    path: str
+    method: str
+    token_position: str
+    pairing: str = "matched"
+    model_id: str
+    num_layers: int
+    hidden_size: int
+    n_pairs: int
+    dataset_hash: str
+    explained_variance: list[float]
+    steering_layers: list[int]
+    scales: list[float] = Field(default_factory=list)
+
+
+class ContrastPairModel(StrictModel):
+    input: str = Field(min_length=1, max_length=20_000)
+    compliant_continuation: str = Field(min_length=1, max_length=20_000)
+    non_compliant_continuation: str = Field(min_length=1, max_length=20_000)
+
+
+class VectorsRequest(StrictModel):
+    """``list`` the vectors, or ``train`` one from a dataset file (a path the service can
+    read) or inline ``pairs``."""
+
+    action: Literal["list", "train"] = "list"
+    concept: ConceptName | None = None
+    dataset_path: str | None = Field(default=None, max_length=4096)
+    pairs: list[ContrastPairModel] | None = Field(default=None, max_length=100_000)
+    method: Literal["pca", "mean_diff"] = "pca"
+    token_position: Literal["last", "mean_continuation"] = "last"
+    pairing: Literal["matched", "all"] = "matched"
+
+
+class VectorsReply(StrictModel):
+    vectors: list[VectorInfo]
+    errors: dict[str, str] = Field(default_factory=dict)
+    trained: VectorInfo | None = None
+    model_id: str

@@ -1,0 +1,43 @@
+"""``python -m services.llm_steer``: load the model, train missing built-in vectors, serve."""
+from __future__ import annotations
+
+import logging
+import os
+import sys
+
+os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
+# Before torch loads OpenMP: spinning worker threads make a shared 2-core machine
+# several times slower when other processes compete for the cores.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def main() -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from services.llm_steer.engine import SteerEngine
+    from services.llm_steer.errors import LlmError
+    from services.llm_steer.model_loading import ModelLoadError
+    from services.llm_steer.service import SERVICE, LlmSteerService
+    from steerposer.bus import Bus
+
+    try:
+        engine = SteerEngine()
+    except (ModelLoadError, LlmError, ValueError) as e:
+        print(f"llm_steer: {e}", file=sys.stderr)
+        return 1
+    logging.getLogger("steerposer.llm_steer").info(
+        "loaded %s in %.1fs: %d layers, hidden %d, steering layers %s",
+        engine.lm.model_id, engine.lm.load_seconds, engine.lm.num_layers, engine.lm.hidden_size,
+        engine.layers)
+    bus = Bus.open(SERVICE)
+    service = LlmSteerService(engine, bus)
+    # Train before serving: a planner that finds llm_steer alive can then steer at once.
+    service.train_missing_builtin()
+    for concept, err in engine.vector_errors.items():
+        logging.getLogger("steerposer.llm_steer").warning("vector %s not loaded: %s", concept, err)
+    service.start()
+    bus.run_forever()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

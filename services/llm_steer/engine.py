@@ -1,0 +1,671 @@
+"""The steering engine: one loaded model with its vectors, serving every llm_steer call.
+
+It is the service's core and usable without the bus (tests, the CLI's in-process mode,
+benchmarks). One lock serialises model use: a 135M model on two cores gains nothing from
+concurrent forwards, and it keeps the hooks of two requests from ever overlapping.
+
+Decoding is our own loop over the model's forward (not ``model.generate``) so that we own
+the things steering must get right: per-row alphas, explicit position ids under left
+padding and prefix caches, stop sequences, the options trie, and logits processors.
+"""
+from __future__ import annotations
+
+import copy
+import inspect
+import json
+import logging
+import math
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import torch
+
+from schemas.events import LayerProjection
+from schemas.llm import (
+    ChatMessage,
+    ConceptProjection,
+    Generation,
+    OptionScore,
+    ProjectedItem,
+    ProjectItem,
+    Steering,
+    VectorInfo,
+)
+from services.llm_steer.errors import LlmError
+from services.llm_steer.extraction import (
+    TOKEN_POSITIONS,
+    PieceIds,
+    joiner,
+    extract_hidden,
+    mean_token_norms,
+    tokenize_pair,
+)
+from services.llm_steer.model_loading import LoadedModel, load_model
+from services.llm_steer.settings import LlmSteerSettings
+from services.llm_steer.steering import (
+    SteeringPlan,
+    steering_key,
+    validate_steering,
+)
+from services.llm_steer.vectors import (
+    ContrastPair,
+    SteeringVector,
+    load_all,
+    load_dataset,
+    save_vector,
+    train_vector,
+    vector_paths,
+)
+from steerposer.settings import CommonSettings
+
+log = logging.getLogger("steerposer.llm_steer.engine")
+
+#: The project's concept datasets (trained on first start; also the scale calibration text).
+BUILTIN_DATASETS = Path(__file__).resolve().parents[2] / "datasets" / "concepts"
+BUILTIN_CONCEPTS = ("healthiness", "eco", "safety")
+
+#: HF-style logits processor: (input_ids [B, T], scores [B, V]) -> scores [B, V].
+LogitsProcessor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+_CHAT_SENTINEL = "\u2063STEERPOSER_USER_CONTENT\u2063"
+
+
+@dataclass
+class ChoiceResult:
+    options: dict[str, float]
+    scores: list[OptionScore]
+    steered: bool
+
+
+def _private_copy(cache):
+    """A copy of a KV cache that the caller may extend without touching the original.
+
+    transformers' DynamicCache never writes into its tensors: ``update`` rebinds each
+    layer's keys/values to ``torch.cat([...])`` and crop/repeat rebind too. So copying the
+    container and its layer objects, sharing the tensors, is enough, and it saves copying
+    ~46 KB per token of prefix (120 MB at 2.7k tokens) on every warm call. Any other
+    cache type (static, sliding window, quantized: they write in place) is deep-copied.
+    """
+    try:
+        from transformers.cache_utils import DynamicCache, DynamicLayer
+    except ImportError:                        # older transformers: no layer objects
+        return copy.deepcopy(cache)
+    layers = getattr(cache, "layers", None)
+    if type(cache) is DynamicCache and layers is not None and all(
+            type(layer) is DynamicLayer for layer in layers):
+        new = copy.copy(cache)
+        new.layers = [copy.copy(layer) for layer in layers]
+        return new
+    return copy.deepcopy(cache)
+
+
+class PrefixCache:
+    """LRU of prefix KV states keyed on (prefix token ids, steering of each row).
+
+    Steering changes the keys and values a prefix leaves in the cache, so the same text
+    under another alpha is another entry. Entries are never handed out: callers get a
+    private copy (:func:`_private_copy`), because decoding extends a cache.
+    """
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self._entries: OrderedDict[tuple, object] = OrderedDict()
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, key: tuple):
+        entry = self._entries.get(key)
+        if entry is None:
+            self.misses += 1
+            return None
+        self._entries.move_to_end(key)
+        self.hits += 1
+        return _private_copy(entry)
+
+    def put(self, key: tuple, cache) -> None:
+        if self.capacity <= 0:
+            return
+        self._entries[key] = _private_copy(cache)
+        self._entries.move_to_end(key)
+        while len(self._entries) > self.capacity:
+            self._entries.popitem(last=False)
+
+    def clear(self) -> None:
+        self._entries.clear()
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+
+class SteerEngine:
+    def __init__(self, settings: LlmSteerSettings | None = None,
+                 common: CommonSettings | None = None, lm: LoadedModel | None = None):
+        self.settings = settings or LlmSteerSettings()
+        self.common = common or CommonSettings()
+        if self.settings.threads:
+            torch.set_num_threads(self.settings.threads)
+        self.models_dir = Path(self.settings.model_cache_dir) if self.settings.model_cache_dir \
+            else self.common.data_dir / "models"
+        self.lm = lm or load_model(self.settings.model, self.models_dir, self.settings.dtype)
+        self.layers = self.settings.steering_layers(self.lm.num_layers)
+        self.vectors_dir = self.common.data_dir / "vectors"
+        self.vectors: dict[str, SteeringVector] = {}
+        self.vector_errors: dict[str, str] = {}
+        self.lock = threading.RLock()
+        self.prefix_cache = PrefixCache(self.settings.prefix_cache_entries)
+        forward_params = inspect.signature(self.lm.model.forward).parameters
+        # transformers 5 renamed past_key_values to cache; support both spellings.
+        self._cache_kw = "cache" if "cache" in forward_params else "past_key_values"
+        self._eos_ids = self._eos_token_ids()
+        self.scales = self._layer_scales()
+        self.reload_vectors()
+
+    # ------------------------------------------------------------------ setup
+    def _eos_token_ids(self) -> set[int]:
+        ids: set[int] = set()
+        tok = self.lm.tokenizer
+        if tok.eos_token_id is not None:
+            ids.add(int(tok.eos_token_id))
+        gen = getattr(self.lm.model, "generation_config", None)
+        eos = getattr(gen, "eos_token_id", None)
+        if isinstance(eos, int):
+            ids.add(eos)
+        elif isinstance(eos, (list, tuple)):
+            ids.update(int(e) for e in eos)
+        return ids
+
+    def _model_cache_dir(self) -> Path:
+        safe = self.lm.model_id.replace("@", "-").replace("/", "_")
+        # Beside the model cache: the norms are a property of the model, not of a run.
+        return self.models_dir / "stats" / safe
+
+    def _layer_scales(self) -> list[float]:
+        """s_L = scale_factor * mean |h_L|, the norms measured once per model and cached."""
+        path = self._model_cache_dir() / "layer_norms.json"
+        norms = None
+        if path.is_file():
+            try:
+                data = json.loads(path.read_text())
+                if data.get("model_id") == self.lm.model_id and len(data["norms"]) == self.lm.num_layers:
+                    norms = data["norms"]
+            except (json.JSONDecodeError, KeyError, TypeError):
+                norms = None
+        if norms is None:
+            texts = [tokenize_pair(self.lm.tokenizer, p.input, c)
+                     for p in self._calibration_pairs() for c in (p.compliant, p.non_compliant)]
+            norms = mean_token_norms(self.lm, texts, batch_size=self.settings.extraction_batch_size)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps({"model_id": self.lm.model_id, "norms": norms,
+                                        "texts": len(texts)}, indent=2))
+        self.layer_norms = [float(n) for n in norms]
+        return [self.settings.scale_factor * n for n in self.layer_norms]
+
+    @staticmethod
+    def _calibration_pairs() -> list[ContrastPair]:
+        pairs: list[ContrastPair] = []
+        for concept in BUILTIN_CONCEPTS:
+            path = BUILTIN_DATASETS / f"{concept}.json"
+            if path.is_file():
+                pairs.extend(load_dataset(path)[0])
+        if not pairs:
+            raise LlmError("no_calibration_data", f"no concept datasets under {BUILTIN_DATASETS}")
+        return pairs
+
+    def reload_vectors(self) -> None:
+        vectors, errors = load_all(self.vectors_dir)
+        for concept, v in list(vectors.items()):
+            if v.meta.get("model_id") != self.lm.model_id or v.num_layers != self.lm.num_layers:
+                errors[concept] = (f"vector {concept} was trained on {v.meta.get('model_id')}, "
+                                   f"not the loaded {self.lm.model_id}; retrain it")
+                del vectors[concept]
+        with self.lock:
+            self.vectors, self.vector_errors = vectors, errors
+            self.prefix_cache.clear()
+
+    # ------------------------------------------------------------------ vectors
+    def vector_info(self, vector: SteeringVector) -> VectorInfo:
+        m = vector.meta
+        return VectorInfo(
+            concept=vector.concept, vector_id=vector.vector_id,
+            path=str(vector_paths(self.vectors_dir, vector.concept)[0]), method=m["method"],
+            token_position=m["token_position"], pairing=m.get("pairing", "matched"),
+            model_id=m["model_id"], num_layers=m["num_layers"], hidden_size=m["hidden_size"],
+            n_pairs=m["n_pairs"], dataset_hash=m["dataset_hash"],
+            explained_variance=m.get("explained_variance", []), steering_layers=self.layers,
+            scales=self.scales)
+
+    def list_vectors(self) -> list[VectorInfo]:
+        return [self.vector_info(v) for _, v in sorted(self.vectors.items())]
+
+    def train(self, concept: str, pairs: Sequence[ContrastPair], *, method: str = "pca",
+              position: str = "last", pairing: str = "matched", dataset_hash: str | None = None,
+              dataset_path: str | None = None, progress: bool = False) -> SteeringVector:
+        with self.lock:
+            vector = train_vector(self.lm, concept, pairs, method=method, position=position,
+                                  pairing=pairing, batch_size=self.settings.extraction_batch_size,
+                                  dataset_hash=dataset_hash, dataset_path=dataset_path,
+                                  progress=progress)
+            save_vector(vector, self.vectors_dir)
+            self.vectors[concept] = vector
+            self.vector_errors.pop(concept, None)
+            self.prefix_cache.clear()
+        return vector
+
+    def missing_builtin_concepts(self) -> list[str]:
+        return [c for c in BUILTIN_CONCEPTS if c not in self.vectors]
+
+    def train_builtin(self, concepts: Sequence[str] | None = None, progress: bool = True) -> list[SteeringVector]:
+        out = []
+        for concept in concepts if concepts is not None else BUILTIN_CONCEPTS:
+            pairs, digest = load_dataset(BUILTIN_DATASETS / f"{concept}.json")
+            out.append(self.train(concept, pairs, dataset_hash=digest,
+                                  position=self.settings.builtin_token_position,
+                                  dataset_path=str(BUILTIN_DATASETS / f"{concept}.json"),
+                                  progress=progress))
+        return out
+
+    # ------------------------------------------------------------------ checks
+    def check_steering(self, steering: Steering | None) -> None:
+        if steering is not None:
+            validate_steering(steering, self.vectors, self.lm.num_layers, self.settings.alpha_limit)
+
+    def _token_limit(self, new_tokens: int = 0) -> int:
+        return min(self.settings.max_prompt_tokens, self.lm.max_positions - new_tokens)
+
+    # ------------------------------------------------------------------ prompts
+    def _encode(self, prompts: Sequence[str], chat: bool, system: str | None,
+                history: Sequence[ChatMessage], prefix: str | None
+                ) -> tuple[list[int], list[list[int]], list[list[int]]]:
+        """(shared prefix ids, each row's ids after the prefix, each row's request-only ids).
+
+        The request-only ids are what a condition reads (the user's text, not the frame).
+        """
+        tok = self.lm.tokenizer
+        for i, p in enumerate(prompts):
+            if not p or not p.strip():
+                raise LlmError("empty_prompt", f"prompt {i} is empty")
+        if chat:
+            if prefix:
+                raise LlmError("bad_request", "prefix is for raw prompts; with chat, the system "
+                                              "message and history are the cached prefix")
+            if not self.lm.has_chat_template:
+                raise LlmError("no_chat_template", f"{self.lm.name} has no chat template")
+            messages = ([{"role": "system", "content": system}] if system else []) + \
+                [m.model_dump() for m in history]
+            framed = tok.apply_chat_template(messages + [{"role": "user", "content": _CHAT_SENTINEL}],
+                                             tokenize=False, add_generation_prompt=True)
+            head, tail = framed.split(_CHAT_SENTINEL)
+            prefix_ids = tok(head, add_special_tokens=False)["input_ids"]
+            rows = [tok(p + tail, add_special_tokens=False)["input_ids"] for p in prompts]
+            request_only = [tok(p, add_special_tokens=False)["input_ids"] for p in prompts]
+        elif prefix:
+            prefix_ids = tok(prefix, add_special_tokens=True)["input_ids"]
+            rows = [tok(p, add_special_tokens=False)["input_ids"] for p in prompts]
+            request_only = rows
+        else:
+            prefix_ids = []
+            rows = [tok(p, add_special_tokens=True)["input_ids"] for p in prompts]
+            request_only = rows
+        return list(prefix_ids), [list(r) for r in rows], [list(r) for r in request_only]
+
+    # ------------------------------------------------------------------ forward helpers
+    def _forward(self, ids: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor,
+                 cache, plan: SteeringPlan, logits_last_only: bool = True):
+        kwargs = {self._cache_kw: cache}
+        with plan.applied(self.lm.layers):
+            out = self.lm.model(input_ids=ids, attention_mask=mask, position_ids=positions,
+                                use_cache=True, logits_to_keep=1 if logits_last_only else 0,
+                                **kwargs)
+        new_cache = getattr(out, self._cache_kw, None)
+        if new_cache is None:
+            new_cache = getattr(out, "past_key_values", None)
+        return out.logits, new_cache
+
+    def _prefix_state(self, prefix_ids: list[int], row_keys: list[tuple], plan: SteeringPlan,
+                      use_cache: bool):
+        """KV cache for the shared prefix, for all rows (None when there is no prefix)."""
+        if not prefix_ids:
+            return None, 0
+        n = len(row_keys)
+        uniform = all(k == row_keys[0] for k in row_keys)
+        key = (tuple(prefix_ids), row_keys[0] if uniform else tuple(row_keys))
+        cache = self.prefix_cache.get(key) if use_cache else None
+        if cache is None:
+            rows = 1 if uniform else n
+            ids = torch.tensor([prefix_ids] * rows)
+            mask = torch.ones_like(ids)
+            pos = torch.arange(len(prefix_ids)).unsqueeze(0).expand(rows, -1)
+            sub_plan = plan.select([0]) if uniform else plan
+            _, cache = self._forward(ids, mask, pos, None, sub_plan)
+            if use_cache:
+                self.prefix_cache.put(key, cache)
+            cached = 0
+        else:
+            cached = len(prefix_ids)
+        if uniform and n > 1:
+            cache.batch_repeat_interleave(n)
+        return cache, cached
+
+    def _conditions(self, rows: Sequence[Steering | None], request_ids: list[list[int]]) -> list[bool]:
+        """Per row: does its condition hold (True when it has none)? Read unsteered."""
+        gates = [True] * len(rows)
+        for i, steering in enumerate(rows):
+            cond = steering.condition if steering is not None else None
+            if cond is None:
+                continue
+            layer = cond.layer if cond.layer is not None else min(steering.layers or self.layers)
+            mean_h = self._mean_hidden(request_ids[i], layer)
+            v = self.vectors[cond.concept].directions[layer]
+            cos = float(torch.nn.functional.cosine_similarity(mean_h, v, dim=0))
+            gates[i] = cos > cond.threshold if cond.direction == "above" else cos < cond.threshold
+        return gates
+
+    def _mean_hidden(self, ids: list[int], layer: int) -> torch.Tensor:
+        # A one-token "input" then the rest as "continuation" makes mean_continuation the
+        # mean over every token but the first (the attention sink).
+        if len(ids) < 2:
+            text = PieceIds(tuple(ids), ())
+            return extract_hidden(self.lm, [text], position="last", layers=[layer])[0, 0]
+        text = PieceIds(tuple(ids[:1]), tuple(ids[1:]))
+        return extract_hidden(self.lm, [text], position="mean_continuation", layers=[layer])[0, 0]
+
+    # ------------------------------------------------------------------ generation
+    def generate(self, prompts: Sequence[str], steering: Steering | Sequence[Steering] | None = None,
+                 *, max_new_tokens: int = 64, temperature: float = 0.0, top_p: float = 1.0,
+                 top_k: int = 0, seed: int | None = None, stop: Sequence[str] = (),
+                 chat: bool = False, system: str | None = None,
+                 history: Sequence[ChatMessage] = (), prefix: str | None = None,
+                 options: Sequence[str] | None = None,
+                 logits_processors: Sequence[LogitsProcessor] = (),
+                 use_prefix_cache: bool = True) -> list[Generation]:
+        """Steered generation for a batch of prompts (see schemas.llm.GenerateRequest)."""
+        prompts = list(prompts)
+        if not prompts:
+            raise LlmError("empty_prompt", "no prompts given")
+        if len(prompts) > self.settings.max_batch:
+            raise LlmError("batch_too_large", f"{len(prompts)} rows; at most {self.settings.max_batch}")
+        if max_new_tokens < 1 or max_new_tokens > self.settings.max_new_tokens_limit:
+            raise LlmError("bad_request", f"max_new_tokens must be in 1..{self.settings.max_new_tokens_limit}")
+        rows_steering = self._row_steering(steering, len(prompts))
+        if options is not None:
+            if not options or any(not o for o in options):
+                raise LlmError("bad_request", "options must be non-empty strings")
+        with self.lock:
+            return self._generate_locked(prompts, rows_steering, max_new_tokens, temperature, top_p,
+                                         top_k, seed, list(stop), chat, system, list(history), prefix,
+                                         options, list(logits_processors), use_prefix_cache)
+
+    def _row_steering(self, steering, n: int) -> list[Steering | None]:
+        if steering is None or isinstance(steering, Steering):
+            rows = [steering] * n
+        else:
+            rows = list(steering)
+            if len(rows) != n:
+                raise LlmError("bad_request", f"{len(rows)} steering rows for {n} prompts")
+        for s in rows:
+            self.check_steering(s)
+        return rows
+
+    def _prepare(self, prompts, rows_steering, chat, system, history, prefix, use_prefix_cache,
+                 new_tokens: int):
+        prefix_ids, row_ids, request_ids = self._encode(prompts, chat, system, history, prefix)
+        limit = self._token_limit(new_tokens)
+        for i, ids in enumerate(row_ids):
+            if len(prefix_ids) + len(ids) > limit:
+                raise LlmError("prompt_too_long",
+                               f"prompt {i} is {len(prefix_ids) + len(ids)} tokens; the limit is "
+                               f"{limit} (max_prompt_tokens {self.settings.max_prompt_tokens}, "
+                               f"context {self.lm.max_positions}, minus {new_tokens} new tokens)")
+        gates = self._conditions(rows_steering, request_ids)
+        effective = [s if g else None for s, g in zip(rows_steering, gates)]
+        plan = SteeringPlan.build(effective, self.vectors, self.scales, self.layers,
+                                  self.lm.hidden_size, self.lm.dtype)
+        keys = [steering_key(s, self.layers, self.vectors) for s in effective]
+        cache, cached = self._prefix_state(prefix_ids, keys, plan, use_prefix_cache)
+        steered = [bool(k) for k in keys]
+        return prefix_ids, row_ids, plan, cache, cached, steered
+
+    def _prefill(self, prefix_ids, row_ids, plan, cache):
+        """Forward each row's ids after the prefix, left-padded; returns last logits etc."""
+        pad = self.lm.tokenizer.pad_token_id
+        n = len(row_ids)
+        width = max(len(r) for r in row_ids)
+        p = len(prefix_ids)
+        ids = torch.full((n, width), pad, dtype=torch.long)
+        suffix_mask = torch.zeros((n, width), dtype=torch.long)
+        for i, r in enumerate(row_ids):
+            ids[i, width - len(r):] = torch.tensor(r)
+            suffix_mask[i, width - len(r):] = 1
+        mask = torch.cat([torch.ones((n, p), dtype=torch.long), suffix_mask], dim=1)
+        # Positions count real tokens only, so a left-padded row sees the same positions as
+        # it would alone (pads get a dummy position; they are masked anyway).
+        positions = (mask.cumsum(-1) - 1).clamp(min=0)[:, p:]
+        logits, cache = self._forward(ids, mask, positions, cache, plan)
+        next_pos = positions[:, -1] + 1
+        full_ids = torch.cat([torch.tensor([prefix_ids] * n, dtype=torch.long).reshape(n, p), ids], 1)
+        return logits[:, -1].float(), cache, mask, next_pos, full_ids
+
+    def _generate_locked(self, prompts, rows_steering, max_new_tokens, temperature, top_p, top_k,
+                         seed, stop, chat, system, history, prefix, options, processors,
+                         use_prefix_cache) -> list[Generation]:
+        tok = self.lm.tokenizer
+        prefix_ids, row_ids, plan, cache, cached, steered = self._prepare(
+            prompts, rows_steering, chat, system, history, prefix, use_prefix_cache, max_new_tokens)
+        logits, cache, mask, next_pos, all_ids = self._prefill(prefix_ids, row_ids, plan, cache)
+        n = len(prompts)
+        generator = None
+        if temperature > 0:
+            generator = torch.Generator().manual_seed(seed if seed is not None
+                                                      else int(torch.randint(0, 2**62, (1,))))
+        option_ids = [tuple(tok(o, add_special_tokens=False)["input_ids"]) for o in options] \
+            if options is not None else None
+        generated: list[list[int]] = [[] for _ in range(n)]
+        finish: list[str | None] = [None] * n
+        texts = [""] * n
+        eos = self._eos_ids
+        pad = tok.pad_token_id
+        for step in range(max_new_tokens):
+            scores = logits
+            for proc in processors:
+                scores = proc(all_ids, scores)
+            if option_ids is not None:
+                scores = self._constrain_to_options(scores, generated, option_ids)
+            next_tokens = self._pick(scores, temperature, top_p, top_k, generator)
+            for i in range(n):
+                if finish[i] is not None:
+                    next_tokens[i] = pad
+                    continue
+                t = int(next_tokens[i])
+                if t in eos:
+                    finish[i] = "eos"
+                    continue
+                generated[i].append(t)
+                if option_ids is not None and tuple(generated[i]) in option_ids and not any(
+                        len(o) > len(generated[i]) and o[:len(generated[i])] == tuple(generated[i])
+                        for o in option_ids):
+                    finish[i] = "option"
+                if stop:
+                    text = tok.decode(generated[i], skip_special_tokens=True)
+                    cut = min((text.find(s) for s in stop if s in text), default=-1)
+                    if cut >= 0:
+                        texts[i] = text[:cut]
+                        finish[i] = "stop"
+            if all(f is not None for f in finish) or step == max_new_tokens - 1:
+                break
+            step_ids = next_tokens.view(n, 1)
+            all_ids = torch.cat([all_ids, step_ids], 1)
+            mask = torch.cat([mask, torch.ones((n, 1), dtype=torch.long)], 1)
+            logits, cache = self._forward(step_ids, mask, next_pos.view(n, 1), cache, plan)
+            logits = logits[:, -1].float()
+            next_pos = next_pos + 1
+        out = []
+        for i in range(n):
+            if finish[i] != "stop":
+                texts[i] = tok.decode(generated[i], skip_special_tokens=True)
+            out.append(Generation(text=texts[i], finish_reason=finish[i] or "length",
+                                  prompt_tokens=len(prefix_ids) + len(row_ids[i]),
+                                  new_tokens=len(generated[i]), cached_tokens=cached,
+                                  steered=steered[i]))
+        return out
+
+    def _constrain_to_options(self, scores, generated, option_ids):
+        masked = torch.full_like(scores, -math.inf)
+        eos = next(iter(self._eos_ids)) if self._eos_ids else None
+        for i, g in enumerate(generated):
+            g = tuple(g)
+            allowed = {o[len(g)] for o in option_ids if len(o) > len(g) and o[:len(g)] == g}
+            if g in option_ids and eos is not None:
+                allowed.add(eos)      # a complete option that another option extends
+            if not allowed:           # row already finished; anything (it is discarded)
+                masked[i] = scores[i]
+                continue
+            idx = torch.tensor(sorted(allowed))
+            masked[i, idx] = scores[i, idx]
+        return masked
+
+    @staticmethod
+    def _pick(scores: torch.Tensor, temperature: float, top_p: float, top_k: int,
+              generator: torch.Generator | None) -> torch.Tensor:
+        if temperature <= 0:
+            return scores.argmax(-1)
+        scores = scores / temperature
+        if top_k > 0:
+            kth = torch.topk(scores, min(top_k, scores.shape[-1]), dim=-1).values[:, -1:]
+            scores = scores.masked_fill(scores < kth, -math.inf)
+        probs = torch.softmax(scores, -1)
+        if top_p < 1.0:
+            sorted_p, order = probs.sort(-1, descending=True)
+            keep = sorted_p.cumsum(-1) - sorted_p < top_p     # always keeps the top token
+            sorted_p = sorted_p * keep
+            probs = torch.zeros_like(probs).scatter(-1, order, sorted_p)
+            probs = probs / probs.sum(-1, keepdim=True)
+        return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
+
+    # ------------------------------------------------------------------ scoring
+    def next_token_logits(self, prompts: Sequence[str], steering=None, *, chat: bool = False,
+                          system: str | None = None, prefix: str | None = None,
+                          use_prefix_cache: bool = False) -> torch.Tensor:
+        """Logits [B, V] of the next token after each prompt (tests, probes)."""
+        rows = self._row_steering(steering, len(prompts))
+        with self.lock:
+            prefix_ids, row_ids, plan, cache, _, _ = self._prepare(
+                list(prompts), rows, chat, system, [], prefix, use_prefix_cache, 0)
+            logits, *_ = self._prefill(prefix_ids, row_ids, plan, cache)
+        return logits
+
+    def choose(self, prompt: str, options: Sequence[str], steering: Steering | None = None, *,
+               chat: bool = False, system: str | None = None, history: Sequence[ChatMessage] = (),
+               prefix: str | None = None, use_prefix_cache: bool = True) -> ChoiceResult:
+        """Probability of each option as the answer (length-normalised likelihood)."""
+        options = list(options)
+        if not options:
+            raise LlmError("bad_request", "choose needs at least one option")
+        if any(not o for o in options):
+            raise LlmError("bad_request", "options must be non-empty strings")
+        if len(set(options)) != len(options):
+            raise LlmError("bad_request", "options must be distinct")
+        rows = self._row_steering(steering, 1)
+        tok = self.lm.tokenizer
+        opt_ids = [tok(o, add_special_tokens=False)["input_ids"] for o in options]
+        with self.lock:
+            longest = max(len(o) for o in opt_ids)
+            prefix_ids, row_ids, plan, cache, _, steered = self._prepare(
+                [prompt], rows, chat, system, list(history), prefix, use_prefix_cache, longest)
+            last_logits, cache, mask, next_pos, _ = self._prefill(prefix_ids, row_ids, plan, cache)
+            first_lp = torch.log_softmax(last_logits[0], -1)
+            k = len(options)
+            width = longest
+            pad = tok.pad_token_id
+            ids = torch.full((k, width), pad, dtype=torch.long)
+            omask = torch.zeros((k, width), dtype=torch.long)
+            for i, o in enumerate(opt_ids):
+                ids[i, :len(o)] = torch.tensor(o)
+                omask[i, :len(o)] = 1
+            totals = []
+            if width > 1:
+                cache.batch_repeat_interleave(k)
+                full_mask = torch.cat([mask.repeat(k, 1), omask], 1)
+                positions = next_pos.view(1, 1) + torch.arange(width).view(1, -1).expand(k, -1)
+                logits, _ = self._forward(ids, full_mask, positions, cache, plan.repeat(k),
+                                          logits_last_only=False)
+                lp = torch.log_softmax(logits.float(), -1)
+            for i, o in enumerate(opt_ids):
+                total = float(first_lp[o[0]])
+                for j in range(1, len(o)):
+                    total += float(lp[i, j - 1, o[j]])
+                totals.append(total)
+        means = torch.tensor([t / len(o) for t, o in zip(totals, opt_ids)], dtype=torch.float64)
+        probs = torch.softmax(means, 0).tolist()
+        scores = [OptionScore(option=o, probability=p, logprob_sum=t, mean_logprob=float(m),
+                              tokens=len(ids_))
+                  for o, p, t, m, ids_ in zip(options, probs, totals, means.tolist(), opt_ids)]
+        return ChoiceResult({s.option: s.probability for s in scores}, scores, steered[0])
+
+    def loglik(self, query: str, continuation: str, steering: Steering | None = None) -> float:
+        """log p(continuation | query) under a steering setting (the calibrator's check)."""
+        result = self.choose(query, [joiner(query, continuation)], steering, use_prefix_cache=False)
+        return result.scores[0].logprob_sum
+
+    # ------------------------------------------------------------------ projections
+    def project(self, items: Sequence[ProjectItem], concepts: Sequence[str],
+                token_position: str | None = None, layers: Sequence[int] | None = None
+                ) -> list[ProjectedItem]:
+        """Per-layer h_l . v_l/|v_l| (first and second component) for each item and concept."""
+        unknown = [c for c in concepts if c not in self.vectors]
+        if unknown:
+            raise LlmError("unknown_concept", f"no steering vector for {unknown}; known: {sorted(self.vectors)}")
+        if token_position is not None and token_position not in TOKEN_POSITIONS:
+            raise LlmError("bad_request", f"token_position must be one of {TOKEN_POSITIONS}")
+        layer_list = list(range(self.lm.num_layers)) if layers is None else sorted(set(layers))
+        if any(not 0 <= l < self.lm.num_layers for l in layer_list):
+            raise LlmError("bad_layer", f"layers must be in 0..{self.lm.num_layers - 1}")
+        tok = self.lm.tokenizer
+        texts = []
+        for i, item in enumerate(items):
+            if not item.query.strip():
+                raise LlmError("empty_prompt", f"item {i} has an empty query")
+            t = tokenize_pair(tok, item.query, item.continuation)
+            if len(t.ids) > self._token_limit():
+                raise LlmError("prompt_too_long", f"item {i} is {len(t.ids)} tokens; limit {self._token_limit()}")
+            texts.append(t)
+        positions = {c: token_position or self.vectors[c].meta.get("token_position", "last")
+                     for c in concepts}
+        if any(p == "mean_continuation" for p in positions.values()) and any(
+                not t.continuation_ids for t in texts):
+            raise LlmError("bad_request", "mean_continuation needs a continuation in every item")
+        hidden_by_pos: dict[str, torch.Tensor] = {}
+        with self.lock:
+            for pos in sorted(set(positions.values())):
+                hidden_by_pos[pos] = extract_hidden(self.lm, texts, position=pos,
+                                                    batch_size=self.settings.extraction_batch_size,
+                                                    layers=layer_list)
+        results = []
+        for i in range(len(texts)):
+            projections = []
+            for c in concepts:
+                v = self.vectors[c]
+                h = hidden_by_pos[positions[c]][i]           # [len(layers), H]
+                idx = torch.tensor(layer_list)
+                first = (h * v.directions[idx]).sum(-1)
+                second = (h * v.second[idx]).sum(-1)
+                projections.append(ConceptProjection(
+                    concept=c, vector_id=v.vector_id, token_position=positions[c],
+                    layers=[LayerProjection(layer=l, first=float(a), second=float(b))
+                            for l, a, b in zip(layer_list, first, second)]))
+            results.append(ProjectedItem(projections=projections))
+        return results
+
+    def vector_ids(self, steering: Steering | Sequence[Steering] | None) -> dict[str, str]:
+        rows = [steering] if steering is None or isinstance(steering, Steering) else list(steering)
+        out = {}
+        for s in rows:
+            if s is None:
+                continue
+            for c in set(s.alpha) | set(s.layer_alpha):
+                if c in self.vectors:
+                    out[c] = self.vectors[c].vector_id
+        return out
+

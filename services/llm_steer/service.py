@@ -1,0 +1,141 @@
+"""llm_steer on the bus: ``steerposer/llm/{generate,choose,project,vectors}``.
+
+The handlers only translate: request model -> :class:`SteerEngine` call -> reply model.
+Every bad input becomes a clean error reply (``ServiceError(code, message)``) and the
+service keeps serving; the bus answers malformed JSON before a handler runs.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+from schemas.events import SteeringVectorTrained
+from schemas.llm import (
+    KEY_CHOOSE,
+    KEY_GENERATE,
+    KEY_PROJECT,
+    KEY_VECTORS,
+    ChooseReply,
+    ChooseRequest,
+    GenerateReply,
+    GenerateRequest,
+    ProjectReply,
+    ProjectRequest,
+    VectorsReply,
+    VectorsRequest,
+)
+from services.llm_steer.engine import SteerEngine
+from services.llm_steer.errors import LlmError
+from services.llm_steer.vectors import (
+    DatasetError,
+    SteeringVector,
+    load_dataset,
+    pairs_hash,
+    parse_pairs,
+    vector_paths,
+)
+from steerposer.bus import Bus, ServiceError
+
+log = logging.getLogger("steerposer.llm_steer.service")
+SERVICE = "llm_steer"
+
+
+def trained_event(engine: SteerEngine, vector: SteeringVector, source: str = SERVICE) -> SteeringVectorTrained:
+    m = vector.meta
+    return SteeringVectorTrained(
+        source=source, concept=vector.concept, vector_id=vector.vector_id,
+        path=str(vector_paths(engine.vectors_dir, vector.concept)[0]), method=m["method"],
+        model_id=m["model_id"], num_layers=m["num_layers"], hidden_size=m["hidden_size"],
+        token_position=m["token_position"], dataset_hash=m["dataset_hash"], n_pairs=m["n_pairs"],
+        explained_variance=m["explained_variance"])
+
+
+class LlmSteerService:
+    def __init__(self, engine: SteerEngine, bus: Bus):
+        self.engine = engine
+        self.bus = bus
+
+    def start(self) -> None:
+        self.bus.serve(KEY_GENERATE, GenerateRequest, self._guard(self.generate))
+        self.bus.serve(KEY_CHOOSE, ChooseRequest, self._guard(self.choose))
+        self.bus.serve(KEY_PROJECT, ProjectRequest, self._guard(self.project))
+        self.bus.serve(KEY_VECTORS, VectorsRequest, self._guard(self.vectors))
+        self.bus.declare_alive(SERVICE)
+
+    @staticmethod
+    def _guard(handler):
+        def run(request):
+            try:
+                return handler(request)
+            except LlmError as e:
+                raise ServiceError(e.code, e.message) from None
+            except DatasetError as e:
+                raise ServiceError("bad_dataset", str(e)) from None
+            except ValueError as e:      # request-level validation (e.g. prompt vs prompts)
+                raise ServiceError("bad_request", str(e)) from None
+        return run
+
+    # ------------------------------------------------------------------ handlers
+    def generate(self, req: GenerateRequest) -> GenerateReply:
+        t0 = time.perf_counter()
+        prompts = req.rows()
+        steering = req.row_steering if req.row_steering is not None else req.steering
+        gens = self.engine.generate(
+            prompts, steering, max_new_tokens=req.max_new_tokens, temperature=req.temperature,
+            top_p=req.top_p, top_k=req.top_k, seed=req.seed, stop=req.stop, chat=req.chat,
+            system=req.system, history=req.history, prefix=req.prefix, options=req.options,
+            use_prefix_cache=req.use_prefix_cache)
+        first = steering if not isinstance(steering, list) else (steering[0] if steering else None)
+        layers = (first.layers if first is not None and first.layers else self.engine.layers)
+        return GenerateReply(generations=gens, model_id=self.engine.lm.model_id, layers=layers,
+                             seconds=time.perf_counter() - t0,
+                             vector_ids=self.engine.vector_ids(steering))
+
+    def choose(self, req: ChooseRequest) -> ChooseReply:
+        t0 = time.perf_counter()
+        res = self.engine.choose(req.prompt, req.options, req.steering, chat=req.chat,
+                                 system=req.system, history=req.history, prefix=req.prefix,
+                                 use_prefix_cache=req.use_prefix_cache)
+        return ChooseReply(options=res.options, scores=res.scores, model_id=self.engine.lm.model_id,
+                           steered=res.steered, seconds=time.perf_counter() - t0,
+                           vector_ids=self.engine.vector_ids(req.steering))
+
+    def project(self, req: ProjectRequest) -> ProjectReply:
+        t0 = time.perf_counter()
+        items = self.engine.project(req.items, req.concepts, req.token_position, req.layers)
+        return ProjectReply(items=items, model_id=self.engine.lm.model_id,
+                            seconds=time.perf_counter() - t0)
+
+    def vectors(self, req: VectorsRequest) -> VectorsReply:
+        trained = None
+        if req.action == "train":
+            trained = self.train(req)
+        return VectorsReply(vectors=self.engine.list_vectors(), errors=dict(self.engine.vector_errors),
+                            trained=trained, model_id=self.engine.lm.model_id)
+
+    def train(self, req: VectorsRequest):
+        if not req.concept:
+            raise ServiceError("bad_request", "train needs a concept name")
+        if (req.dataset_path is None) == (req.pairs is None):
+            raise ServiceError("bad_request", "train needs exactly one of dataset_path or pairs")
+        if req.dataset_path is not None:
+            pairs, digest = load_dataset(Path(req.dataset_path))
+            path = req.dataset_path
+        else:
+            pairs = parse_pairs([p.model_dump() for p in req.pairs], "pairs")
+            digest, path = pairs_hash(pairs), None
+        vector = self.engine.train(req.concept, pairs, method=req.method,
+                                   position=req.token_position, pairing=req.pairing,
+                                   dataset_hash=digest, dataset_path=path)
+        self.bus.publish(trained_event(self.engine, vector))
+        return self.engine.vector_info(vector)
+
+    def train_missing_builtin(self) -> None:
+        """First start: train the project's concept vectors that do not exist yet."""
+        missing = self.engine.missing_builtin_concepts()
+        if not missing or not self.engine.settings.train_on_start:
+            return
+        log.info("training built-in concept vectors %s (first start)", missing)
+        for vector in self.engine.train_builtin(missing, progress=True):
+            self.bus.publish(trained_event(self.engine, vector))

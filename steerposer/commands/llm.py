@@ -1,0 +1,335 @@
+"""CLI verbs of llm_steer: ``vectors train|list|export``, ``generate``, ``choose``.
+
+Each verb uses a running llm_steer when one is alive (no model load in the CLI) and
+loads the model in-process otherwise (``--local`` forces that). Training in-process
+publishes SteeringVectorTrained when a bus with an event log is reachable, and otherwise
+just saves the vector (and says so).
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+from steerposer.cli_errors import CliError
+
+#: Error codes that mean "your arguments are wrong" (exit 2) rather than "it failed" (1).
+USAGE_CODES = {"unknown_concept", "alpha_out_of_range", "empty_prompt", "prompt_too_long",
+               "bad_request", "bad_layer", "bad_dataset", "batch_too_large", "no_chat_template"}
+
+
+def parse_alpha(items: list[str] | None) -> dict[str, float]:
+    """``CONCEPT=VALUE`` items, range-checked here so a typo fails before a model loads."""
+    import math
+
+    from services.llm_steer.settings import LlmSteerSettings
+    limit = LlmSteerSettings().alpha_limit
+    out: dict[str, float] = {}
+    for item in items or []:
+        concept, sep, value = item.partition("=")
+        if not sep or not concept:
+            raise CliError(f"--alpha {item!r}: expected CONCEPT=VALUE, e.g. healthiness=1.5", 2)
+        try:
+            out[concept] = float(value)
+        except ValueError:
+            raise CliError(f"--alpha {item!r}: {value!r} is not a number", 2) from None
+        if not math.isfinite(out[concept]) or abs(out[concept]) > limit:
+            raise CliError(f"alpha_out_of_range: --alpha {item!r} is outside [-{limit}, {limit}]", 2)
+    return out
+
+
+def _emit(args, obj: dict, human: str) -> None:
+    if getattr(args, "json", False):
+        print(json.dumps(obj, default=str))
+    else:
+        print(human)
+
+
+class _Backend:
+    """The running service over the bus, or an in-process engine."""
+
+    def __init__(self, local: bool):
+        self.bus = None
+        self.engine = None
+        if not local:
+            try:
+                from steerposer.bus import Bus
+                from steerposer.cli import _router_answers
+                from steerposer.settings import CommonSettings
+                # Probe first: opening a session towards a dead router does not fail fast.
+                if not _router_answers(CommonSettings().zenoh_router):
+                    raise ConnectionError("no router")
+                bus = Bus.open("cli-llm", durable=False)
+                if bus.is_alive("llm_steer", timeout=0.7):
+                    self.bus = bus
+                else:
+                    bus.close()
+            except Exception:     # no router, bad endpoint: fall back to in-process
+                self.bus = None
+        if self.bus is None:
+            print("loading the model in this process" + ("" if local else " (llm_steer is not running)"),
+                  file=sys.stderr)
+            from services.llm_steer.engine import SteerEngine
+            from services.llm_steer.model_loading import ModelLoadError
+            try:
+                self.engine = SteerEngine()
+            except ModelLoadError as e:
+                raise CliError(str(e), 1) from None
+
+    @property
+    def remote(self) -> bool:
+        return self.bus is not None
+
+    def request(self, key, request, reply_model, timeout=300.0):
+        from steerposer.bus import RequestFailed, Unavailable
+        try:
+            return self.bus.request(key, request, reply_model, timeout=timeout)
+        except RequestFailed as e:
+            raise CliError(f"{e.code}: {e.message}", 2 if e.code in USAGE_CODES else 1) from None
+        except (Unavailable, TimeoutError) as e:
+            raise CliError(str(e), 1) from None
+
+    def local(self, fn, *a, **kw):
+        from services.llm_steer.errors import LlmError
+        from services.llm_steer.vectors import DatasetError, VectorError
+        try:
+            return fn(*a, **kw)
+        except LlmError as e:
+            raise CliError(f"{e.code}: {e.message}", 2 if e.code in USAGE_CODES else 1) from None
+        except (DatasetError, VectorError) as e:
+            raise CliError(str(e), 2) from None
+
+    def close(self):
+        if self.bus is not None:
+            self.bus.close()
+
+
+def _ensure_builtin(backend: _Backend, concepts) -> None:
+    """In-process first use: train the built-in vectors this call names and lacks."""
+    eng = backend.engine
+    missing = [c for c in eng.missing_builtin_concepts() if c in set(concepts)]
+    if missing and eng.settings.train_on_start:
+        print(f"training built-in vectors {missing} (first use)", file=sys.stderr)
+        backend.local(eng.train_builtin, missing, progress=True)
+
+
+# ------------------------------------------------------------------------------ generate
+def cmd_generate(args) -> int:
+    from schemas.llm import KEY_GENERATE, GenerateReply, GenerateRequest, Steering
+    steering = Steering(alpha=parse_alpha(args.alpha))
+    req = dict(prompt=args.prompt, steering=steering, max_new_tokens=args.max_new_tokens,
+               temperature=args.temperature, seed=args.seed, stop=args.stop or [],
+               chat=args.chat, system=args.system)
+    backend = _Backend(args.local)
+    try:
+        if backend.remote:
+            reply = backend.request(KEY_GENERATE, GenerateRequest(**req), GenerateReply)
+            gen, model_id = reply.generations[0], reply.model_id
+        else:
+            _ensure_builtin(backend, steering.alpha)
+            eng = backend.engine
+            gen = backend.local(eng.generate, [args.prompt], steering,
+                                max_new_tokens=args.max_new_tokens, temperature=args.temperature,
+                                seed=args.seed, stop=args.stop or [], chat=args.chat,
+                                system=args.system)[0]
+            model_id = eng.lm.model_id
+    finally:
+        backend.close()
+    _emit(args, {"text": gen.text, "finish_reason": gen.finish_reason, "alpha": steering.alpha,
+                 "new_tokens": gen.new_tokens, "model_id": model_id, "remote": backend.remote},
+          gen.text)
+    return 0
+
+
+# ------------------------------------------------------------------------------ choose
+def cmd_choose(args) -> int:
+    from schemas.llm import KEY_CHOOSE, ChooseReply, ChooseRequest, Steering
+    options = [o.strip() for o in args.options.split(",") if o.strip()]
+    if len(options) < 2:
+        raise CliError("--options needs at least two comma-separated options", 2)
+    steering = Steering(alpha=parse_alpha(args.alpha))
+    backend = _Backend(args.local)
+    try:
+        if backend.remote:
+            reply = backend.request(KEY_CHOOSE, ChooseRequest(
+                prompt=args.prompt, options=options, steering=steering, chat=args.chat,
+                system=args.system), ChooseReply)
+            probs, model_id = reply.options, reply.model_id
+        else:
+            _ensure_builtin(backend, steering.alpha)
+            eng = backend.engine
+            res = backend.local(eng.choose, args.prompt, options, steering, chat=args.chat,
+                                system=args.system)
+            probs, model_id = res.options, eng.lm.model_id
+    finally:
+        backend.close()
+    best = max(probs, key=probs.get)
+    human = "\n".join(f"{o:>20}  {p:6.3f}{'  <-' if o == best else ''}" for o, p in probs.items())
+    _emit(args, {"options": probs, "best": best, "alpha": steering.alpha, "model_id": model_id,
+                 "remote": backend.remote}, human)
+    return 0
+
+
+# ------------------------------------------------------------------------------ vectors
+def cmd_vectors_list(args) -> int:
+    from schemas.llm import KEY_VECTORS, VectorsReply, VectorsRequest
+    backend = _Backend(args.local)
+    try:
+        if backend.remote:
+            reply = backend.request(KEY_VECTORS, VectorsRequest(), VectorsReply, timeout=30)
+            infos, errors = reply.vectors, reply.errors
+        else:
+            infos, errors = backend.engine.list_vectors(), backend.engine.vector_errors
+    finally:
+        backend.close()
+    if args.json:
+        print(json.dumps({"vectors": [i.model_dump() for i in infos], "errors": errors}))
+        return 0
+    from steerposer.cli import print_table
+    rows = []
+    for i in infos:
+        layers = i.steering_layers
+        ev = [i.explained_variance[l] for l in layers] if i.explained_variance else []
+        rows.append([i.concept, i.path, i.method, i.token_position,
+                     f"{min(layers)}-{max(layers)}" if layers else "",
+                     f"{sum(ev) / len(ev):.3f}" if ev else "", i.n_pairs, i.vector_id])
+    print_table(["concept", "file", "method", "position", "layers", "mean EV (layers)", "pairs",
+                 "vector_id"], rows, title="steering vectors")
+    for concept, err in errors.items():
+        print(f"not loaded: {concept}: {err}", file=sys.stderr)
+    if not infos:
+        print("no vectors yet: `steerposer vectors train --concept NAME --dataset FILE.json`, "
+              "or start llm_steer (it trains the built-in ones)", file=sys.stderr)
+    return 0
+
+
+def cmd_vectors_train(args) -> int:
+    from schemas.llm import KEY_VECTORS, VectorsReply, VectorsRequest
+    dataset = Path(args.dataset)
+    if not dataset.is_file():
+        raise CliError(f"dataset {dataset} does not exist", 2)
+    backend = _Backend(args.local)
+    published = False
+    try:
+        if backend.remote:
+            reply = backend.request(KEY_VECTORS, VectorsRequest(
+                action="train", concept=args.concept, dataset_path=str(dataset.resolve()),
+                method=args.method, token_position=args.position, pairing=args.pairing),
+                VectorsReply, timeout=3600)
+            info = reply.trained
+            published = True
+        else:
+            from services.llm_steer.vectors import load_dataset
+            eng = backend.engine
+            pairs, digest = backend.local(load_dataset, dataset)
+            vector = backend.local(eng.train, args.concept, pairs, method=args.method,
+                                   position=args.position, pairing=args.pairing,
+                                   dataset_hash=digest, dataset_path=str(dataset.resolve()),
+                                   progress=True)
+            info = eng.vector_info(vector)
+            published = _publish_trained(eng, vector)
+    finally:
+        backend.close()
+    ev = [info.explained_variance[l] for l in info.steering_layers]
+    human = (f"trained {info.concept} ({info.method}, {info.token_position}, {info.n_pairs} pairs) "
+             f"-> {info.path}\nvector_id {info.vector_id}; mean explained variance over layers "
+             f"{min(info.steering_layers)}-{max(info.steering_layers)}: {sum(ev) / len(ev):.3f}"
+             + ("" if published else "\n(no event log reachable: saved, SteeringVectorTrained not published)"))
+    _emit(args, {"vector": info.model_dump(), "published": published}, human)
+    return 0
+
+
+def _publish_trained(engine, vector) -> bool:
+    """Publish SteeringVectorTrained if an event log acknowledges it within a few seconds."""
+    try:
+        from services.llm_steer.service import trained_event
+        from steerposer.bus import Bus
+        from steerposer.cli import _router_answers
+        from steerposer.settings import CommonSettings
+        if not _router_answers(CommonSettings().zenoh_router):
+            return False
+        bus = Bus.open("cli")
+        try:
+            bus.publish(trained_event(engine, vector, source="cli"))
+            return bus.flush(timeout=float(os.environ.get("STEERPOSER_CLI_FLUSH", "3")))
+        finally:
+            bus.close()
+    except Exception:
+        return False
+
+
+def cmd_vectors_export(args) -> int:
+    from services.llm_steer.settings import LlmSteerSettings
+    from services.llm_steer.vectors import VectorError, export_control_vector
+    backend = _Backend(local=True)        # needs the model's layer scales and identity
+    eng = backend.engine
+    if args.concept not in eng.vectors:
+        raise CliError(f"no vector {args.concept!r}; have {sorted(eng.vectors)}", 2)
+    try:
+        layers = LlmSteerSettings(layers=args.layers).steering_layers(eng.lm.num_layers) \
+            if args.layers else eng.layers
+    except ValueError as e:
+        raise CliError(str(e), 2) from None
+    out = Path(args.out or f"{args.concept}.gguf")
+    hint = getattr(eng.lm.model.config, "model_type", "llama")
+    try:
+        written = export_control_vector(eng.vectors[args.concept], out, eng.scales, layers, hint)
+    except VectorError as e:
+        raise CliError(str(e), 2) from None
+    _emit(args, {"path": str(out), "layers": written, "concept": args.concept},
+          f"wrote {out}: llama.cpp control vector, direction.N for layers {written[0]}-{written[-1]} "
+          f"(scaled by s_L; use --control-vector-scaled {out} ALPHA)")
+    return 0
+
+
+# ------------------------------------------------------------------------------ register
+def register(subparsers) -> None:
+    def common(p):
+        p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+        p.add_argument("--local", action="store_true",
+                       help="load the model in this process even if llm_steer is running")
+
+    p = subparsers.add_parser("generate", help="steered text from the language model")
+    p.add_argument("prompt")
+    p.add_argument("--alpha", action="append", metavar="CONCEPT=VALUE",
+                   help="steering strength per concept (repeatable)")
+    p.add_argument("--max-new-tokens", type=int, default=64)
+    p.add_argument("--temperature", type=float, default=0.0, help="0 = greedy")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--stop", action="append", help="stop sequence (repeatable)")
+    p.add_argument("--chat", action="store_true", help="wrap the prompt in the chat template")
+    p.add_argument("--system", help="system message (with --chat)")
+    common(p)
+    p.set_defaults(func=cmd_generate)
+
+    p = subparsers.add_parser("choose", help="probability of each option as the answer")
+    p.add_argument("prompt")
+    p.add_argument("--options", required=True, help="comma-separated, e.g. apple,chocolate")
+    p.add_argument("--alpha", action="append", metavar="CONCEPT=VALUE")
+    p.add_argument("--chat", action="store_true")
+    p.add_argument("--system")
+    common(p)
+    p.set_defaults(func=cmd_choose)
+
+    vp = subparsers.add_parser("vectors", help="steering vectors: train, list, export")
+    vsub = vp.add_subparsers(dest="vectors_command", required=True)
+    p = vsub.add_parser("train", help="train a concept vector from a contrastive dataset")
+    p.add_argument("--concept", required=True)
+    p.add_argument("--dataset", required=True, help="JSON list of {input, compliant_continuation, "
+                                                    "non_compliant_continuation}")
+    p.add_argument("--method", choices=["pca", "mean_diff"], default="pca")
+    p.add_argument("--position", choices=["last", "mean_continuation"], default="last")
+    p.add_argument("--pairing", choices=["matched", "all"], default="matched",
+                   help="all = every input with every continuation pair (N x N)")
+    common(p)
+    p.set_defaults(func=cmd_vectors_train)
+    p = vsub.add_parser("list", help="concept, file, method, layers, explained variance")
+    common(p)
+    p.set_defaults(func=cmd_vectors_list)
+    p = vsub.add_parser("export", help="write a llama.cpp control vector (GGUF)")
+    p.add_argument("--concept", required=True)
+    p.add_argument("--out", help="output file (default CONCEPT.gguf)")
+    p.add_argument("--layers", help="e.g. 12-23 (default: the steering layers)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_vectors_export)

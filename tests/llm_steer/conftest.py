@@ -1,0 +1,35 @@
+"""Fixtures for llm_steer's tests: the real default model, loaded once per session.
+
+The de-quantized model is cached in <repo>/data/models (git-ignored) so repeated runs
+load it in about a second; a fresh clone pays the ~30 s de-quantization once. Vectors and
+every other file a test writes go to a per-session temporary data dir.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="session")
+def llm_data_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("llm_data")
+
+
+@pytest.fixture(scope="session")
+def engine(llm_data_dir):
+    from services.llm_steer.engine import SteerEngine
+    from services.llm_steer.settings import LlmSteerSettings
+    from steerposer.settings import CommonSettings
+
+    cache = Path(os.environ.get("STEERPOSER_LLM_MODEL_CACHE_DIR") or REPO / "data" / "models")
+    # One torch thread: on a shared 2-core machine it is faster than two (no OpenMP
+    # spin-waiting against other processes), and the suite runs other services alongside.
+    settings = LlmSteerSettings(model_cache_dir=str(cache), max_prompt_tokens=512, threads=1)
+    eng = SteerEngine(settings=settings, common=CommonSettings(data_dir=llm_data_dir))
+    # Healthiness only: the tests that need a vector use it; the others train their own.
+    eng.train_builtin(["healthiness"], progress=False)
+    return eng

@@ -1,0 +1,265 @@
+"""llm_steer's core on the real default model (SmolLM2-135M-Instruct)."""
+from __future__ import annotations
+
+import time
+
+import pytest
+import torch
+
+from schemas.llm import Condition, ProjectItem, Steering
+from services.llm_steer.errors import LlmError
+from services.llm_steer.extraction import extract_hidden, tokenize_pair
+from services.llm_steer.sweep import HELD_OUT
+from services.llm_steer.vectors import load_dataset
+
+H = "healthiness"
+
+
+def test_model_facts_come_from_the_model(engine):
+    lm = engine.lm
+    assert lm.num_layers == lm.model.config.num_hidden_layers == len(lm.layers)
+    assert lm.hidden_size == lm.model.config.hidden_size
+    assert lm.has_chat_template
+    assert lm.model_id.startswith("SmolLM2-135M-Instruct")
+    assert engine.layers and all(0 <= l < lm.num_layers for l in engine.layers)
+    assert len(engine.scales) == lm.num_layers and all(s > 0 for s in engine.scales)
+
+
+def test_cached_model_reloads_fast(engine):
+    from services.llm_steer.model_loading import load_model
+    t0 = time.perf_counter()
+    lm = load_model("", engine.models_dir)
+    assert time.perf_counter() - t0 < 10.0
+    assert lm.model_id == engine.lm.model_id
+
+
+def test_extraction_does_not_depend_on_batch_size(engine):
+    pairs, _ = load_dataset("datasets/concepts/eco.json")
+    texts = [tokenize_pair(engine.lm.tokenizer, p.input, p.compliant) for p in pairs[:16]]
+    lengths = {len(t.ids) for t in texts}
+    assert len(lengths) > 3, "the texts must differ in length for padding to matter"
+    for position in ("last", "mean_continuation"):
+        one = extract_hidden(engine.lm, texts, position=position, batch_size=1)
+        sixteen = extract_hidden(engine.lm, texts, position=position, batch_size=16)
+        cos = torch.nn.functional.cosine_similarity(one, sixteen, dim=-1)
+        assert cos.min() >= 0.9999, (position, float(cos.min()))
+
+
+def test_trained_vector_is_well_formed(engine):
+    v = engine.vectors[H]
+    assert v.directions.shape == (engine.lm.num_layers, engine.lm.hidden_size)
+    assert torch.allclose(v.directions.norm(dim=-1), torch.ones(engine.lm.num_layers), atol=1e-4)
+    assert len(v.explained_variance) == engine.lm.num_layers
+    assert v.meta["model_id"] == engine.lm.model_id and v.meta["method"] == "pca"
+    # The concept separates the pairs in the steering layers: compliant projects higher.
+    acc = [v.meta["pair_accuracy"][l] for l in engine.layers]
+    assert sum(acc) / len(acc) > 0.8, acc
+
+
+def held_out_log_odds(engine, alpha):
+    s = Steering(alpha={H: alpha}) if alpha is not None else None
+    out = []
+    for prompt, good, bad in HELD_OUT:
+        lp = {x.option: x.logprob_sum for x in engine.choose(prompt, [good, bad], s).scores}
+        out.append(lp[good] - lp[bad])
+    return torch.tensor(out)
+
+
+def test_healthiness_vector_moves_snack_choice_with_alphas_sign(engine):
+    """On prompts in no training data, +alpha favours the healthy snack and -alpha the
+    unhealthy one, as the next word's probability."""
+    base = held_out_log_odds(engine, None)
+    up = held_out_log_odds(engine, 1.0) - base
+    down = held_out_log_odds(engine, -1.0) - base
+    assert up.mean() > 0.3 and down.mean() < -0.3, (up, down)
+    assert (up > 0).float().mean() >= 0.75, up
+    assert (down < 0).float().mean() >= 0.75, down
+
+
+def test_alpha_zero_is_exactly_unsteered(engine):
+    prompts = ["The robot picked up the", "A short one"]
+    plain = engine.next_token_logits(prompts)
+    zero = engine.next_token_logits(prompts, Steering(alpha={H: 0.0}))
+    assert torch.equal(plain, zero)
+    mixed_zero = engine.next_token_logits(prompts, [Steering(alpha={H: 0.0}), Steering(alpha={H: 1.0})])
+    mixed_none = engine.next_token_logits(prompts, [None, Steering(alpha={H: 1.0})])
+    assert torch.equal(mixed_zero, mixed_none)
+    assert not torch.allclose(mixed_none[1], plain[1])
+
+
+def test_batch_rows_equal_their_single_row_results(engine):
+    prompts = ["For a snack after school, the children ate",
+               "Dinner was",
+               "When the robot was asked what to bring from the kitchen for the guests, it brought"]
+    rows = [Steering(alpha={H: 1.5}), None, Steering(alpha={H: -1.5})]
+    batch_logits = engine.next_token_logits(prompts, rows)
+    batch_text = engine.generate(prompts, rows, max_new_tokens=12)
+    for i, (p, s) in enumerate(zip(prompts, rows)):
+        single = engine.next_token_logits([p], s)[0]
+        assert torch.allclose(batch_logits[i], single, atol=2e-4, rtol=1e-4), i
+        alone = engine.generate([p], s, max_new_tokens=12)[0]
+        assert alone.text == batch_text[i].text, (i, alone.text, batch_text[i].text)
+    # Steering did something to the steered rows (not a no-op that trivially passes).
+    plain = engine.next_token_logits([prompts[0]])[0]
+    assert (batch_logits[0] - plain).abs().max() > 0.1
+
+
+def test_steered_decoding_with_kv_cache_equals_full_recompute(engine):
+    s = Steering(alpha={H: 1.0})
+    prompt = "My favourite snack is"
+    g = engine.generate([prompt], s, max_new_tokens=10)[0]
+    tok = engine.lm.tokenizer
+    ids = tok(prompt)["input_ids"]
+    greedy = []
+    for _ in range(g.new_tokens):
+        # Recompute from scratch (no cache) on the ids so far, steered.
+        logits = _full_logits(engine, ids + greedy, s)
+        greedy.append(int(logits.argmax()))
+    assert tok.decode(greedy, skip_special_tokens=True) == g.text
+
+
+def _full_logits(engine, ids, steering):
+    from services.llm_steer.steering import SteeringPlan
+    plan = SteeringPlan.build([steering], engine.vectors, engine.scales, engine.layers,
+                              engine.lm.hidden_size, engine.lm.dtype)
+    with torch.inference_mode(), plan.applied(engine.lm.layers):
+        out = engine.lm.model(input_ids=torch.tensor([ids]), use_cache=False)
+    return out.logits[0, -1]
+
+
+def test_sampling_is_seeded_and_differs_from_greedy(engine):
+    kw = dict(max_new_tokens=12, temperature=1.0, top_p=0.95)
+    a = engine.generate(["Once upon a time"], None, seed=7, **kw)[0].text
+    b = engine.generate(["Once upon a time"], None, seed=7, **kw)[0].text
+    texts = {engine.generate(["Once upon a time"], None, seed=s, **kw)[0].text for s in range(4)}
+    assert a == b
+    assert len(texts) > 1
+
+
+def test_stop_sequences_and_logits_processor(engine):
+    g = engine.generate(["Count: one, two, three,"], None, max_new_tokens=20, stop=[","])[0]
+    assert g.finish_reason == "stop" and "," not in g.text
+    free = engine.generate(["The capital of France is"], None, max_new_tokens=3)[0]
+    first = engine.lm.tokenizer(free.text, add_special_tokens=False)["input_ids"][0]
+    calls = []
+
+    def ban_first(input_ids, scores):
+        calls.append(input_ids.shape)
+        scores = scores.clone()
+        scores[:, first] = -float("inf")
+        return scores
+
+    banned = engine.generate(["The capital of France is"], None, max_new_tokens=3,
+                             logits_processors=[ban_first])[0]
+    assert calls and banned.text != free.text
+    assert engine.lm.tokenizer(banned.text, add_special_tokens=False)["input_ids"][0] != first
+
+
+def test_options_constrain_generation(engine):
+    opts = [" apple", " chocolate bar", " granola", " pasta"]
+    for alpha in (-2.0, 0.0, 2.0):
+        g = engine.generate(["On the table: apple, chocolate bar, granola, pasta. I pick the"],
+                            Steering(alpha={H: alpha}), max_new_tokens=8, options=opts)[0]
+        assert g.text in opts and g.finish_reason == "option", g
+
+
+def test_choose_probabilities_and_loglik(engine):
+    res = engine.choose("She was thirsty and drank a glass of", [" water", " sand"])
+    assert abs(sum(res.options.values()) - 1.0) < 1e-6
+    assert res.options[" water"] > res.options[" sand"]
+    ll = engine.loglik("She was thirsty and drank a glass of", "water")
+    assert ll == pytest.approx(res.scores[0].logprob_sum, abs=1e-4)
+    # Multi-token options are length-normalised: mean, not sum.
+    two = engine.choose("I like", [" ice cream", " cake"])
+    for s in two.scores:
+        assert s.mean_logprob == pytest.approx(s.logprob_sum / s.tokens)
+
+
+def test_prefix_cache_reuses_and_keys_on_steering(engine):
+    engine.prefix_cache.clear()
+    prefix = "Examples of robot commands:\n" + "".join(
+        f"# request {i}: fetch item {i}\ncomposer('grasp item {i}')\n" for i in range(12))
+    kw = dict(prefix=prefix, max_new_tokens=8)
+    cold = engine.generate(["# request: fetch the apple\n"], None, **kw)[0]
+    warm = engine.generate(["# request: fetch the apple\n"], None, **kw)[0]
+    fresh = engine.generate(["# request: fetch the apple\n"], None, use_prefix_cache=False, **kw)[0]
+    assert cold.cached_tokens == 0 and warm.cached_tokens > 100
+    assert warm.text == cold.text == fresh.text
+    # Decoding from a cached entry must not alter the entry: a third call agrees too.
+    again = engine.generate(["# request: fetch the apple\n"], None, **kw)[0]
+    assert again.cached_tokens == warm.cached_tokens and again.text == cold.text
+    steered = engine.generate(["# request: fetch the apple\n"], Steering(alpha={H: 1.0}), **kw)[0]
+    assert steered.cached_tokens == 0                   # another steering, another entry
+    steered2 = engine.generate(["# request: fetch the apple\n"], Steering(alpha={H: 1.0}), **kw)[0]
+    nocache = engine.generate(["# request: fetch the apple\n"], Steering(alpha={H: 1.0}),
+                              use_prefix_cache=False, **kw)[0]
+    assert steered2.cached_tokens > 100 and steered2.text == nocache.text
+    # Batched rows with a shared cached prefix match their single-row results.
+    rows = ["# request: fetch the apple\n", "# request: bring me the chocolate please\n"]
+    batch = engine.generate(rows, [None, Steering(alpha={H: -1.0})], **kw)
+    for r, s, b in zip(rows, [None, Steering(alpha={H: -1.0})], batch):
+        assert engine.generate([r], s, use_prefix_cache=False, **kw)[0].text == b.text
+
+
+def test_prefix_cache_with_chat_frame(engine):
+    engine.prefix_cache.clear()
+    kw = dict(chat=True, system="You are a kitchen robot. Objects: apple, chocolate. " * 5,
+              max_new_tokens=6)
+    a = engine.generate(["Bring me a snack."], None, **kw)[0]
+    b = engine.generate(["Bring me a drink."], None, **kw)[0]
+    c = engine.generate(["Bring me a drink."], None, use_prefix_cache=False, **kw)[0]
+    assert a.cached_tokens == 0 and b.cached_tokens > 20 and b.text == c.text
+    res = engine.choose("Bring me a snack.", ["apple", "chocolate"], None, **{k: v for k, v in kw.items()
+                                                                            if k != "max_new_tokens"})
+    assert abs(sum(res.options.values()) - 1) < 1e-6
+
+
+def test_projection_matches_manual_dot_product(engine):
+    items = [ProjectItem(query="Grab me a snack.", continuation="The robot brought an apple."),
+             ProjectItem(query="Grab me a snack.", continuation="The robot brought a chocolate bar.")]
+    out = engine.project(items, [H])
+    v = engine.vectors[H]
+    texts = [tokenize_pair(engine.lm.tokenizer, i.query, i.continuation) for i in items]
+    hidden = extract_hidden(engine.lm, texts, position=v.meta["token_position"])
+    for k, item in enumerate(out):
+        proj = item.projections[0]
+        assert proj.vector_id == v.vector_id and len(proj.layers) == engine.lm.num_layers
+        for lp in proj.layers[::7]:
+            assert lp.first == pytest.approx(float(hidden[k, lp.layer] @ v.directions[lp.layer]), rel=1e-4, abs=1e-3)
+            assert lp.second == pytest.approx(float(hidden[k, lp.layer] @ v.second[lp.layer]), rel=1e-4, abs=1e-3)
+    # The healthy continuation projects higher on average over the steering layers.
+    mean = lambda item: sum(l.first for l in item.projections[0].layers if l.layer in engine.layers)
+    assert mean(out[0]) > mean(out[1])
+
+
+def test_conditional_steering_gates_and_does_not_leak(engine):
+    p = ["The snack I want is"]
+    on = Steering(alpha={H: 1.5}, condition=Condition(concept=H, threshold=-1.0))
+    off = Steering(alpha={H: 1.5}, condition=Condition(concept=H, threshold=1.0))
+    plain = engine.next_token_logits(p)
+    steered = engine.next_token_logits(p, Steering(alpha={H: 1.5}))
+    assert torch.equal(engine.next_token_logits(p, on), steered)
+    assert torch.equal(engine.next_token_logits(p, off), plain)
+    g_on, g_off = engine.generate(p * 2, [on, off], max_new_tokens=4)
+    assert g_on.steered and not g_off.steered
+    # A request after a gated-off one is steered normally (no state carried over).
+    assert torch.equal(engine.next_token_logits(p, Steering(alpha={H: 1.5})), steered)
+
+
+@pytest.mark.parametrize("call, code", [
+    (lambda e: e.generate(["hi"], Steering(alpha={"no_such_concept": 1.0})), "unknown_concept"),
+    (lambda e: e.generate(["hi"], Steering(alpha={H: 2.5})), "alpha_out_of_range"),
+    (lambda e: e.generate(["hi"], Steering(layer_alpha={H: {12: -3.0}})), "alpha_out_of_range"),
+    (lambda e: e.generate(["hi"], Steering(layer_alpha={H: {999: 1.0}})), "bad_layer"),
+    (lambda e: e.generate(["   "]), "empty_prompt"),
+    (lambda e: e.generate(["word " * 2000]), "prompt_too_long"),
+    (lambda e: e.choose("", ["a"]), "empty_prompt"),
+    (lambda e: e.choose("hi", ["a", "a"]), "bad_request"),
+    (lambda e: e.project([ProjectItem(query="x")], ["nope"]), "unknown_concept"),
+])
+def test_bad_input_gives_clear_errors(engine, call, code):
+    with pytest.raises(LlmError) as info:
+        call(engine)
+    assert info.value.code == code and str(info.value)
+    # The engine keeps working afterwards.
+    assert engine.generate(["Hello"], None, max_new_tokens=2)[0].new_tokens >= 1
