@@ -28,7 +28,6 @@ KEY_CHOOSE = "steerposer/llm/choose"
 KEY_PROJECT = "steerposer/llm/project"
 KEY_VECTORS = "steerposer/llm/vectors"
 
-Finite = Field(allow_inf_nan=False)
 
 
 class Condition(StrictModel):

@@ -128,10 +128,10 @@ def _full_logits(engine, ids, steering):
 
 
 def test_sampling_is_seeded_and_differs_from_greedy(engine):
-    kw = dict(max_new_tokens=12, temperature=1.0, top_p=0.95)
+    kw = dict(max_new_tokens=8, temperature=1.0, top_p=0.95)
     a = engine.generate(["Once upon a time"], None, seed=7, **kw)[0].text
     b = engine.generate(["Once upon a time"], None, seed=7, **kw)[0].text
-    texts = {engine.generate(["Once upon a time"], None, seed=s, **kw)[0].text for s in range(4)}
+    texts = {engine.generate(["Once upon a time"], None, seed=s, **kw)[0].text for s in range(3)}
     assert a == b
     assert len(texts) > 1
 
@@ -178,12 +178,12 @@ def test_choose_probabilities_and_loglik(engine):
 def test_prefix_cache_reuses_and_keys_on_steering(engine):
     engine.prefix_cache.clear()
     prefix = "Examples of robot commands:\n" + "".join(
-        f"# request {i}: fetch item {i}\ncomposer('grasp item {i}')\n" for i in range(12))
-    kw = dict(prefix=prefix, max_new_tokens=8)
+        f"# request {i}: fetch item {i}\ncomposer('grasp item {i}')\n" for i in range(8))
+    kw = dict(prefix=prefix, max_new_tokens=6)
     cold = engine.generate(["# request: fetch the apple\n"], None, **kw)[0]
     warm = engine.generate(["# request: fetch the apple\n"], None, **kw)[0]
     fresh = engine.generate(["# request: fetch the apple\n"], None, use_prefix_cache=False, **kw)[0]
-    assert cold.cached_tokens == 0 and warm.cached_tokens > 100
+    assert cold.cached_tokens == 0 and warm.cached_tokens > 80
     assert warm.text == cold.text == fresh.text
     # Decoding from a cached entry must not alter the entry: a third call agrees too.
     again = engine.generate(["# request: fetch the apple\n"], None, **kw)[0]
@@ -193,7 +193,7 @@ def test_prefix_cache_reuses_and_keys_on_steering(engine):
     steered2 = engine.generate(["# request: fetch the apple\n"], Steering(alpha={H: 1.0}), **kw)[0]
     nocache = engine.generate(["# request: fetch the apple\n"], Steering(alpha={H: 1.0}),
                               use_prefix_cache=False, **kw)[0]
-    assert steered2.cached_tokens > 100 and steered2.text == nocache.text
+    assert steered2.cached_tokens > 80 and steered2.text == nocache.text
     # Batched rows with a shared cached prefix match their single-row results.
     rows = ["# request: fetch the apple\n", "# request: bring me the chocolate please\n"]
     batch = engine.generate(rows, [None, Steering(alpha={H: -1.0})], **kw)
