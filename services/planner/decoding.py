@@ -1,0 +1,260 @@
+"""Constrained decoding of LMP code on a small model, with llm_steer's primitives only.
+
+The paper's 7B model needed regex clean-up and still failed at strong steering by
+hallucinating objects, writing 'or' between objects and repeating calls (Table I). The
+default model here has 135M parameters, so the decoder does not hope: it constrains.
+
+llm_steer's token-level logits-processor hook lives inside its process and cannot cross
+the bus, so the constraints are built from what a ``generate`` request carries — stop
+sequences and ``options`` (output forced to one of a list of strings by a token trie):
+
+- **bounded output**: stop sequences end the program at the model's own end marker
+  (a comment or blank line), ``max_new_tokens`` bounds each call, and at most
+  ``max_statements`` statements are kept.
+- **object names only from the scene**: every string literal is scanned; a word that names
+  a known object (the prompts' and scenes' object lexicon) that is not in this scene is
+  cut off and the model picks again with ``options`` = the scene's objects, under the
+  same steering; decoding then continues after the repaired name.
+- **no 'or' between objects**: the word "or" in a string literal ends the string there.
+- **object slots** (optional, the planner's ``composer("... the <object>")``): the object
+  is always chosen through ``options``, so steering the planner acts on a choice among the
+  scene's objects and never on spelling.
+- **only API functions, only the allowed subset**: each line is checked with the sandbox's
+  allow-list checker as it arrives; the program ends before the first line that fails
+  (the rest is never run), and before a statement that repeats an earlier one.
+
+Every repair is recorded (:attr:`Decoded.repairs`) so the episode's events show what the
+model wrote and what the constraint changed.
+"""
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass, field
+
+from schemas.llm import GenerateRequest, Steering
+from services.planner.code_check import CheckPolicy, CodeRejected, parse_checked
+from services.planner.llm_client import LanguageModel
+
+_STRING = re.compile(r"(['\"])(.*?)\1")
+_WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+_PLANNER_SLOT = re.compile(r'composer\(["\'][^"\']*?\bthe ')
+DECISION_LINE = "# Decision: "
+#: Stop sequences: the few-shot prompts end every program with "# done". A blank line is
+#: not an end: the default model sometimes separates two execute() groups with one.
+PROGRAM_STOPS = ["\n#"]
+
+
+_ASSIGNMENT = re.compile(r"^\s*[A-Za-z_][\w, \[\]:]*=[^=]")
+
+
+def _repeats(line: str, lines: list[str]) -> bool:
+    """A statement that repeats an earlier one with nothing reassigned in between.
+
+    ``execute(movable, affordance_map=affordance_map)`` twice is a second, different
+    motion when the maps were reassigned between the two calls; with nothing changed it
+    is the paper's "repeated identical calls" failure.
+    """
+    if line not in lines:
+        return False
+    last = len(lines) - 1 - lines[::-1].index(line)
+    return not any(_ASSIGNMENT.match(x) for x in lines[last + 1:])
+
+
+@dataclass
+class Decoded:
+    code: str
+    prompt_tokens: int = 0
+    new_tokens: int = 0
+    cached_tokens: int = 0
+    calls: int = 0
+    seconds: float = 0.0
+    repairs: list[str] = field(default_factory=list)
+    end_reason: str = "end"
+    #: Object chosen at each object slot, in order (planner slots and repairs).
+    slot_choices: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class DecoderLimits:
+    max_new_tokens: int = 160        # per program
+    max_statements: int = 10
+    max_calls: int = 12              # generate calls per program, repairs included
+    max_repairs: int = 4
+
+
+class ConstrainedDecoder:
+    def __init__(self, llm: LanguageModel, lexicon: frozenset[str],
+                 limits: DecoderLimits | None = None):
+        self.llm = llm
+        self.lexicon = frozenset(w.lower() for w in lexicon)
+        self.limits = limits or DecoderLimits()
+
+    def decode(self, *, prefix: str, prompt: str, policy: CheckPolicy, objects: list[str],
+               steering: Steering, object_slots: bool = False, skeleton: list[str] | None = None,
+               decision_lines: bool = False, slot_objects: list[str] | None = None) -> Decoded:
+        """Generate a program after ``prefix + prompt``; return only lines that pass.
+
+        ``skeleton`` holds how each line of the most similar example begins: when the
+        model would end the program with fewer statements than that example has, the
+        next line is started with the example's opener and the model goes on (the
+        default model ends "pick up" programs after the grasp, before the lift).
+        ``decision_lines`` keeps one ``# Decision: <object>`` line (its object chosen with
+        options): the planner's own choice when no decision LMP ran. ``slot_objects``
+        narrows the options of object slots (default: all of ``objects``): given a
+        decision, the planner acts on it.
+        """
+        limits = self.limits
+        out = Decoded(code="")
+        started = time.perf_counter()
+        scene_policy = policy.with_scene(objects)
+        allowed_words = {o.lower() for o in objects} | {"gripper", "table"}
+        lines: list[str] = []
+        pending = ""                 # the current line's text that is already decided
+        decided_slots: set[int] = set()   # lengths of line heads whose slot is decided
+        tokens_left = limits.max_new_tokens
+        repairs_made = 0
+        forced = 0
+
+        def program() -> str:
+            return "".join(line + "\n" for line in lines)
+
+        def end_or_continue():
+            """The model wants to end: go on along the skeleton if the program is short."""
+            nonlocal forced
+            statements = sum(1 for x in lines if not x.startswith("#"))
+            if skeleton and statements < len(skeleton) and forced < len(skeleton):
+                forced += 1
+                opener = skeleton[statements]
+                if not opener.endswith(("'", '"', "(")):
+                    opener += "\n"           # a whole line: it is complete
+                return ("open", opener, f"line {statements + 1} started with {opener!r}")
+            return ("end", "end")
+
+        while True:
+            if out.calls >= limits.max_calls:
+                out.end_reason = "calls"
+                break
+            if tokens_left <= 0:
+                out.end_reason = "tokens"
+                break
+            reply = self._generate(out, prefix, prompt + program() + pending, steering,
+                                   stop=PROGRAM_STOPS, max_new_tokens=tokens_left)
+            tokens_left -= reply.new_tokens
+            text = pending + reply.text
+            pending = ""
+            finished = reply.finish_reason in ("stop", "eos")
+            raw_lines = text.split("\n")
+            action = None
+            for i, line in enumerate(raw_lines):
+                line = line.rstrip()
+                is_last = i == len(raw_lines) - 1
+                if decision_lines and line.startswith(DECISION_LINE.strip()):
+                    if any(x.startswith(DECISION_LINE) for x in lines):
+                        action = ("end", "second decision")
+                        break
+                    chosen = line[len(DECISION_LINE):].strip()
+                    if len(DECISION_LINE) not in decided_slots or chosen not in objects:
+                        action = ("slot", DECISION_LINE, "decision")
+                        break
+                    if is_last and not finished:
+                        action = ("end", "tokens")
+                        break
+                    lines.append(DECISION_LINE + chosen)
+                    decided_slots.clear()
+                    continue
+                if not line.strip() and not is_last:
+                    continue                      # a blank line inside the program
+                if not line.strip() or line.lstrip().startswith("#"):
+                    action = end_or_continue()
+                    break
+                repair = self._find_repair(line, allowed_words, object_slots, decided_slots)
+                if repair is not None:
+                    action = repair
+                    break
+                try:
+                    parse_checked(program() + line + "\n", scene_policy)
+                except CodeRejected as e:
+                    if is_last and not finished:   # cut mid-line by the token budget
+                        action = ("end", "tokens")
+                    else:
+                        action = ("end", f"invalid: {e.reason}")
+                        out.repairs.append(f"dropped line {line!r}: {e.reason}")
+                    break
+                if _repeats(line, lines):
+                    action = ("end", "repeat")
+                    out.repairs.append(f"dropped repeated line {line!r}")
+                    break
+                lines.append(line)
+                decided_slots.clear()
+                if len(lines) >= limits.max_statements:
+                    action = ("end", "max_statements")
+                    break
+            if action is None:
+                if not finished:
+                    out.end_reason = "tokens"
+                    break
+                action = end_or_continue()   # the model stopped at its end marker
+            if action[0] == "end":
+                out.end_reason = action[1]
+                break
+            # a repair: decide an object with options, then go on generating the line
+            kind, head, note = action
+            if kind != "slot":
+                repairs_made += 1
+                if repairs_made > limits.max_repairs:
+                    out.end_reason = "repairs"
+                    break
+            if kind in ("close", "open"):
+                pending = head + "\n" if kind == "close" else head  # a closed line is complete
+                out.repairs.append(note)
+                continue
+            choices = slot_objects if kind == "slot" and slot_objects else objects
+            choice = self._choose_object(out, prefix, prompt + program() + head, choices, steering)
+            out.slot_choices.append(choice)
+            if kind == "repair":
+                out.repairs.append(f"{note} -> {choice!r}")
+            decided_slots.add(len(head))
+            pending = head + choice
+        out.code = program()
+        out.seconds = time.perf_counter() - started
+        return out
+
+    # ------------------------------------------------------------------ helpers
+    def _find_repair(self, line: str, allowed_words: set[str], object_slots: bool,
+                     decided_slots: set[int]):
+        """The first place in ``line`` the constraints change, or None if it is fine."""
+        if object_slots:
+            slot = _PLANNER_SLOT.search(line)
+            if slot and slot.end() not in decided_slots:
+                return ("slot", line[:slot.end()], "slot")
+        for literal in _STRING.finditer(line):
+            body_start = literal.start(2)
+            for word in _WORD.finditer(literal.group(2)):
+                token = word.group(0).lower()
+                at = body_start + word.start()
+                if token == "or":
+                    quote = literal.group(1)
+                    head = line[:at].rstrip() + quote + ")"
+                    return ("close", head, f"cut 'or' in {literal.group(0)!r}")
+                if token in self.lexicon and token not in allowed_words:
+                    return ("repair", line[:at], f"object {word.group(0)!r} is not in the scene")
+        return None
+
+    def _generate(self, out: Decoded, prefix: str, prompt: str, steering: Steering, **kw):
+        out.calls += 1
+        reply = self.llm.generate(GenerateRequest(prefix=prefix, prompt=prompt,
+                                                  steering=steering, temperature=0.0, **kw))
+        generation = reply.generations[0]
+        out.prompt_tokens += generation.prompt_tokens
+        out.new_tokens += generation.new_tokens
+        out.cached_tokens += generation.cached_tokens
+        return generation
+
+    def _choose_object(self, out: Decoded, prefix: str, prompt: str, objects: list[str],
+                       steering: Steering) -> str:
+        if len(objects) == 1:            # nothing to choose: no model call
+            return objects[0]
+        generation = self._generate(out, prefix, prompt, steering, options=list(objects),
+                                    max_new_tokens=16)
+        return generation.text if generation.text in objects else objects[0]

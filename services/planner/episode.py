@@ -1,0 +1,370 @@
+"""One episode: TaskRequested -> decision -> LMP code in the sandbox -> plans -> sim -> close.
+
+:class:`EpisodeRunner` is the planner's core and needs no bus: it takes a language model
+(:mod:`llm_client`), a world (the sim over the bus, or ``services.sim.world.SimWorld`` in
+process — both have ``reset/observe/execute`` with the models of :mod:`schemas.sim`), and a
+``publish`` callable for events. The service wires these to the bus.
+
+What the generated code may know about the scene is computed here, before the code
+runs: per object its voxel position (the sim's grasp point: the middle of its box, raised
+so the hand clears its top), its voxel bounding box, and the gripper's voxel. That data is
+what the sandbox child receives; it never sees the sim.
+"""
+from __future__ import annotations
+
+import math
+import random
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from schemas.events import (
+    EpisodeClosed,
+    EventBase,
+    LmpCodeGenerated,
+    TaskRequested,
+    TrajectoryPlanned,
+    Waypoint,
+)
+from schemas.llm import Steering
+from schemas.sim import ExecuteReply, ObserveReply, ResetReply
+from services.planner.lmps import DECISION_LMP, LmpCall, LmpRuntime
+from services.planner.path_planning import PlannerWeights, PlanningError, plan, to_world_waypoints
+from services.planner.sandbox import Sandbox, SandboxLimits, SandboxResult
+from services.planner.value_maps import GRID, Workspace
+from services.sim.grasping import grasp_point, top_down_orientation  # pure functions
+
+SOURCE = "planner"
+
+
+class World(Protocol):
+    def reset(self, seed: int = 0, scene: str | None = None,
+              episode_id: str | None = None) -> ResetReply: ...
+
+    def observe(self, names: list[str], max_points: int = 256, include_occupancy: bool = True,
+                episode_id: str | None = None) -> ObserveReply: ...
+
+    def execute(self, waypoints: list[Waypoint], episode_id: str | None = None) -> ExecuteReply: ...
+
+
+class Recorder(Protocol):
+    """What an episode shows in Rerun (services.planner.recording.EpisodeRecording)."""
+
+    def log_code(self, call: LmpCall) -> None: ...
+
+    def log_plan(self, index: int, maps: dict[str, np.ndarray], result, workspace: Workspace,
+                 waypoints: list[Waypoint]) -> None: ...
+
+    def log_alpha(self, alpha: dict[str, float]) -> None: ...
+
+    def close(self) -> str | None: ...
+
+
+@dataclass(frozen=True)
+class EpisodeOptions:
+    #: "decision": a steered decision LMP picks the object, code LMPs unsteered (default);
+    #: "planner": no decision LMP, the planner LMP itself is steered (the paper's setup).
+    steering_mode: str = "decision"
+    #: Further LMPs to steer in any mode (e.g. {"composer"}); the paper steered the planner.
+    extra_steered: frozenset[str] = frozenset()
+    #: Steering layers sent with every steered call; None: llm_steer's configured layers.
+    layers: tuple[int, ...] | None = None
+    sandbox: SandboxLimits = SandboxLimits()
+    weights: PlannerWeights = PlannerWeights()
+    #: Grasps end with a vertical descent from this height (metres) above the target.
+    approach_height: float = 0.10
+    #: Speed (m/s) of the vertical descent (the sim's scripted grasp uses 0.15).
+    descend_speed: float = 0.15
+    default_scene: str | None = None
+
+
+@dataclass
+class EpisodeReport:
+    closed: EpisodeClosed
+    calls: list[LmpCall]
+    executions: list[ExecuteReply] = field(default_factory=list)
+    sandbox: SandboxResult | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class EpisodeRunner:
+    def __init__(self, runtime: LmpRuntime, world: World, publish: Callable[[EventBase], None],
+                 options: EpisodeOptions | None = None,
+                 recorder_factory: Callable[[str], Recorder] | None = None):
+        self.runtime = runtime
+        self.world = world
+        self.publish = publish
+        self.options = options or EpisodeOptions()
+        self.recorder_factory = recorder_factory
+
+    # ------------------------------------------------------------------ steering
+    def steered_lmps(self) -> set[str]:
+        base = {DECISION_LMP} if self.options.steering_mode == "decision" else {"planner"}
+        return base | set(self.options.extra_steered)
+
+    def steering_for(self, lmp: str, alpha: dict[str, float]) -> Steering:
+        if lmp not in self.steered_lmps() or not alpha:
+            return Steering()
+        layers = list(self.options.layers) if self.options.layers else None
+        return Steering(alpha=dict(alpha), layers=layers)
+
+    # ------------------------------------------------------------------ the episode
+    def run(self, task: TaskRequested, alpha: dict[str, float]) -> EpisodeReport:
+        started = time.perf_counter()
+        episode = task.episode_id
+        recorder = self.recorder_factory(episode) if self.recorder_factory else None
+        timings = {"llm": 0.0, "planning": 0.0, "sim": 0.0, "sandbox": 0.0}
+        calls: list[LmpCall] = []
+        executions: list[ExecuteReply] = []
+        plans: list[TrajectoryPlanned] = []
+        chosen: str | None = None
+        failure_mode: str | None = None
+        reason: str | None = None
+        result: SandboxResult | None = None
+        if recorder:
+            recorder.log_alpha(alpha)
+        try:
+            seed = task.scene_seed if task.scene_seed is not None else random.randrange(2**31)
+            t = time.perf_counter()
+            reset = self.world.reset(seed=seed, scene=task.scene or self.options.default_scene,
+                                     episode_id=episode)
+            objects = [o.name for o in reset.objects]
+            state = _SceneState(self.world, episode, objects)
+            state.observe()
+            timings["sim"] += time.perf_counter() - t
+
+            decision = None
+            if self.options.steering_mode == "decision":
+                call = self.runtime.decide(task.instruction, objects,
+                                           self.steering_for(DECISION_LMP, alpha))
+                call.ran = True
+                calls.append(call)
+                timings["llm"] += call.seconds
+                decision = chosen = call.code
+                if recorder:
+                    recorder.log_code(call)
+
+            host = _Host(self, task, alpha, state, calls, executions, plans, timings, recorder)
+            planner_call = self.runtime.code("planner", task.instruction, objects,
+                                             self.steering_for("planner", alpha), decision)
+            calls.append(planner_call)
+            timings["llm"] += planner_call.seconds
+            if recorder:
+                recorder.log_code(planner_call)
+            if chosen is None and planner_call.slot_choices:
+                chosen = planner_call.slot_choices[0]
+            with Sandbox(self.runtime.policies, self.options.sandbox) as box:
+                box.start(state.scene)
+                result = box.run("planner", planner_call.code or "pass", host)
+            timings["sandbox"] = result.child_seconds
+            _mark_calls(calls, result)
+            if not result.ok:
+                failure_mode = _failure_mode(result)
+                reason = f"{result.kind}: {result.error}"
+        except Exception as e:  # sim/model down, planning bug: the episode closes with it
+            failure_mode = failure_mode or "error"
+            reason = f"{type(e).__name__}: {e}"[:4000]
+
+        last = executions[-1] if executions else None
+        grasped = last.holding if last else None
+        lifted = bool(last and any(x.lifted and x.grasped_object == grasped for x in executions))
+        success = bool(result and result.ok and grasped is not None and lifted)
+        if result and result.ok and not executions:
+            failure_mode, reason = "no_execution", "the code never called execute()"
+        elif result and result.ok and not success:
+            failure_mode = "no_grasp" if grasped is None else "not_lifted"
+            reason = reason or (last.reason if last and last.reason else
+                                "the code ran but nothing was grasped and lifted")
+
+        for call in calls:
+            self.publish(_code_event(task, call))
+        for event in plans:
+            self.publish(event)
+        recording = recorder.close() if recorder else None
+        closed = EpisodeClosed(
+            source=SOURCE, episode_id=episode, user_id=task.user_id,
+            instruction=task.instruction, chosen_object=chosen, grasped_object=grasped,
+            success=success, alpha=dict(alpha), failure_mode=failure_mode,
+            reason=(reason or None) and reason[:4000], seconds=time.perf_counter() - started,
+            recording=recording)
+        self.publish(closed)
+        timings["total"] = closed.seconds
+        return EpisodeReport(closed=closed, calls=calls, executions=executions, sandbox=result,
+                             timings=timings)
+
+
+class _SceneState:
+    """The sim's latest observation, and its voxel-space summary for the sandbox child."""
+
+    def __init__(self, world: World, episode: str, objects: list[str]):
+        self.world, self.episode, self.objects = world, episode, objects
+        self.observation: ObserveReply | None = None
+        self.workspace: Workspace | None = None
+        self.scene: dict[str, Any] = {}
+        self.occupancy: dict[str, np.ndarray] = {}
+
+    def observe(self) -> None:
+        obs = self.world.observe(list(self.objects), max_points=0, include_occupancy=True,
+                                 episode_id=self.episode)
+        self.observation = obs
+        self.workspace = Workspace(tuple(obs.workspace.bounds_min), tuple(obs.workspace.bounds_max))
+        ws = self.workspace
+        objects = {}
+        self.occupancy = {}
+        for o in obs.objects:
+            point = grasp_point(o, obs.table.top_z) if o.n_points else o.position
+            objects[o.name] = {"position": list(ws.to_voxel(point)),
+                               "aabb_min": list(ws.to_voxel(o.aabb_min)),
+                               "aabb_max": list(ws.to_voxel(o.aabb_max))}
+            grid = np.zeros((GRID, GRID, GRID), dtype=bool)
+            if o.occupancy:
+                idx = np.asarray(o.occupancy, dtype=int)
+                grid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+            self.occupancy[o.name] = grid
+        self.scene = {"objects": objects,
+                      "gripper": {"position": list(ws.to_voxel(obs.gripper.position))},
+                      "workspace": {"low": list(ws.low), "high": list(ws.high)}}
+
+    def yaw(self, name: str | None) -> float:
+        for o in self.observation.objects if self.observation and name else ():
+            if o.name == name and o.grasp_yaw is not None:
+                return float(o.grasp_yaw)
+        return 0.0
+
+
+class _Host:
+    """Answers the sandbox child: nested LMP code, and execute() = plan + sim."""
+
+    def __init__(self, runner: EpisodeRunner, task, alpha, state: _SceneState, calls, executions,
+                 plans, timings, recorder):
+        self.runner, self.task, self.alpha, self.state = runner, task, alpha, state
+        self.calls, self.executions, self.plans = calls, executions, plans
+        self.timings, self.recorder = timings, recorder
+
+    def lmp_code(self, lmp: str, query: str) -> str:
+        call = self.runner.runtime.code(lmp, query, self.state.objects,
+                                        self.runner.steering_for(lmp, self.alpha))
+        self.calls.append(call)
+        self.timings["llm"] += call.seconds
+        if self.recorder:
+            self.recorder.log_code(call)
+        if not call.code.strip():
+            raise ValueError(f"the model wrote no usable code ({call.end_reason})")
+        return call.code
+
+    def execute(self, movable: str, maps: dict[str, np.ndarray]) -> dict:
+        state, options = self.state, self.runner.options
+        t = time.perf_counter()
+        held = state.observation.gripper.holding
+        target = _target_object(maps["affordance"], state.scene["objects"])
+        keep_clear = np.zeros((GRID, GRID, GRID), dtype=bool)
+        for name, grid in state.occupancy.items():
+            if name not in (target, held):
+                keep_clear |= grid
+        start = state.scene["gripper"]["position"]
+        try:
+            result = plan(start, maps, keep_clear, options.weights)
+        except PlanningError as e:
+            raise RuntimeError(f"planning failed: {e}") from None
+        waypoints = to_world_waypoints(result, state.workspace)
+        if "rotation" not in maps:
+            turn = top_down_orientation(state.yaw(target if held is None else held))
+            waypoints = [w.model_copy(update={"orientation": turn}) for w in waypoints]
+        closes = not waypoints[-1].gripper_open
+        if closes and held is None:
+            waypoints = _approach_from_above(waypoints, options.approach_height,
+                                             options.descend_speed)
+        planning = time.perf_counter() - t
+        self.timings["planning"] += planning
+        self.plans.append(TrajectoryPlanned(
+            source=SOURCE, episode_id=self.task.episode_id, user_id=self.task.user_id,
+            target_object=target, waypoints=waypoints, planning_seconds=planning))
+        if self.recorder:
+            self.recorder.log_plan(len(self.plans) - 1, maps, result, state.workspace, waypoints)
+        t = time.perf_counter()
+        reply = self.runner.world.execute(waypoints, episode_id=self.task.episode_id)
+        self.executions.append(reply)
+        state.observe()
+        self.timings["sim"] += time.perf_counter() - t
+        if not reply.completed:
+            raise RuntimeError(f"the robot did not complete the trajectory: "
+                               f"{reply.failure}: {reply.reason}")
+        return state.scene
+
+
+def _approach_from_above(waypoints: list[Waypoint], height: float,
+                         descend_speed: float) -> list[Waypoint]:
+    """Keep the path until it is ``height`` above the grasp, then go straight down, slowly,
+    arrive open and close there.
+
+    Fingers that arrive sideways push the object away, and a fast descent overshoots into
+    it; a slow vertical last stretch is how a top-down grasp is made."""
+    goal = waypoints[-1]
+    gx, gy, gz = goal.position
+    # Nothing is held on the way to a grasp, so the gripper stays open until the target
+    # (a gripper map that closes everywhere would otherwise close at the first waypoint).
+    above = [w.model_copy(update={"gripper_open": True}) for w in waypoints[:-1]
+             if w.position[2] >= gz + height]
+    pre = goal.model_copy(update={"position": (gx, gy, gz + height), "gripper_open": True})
+    arrive = goal.model_copy(update={"gripper_open": True, "speed": descend_speed})
+    return above + [pre, arrive, goal.model_copy(update={"speed": descend_speed})]
+
+
+def _target_object(affordance: np.ndarray, objects: dict) -> str | None:
+    """The object whose grasp voxel is nearest the affordance peak (if within 3 cm-ish)."""
+    peak = np.argwhere(affordance >= affordance.max() * 0.5)
+    if len(peak) == 0 or not objects:
+        return None
+    centre = peak.mean(axis=0)
+    best, distance = None, math.inf
+    for name, record in objects.items():
+        d = float(np.linalg.norm(np.asarray(record["position"]) - centre))
+        if d < distance:
+            best, distance = name, d
+    return best if distance <= 6.0 else None
+
+
+def _mark_calls(calls: list[LmpCall], result: SandboxResult) -> None:
+    """ran/error per code call.
+
+    Helper code is generated right before it runs, so when the program fails, the call
+    it failed in is the last call of the LMP the child's error names ("lmp:<name> line
+    N"), else the last call; every other call counts as run. A program refused by the
+    checker ran nothing.
+    """
+    code_calls = [c for c in calls if c.lmp != DECISION_LMP]
+    if result.ok:
+        for c in code_calls:
+            c.ran = True
+        return
+    if result.kind == "rejected":
+        if code_calls:
+            code_calls[-1].error = f"rejected: {result.error}"[:4000]
+        return
+    failing = next((c for c in reversed(code_calls) if f"lmp:{c.lmp} " in (result.error or "")),
+                   code_calls[-1] if code_calls else None)
+    for c in code_calls:
+        c.ran = c is not failing
+    if failing is not None:
+        failing.error = f"{result.kind}: {result.error}"[:4000]
+
+
+def _failure_mode(result: SandboxResult) -> str:
+    if result.kind in ("timeout", "cpu", "memory"):
+        return "sandbox_limit"
+    if result.error and "not in the scene" in result.error:
+        return "hallucinated_object"
+    if result.error and ("planning failed" in result.error or "did not complete" in result.error):
+        return "execution_failed"
+    return "invalid_code"
+
+
+def _code_event(task: TaskRequested, call: LmpCall) -> LmpCodeGenerated:
+    return LmpCodeGenerated(
+        source=SOURCE, episode_id=task.episode_id, user_id=task.user_id, lmp=call.lmp,
+        prompt_id=call.prompt_id, query=call.query[:8000], code=call.code[:50_000],
+        steering=call.steering, layers=call.layers, prompt_tokens=call.prompt_tokens,
+        new_tokens=call.new_tokens, seconds=call.seconds, ran=call.ran,
+        error=call.error)

@@ -1,0 +1,133 @@
+"""How the planner reaches a language model: llm_steer over the bus, or a stand-in.
+
+The planner needs two primitives, both from :mod:`schemas.llm`:
+
+- ``generate(GenerateRequest) -> GenerateReply`` — steered text, with stop sequences and
+  ``options`` (the output is exactly one of the given strings, via a token trie);
+- ``choose(ChooseRequest) -> ChooseReply`` — option probabilities (length-normalised).
+
+:class:`BusLanguageModel` sends them to the llm_steer service. :class:`ScriptedLanguageModel`
+answers from a function, for fast tests of everything around the model.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable, Protocol
+
+from schemas.llm import (
+    KEY_CHOOSE,
+    KEY_GENERATE,
+    ChooseReply,
+    ChooseRequest,
+    GenerateReply,
+    GenerateRequest,
+    Generation,
+    OptionScore,
+)
+
+
+class LanguageModel(Protocol):
+    def generate(self, request: GenerateRequest) -> GenerateReply: ...
+
+    def choose(self, request: ChooseRequest) -> ChooseReply: ...
+
+
+class BusLanguageModel:
+    """llm_steer's ``steerposer/llm/{generate,choose}`` through :class:`steerposer.bus.Bus`."""
+
+    def __init__(self, bus, timeout: float = 120.0):
+        self.bus = bus
+        self.timeout = timeout
+
+    def generate(self, request: GenerateRequest) -> GenerateReply:
+        return self.bus.request(KEY_GENERATE, request, GenerateReply, timeout=self.timeout)
+
+    def choose(self, request: ChooseRequest) -> ChooseReply:
+        return self.bus.request(KEY_CHOOSE, request, ChooseReply, timeout=self.timeout)
+
+
+class ScriptedLanguageModel:
+    """A stand-in model: ``complete(prompt_text, request) -> text`` decides every answer.
+
+    ``prompt_text`` is prefix + prompt, as the real model would see it. With ``options``
+    the scripted text must be one of them (else the first option is returned, as a
+    constrained decoder would never return anything else). ``choose`` scores options by
+    ``score(prompt, option, request)`` (default: uniform).
+    """
+
+    def __init__(self, complete: Callable[[str, GenerateRequest], str],
+                 score: Callable[[str, str, ChooseRequest], float] | None = None):
+        self.complete = complete
+        self.score = score or (lambda prompt, option, request: 0.0)
+        self.requests: list[GenerateRequest | ChooseRequest] = []
+
+    def generate(self, request: GenerateRequest) -> GenerateReply:
+        self.requests.append(request)
+        started = time.perf_counter()
+        prompt = (request.prefix or "") + (request.prompt or "")
+        text = self.complete(prompt, request)
+        finish = "eos"
+        if request.options is not None:
+            if text not in request.options:
+                text = request.options[0]
+            finish = "option"
+        else:
+            for stop in request.stop:
+                cut = text.find(stop)
+                if cut >= 0:
+                    text, finish = text[:cut], "stop"
+                    break
+        return GenerateReply(
+            generations=[Generation(text=text, finish_reason=finish,
+                                    prompt_tokens=len(prompt.split()),
+                                    new_tokens=max(1, len(text.split())),
+                                    steered=not request.steering.is_zero())],
+            model_id="scripted", layers=request.steering.layers or [],
+            seconds=time.perf_counter() - started)
+
+    def choose(self, request: ChooseRequest) -> ChooseReply:
+        self.requests.append(request)
+        scores = {o: float(self.score(request.prompt, o, request)) for o in request.options}
+        top = max(scores.values())
+        weights = {o: math.exp(s - top) for o, s in scores.items()}
+        total = sum(weights.values())
+        probs = {o: w / total for o, w in weights.items()}
+        return ChooseReply(
+            options=probs,
+            scores=[OptionScore(option=o, probability=p, logprob_sum=scores[o],
+                                mean_logprob=scores[o], tokens=1) for o, p in probs.items()],
+            model_id="scripted", steered=not request.steering.is_zero(), seconds=0.0)
+
+
+class EngineLanguageModel:
+    """llm_steer's :class:`~services.llm_steer.engine.SteerEngine` in this process.
+
+    For benchmarks and slow tests that want the real model without a running llm_steer
+    service; the requests and replies are the same models as over the bus.
+    """
+
+    def __init__(self, engine):
+        self.engine = engine
+
+    def generate(self, request: GenerateRequest) -> GenerateReply:
+        started = time.perf_counter()
+        generations = self.engine.generate(
+            request.rows(), request.row_steering or request.steering,
+            max_new_tokens=request.max_new_tokens, temperature=request.temperature,
+            top_p=request.top_p, top_k=request.top_k, seed=request.seed, stop=request.stop,
+            chat=request.chat, system=request.system, history=request.history,
+            prefix=request.prefix, options=request.options,
+            use_prefix_cache=request.use_prefix_cache)
+        return GenerateReply(generations=generations, model_id=str(self.engine.settings.model),
+                             layers=list(self.engine.layers), seconds=time.perf_counter() - started)
+
+    def choose(self, request: ChooseRequest) -> ChooseReply:
+        started = time.perf_counter()
+        result = self.engine.choose(request.prompt, request.options, request.steering,
+                                    chat=request.chat, system=request.system,
+                                    history=request.history, prefix=request.prefix,
+                                    use_prefix_cache=request.use_prefix_cache)
+        return ChooseReply(options=result.options, scores=result.scores,
+                           model_id=str(self.engine.settings.model), steered=result.steered,
+                           seconds=time.perf_counter() - started)

@@ -1,0 +1,284 @@
+"""The Language Model Programs: their prompts, their API, and the runtime that calls them.
+
+VoxPoser's hierarchy (paper II, III.B), with prompts written for this project
+(``prompts/*.txt``):
+
+- ``planner``         instruction -> ``composer("<step>")`` calls
+- ``composer``        step -> ``parse_query_obj``, value-map helpers, ``execute(...)``
+- ``parse_query_obj`` description -> ``ret_val = detect('<object>')``
+- ``get_{affordance,avoidance,gripper,rotation,velocity}_map`` -> code that builds a
+  voxel map into ``ret_val``; the sandbox turns it into a function re-run against the
+  current scene whenever ``execute`` needs the map.
+- ``decision``        not code: "which of these objects serves this request for this
+  user?" answered in words (llm_steer's ``choose`` over the scene's object names). The
+  design's probes found steering moves this choice in the right direction, while
+  steering the code-writing context did not; its answer goes to the planner as a
+  ``# Decision:`` line.
+
+Each code LMP's prompt is the cacheable prefix (identical on every call, so llm_steer's
+prefix KV cache covers it); the varying part is the objects line, the query and, for the
+planner, the decision.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+from schemas.llm import ChooseRequest, Steering
+from services.planner.code_check import CheckPolicy
+from services.planner.decoding import ConstrainedDecoder, Decoded, DecoderLimits
+from services.planner.llm_client import LanguageModel
+from services.planner.value_maps import MAP_KINDS
+
+PROMPTS_DIR = Path(__file__).with_name("prompts")
+MAP_LMPS = tuple(f"get_{kind}_map" for kind in MAP_KINDS)
+CODE_LMPS = ("planner", "composer", "parse_query_obj") + MAP_LMPS
+DECISION_LMP = "decision"
+ALL_LMPS = CODE_LMPS + (DECISION_LMP,)
+
+
+def _policy(functions, max_statements: int) -> CheckPolicy:
+    return CheckPolicy(functions=frozenset(functions),
+                       object_name_functions=frozenset({"detect", "parse_query_obj"}),
+                       max_statements=max_statements)
+
+
+def lmp_policies() -> dict[str, CheckPolicy]:
+    """The API each LMP's code may call: exactly what its prompt shows, no more."""
+    geometry = {"detect", "cm2index", "set_voxel_by_radius"}
+    policies = {
+        "planner": _policy({"composer"}, 6),
+        "composer": _policy({"parse_query_obj", "execute", *MAP_LMPS}, 10),
+        "parse_query_obj": _policy({"detect"}, 3),
+    }
+    for kind in MAP_KINDS:
+        policies[f"get_{kind}_map"] = _policy(geometry | {f"get_empty_{kind}_map"}, 10)
+    return policies
+
+
+@lru_cache(maxsize=None)
+def load_prompt(lmp: str) -> tuple[str, str]:
+    """(prompt text, prompt id = name@sha256[:10]) of an LMP."""
+    path = PROMPTS_DIR / f"{lmp}.txt"
+    if not path.is_file():
+        raise FileNotFoundError(f"no prompt for LMP {lmp!r} at {path}")
+    text = path.read_text(encoding="utf-8")
+    return text, f"{lmp}@{hashlib.sha256(text.encode()).hexdigest()[:10]}"
+
+
+@lru_cache(maxsize=None)
+def prompt_parts(lmp: str) -> tuple[str, tuple[str, ...]]:
+    """(header, examples) of a code LMP's prompt; each example starts at "# objects = "."""
+    text, _ = load_prompt(lmp)
+    header, *rest = text.split("# objects = ")
+    return header, tuple("# objects = " + block for block in rest)
+
+
+_WORDS = re.compile(r"[a-z]+")
+_STOPWORDS = frozenset({"the", "a", "of", "to", "me", "i", "it", "and", "you", "my"})
+
+
+def _words(text: str, objects) -> set[str]:
+    names = {o.lower() for o in objects}
+    return {w for w in _WORDS.findall(text.lower()) if w not in _STOPWORDS and w not in names}
+
+
+def ordered_prefix(lmp: str, query: str) -> str:
+    """The prompt with its examples ordered least to most similar to ``query``.
+
+    A 135M model copies the nearest example: measured on the default model, "the center
+    of the apple" came out as the "20cm to the left" example when that one stood last.
+    Ordering by word overlap (object names ignored) puts the best match right before the
+    query. There are few distinct helper queries, so the few orders stay in llm_steer's
+    prefix cache.
+    """
+    header, examples = prompt_parts(lmp)
+    lexicon = object_lexicon()
+    query_words = _words(query, lexicon)
+
+    def similarity(example: str) -> float:
+        asked = re.search(r"# Query: (.*)", example)
+        words = _words(asked.group(1) if asked else "", lexicon)
+        union = words | query_words
+        return len(words & query_words) / len(union) if union else 0.0
+
+    ranked = sorted(range(len(examples)), key=lambda i: (similarity(examples[i]), i))
+    return header + "".join(examples[i] for i in ranked)
+
+
+def line_opener(line: str, lexicon: frozenset[str]) -> str | None:
+    """How a line begins, up to where the scene decides: through the first quote, or the
+    whole line when it names no object; None when even the opener names an object."""
+    quote = min((i for i in (line.find("'"), line.find('"')) if i >= 0), default=-1)
+    opener = line[:quote + 1] if quote >= 0 else line
+    if _words(opener, ()) & lexicon:
+        if quote >= 0:
+            return None
+        cut = line.find("(")
+        opener = line[:cut + 1] if cut >= 0 else ""
+        if not opener or _words(opener, ()) & lexicon:
+            return None
+    return opener
+
+
+def example_skeleton(prefix: str) -> list[str]:
+    """Openers of the code lines of the prompt's last (most similar) example, up to the
+    first line whose opener would name an example object."""
+    last = prefix.rsplit("# Query:", 1)[-1].split("\n")[1:]
+    lexicon = object_lexicon()
+    out = []
+    for line in last:
+        if line.startswith("#"):
+            if line.startswith("# done"):
+                break
+            continue
+        opener = line_opener(line, lexicon)
+        if opener is None:
+            break
+        out.append(opener)
+    return out
+
+
+@lru_cache(maxsize=None)
+def object_lexicon(extra=()) -> frozenset[str]:
+    """Words that name objects: the prompts' example objects and every sim scene's objects.
+
+    The decoder treats such a word inside a string literal as an object reference, which
+    must then be in the scene. Read from the files so a new scene extends it by itself.
+    """
+    words = set(extra)
+    for lmp in CODE_LMPS:
+        text, _ = load_prompt(lmp)
+        for line in text.splitlines():
+            if line.startswith("# objects = "):
+                words.update(json.loads(line.removeprefix("# objects = ").replace("'", '"')))
+    scenes = Path(__file__).resolve().parent.parent / "sim" / "scenes"
+    for scene_file in sorted(scenes.glob("*.json")) if scenes.is_dir() else ():
+        try:
+            data = json.loads(scene_file.read_text(encoding="utf-8"))
+            words.update(o["name"] for o in data.get("objects", []))
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    return frozenset(w.lower() for w in words)
+
+
+def lmp_prompt(lmp: str, query: str, objects: list[str], decision: str | None = None) -> str:
+    """The varying part after the prompt prefix (the query line always ends with '.')."""
+    query = " ".join(query.split()).rstrip(".?! ") + ("?" if query.rstrip().endswith("?") else ".")
+    lines = [f"# objects = {list(objects)!r}", f"# Query: {query}"]
+    if decision is not None:
+        lines.append(f"# Decision: {decision}")
+    return "\n".join(lines) + "\n"
+
+
+@dataclass
+class LmpCall:
+    """One LMP call: what was asked, what came back. Becomes an LmpCodeGenerated event."""
+
+    lmp: str
+    prompt_id: str
+    query: str
+    code: str
+    steering: dict[str, float]
+    layers: list[int]
+    prompt_tokens: int = 0
+    new_tokens: int = 0
+    cached_tokens: int = 0
+    seconds: float = 0.0
+    llm_calls: int = 0
+    from_cache: bool = False
+    repairs: list[str] = field(default_factory=list)
+    end_reason: str = ""
+    slot_choices: list[str] = field(default_factory=list)
+    probabilities: dict[str, float] = field(default_factory=dict)
+    ran: bool = False
+    error: str | None = None
+
+
+class LmpRuntime:
+    """Calls LMPs: prompt + scene objects -> model (constrained) -> code (or a decision)."""
+
+    def __init__(self, llm: LanguageModel, *, decoder_limits: DecoderLimits | None = None,
+                 lmp_cache: bool = True, planner_object_slots: bool = True,
+                 order_examples: bool = True, decision_style: str = "narrative"):
+        self.llm = llm
+        self.policies = lmp_policies()
+        self.decoder = ConstrainedDecoder(llm, object_lexicon(), decoder_limits)
+        self.lmp_cache = lmp_cache
+        self.planner_object_slots = planner_object_slots
+        self.order_examples = order_examples
+        if decision_style not in ("narrative", "chat"):
+            raise ValueError(f"decision_style is 'narrative' or 'chat', not {decision_style!r}")
+        self.decision_style = decision_style
+        self._cache: dict[tuple, LmpCall] = {}
+
+    def code(self, lmp: str, query: str, objects: list[str], steering: Steering,
+             decision: str | None = None) -> LmpCall:
+        if lmp not in CODE_LMPS:
+            raise ValueError(f"unknown code LMP {lmp!r}; expected one of {CODE_LMPS}")
+        _, prompt_id = load_prompt(lmp)
+        # The planner's prompt stays fixed: its requests vary with every user, so a fixed
+        # prefix keeps llm_steer's prefix cache warm; its object comes from slots anyway.
+        ordered = self.order_examples and lmp != "planner"
+        prefix = ordered_prefix(lmp, query) if ordered else load_prompt(lmp)[0]
+        # Greedy decoding is a function of (prompt, steering): the same call gives the same
+        # code, so a repeat is answered from the cache (VoxPoser caches LMP calls too).
+        key = (lmp, prefix, query, tuple(objects), decision, steering.model_dump_json())
+        cacheable = self.lmp_cache
+        if cacheable and key in self._cache:
+            hit = self._cache[key]
+            return LmpCall(lmp=lmp, prompt_id=prompt_id, query=query, code=hit.code,
+                           steering=dict(steering.alpha), layers=list(steering.layers or []),
+                           from_cache=True, end_reason=hit.end_reason,
+                           slot_choices=list(hit.slot_choices))
+        decoded: Decoded = self.decoder.decode(
+            prefix=prefix, prompt=lmp_prompt(lmp, query, objects, decision),
+            policy=self.policies[lmp], objects=objects, steering=steering,
+            object_slots=(lmp == "planner" and self.planner_object_slots),
+            skeleton=example_skeleton(prefix),
+            decision_lines=(lmp == "planner" and decision is None),
+            slot_objects=[decision] if decision in objects else None)
+        call = LmpCall(lmp=lmp, prompt_id=prompt_id, query=query, code=decoded.code,
+                       steering=dict(steering.alpha), layers=list(steering.layers or []),
+                       prompt_tokens=decoded.prompt_tokens, new_tokens=decoded.new_tokens,
+                       cached_tokens=decoded.cached_tokens, seconds=decoded.seconds,
+                       llm_calls=decoded.calls, repairs=decoded.repairs,
+                       end_reason=decoded.end_reason, slot_choices=decoded.slot_choices)
+        if cacheable and decoded.code:
+            self._cache[key] = call
+        return call
+
+    def decide(self, instruction: str, objects: list[str], steering: Steering) -> LmpCall:
+        """The decision LMP: which scene object serves this request (steered ``choose``).
+
+        Two phrasings (``decision_style``): "narrative" (default) completes a sentence
+        about what the robot brought; "chat" is the design's system line ("Reply with the
+        object name only"). Measured on the default model with llm_steer's healthiness
+        vector (docs/planner.md): the narrative phrasing moved with alpha in the right
+        direction, the chat phrasing hardly moved — the vector was trained on narrative
+        food sentences, and steering works best in the context it was trained in.
+        """
+        lmp = "decision" if self.decision_style == "narrative" else "decision_chat"
+        template, prompt_id = load_prompt(lmp)
+        listed = ", ".join(objects)
+        started = time.perf_counter()
+        if self.decision_style == "narrative":
+            request = ChooseRequest(prompt=template.rstrip("\n").format(request=instruction.strip(),
+                                                                        objects=listed),
+                                    options=[" " + o for o in objects], steering=steering)
+        else:
+            request = ChooseRequest(prompt=instruction, options=list(objects), chat=True,
+                                    system=template.strip().format(objects=listed),
+                                    steering=steering)
+        reply = self.llm.choose(request)
+        probabilities = {o.strip(): p for o, p in reply.options.items()}
+        best = max(probabilities, key=probabilities.get)
+        return LmpCall(lmp=DECISION_LMP, prompt_id=prompt_id, query=instruction, code=best,
+                       steering=dict(steering.alpha), layers=list(steering.layers or []),
+                       prompt_tokens=0, new_tokens=0, seconds=time.perf_counter() - started,
+                       llm_calls=1, probabilities=probabilities, slot_choices=[best])

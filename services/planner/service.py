@@ -1,0 +1,120 @@
+"""The planner behind the bus: TaskRequested in; LMP events, plans and EpisodeClosed out.
+
+- subscribes to TaskRequested (one episode at a time, in arrival order; a task whose
+  episode id was already run is ignored, since a durable publisher may deliver twice);
+- subscribes to AlphaUpdated and, at start, replays them from the event log
+  (``steerposer/log/replay``), so each user's current alpha is known; a task's
+  ``alpha_override`` wins over it;
+- reaches llm_steer (``steerposer/llm/{generate,choose}``) and sim
+  (``steerposer/sim/{reset,observe,execute}``) by request/reply;
+- publishes LmpCodeGenerated per LMP call, TrajectoryPlanned per execute call and
+  EpisodeClosed per episode; a task that cannot be run at all gets an ErrorRaised.
+"""
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from collections import OrderedDict
+
+from schemas.events import AlphaUpdated, ErrorRaised, TaskRequested, parse_event
+from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
+from services.planner.alpha_book import AlphaBook
+from services.planner.episode import EpisodeOptions, EpisodeRunner
+from services.planner.llm_client import BusLanguageModel
+from services.planner.lmps import LmpRuntime
+from services.planner.recording import recorder_factory
+from services.planner.sandbox import SandboxLimits
+from services.planner.settings import PlannerSettings
+from services.planner.world_client import BusWorld
+
+log = logging.getLogger("steerposer.planner")
+SERVICE = "planner"
+
+
+def episode_options(settings: PlannerSettings) -> EpisodeOptions:
+    return EpisodeOptions(
+        steering_mode=settings.steering_mode, extra_steered=frozenset(settings.extra_steered),
+        layers=tuple(settings.layers) or None, default_scene=settings.default_scene,
+        sandbox=SandboxLimits(cpu_seconds=settings.sandbox_cpu_seconds,
+                              memory_bytes=settings.sandbox_memory_mb << 20,
+                              wall_seconds=settings.sandbox_wall_seconds))
+
+
+class PlannerService:
+    def __init__(self, bus, settings: PlannerSettings | None = None, serve_url: str | None = None):
+        self.bus = bus
+        self.settings = settings or PlannerSettings()
+        self.alphas = AlphaBook()
+        self.runtime = LmpRuntime(BusLanguageModel(bus, timeout=self.settings.llm_timeout),
+                                  lmp_cache=self.settings.lmp_cache,
+                                  order_examples=self.settings.order_examples,
+                                  decision_style=self.settings.decision_style)
+        self.world = BusWorld(bus, timeout=self.settings.sim_timeout)
+        factory = (recorder_factory(self.settings.common.data_dir, serve_url)
+                   if self.settings.record else None)
+        self.runner = EpisodeRunner(self.runtime, self.world, bus.publish,
+                                    episode_options(self.settings), factory)
+        self._tasks: queue.Queue[TaskRequested | None] = queue.Queue()
+        self._seen: OrderedDict[str, None] = OrderedDict()
+        self._worker: threading.Thread | None = None
+
+    # ------------------------------------------------------------------ wiring
+    def start(self) -> None:
+        self.bus.subscribe([AlphaUpdated], self.alphas.update)
+        self.bus.subscribe([TaskRequested], self._enqueue)
+        self.replay_alphas()
+        self._worker = threading.Thread(target=self._work, name="planner-episodes", daemon=True)
+        self._worker.start()
+
+    def stop(self) -> None:
+        self._tasks.put(None)
+        if self._worker is not None:
+            self._worker.join(timeout=5.0)
+
+    def replay_alphas(self) -> int:
+        """Read past AlphaUpdated events from the log; 0 if the log is not running."""
+        count = 0
+        try:
+            for chunk in self.bus.request_stream(REPLAY_KEY, ReplayRequest(types=["alpha_updated"]),
+                                                 ReplayChunk, timeout=30.0):
+                for raw in chunk.events:
+                    event = parse_event(raw)
+                    if isinstance(event, AlphaUpdated):
+                        self.alphas.update(event)
+                        count += 1
+        except Exception as e:  # no log yet: live updates still arrive
+            log.warning("no alpha replay from the event log (%s); using live updates only", e)
+        return count
+
+    # ------------------------------------------------------------------ episodes
+    def _enqueue(self, task: TaskRequested) -> None:
+        if task.episode_id in self._seen:
+            return
+        self._seen[task.episode_id] = None
+        while len(self._seen) > 10_000:
+            self._seen.popitem(last=False)
+        self._tasks.put(task)
+
+    def alpha_for(self, task: TaskRequested) -> dict[str, float]:
+        if task.alpha_override is not None:
+            return dict(task.alpha_override)
+        return self.alphas.alpha(task.user_id)
+
+    def _work(self) -> None:
+        while True:
+            task = self._tasks.get()
+            if task is None:
+                return
+            try:
+                report = self.runner.run(task, self.alpha_for(task))
+                closed = report.closed
+                log.info("episode %s: %s, chose %s, grasped %s (%s) in %.1f s", closed.episode_id,
+                         "success" if closed.success else "failure", closed.chosen_object,
+                         closed.grasped_object, closed.failure_mode or "-", closed.seconds)
+            except Exception as e:  # the runner closes episodes itself; this is a bug path
+                log.exception("episode %s could not run", task.episode_id)
+                self.bus.publish(ErrorRaised(source=SERVICE, code="episode_failed",
+                                             message=f"{type(e).__name__}: {e}"[:4000],
+                                             episode_id=task.episode_id, user_id=task.user_id,
+                                             offending_event_id=task.event_id))

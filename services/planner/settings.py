@@ -1,0 +1,49 @@
+"""Planner settings: environment variables STEERPOSER_PLANNER_* with defaults that work."""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from steerposer.settings import CommonSettings
+
+
+class PlannerSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="STEERPOSER_PLANNER_", extra="ignore")
+
+    #: "decision": a steered decision LMP (natural language, llm_steer's choose) picks the
+    #: object and the code LMPs run unsteered; "planner": the planner LMP itself is
+    #: steered and writes its own "# Decision:" line (the paper's setup).
+    steering_mode: Literal["decision", "planner"] = "decision"
+    #: Phrasing of the decision LMP: "narrative" (complete "...brought the user the")
+    #: or "chat" (a system line, "Reply with the object name only"); docs/planner.md.
+    decision_style: Literal["narrative", "chat"] = "narrative"
+    #: Further LMPs to steer in either mode, e.g. ["composer"].
+    extra_steered: list[str] = Field(default_factory=list)
+    #: Steering layers for every steered call; empty: llm_steer's configured layers.
+    layers: list[int] = Field(default_factory=list)
+    #: Answer a repeated LMP call (same prompt, objects and steering) from a cache, as
+    #: VoxPoser does. Decoding is greedy, so the cached code is what the model would
+    #: write again; off, every call goes to the model (the benchmark's cold numbers).
+    lmp_cache: bool = True
+    #: Order few-shot examples so the one most like the query stands last.
+    order_examples: bool = True
+    #: Scene for tasks that name none (None: the sim's default).
+    default_scene: str | None = None
+    #: Sandbox limits per episode.
+    sandbox_cpu_seconds: int = Field(default=20, ge=1, le=600)
+    sandbox_memory_mb: int = Field(default=1536, ge=256, le=16384)
+    sandbox_wall_seconds: float = Field(default=20.0, gt=0, le=600)
+    #: Seconds to wait for one llm_steer / sim request.
+    llm_timeout: float = Field(default=300.0, gt=0)
+    sim_timeout: float = Field(default=120.0, gt=0)
+    #: Write <data_dir>/recordings/<episode_id>.planner.rrd for every episode.
+    record: bool = True
+    #: Port of the Rerun web viewer that ``--serve`` starts on 127.0.0.1 (the sim's
+    #: uses 9090).
+    web_port: int = Field(default=9091, ge=1, le=65535)
+
+    @property
+    def common(self) -> CommonSettings:
+        return CommonSettings()

@@ -1,0 +1,191 @@
+"""Constrained decoding and the LMP runtime, with a scripted model (fast, no weights)."""
+import pytest
+
+from schemas.llm import Steering
+from services.planner.decoding import ConstrainedDecoder, DecoderLimits
+from services.planner.lmps import (
+    LmpRuntime,
+    lmp_policies,
+    lmp_prompt,
+    load_prompt,
+    object_lexicon,
+    ordered_prefix,
+)
+from services.planner.llm_client import ScriptedLanguageModel
+
+OBJECTS = ["chocolate", "apple", "granola", "pasta"]
+LEXICON = object_lexicon()
+
+
+def scripted(outputs, options_pick=None):
+    """Free generations come from ``outputs`` in order; option calls pick ``options_pick``."""
+    queue = list(outputs)
+
+    def complete(prompt, request):
+        if request.options is not None:
+            return options_pick(prompt, request) if options_pick else request.options[0]
+        return queue.pop(0) if queue else "# done"
+    return ScriptedLanguageModel(complete)
+
+
+def decode(model, lmp="composer", **kw):
+    decoder = ConstrainedDecoder(model, LEXICON, DecoderLimits())
+    return decoder.decode(prefix=load_prompt(lmp)[0], prompt=lmp_prompt(lmp, "grasp the apple", OBJECTS),
+                          policy=lmp_policies()[lmp], objects=OBJECTS, steering=Steering(), **kw)
+
+
+def test_valid_program_passes_unchanged():
+    code = ("movable = parse_query_obj('gripper')\n"
+            "affordance_map = get_affordance_map('the center of the apple')\n"
+            "execute(movable, affordance_map=affordance_map)")
+    out = decode(scripted([code + "\n# done"]))
+    assert out.code == code + "\n"
+    assert out.repairs == [] and out.end_reason == "end" and out.calls == 1
+
+
+def test_hallucinated_object_is_repaired_with_a_scene_object():
+    model = scripted(["movable = parse_query_obj('gripper')\n"
+                      "affordance_map = get_affordance_map('the center of the banana')\n",
+                      "')\nexecute(movable, affordance_map=affordance_map)\n# done"],
+                     options_pick=lambda prompt, request: "granola")
+    out = decode(model)
+    assert "banana" not in out.code
+    assert "get_affordance_map('the center of the granola')" in out.code
+    assert out.code.rstrip().endswith("execute(movable, affordance_map=affordance_map)")
+    assert any("banana" in r for r in out.repairs) and out.slot_choices == ["granola"]
+    option_requests = [r for r in model.requests if r.options is not None]
+    assert option_requests and option_requests[0].options == OBJECTS
+
+
+def test_or_between_objects_is_cut():
+    out = decode(scripted(['composer("grasp the apple or the chocolate")\n# done']), lmp="planner")
+    assert out.code.splitlines()[0] in ('composer("grasp the apple")',
+                                        'composer("grasp the chocolate")')
+    assert " or " not in out.code
+
+
+def test_repeated_statement_ends_the_program():
+    line = "movable = parse_query_obj('gripper')"
+    out = decode(scripted([f"{line}\n{line}\n{line}\n"]))
+    assert out.code == line + "\n" and out.end_reason == "repeat"
+
+
+def test_line_outside_the_allow_list_ends_the_program():
+    out = decode(scripted(["movable = parse_query_obj('gripper')\nimport os\nexecute(movable)\n"]))
+    assert out.code == "movable = parse_query_obj('gripper')\n"
+    assert out.end_reason.startswith("invalid") and "Import" in out.end_reason
+
+
+def test_statement_bound():
+    lines = "".join(f"m{i} = get_affordance_map('the center of the apple')\n" for i in range(20))
+    out = decode(scripted([lines]))
+    assert len(out.code.splitlines()) == DecoderLimits().max_statements
+    assert out.end_reason == "max_statements"
+
+
+def test_program_ended_early_is_continued_along_the_nearest_examples_skeleton():
+    # the default model ends "pick up" after the grasp; the example it copies goes on
+    model = scripted(["movable = parse_query_obj('gripper')\n# done",
+                      "the center of the apple')\n# done"])
+    out = decode(model, skeleton=["movable = parse_query_obj('", "affordance_map = get_affordance_map('",
+                                  "execute(movable, affordance_map=affordance_map)"])
+    assert out.code.splitlines() == ["movable = parse_query_obj('gripper')",
+                                     "affordance_map = get_affordance_map('the center of the apple')",
+                                     "execute(movable, affordance_map=affordance_map)"]
+    assert out.end_reason == "end"
+    # an empty planner program starts with the opener of its example
+    model = scripted(["# done", 'grasp the apple")\n# done'])
+    out = decode(model, lmp="planner", skeleton=['composer("'])
+    assert out.code == 'composer("grasp the apple")\n'
+
+
+def test_skeletons_are_taken_from_the_most_similar_example():
+    from services.planner.lmps import example_skeleton
+    skeleton = example_skeleton(ordered_prefix("composer", "pick up the apple"))
+    assert skeleton[0] == "movable = parse_query_obj('"
+    assert skeleton.count("execute(movable, affordance_map=affordance_map, gripper_map=gripper_map)") == 2
+    # an opener that would name an example object is never forced
+    assert example_skeleton(ordered_prefix("get_affordance_map", "the center of the apple")) == []
+
+
+def test_planner_object_slots_go_through_options_with_the_steering():
+    picks = iter(["pasta", "pasta"])
+    model = scripted(['composer("grasp the apple")\ncomposer("lift the apple")\n# done',
+                      '")\ncomposer("lift the apple")\n# done', '")\n# done'],
+                     options_pick=lambda prompt, request: next(picks))
+    decoder = ConstrainedDecoder(model, LEXICON)
+    steering = Steering(alpha={"healthiness": 1.5})
+    out = decoder.decode(prefix=load_prompt("planner")[0],
+                         prompt=lmp_prompt("planner", "grab me a snack", OBJECTS),
+                         policy=lmp_policies()["planner"], objects=OBJECTS, steering=steering,
+                         object_slots=True)
+    assert out.code == 'composer("grasp the pasta")\ncomposer("lift the pasta")\n'
+    assert out.slot_choices == ["pasta", "pasta"]
+    assert all(r.steering == steering for r in model.requests)
+
+
+def test_decision_line_is_kept_and_its_object_chosen_by_options():
+    model = scripted(["# Decision: banana\ncomposer(\"grasp the banana\")\n",
+                      '\ncomposer("grasp the apple")\n# done', '")\n# done'],
+                     options_pick=lambda prompt, request: "apple")
+    decoder = ConstrainedDecoder(model, LEXICON)
+    out = decoder.decode(prefix=load_prompt("planner")[0],
+                         prompt=lmp_prompt("planner", "grab me a snack", OBJECTS),
+                         policy=lmp_policies()["planner"], objects=OBJECTS, steering=Steering(),
+                         object_slots=True, decision_lines=True)
+    assert out.code.splitlines()[0] == "# Decision: apple"
+    assert out.slot_choices[0] == "apple" and "banana" not in out.code
+
+
+def test_examples_are_ordered_most_similar_last():
+    prefix = ordered_prefix("get_affordance_map", "the center of the apple")
+    last = prefix.rsplit("# Query:", 1)[1]
+    assert last.startswith(" the center of the")
+    prefix = ordered_prefix("get_affordance_map", "a point 15cm above the apple")
+    assert prefix.rsplit("# Query:", 1)[1].startswith(" a point 15cm above")
+    # every example is still there
+    assert prefix.count("# Query:") == load_prompt("get_affordance_map")[0].count("# Query:")
+
+
+def test_prompts_are_this_projects_and_each_lmp_has_one():
+    for lmp in lmp_policies():
+        text, prompt_id = load_prompt(lmp)
+        assert prompt_id.startswith(lmp + "@") and "# Query:" in text
+    assert {"chocolate", "apple", "granola", "pasta", "mug", "banana"} <= LEXICON
+
+
+def test_runtime_caches_helper_code_but_not_planner_code():
+    model = scripted(["ret_val = detect('apple')\n# done"] * 3)
+    runtime = LmpRuntime(model)
+    first = runtime.code("parse_query_obj", "the fruit", OBJECTS, Steering())
+    second = runtime.code("parse_query_obj", "the fruit", OBJECTS, Steering())
+    assert first.code == second.code == "ret_val = detect('apple')\n"
+    assert not first.from_cache and second.from_cache
+    with pytest.raises(ValueError, match="unknown code LMP"):
+        runtime.code("rm_rf", "x", OBJECTS, Steering())
+
+
+def test_decision_lmp_uses_choose_over_the_scene_objects_in_words():
+    model = ScriptedLanguageModel(lambda p, r: "", score=lambda prompt, option, request:
+                                  2.0 if option.strip() == "apple" else 0.0)
+    call = LmpRuntime(model).decide("grab me a snack", OBJECTS, Steering(alpha={"healthiness": 1.0}))
+    assert call.code == "apple" and call.lmp == "decision"
+    assert call.probabilities["apple"] > 0.5 and set(call.probabilities) == set(OBJECTS)
+    request = model.requests[-1]
+    assert "grab me a snack" in request.prompt and all(o in request.prompt for o in OBJECTS)
+    assert request.options == [" " + o for o in OBJECTS]
+    assert request.steering.alpha == {"healthiness": 1.0}
+    # the design's chat phrasing stays available
+    chat = LmpRuntime(model, decision_style="chat").decide("grab me a snack", OBJECTS, Steering())
+    assert chat.code == "apple"
+    assert model.requests[-1].chat and "Reply with the object name only" in model.requests[-1].system
+
+
+def test_given_a_decision_the_planner_slot_is_the_decided_object():
+    model = scripted(['composer("pick up the apple")\n# done', '")\n# done'],
+                     options_pick=lambda prompt, request: "apple")
+    call = LmpRuntime(model).code("planner", "grab me a snack", OBJECTS, Steering(),
+                                  decision="chocolate")
+    assert call.code == 'composer("pick up the chocolate")\n'
+    assert call.slot_choices == ["chocolate"]
+    assert "# Decision: chocolate" in model.requests[0].prompt
