@@ -36,7 +36,7 @@ def _say(msg: str) -> None:
 def cmd_demo(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from steerposer.cli import SERVICES, connect, service_exists
+    from steerposer.cli import SERVICES, _router_answers, connect, service_exists
     from steerposer.settings import CommonSettings
 
     settings = CommonSettings()
@@ -47,15 +47,22 @@ def cmd_demo(args: argparse.Namespace) -> int:
         _say(f"not built yet: {', '.join(missing)} — the demo does what the rest can")
 
     up = None
-    with connect(durable=False) as bus:
-        already = set(bus.alive_services())
+    already: set[str] = set()
+    if _router_answers(settings.zenoh_router):  # else nothing runs: don't wait on a router
+        with connect(durable=False) as bus:
+            already = set(bus.alive_services())
     if not set(built) <= already:
-        _say(f"starting services ({', '.join(built)}); data in {settings.data_dir.resolve()}")
+        _say(f"starting services ({', '.join(built)}) on {settings.zenoh_router}; data in "
+             f"{settings.data_dir.resolve()}")
         exe = Path(sys.executable).parent / "steerposer"
         up = subprocess.Popen([str(exe), "up", "--only", *built],
                               stdout=open(settings.path("demo-up.log"), "ab"),
                               stderr=subprocess.STDOUT, start_new_session=True)
     try:
+        for _ in range(100):  # `up` starts the router first
+            if _router_answers(settings.zenoh_router):
+                break
+            time.sleep(0.1)
         with connect(durable=False) as bus:
             deadline = time.monotonic() + args.startup_timeout
             with console.status("waiting for services") as status:
