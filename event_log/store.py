@@ -268,26 +268,16 @@ class EventStore:
         with self._lock:
             if not self._tail:
                 return 0
-            self._open_segment(self._segment + 1)  # new events go to a new segment
-            rolling = {s for s in self._tail_segments if s < self._segment}
-            keep_rows, keep_segs, out_rows = [], [], []
-            for row, seg in zip(self._tail, self._tail_segments):
-                if seg in rolling:
-                    out_rows.append(row)
-                else:
-                    keep_rows.append(row)
-                    keep_segs.append(seg)
-            written = self._write_parquet(out_rows, max(rolling) if rolling else 0)
-            self._tail, self._tail_segments = keep_rows, keep_segs
+            # Every tail row belongs to a segment older than the one opened here (the
+            # writer appends only under this lock), so the whole tail rolls.
+            last = self._segment
+            self._open_segment(self._segment + 1)
+            written = self._write_parquet(self._tail, last)
+            self._tail, self._tail_segments = [], []
             self._tail_table = None
-            for seg in sorted(rolling):
-                p = self.wal_dir / f"wal-{seg:08d}.jsonl"
-                if p.exists():
-                    p.unlink()
-            # segments with no surviving rows (all dups) are also done
+            # every closed segment is now in Parquet (or held only duplicates)
             for p in self.wal_dir.glob("wal-*.jsonl"):
-                if int(p.stem.split("-")[1]) < self._segment and \
-                        int(p.stem.split("-")[1]) not in set(keep_segs):
+                if int(p.stem.split("-")[1]) < self._segment:
                     p.unlink()
             if self.fsync:
                 _fsync_dir(self.wal_dir)
