@@ -3,6 +3,9 @@ from __future__ import annotations
 
 from schemas.events import Waypoint
 from schemas.sim import (
+    EXECUTE_KEY,
+    OBSERVE_KEY,
+    RESET_KEY,
     ExecuteReply,
     ExecuteRequest,
     ObserveReply,
@@ -10,10 +13,6 @@ from schemas.sim import (
     ResetReply,
     ResetRequest,
 )
-
-RESET_KEY = "steerposer/sim/reset"
-OBSERVE_KEY = "steerposer/sim/observe"
-EXECUTE_KEY = "steerposer/sim/execute"
 
 
 class BusWorld:
