@@ -216,8 +216,6 @@ class Bus:
         self._closing = threading.Event()
         self._resources: list[Any] = []
         self._threads: list[threading.Thread] = []
-        self._publishers: dict[str, zenoh.Publisher] = {}
-        self._pub_lock = threading.Lock()
         self._queriers: dict[str, zenoh.Querier] = {}
         self._tokens: list[Any] = []
         self._ack_sub = None
@@ -261,21 +259,15 @@ class Bus:
 
     def publish_raw(self, key: str, payload: bytes) -> None:
         """Put bytes on a key with no validation and no retry. For fault/fuzz tests only."""
-        self.session.put(key, payload, attachment=self.ack_key.encode(),
-                         congestion_control=zenoh.CongestionControl.BLOCK)
+        self._put(key, payload)
 
     def _put(self, key: str, payload: bytes) -> None:
-        with self._pub_lock:
-            pub = self._publishers.get(key)
-            if pub is None:
-                if len(self._publishers) > 4096:  # bounded: keys carry episode ids
-                    for p in self._publishers.values():
-                        p.undeclare()
-                    self._publishers.clear()
-                pub = self.session.declare_publisher(
-                    key, congestion_control=zenoh.CongestionControl.BLOCK)
-                self._publishers[key] = pub
-        pub.put(payload, attachment=self.ack_key.encode())
+        # A plain put, not a declared publisher per key: event keys carry episode ids, so
+        # nearly every episode's events are new keys, and a publisher per key made every
+        # process and the router track them (acknowledged throughput fell from 2,300 to
+        # 90 events/s over 15,000 events). BLOCK: under congestion wait, don't drop.
+        self.session.put(key, payload, attachment=self.ack_key.encode(),
+                         congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
         try:
