@@ -3,6 +3,11 @@
 # log keeps its WAL, Parquet files and DuckDB file on the `steerposer-data` volume,
 # which the other services share for vectors, model cache and recordings.
 #   docker compose up            # then: docker compose run --rm cli ask --user sammy "grab me a snack"
+#
+# The bus requires authentication here (docs/security.md, "Bus access"): `credentials`
+# generates random passwords once into the `steerposer-secrets` volume; the router
+# (zenoh/router.json5) refuses any session without them and lets only the `steerposer`
+# user publish events. A read-only client uses user `viewer` and /secrets/viewer.password.
 name: steerposer
 
 x-service: &service
@@ -14,21 +19,39 @@ x-service: &service
     STEERPOSER_ZENOH_ROUTER: tcp/router:7447
     STEERPOSER_DATA_DIR: /data
     RERUN_TELEMETRY_ENABLED: "false"
-    # Bus authentication (Zenoh user/password): set both in .env to require it;
-    # the router reads the same pair from zenoh/router.json5's credentials file.
-    STEERPOSER_ZENOH_USER: ${STEERPOSER_ZENOH_USER:-}
-    STEERPOSER_ZENOH_PASSWORD: ${STEERPOSER_ZENOH_PASSWORD:-}
+    # Bus authentication: the user every service and the CLI log in as, and its
+    # generated password (a file, not a variable: variables show in `docker inspect`).
+    STEERPOSER_ZENOH_USER: steerposer
+    STEERPOSER_ZENOH_PASSWORD_FILE: /secrets/steerposer.password
   volumes:
     - steerposer-data:/data
+    - steerposer-secrets:/secrets:ro
 
 services:
+  # Writes /secrets/credentials.txt (the router's dictionary) and /secrets/<user>.password
+  # on first start; later starts keep them.
+  credentials:
+    image: steerposer:latest
+    build: .
+    restart: "no"
+    command: ["python", "-m", "steerposer.router", "--make-credentials", "/secrets"]
+    volumes:
+      - steerposer-secrets:/secrets
+
   router:
     image: eclipse/zenoh:1.10.2
     restart: unless-stopped
+    depends_on:
+      credentials:
+        condition: service_completed_successfully
     ports:
       - "127.0.0.1:7447:7447"
-    command: ["--cfg", "mode:\"router\"", "--cfg", "scouting/multicast/enabled:false",
-              "--cfg", "plugins/rest/http_port:8000"]
+    # No REST plugin: its HTTP port would let anyone on the network put events without
+    # logging in.
+    command: ["-c", "/zenoh/router.json5"]
+    volumes:
+      - ./zenoh/router.json5:/zenoh/router.json5:ro
+      - steerposer-secrets:/secrets:ro
 
   event_log:
     <<: *service
@@ -64,3 +87,4 @@ services:
 
 volumes:
   steerposer-data:
+  steerposer-secrets:

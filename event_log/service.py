@@ -39,7 +39,9 @@ class EventLogService:
         self.settings = settings or EventLogSettings.load()
         self.store = EventStore(self.settings.data_dir, roll_events=self.settings.roll_events,
                                 roll_seconds=self.settings.roll_seconds,
-                                fsync=self.settings.fsync)
+                                fsync=self.settings.fsync,
+                                query_memory_mb=self.settings.query_memory_mb,
+                                query_threads=self.settings.query_threads)
         self.bus = bus or Bus.open("event_log", self.settings, durable=False)
         self._inbox: queue.Queue = queue.Queue()
         self._stop = threading.Event()

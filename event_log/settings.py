@@ -19,6 +19,9 @@ class EventLogSettings(CommonSettings):
     batch_wait_ms: float = 1.0
     #: A query is interrupted after this many seconds.
     query_timeout: float = 30.0
+    #: What one query may use: memory (MB, also the cap on spilling to disk) and threads.
+    query_memory_mb: int = 1024
+    query_threads: int = 2
     #: fsync the WAL. Off only for benchmarks that measure the cost of it.
     fsync: bool = True
 

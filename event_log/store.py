@@ -117,7 +117,7 @@ class EventStore:
     """The event log's storage. One writer (the caller of :meth:`append`), many readers."""
 
     def __init__(self, root: Path, *, roll_events: int = 50_000, roll_seconds: float = 5.0,
-                 fsync: bool = True):
+                 fsync: bool = True, query_memory_mb: int = 1024, query_threads: int = 2):
         self.root = Path(root)
         self.wal_dir = self.root / "log" / "wal"
         self.events_dir = self.root / "log" / "events"
@@ -144,6 +144,15 @@ class EventStore:
         self._recover()
         self._open_segment(self._segment + 1)
         self._query_con = duckdb.connect()  # in memory: `events` = Parquet + tail
+        # DuckDB spills big sorts and joins to its temp directory, which it also adds to
+        # allowed_directories: keep it inside the log (by default it is ./.tmp of
+        # whatever the working directory is). And bound what one query can take, so a
+        # hostile query fails instead of taking the log's process down.
+        spill = self.root / "log" / "duckdb_tmp"
+        self._query_con.execute(f"SET temp_directory='{spill}'")
+        self._query_con.execute(f"SET memory_limit='{int(query_memory_mb)}MB'")
+        self._query_con.execute(f"SET max_temp_directory_size='{int(query_memory_mb)}MB'")
+        self._query_con.execute(f"SET threads={int(query_threads)}")
         self._query_con.execute(f"SET allowed_directories=['{self.events_dir}/']")
         self._query_con.execute("SET enable_external_access=false")
         self._query_con.execute("SET lock_configuration=true")
@@ -388,6 +397,13 @@ class EventStore:
                 raise SqlRejected(f"{type(e).__name__}: {e}") from None
             finally:
                 timer.cancel()
+                # A result with more rows than fetched stays open on the connection, and
+                # DuckDB then refuses every later statement on it (every query and replay
+                # of the log would fail from then on): drop the rest.
+                try:
+                    con.abort()
+                except duckdb.Error:
+                    pass
         truncated = len(rows) > max_rows
         rows = rows[:max_rows]
         return QueryReply(columns=columns, types=types,

@@ -120,6 +120,10 @@ class LmpCodeGenerated(EventBase):
     seconds: float = Field(default=0.0, ge=0)
     ran: bool = False
     error: str | None = Field(default=None, max_length=4000)
+    #: What constrained decoding changed in the model's output (cut 'or', replaced a
+    #: hallucinated object, dropped a repeated or disallowed line, ...): the raw model's
+    #: failures that never reached the sandbox. None: the producer does not record them.
+    repairs: list[str] | None = Field(default=None, max_length=64)
 
 
 class Waypoint(StrictModel):
@@ -321,6 +325,16 @@ EVENT_TYPES: dict[str, type[EventBase]] = {
 }
 
 MAX_EVENT_BYTES = 1_000_000
+#: What an event parsed from the wire must carry itself. A default made up while parsing
+#: would give each re-send of the same payload a new id (stored once per retry) and time.
+WIRE_REQUIRED = frozenset({"event_id", "ts"})
+
+
+def _named(event: EventBase) -> EventBase:
+    if not WIRE_REQUIRED <= event.model_fields_set:
+        missing = " and ".join(sorted(WIRE_REQUIRED - event.model_fields_set))
+        raise EventError(f"invalid {event.type}: an event on the wire must carry {missing}")
+    return event
 
 
 def describe_validation_error(err: ValidationError) -> str:
@@ -338,7 +352,7 @@ def parse_event(data: bytes | str | dict[str, Any]) -> EventBase:
         if len(data) > MAX_EVENT_BYTES:
             raise EventError(f"event is {len(data)} bytes, over the {MAX_EVENT_BYTES} limit")
         try:  # fast path: pydantic-core parses and validates in one go
-            return EVENT_ADAPTER.validate_json(data)
+            return _named(EVENT_ADAPTER.validate_json(data))
         except (ValidationError, ValueError, RecursionError):
             pass  # fall through for a precise message
         try:
@@ -355,10 +369,12 @@ def parse_event(data: bytes | str | dict[str, Any]) -> EventBase:
     if not isinstance(data, dict):
         raise EventError(f"event must be a JSON object, got {type(data).__name__}")
     kind = data.get("type")
-    if kind not in EVENT_TYPES:
+    # (a dict or list here is unhashable: `in` would raise TypeError, which nobody
+    # catches; it killed the event log's batch and a subscriber's worker thread)
+    if not isinstance(kind, str) or kind not in EVENT_TYPES:
         raise EventError(f"unknown event type {kind!r}; expected one of {sorted(EVENT_TYPES)}")
     try:
-        return EVENT_ADAPTER.validate_python(data)
+        return _named(EVENT_ADAPTER.validate_python(data))
     except ValidationError as e:
         raise EventError(f"invalid {kind}: {describe_validation_error(e)}") from None
     except RecursionError:

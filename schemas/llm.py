@@ -216,13 +216,17 @@ class ContrastPairModel(StrictModel):
 
 
 class VectorsRequest(StrictModel):
-    """``list`` the vectors, or ``train`` one from a dataset file (a path the service can
-    read) or inline ``pairs``."""
+    """``list`` the vectors, or ``train`` one from inline ``pairs`` (what the CLI sends) or
+    a dataset file the service holds: ``dataset_path`` must lie under the service's
+    ``<data_dir>/datasets/`` or the project's ``datasets/concepts/`` (any other path is
+    refused: a bus client may not make the service read its files)."""
 
     action: Literal["list", "train"] = "list"
     concept: ConceptName | None = None
     dataset_path: str | None = Field(default=None, max_length=4096)
     pairs: list[ContrastPairModel] | None = Field(default=None, max_length=100_000)
+    #: Where inline pairs came from (the client's file name), kept as the vector's label.
+    dataset_name: str | None = Field(default=None, max_length=1000)
     method: Literal["pca", "mean_diff"] = "pca"
     token_position: Literal["last", "mean_continuation"] = "last"
     pairing: Literal["matched", "all"] = "matched"

@@ -20,6 +20,7 @@ No service touches raw Zenoh payloads. What this module gives:
 
 from __future__ import annotations
 
+import atexit
 import json
 import logging
 import queue
@@ -28,8 +29,10 @@ import threading
 import time
 import traceback
 import uuid
+import weakref
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence, TypeVar
 
 import zenoh
@@ -92,10 +95,17 @@ def event_key(event: EventBase) -> str:
 
 def zenoh_config(settings: CommonSettings, mode: str | None = None,
                  listen: Sequence[str] | None = None,
-                 connect: Sequence[str] | None = None) -> zenoh.Config:
-    """A Zenoh config that stays on the configured endpoints and never scouts."""
+                 connect: Sequence[str] | None = None,
+                 base: zenoh.Config | None = None,
+                 connect_timeout: float | None = None) -> zenoh.Config:
+    """A Zenoh config that stays on the configured endpoints and never scouts.
+
+    ``base``: a config to start from (the router's authentication and access control).
+    ``connect_timeout``: a client gives up opening after this many seconds (None: it
+    keeps trying for ever, what services want).
+    """
     mode = mode or settings.zenoh_mode
-    conf = zenoh.Config()
+    conf = base if base is not None else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
@@ -105,16 +115,22 @@ def zenoh_config(settings: CommonSettings, mode: str | None = None,
     if mode == "client":
         # A client keeps trying to reach its router instead of failing at open, so
         # services can start in any order (compose starts them concurrently).
-        conf.insert_json5("connect/timeout_ms", "-1")
-        conf.insert_json5("connect/exit_on_failure", "false")
+        # A CLI call instead must say that it cannot reach the router (down, or it
+        # refused our credentials: Zenoh reports both as a connect timeout).
+        if connect_timeout is None:
+            conf.insert_json5("connect/timeout_ms", "-1")
+            conf.insert_json5("connect/exit_on_failure", "false")
+        else:
+            conf.insert_json5("connect/timeout_ms", str(max(1, int(connect_timeout * 1000))))
+            conf.insert_json5("connect/exit_on_failure", "true")
     if listen is None:
         listen = [] if mode == "client" else settings.zenoh_listen
     if mode != "client":
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if settings.zenoh_user and settings.zenoh_password:
+    password = settings.zenoh_secret()
+    if settings.zenoh_user and password:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(settings.zenoh_user))
-        conf.insert_json5("transport/auth/usrpwd/password",
-                          json.dumps(settings.zenoh_password))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     return conf
 
 
@@ -198,6 +214,25 @@ class _Outbox:
 # --------------------------------------------------------------------------------------
 # The bus
 # --------------------------------------------------------------------------------------
+_OPEN_BUSES: "weakref.WeakSet[Bus]" = weakref.WeakSet()
+
+
+def _close_open_buses() -> None:
+    # zenoh-python runs each Python callback (subscribers, queryables) on a non-daemon
+    # Python thread that lives until its session closes: a process that exits with a Bus
+    # still open hangs for ever in the interpreter's join of those threads (a test that
+    # forgot `bus.close()` hung pytest after its summary). Close them first.
+    for bus in list(_OPEN_BUSES):
+        try:
+            bus.close()
+        except Exception:
+            pass
+
+
+# threading's own exit hooks run before non-daemon threads are joined (atexit's after).
+getattr(threading, "_register_atexit", atexit.register)(_close_open_buses)
+
+
 class Bus:
     """A Zenoh session plus SteerPoser's conventions on top of it. Thread-safe."""
 
@@ -224,12 +259,25 @@ class Bus:
         if durable:
             self._ack_sub = session.declare_subscriber(self.ack_key, self._on_ack)
             self._start_thread(self._retry_loop, "outbox-retry")
+        _OPEN_BUSES.add(self)
 
     # -- construction ----------------------------------------------------------------
     @classmethod
-    def open(cls, service: str, settings: CommonSettings | None = None, **kw) -> "Bus":
+    def open(cls, service: str, settings: CommonSettings | None = None, *,
+             connect_timeout: float | None = None, **kw) -> "Bus":
+        """Open a session. ``connect_timeout`` (s): raise :class:`Unavailable` when the
+        router can't be reached (or refuses the credentials) in time; None: wait."""
         settings = settings or CommonSettings()
-        session = zenoh.open(zenoh_config(settings))
+        try:
+            session = zenoh.open(zenoh_config(settings, connect_timeout=connect_timeout))
+        except zenoh.ZError as e:
+            if connect_timeout is None:
+                raise
+            who = f" as user {settings.zenoh_user!r}" if settings.zenoh_user else ""
+            raise Unavailable(
+                f"cannot reach the Zenoh router at {settings.zenoh_router}{who} within "
+                f"{connect_timeout:g}s: it is not running, or it requires other credentials "
+                f"(STEERPOSER_ZENOH_USER / STEERPOSER_ZENOH_PASSWORD[_FILE]) ({e})") from None
         return cls(session, service, settings, **kw)
 
     def _start_thread(self, target: Callable[[], None], name: str) -> threading.Thread:
@@ -263,9 +311,10 @@ class Bus:
 
     def _put(self, key: str, payload: bytes) -> None:
         # A plain put, not a declared publisher per key: event keys carry episode ids, so
-        # nearly every episode's events are new keys, and a publisher per key made every
-        # process and the router track them (acknowledged throughput fell from 2,300 to
-        # 90 events/s over 15,000 events). BLOCK: under congestion wait, don't drop.
+        # nearly every episode's events are new keys, and declaring a publisher for each
+        # made every process and the router track them: acknowledged throughput fell from
+        # 2,300 to 90 events/s over 15,000 events (bench/bench_soak.py; puts stay flat at
+        # 17,000-29,000/s). BLOCK: under congestion wait instead of dropping the sample.
         self.session.put(key, payload, attachment=self.ack_key.encode(),
                          congestion_control=zenoh.CongestionControl.BLOCK)
 
@@ -519,6 +568,7 @@ class Bus:
     def close(self, flush_timeout: float = 0.0) -> None:
         if self._closing.is_set():
             return
+        _OPEN_BUSES.discard(self)
         if flush_timeout and self.durable:
             self.flush(flush_timeout)
         self._closing.set()
@@ -546,4 +596,30 @@ def open_router(settings: CommonSettings | None = None,
     """A Zenoh session in router mode: the local stand-in for the eclipse/zenoh router."""
     settings = settings or CommonSettings()
     endpoints = list(listen) if listen else [settings.zenoh_router]
-    return zenoh.open(zenoh_config(settings, mode="router", listen=endpoints, connect=[]))
+    return zenoh.open(zenoh_config(settings, mode="router", listen=endpoints, connect=[],
+                                   base=router_base_config(settings)))
+
+
+def router_base_config(settings: CommonSettings) -> zenoh.Config | None:
+    """The router's JSON5 config (authentication, access control), if one is set.
+
+    ``zenoh_credentials_file`` replaces the config's dictionary file, so the same
+    ``zenoh/router.json5`` serves compose (``/secrets/...``) and a local router.
+    A config that asks for authentication without a readable dictionary is refused
+    here: Zenoh would otherwise start a router that nobody can join, or none at all.
+    """
+    if settings.zenoh_router_config is None:
+        return None
+    path = Path(settings.zenoh_router_config)
+    try:
+        conf = zenoh.Config.from_file(str(path))
+    except Exception as e:
+        raise ValueError(f"router config {path}: {e}") from None
+    if settings.zenoh_credentials_file is not None:
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file",
+                          json.dumps(str(Path(settings.zenoh_credentials_file).resolve())))
+    dictionary = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file"))
+    if dictionary and not Path(dictionary).is_file():
+        raise ValueError(f"router config {path} needs the credentials file {dictionary} "
+                         "(make one: python -m steerposer.router --make-credentials DIR)")
+    return conf

@@ -46,9 +46,14 @@ def service_exists(name: str) -> bool:
 @contextmanager
 def connect(service: str = "cli", durable: bool = True) -> Iterator["Bus"]:  # noqa: F821
     """A bus for one CLI call; flushes published events before returning."""
-    from steerposer.bus import Bus
+    from steerposer.bus import Bus, Unavailable
+    from steerposer.settings import CommonSettings
 
-    bus = Bus.open(service, durable=durable)
+    try:  # a CLI call must not wait for ever for a router that is down or refuses it
+        bus = Bus.open(service, durable=durable,
+                       connect_timeout=CommonSettings().cli_connect_timeout)
+    except (Unavailable, ValueError) as e:  # ValueError: an unreadable password file
+        raise CliError(str(e), 1) from None
     try:
         yield bus
     finally:

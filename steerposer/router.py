@@ -2,34 +2,87 @@
 
 There is no ``zenohd`` on PyPI or Debian; a Python session in router mode does the same
 job on one machine. In compose, the ``eclipse/zenoh`` image plays this part.
+
+Bus authentication (docs/security.md, "Bus access") is off unless a router config is
+given (``--config zenoh/router.json5`` or ``STEERPOSER_ZENOH_ROUTER_CONFIG``), with its
+credentials file (``--credentials FILE`` or ``STEERPOSER_ZENOH_CREDENTIALS_FILE``).
+``--make-credentials DIR`` writes one: random passwords for the roles of
+``zenoh/router.json5``, ``DIR/credentials.txt`` for the router and
+``DIR/<user>.password`` for the clients (``STEERPOSER_ZENOH_PASSWORD_FILE``).
 """
 from __future__ import annotations
 
 import argparse
+import os
+import secrets
 import signal
 import sys
 import threading
+from pathlib import Path
 
 from steerposer.bus import open_router
 from steerposer.settings import CommonSettings
 
+#: The users of zenoh/router.json5: services and the operator's CLI, and read-only viewers.
+ROLES = ("steerposer", "viewer")
+
+
+def make_credentials(directory: Path, users: tuple[str, ...] = ROLES) -> Path:
+    """Write ``credentials.txt`` and one ``<user>.password`` per user, readable by the
+    owner only. Existing files are kept (a restart must not change the passwords)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    dictionary = directory / "credentials.txt"
+    if dictionary.exists():
+        return dictionary
+    lines = []
+    for user in users:
+        password = secrets.token_urlsafe(24)  # no ':' so the dictionary line stays one pair
+        _write_private(directory / f"{user}.password", password + "\n")
+        lines.append(f"{user}:{password}\n")
+    _write_private(dictionary, "".join(lines))
+    return dictionary
+
+
+def _write_private(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
 
 def main(argv: list[str] | None = None) -> int:
     settings = CommonSettings()
-    ap = argparse.ArgumentParser(prog="python -m steerposer.router", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m steerposer.router", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--listen", action="append",
                     help=f"endpoint to listen on (default {settings.zenoh_router})")
+    ap.add_argument("--config", type=Path, help="Zenoh JSON5 config with authentication "
+                    "and access control, e.g. zenoh/router.json5")
+    ap.add_argument("--credentials", type=Path, help="user:password dictionary for --config")
+    ap.add_argument("--make-credentials", type=Path, metavar="DIR",
+                    help="write DIR/credentials.txt and DIR/<user>.password, then exit")
     args = ap.parse_args(argv)
+    if args.make_credentials:
+        path = make_credentials(args.make_credentials)
+        print(f"router: credentials for {', '.join(ROLES)} in {path}", flush=True)
+        return 0
+    if args.config:
+        settings.zenoh_router_config = args.config
+    if args.credentials:
+        settings.zenoh_credentials_file = args.credentials
     try:
         session = open_router(settings, listen=args.listen)
-    except Exception as e:  # port taken, bad endpoint
+    except Exception as e:  # port taken, bad endpoint, bad or incomplete auth config
         print(f"router: cannot listen on {args.listen or settings.zenoh_router}: {e}",
               file=sys.stderr)
         return 1
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    print(f"router: listening on {args.listen or [settings.zenoh_router]}", flush=True)
+    auth = (f"; authentication and access control from {settings.zenoh_router_config}"
+            if settings.zenoh_router_config else "")
+    print(f"router: listening on {args.listen or [settings.zenoh_router]}{auth}", flush=True)
     while not stop.wait(0.5):
         pass
     session.close()

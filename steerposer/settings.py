@@ -27,11 +27,36 @@ class CommonSettings(BaseSettings):
     #: other's queryables or subscribers here, while clients route through it at ~0.3 ms.
     #: "peer" is for a router-less mesh with explicit `zenoh_listen`/`zenoh_router` lists.
     zenoh_mode: str = "client"
-    #: Optional Zenoh user/password authentication (see docs/security.md).
+    #: Optional Zenoh user/password authentication (see docs/security.md, "Bus access").
     zenoh_user: str | None = None
     zenoh_password: str | None = None
+    #: The password read from a file instead (compose mounts generated secrets; a
+    #: password in an environment variable shows in `docker inspect`).
+    zenoh_password_file: Path | None = None
+    #: The router only (`python -m steerposer.router`, `steerposer up`): a Zenoh JSON5
+    #: config file loaded first, for authentication and access control
+    #: (`zenoh/router.json5`). Empty: no authentication (the loopback default).
+    zenoh_router_config: Path | None = None
+    #: The router only: the user/password dictionary (`user:password` lines), replacing
+    #: `transport/auth/usrpwd/dictionary_file` of `zenoh_router_config`.
+    zenoh_credentials_file: Path | None = None
     #: Default timeout of a request/reply over the bus, seconds.
     request_timeout: float = 30.0
+    #: How long a CLI call tries to reach the router before it says it can't (services
+    #: keep trying for ever, so they can start in any order).
+    cli_connect_timeout: float = 5.0
+
+    def zenoh_secret(self) -> str | None:
+        """The bus password: ``zenoh_password``, else the first line of the password file."""
+        if self.zenoh_password:
+            return self.zenoh_password
+        if self.zenoh_password_file is None:
+            return None
+        try:
+            return self.zenoh_password_file.read_text().strip() or None
+        except OSError as e:
+            raise ValueError(f"cannot read STEERPOSER_ZENOH_PASSWORD_FILE "
+                             f"{self.zenoh_password_file}: {e.strerror}") from None
 
     def path(self, *parts: str) -> Path:
         p = self.data_dir.joinpath(*parts)

@@ -72,6 +72,13 @@ class CalibratorService:
         self.ready = threading.Event()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="calibrator", daemon=True)
+        #: llm_steer did not answer: don't ask again before this (monotonic) time; 0: it
+        #: answered the last time. Asking
+        #: on every live rating cost the bus's 1 s "is anybody serving" grace each, so a
+        #: burst of ratings while llm_steer was down stalled the loop for that many seconds.
+        self._llm_retry_at = 0.0
+        #: episode id -> [(deadline, rating)]: live ratings that came before their episode
+        self._parked: dict[str, list[tuple[float, RatingSubmitted]]] = {}
 
     # -- life cycle ----------------------------------------------------------------
     def start(self) -> "CalibratorService":
@@ -101,9 +108,12 @@ class CalibratorService:
             try:
                 event = self.inbox.get(timeout=0.2)
             except queue.Empty:
+                self._expire_parked()
+                self._retry_missing_projections()
                 continue
             try:
                 self.handle_live(event)
+                self._expire_parked()  # also under a steady stream, not only when idle
             except Exception:
                 log.exception("calibrator: failed on %s %s", event.type, event.event_id)
 
@@ -139,13 +149,15 @@ class CalibratorService:
                                          v.steering_layers)
         return True
 
-    def fill_projections(self, concepts: list[str] | None = None) -> int:
-        """Project every rated interaction that has no projections for the current
-        vector; record them as events. Returns how many were computed."""
+    def fill_projections(self, concepts: list[str] | None = None,
+                         among: list[Rating] | None = None) -> int:
+        """Project every rated interaction (of ``among``, if given) that has no
+        projections for the current vector; record them as events. Returns how many
+        were computed."""
         done = 0
         for concept in concepts or sorted(self.state.vectors):
             with self.lock:
-                missing = self.state.missing_projections(concept)
+                missing = self.state.missing_projections(concept, among)
             for i in range(0, len(missing), self.settings.project_batch):
                 batch = missing[i:i + self.settings.project_batch]
                 events = self._project(batch, concept)
@@ -159,13 +171,40 @@ class CalibratorService:
                 done += len(events)
         return done
 
+    def _expire_parked(self) -> None:
+        """Ratings whose episode never came: rejected now, as they would be on replay.
+
+        Episodes are parked in order, so the first one's first deadline is the earliest."""
+        now = time.monotonic()
+        while self._parked:
+            episode, items = next(iter(self._parked.items()))
+            if items[0][0] > now:
+                return
+            del self._parked[episode]
+            for _, rating in items:
+                self.handle_live(rating, parked=True)
+
+    def _retry_missing_projections(self) -> None:
+        """Ratings that came while llm_steer was down count once it is back (tried when
+        idle and on live ratings, at most every llm_retry_seconds)."""
+        if not self._llm_retry_at or time.monotonic() < self._llm_retry_at:
+            return  # llm_steer answered last time (nothing left behind), or not yet due
+        self._llm_retry_at = 0.0  # fill_projections sets it again if llm_steer is still out
+        if self.fill_projections():
+            self.publish_changed({(u, c) for u in self.state.user_ratings
+                                  for c in self.state.vectors})
+
     def _project(self, ratings: list[Rating], concept: str) -> list[ProjectionsComputed] | None:
+        if time.monotonic() < self._llm_retry_at:
+            return None
         req = ProjectRequest(items=[ProjectItem(query=r.query, continuation=r.continuation)
                                     for r in ratings], concepts=[concept])
         try:
             reply = self.bus.request(KEY_PROJECT, req, ProjectReply, timeout=600)
         except (Unavailable, RequestFailed, TimeoutError) as e:
-            log.warning("calibrator: no projections from llm_steer: %s", e)
+            self._llm_retry_at = time.monotonic() + self.settings.llm_retry_seconds
+            log.warning("calibrator: no projections from llm_steer (%s); asking again in "
+                        "%gs", e, self.settings.llm_retry_seconds)
             return None
         out = []
         for r, item in zip(ratings, reply.items):
@@ -203,10 +242,19 @@ class CalibratorService:
             out.append(ev)
         return out
 
-    def handle_live(self, event: EventBase) -> None:
+    def handle_live(self, event: EventBase, *, parked: bool = False) -> None:
         if isinstance(event, RatingSubmitted) and event.event_id not in self.state.seen:
             with self.lock:
                 rejected = self.state.check_rating(event)
+            if rejected and rejected.code == "unknown_episode" and not parked:
+                # Live, a rating can overtake the episode it rates: each event type has
+                # its own subscription, and Zenoh does not order deliveries across them
+                # (in the soak bench 84 of 200 ratings came before their TaskRequested).
+                # The log has them in order, so rejecting here would make the live alpha
+                # differ from a replay's. Wait for the episode a little.
+                self._parked.setdefault(event.episode_id, []).append(
+                    (time.monotonic() + self.settings.episode_wait_seconds, event))
+                return
             if rejected:
                 with self.lock:
                     self.state.seen.add(event.event_id)
@@ -217,11 +265,21 @@ class CalibratorService:
                 return
         with self.lock:
             changed, _ = self.state.apply(event)
+        if isinstance(event, (TaskRequested, EpisodeClosed)):
+            for _, rating in self._parked.pop(event.episode_id, []):
+                self.handle_live(rating, parked=True)
         if isinstance(event, SteeringVectorTrained):
             self.refresh_vectors()
             self.fill_projections([event.concept])
         elif isinstance(event, RatingSubmitted):
-            self.fill_projections()
+            # Only this rating is new, unless llm_steer failed before (then earlier ones
+            # may be missing too): scanning every rating per live rating made importing
+            # n ratings O(n^2).
+            rating = self.state.ratings.get(event.event_id)
+            if self._llm_retry_at:  # it failed before: this one waits with the others
+                self._retry_missing_projections()
+            elif rating is not None:
+                self.fill_projections(among=[rating])
         self.publish_changed(changed)
 
     # -- queryables ------------------------------------------------------------------

@@ -24,6 +24,12 @@ class CalibratorSettings(BaseSettings):
     project_batch: int = Field(default=32, ge=1, le=4096)
     #: How long to wait for llm_steer on start before computing with what the log has.
     llm_wait_seconds: float = Field(default=120.0, ge=0)
+    #: A live rating of an episode the calibrator has not seen yet waits this long for
+    #: the episode's events before it is rejected (live deliveries are not in log order).
+    episode_wait_seconds: float = Field(default=10.0, ge=0)
+    #: After llm_steer failed to answer, wait this long before asking it again (ratings
+    #: meanwhile are stored and counted once it answers).
+    llm_retry_seconds: float = Field(default=5.0, gt=0)
 
     def explicit_layers(self) -> list[int] | None:
         if not self.layers.strip():

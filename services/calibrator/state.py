@@ -143,13 +143,17 @@ class CalibratorState:
     def active_ratings(self, user: str) -> list[Rating]:
         return [self.ratings[eid] for eid in self.user_ratings.get(user, {}).values()]
 
-    def missing_projections(self, concept: str) -> list[Rating]:
+    def missing_projections(self, concept: str,
+                            among: list[Rating] | None = None) -> list[Rating]:
+        """Active ratings with no projections for the concept's current vector (only
+        those in ``among`` when given: a live rating need not scan every rating)."""
         vec = self.vectors.get(concept)
         if vec is None:
             return []
-        return [r for ids in self.user_ratings.values() for eid in ids.values()
-                if (r := self.ratings[eid]) is not None
-                and (eid, concept, vec.vector_id) not in self.projections]
+        if among is None:
+            among = [self.ratings[eid] for ids in self.user_ratings.values()
+                     for eid in ids.values()]
+        return [r for r in among if (r.event_id, concept, vec.vector_id) not in self.projections]
 
     def layers_for(self, concept: str) -> list[int]:
         vec = self.vectors[concept]

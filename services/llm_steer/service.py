@@ -25,7 +25,7 @@ from schemas.llm import (
     VectorsReply,
     VectorsRequest,
 )
-from services.llm_steer.engine import SteerEngine
+from services.llm_steer.engine import BUILTIN_DATASETS, SteerEngine
 from services.llm_steer.errors import LlmError
 from services.llm_steer.vectors import (
     DatasetError,
@@ -120,16 +120,36 @@ class LlmSteerService:
         if (req.dataset_path is None) == (req.pairs is None):
             raise ServiceError("bad_request", "train needs exactly one of dataset_path or pairs")
         if req.dataset_path is not None:
-            pairs, digest = load_dataset(Path(req.dataset_path))
-            path = req.dataset_path
+            dataset = self._served_dataset(req.dataset_path)
+            pairs, digest = load_dataset(dataset)
+            path = str(dataset)
         else:
             pairs = parse_pairs([p.model_dump() for p in req.pairs], "pairs")
-            digest, path = pairs_hash(pairs), None
+            digest, path = pairs_hash(pairs), req.dataset_name
         vector = self.engine.train(req.concept, pairs, method=req.method,
                                    position=req.token_position, pairing=req.pairing,
                                    dataset_hash=digest, dataset_path=path)
         self.bus.publish(trained_event(self.engine, vector))
         return self.engine.vector_info(vector)
+
+    def dataset_roots(self) -> list[Path]:
+        """Folders a ``dataset_path`` over the bus may name: the service's own files."""
+        return [(self.engine.common.data_dir / "datasets").resolve(),
+                BUILTIN_DATASETS.resolve()]
+
+    def _served_dataset(self, dataset_path: str) -> Path:
+        # Resolved (symlinks and '..' followed) before the check. The refusal is the same
+        # for every outside path, so a client learns nothing about the files there.
+        try:
+            path = Path(dataset_path).expanduser().resolve()
+        except (OSError, RuntimeError, ValueError):
+            path = None
+        if path is None or not any(path.is_relative_to(r) for r in self.dataset_roots()):
+            raise ServiceError(
+                "path_not_allowed",
+                "dataset_path must name a file under the service's <data_dir>/datasets/ or "
+                "datasets/concepts/; send the pairs inline instead (the CLI does)")
+        return path
 
     def train_missing_builtin(self) -> None:
         """First start: train the project's concept vectors that do not exist yet."""

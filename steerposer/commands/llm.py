@@ -213,8 +213,19 @@ def cmd_vectors_train(args) -> int:
     published = False
     try:
         if backend.remote:
+            # The pairs travel inline: the service reads no client-named files (only its
+            # own data directory), and it may run on another machine anyway.
+            from schemas.llm import ContrastPairModel
+            from services.llm_steer.vectors import DatasetError, load_dataset
+            try:
+                pairs, _ = load_dataset(dataset)
+            except DatasetError as e:
+                raise CliError(str(e), 2) from None
             reply = backend.request(KEY_VECTORS, VectorsRequest(
-                action="train", concept=args.concept, dataset_path=str(dataset.resolve()),
+                action="train", concept=args.concept, dataset_name=str(dataset.resolve()),
+                pairs=[ContrastPairModel(input=p.input, compliant_continuation=p.compliant,
+                                         non_compliant_continuation=p.non_compliant)
+                       for p in pairs],
                 method=args.method, token_position=args.position, pairing=args.pairing),
                 VectorsReply, timeout=3600)
             info = reply.trained
