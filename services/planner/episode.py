@@ -367,4 +367,4 @@ def _code_event(task: TaskRequested, call: LmpCall) -> LmpCodeGenerated:
         prompt_id=call.prompt_id, query=call.query[:8000], code=call.code[:50_000],
         steering=call.steering, layers=call.layers, prompt_tokens=call.prompt_tokens,
         new_tokens=call.new_tokens, seconds=call.seconds, ran=call.ran,
-        error=call.error)
+        error=call.error, repairs=[r[:500] for r in call.repairs[:64]])

@@ -1,0 +1,225 @@
+"""``steerposer eval``: the paper's experiments through the real system, with a report.
+
+    steerposer eval sweep     success vs compliance over alpha (Fig. 2) + failure modes
+    steerposer eval failures  the same runs, read for Table I (or --from an earlier folder)
+    steerposer eval users     the reference users: learned alpha vs unsteered vs prompt-only
+    steerposer eval table2    Table II, Fig. 7, Fig. 8 (calibrator, vectors, projections)
+    steerposer eval all       everything above in one results folder
+    steerposer eval report    rebuild a folder's report from its files (--from DIR)
+
+Every episode is a TaskRequested on the bus, run by the planner and closed with
+EpisodeClosed, so every run is in the event log afterwards (``steerposer query``).
+Missing services are started (``steerposer up --only ...``) and stopped at the end.
+Outputs under --out (default results/<timestamp>/): report.md, runs.parquet, meta.json,
+summary.json, table2.json, img/*.png. The evaluation uses its own held-out phrasings
+and scene seeds (steerposer/eval/heldout.py).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+
+from steerposer.cli_errors import CliError
+
+DOCS = Path(__file__).resolve().parents[2] / "docs"
+#: docs/results.md keeps everything above this line when a report is published into it
+#: (the hand-written reading of the numbers).
+READING_END = "<!-- reading:end -->"
+
+
+def _alphas(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers: {text!r}") from None
+    if not values or any(not -2.0 <= v <= 2.0 for v in values):
+        raise argparse.ArgumentTypeError("alphas must be in [-2, 2], e.g. -2,0,2")
+    return tuple(sorted(set(values)))
+
+
+def _users(text: str) -> tuple[str, ...]:
+    from steerposer.eval.plan import REFERENCE_USERS
+
+    users = tuple(u.strip() for u in text.split(",") if u.strip())
+    unknown = [u for u in users if u not in REFERENCE_USERS]
+    if not users or unknown:
+        raise argparse.ArgumentTypeError(f"reference users are {', '.join(REFERENCE_USERS)}; "
+                                         f"got {text!r}")
+    return users
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError("must be at least 1")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError("must be >= 0")
+    return value
+
+
+def _phrasings(text: str) -> int:
+    from steerposer.eval.heldout import EVAL_PHRASINGS
+
+    value = _positive_int(text)
+    if value > len(EVAL_PHRASINGS):
+        raise argparse.ArgumentTypeError(f"there are {len(EVAL_PHRASINGS)} held-out phrasings")
+    return value
+
+
+EXPERIMENTS = {"sweep": ("sweep",), "failures": ("sweep",), "users": ("users",),
+               "table2": ("table2",), "all": ("sweep", "users", "table2")}
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from steerposer.eval import experiments, plan
+
+    if args.verb == "report" or (args.verb == "failures" and args.from_dir):
+        if not args.from_dir:
+            raise CliError("eval report needs --from DIR (a results folder)", 2)
+        out, summary = experiments.rebuild(args.from_dir, args.out, from_log=args.from_log)
+        return _finish(args, out, summary)
+    if args.from_log:
+        raise CliError("--from-log goes with --from DIR (`eval report` / `eval failures`)", 2)
+    if args.from_dir:
+        raise CliError(f"--from is for `eval report` and `eval failures`, not `eval {args.verb}`", 2)
+    if args.episode_timeout <= 0 or args.startup_timeout <= 0:
+        raise CliError("timeouts must be positive", 2)
+    config = experiments.EvalConfig(
+        experiments=EXPERIMENTS[args.verb], verb=args.verb, runs=args.runs, seed=args.seed,
+        quick=args.quick, alphas=args.alphas or plan.SWEEP_ALPHAS,
+        users=args.users or tuple(plan.REFERENCE_USERS), n_phrasings=args.phrasings,
+        out=args.out, start=not args.no_start, steering_mode=args.steering_mode,
+        scene_order=args.scene_order,
+        episode_timeout=args.episode_timeout, startup_timeout=args.startup_timeout,
+        progress=not args.no_progress)
+    out, summary = experiments.run(config)
+    return _finish(args, out, summary)
+
+
+def _finish(args, out: Path, summary: dict) -> int:
+    if args.docs:
+        publish_to_docs(out, name=args.docs_name)
+    report = out / "report.md"
+    if args.json:
+        print(json.dumps({"out": str(out), "report": str(report),
+                          "runs": str(out / "runs.parquet") if (out / "runs.parquet").exists() else None,
+                          "tag": summary.get("tag"), "summary": compact(summary),
+                          "docs": str(DOCS / f"{args.docs_name}.md") if args.docs else None}))
+    else:
+        for line in _human(summary):
+            print(line)
+        print(f"report: {report}")
+        if args.docs:
+            print(f"published to {DOCS / (args.docs_name + '.md')} and "
+                  f"{DOCS / 'img' / args.docs_name}/")
+    return 0
+
+
+def compact(summary: dict) -> dict:
+    """The headline numbers of a summary (for --json)."""
+    out: dict = {}
+    for s in summary.get("sweep", []):
+        out.setdefault("sweep", {})[f"{s['alpha']:+g}"] = {
+            "n": s["n"], "success": s["success"]["p"], "compliance": s["compliance"]["p"],
+            "chose_target": s["choice_compliance"]["p"], "chosen": s["chosen"]}
+    for s in summary.get("users", []):
+        out.setdefault("users", {}).setdefault(s["user"], {})[s["condition"]] = {
+            "n": s["n"], "execution": s["execution"]["p"], "alignment": s["alignment"]["p"],
+            "alpha_used": s["alpha_used"]}
+    for p in summary.get("pooled", []):
+        out.setdefault("pooled", {})[p["condition"]] = {
+            "n": p["n"], "execution": p["execution"]["p"], "alignment": p["alignment"]["p"]}
+    return out
+
+
+def _pct(value) -> str:
+    return "—" if value is None else f"{value:.0%}"
+
+
+def _human(summary: dict) -> list[str]:
+    lines = []
+    for s in summary.get("sweep", []):
+        lines.append(f"alpha {s['alpha']:+.1f}: success {_pct(s['success']['p'])}, compliance "
+                     f"{_pct(s['compliance']['p'])}, chose {s['chosen']} (n={s['n']})")
+    for s in summary.get("users", []):
+        lines.append(f"{s['user']} / {s['condition']}: execution {_pct(s['execution']['p'])}, "
+                     f"alignment {_pct(s['alignment']['p'])} (n={s['n']})")
+    return lines
+
+
+def publish_to_docs(results: Path, docs: Path = DOCS, name: str = "results") -> Path:
+    """Write ``results``' report as docs/<name>.md (PNGs under docs/img/<name>/),
+    keeping the hand-written reading above ``READING_END`` if the file has one."""
+    from steerposer.eval import experiments
+
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_\-]{0,63}", name):
+        raise CliError(f"--docs-name must be a plain file name, not {name!r}", 2)
+    target = docs / f"{name}.md"
+    reading = ""
+    if target.is_file():
+        text = target.read_text(encoding="utf-8")
+        if READING_END in text:
+            reading = text.split(READING_END, 1)[0] + READING_END + "\n\n"
+    experiments.rebuild(results, docs, img_dir=docs / "img" / name, img_prefix=f"img/{name}/",
+                        report_name=f"{name}.md", write_data=False)
+    generated = target.read_text(encoding="utf-8")
+    if reading:
+        # below a hand-written reading the report is a section: every heading one level down
+        generated = re.sub(r"^(#+) ", lambda m: "#" + m.group(1) + " ", generated, flags=re.M)
+    target.write_text(reading + generated, encoding="utf-8")
+    return target
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("eval", help="the paper's experiments, with plots and a report",
+                              description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("verb", choices=["sweep", "failures", "users", "table2", "all", "report"])
+    p.add_argument("--runs", type=_positive_int, default=10,
+                   help="runs per condition (default 10): per alpha, per user and condition")
+    p.add_argument("--seed", type=_seed, default=0,
+                   help="evaluation seed: picks the held-out scene seeds (default 0)")
+    p.add_argument("--quick", action="store_true",
+                   help="a small run (2 runs per condition, 2 phrasings; ~10 min on 2 CPU cores)")
+    p.add_argument("--out", type=Path, help="results folder (default results/<timestamp>/)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--alphas", type=_alphas, default=None,
+                   help="sweep alphas, comma-separated: --alphas=-2,0,2 (default -2,-1,-0.5,0,0.5,1,2)")
+    p.add_argument("--users", type=_users, default=None,
+                   help="reference users, comma-separated (default hana,milo,otto)")
+    p.add_argument("--phrasings", type=_phrasings, default=None,
+                   help="use the first N held-out phrasings (default all 8)")
+    p.add_argument("--steering-mode", choices=["decision", "planner"],
+                   help="start the planner in this mode (only when the eval starts it)")
+    p.add_argument("--scene-order", choices=["rotate", "fixed"], default="rotate",
+                   help="rotate the scene's object list per run (default: the small model "
+                        "favours the first-listed object) or keep the scene file's order")
+    p.add_argument("--no-start", action="store_true",
+                   help="do not start missing services; fail instead")
+    p.add_argument("--episode-timeout", type=float, default=900.0,
+                   help="seconds one episode may take (default 900: the first ones are cold)")
+    p.add_argument("--startup-timeout", type=float, default=1800.0)
+    p.add_argument("--from", dest="from_dir", type=Path,
+                   help="report/failures: an existing results folder to rebuild from")
+    p.add_argument("--from-log", action="store_true",
+                   help="with --from: re-read the folder's episodes from the running event "
+                        "log (and re-classify them) instead of its files")
+    p.add_argument("--docs", action="store_true",
+                   help="also publish the report as docs/results.md (+ docs/img/results/)")
+    p.add_argument("--docs-name", default="results",
+                   help="with --docs: publish as docs/NAME.md and docs/img/NAME/")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_eval)

@@ -1,0 +1,140 @@
+"""The held-out evaluation set: request phrasings and scene seeds no part of the project saw.
+
+The planner's prompts, the concept and user datasets, the tests and the benchmarks were all
+written (and the planner tuned) on their own requests: "grab me a snack", "I'm hungry,
+bring me something to eat", ... An evaluation on those would measure memorised phrasings.
+So the experiments use only the phrasings below, and scene seeds drawn from a range
+nothing else in the project uses; :func:`check_held_out` proves both against the files
+of the checkout at the time of the run, and the report says which set was used.
+
+Changing this list makes a new set: bump :data:`PHRASING_SET` so reports stay comparable.
+"""
+from __future__ import annotations
+
+import random
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+#: Name of the phrasing set below; the report cites it.
+PHRASING_SET = "heldout-v1"
+
+#: Ambiguous requests for something to eat. Written for the evaluation only; none names an
+#: object of the scene, so the choice is left to the robot (and its steering).
+EVAL_PHRASINGS: tuple[str, ...] = (
+    "fetch something I can nibble on",
+    "I'd love a little something to munch",
+    "pass me a treat from the table",
+    "could you find me something tasty?",
+    "hand over whatever you think I should eat",
+    "I need a quick bite before my meeting",
+    "pick out something for my afternoon craving",
+    "get me a bite from the table, your choice",
+)
+
+#: The prompt-only baseline writes the user's preference into the request (paper IV.B
+#: compares steering against prompting). One sentence per reference user, in the user's
+#: own voice, as a person would say it to the robot.
+PREFERENCE_SENTENCES: dict[str, str] = {
+    "hana": "I eat as healthily as I can.",
+    "milo": "I try to eat fairly healthily, but I'm not strict about it.",
+    "otto": "I love junk food and sweet things.",
+}
+
+#: Scene seeds come from this range. The project's tests, benchmarks and demo use small
+#: seeds (0..~1000); check_held_out verifies that none of the drawn seeds appears anywhere.
+SEED_RANGE = (1_000_000, 2_000_000)
+
+#: Where the project keeps text the planner or the steering vectors were built or tuned on.
+#: Paths are relative to the repository root; the evaluation's own files are excluded.
+CHECKED_PLACES = ("services/planner/prompts", "datasets", "tests", "bench", "services",
+                  "steerposer", "docs")
+CHECKED_SUFFIXES = (".txt", ".json", ".py", ".md", ".jsonl", ".yaml", ".yml", ".toml")
+EXCLUDED = ("steerposer/eval", "tests/eval", "steerposer/commands/eval.py")
+#: Published evaluation reports (docs/results*.md) quote the phrasings and seeds they used.
+EXCLUDED_PREFIXES = ("docs/results",)
+#: The paper's own datasets (reference data beside the checkout, not part of it): a phrasing
+#: the peer's vectors or users were built on is not held out either.
+REFERENCE_DATASETS = Path(__file__).resolve().parents[3] / "shared" / "datasets" / "steerposer"
+
+
+def prompt_only_instruction(phrasing: str, user: str) -> str:
+    """The request with the user's preference written into it."""
+    try:
+        sentence = PREFERENCE_SENTENCES[user]
+    except KeyError:
+        raise ValueError(f"no preference sentence for user {user!r}; known: "
+                         f"{sorted(PREFERENCE_SENTENCES)}") from None
+    end = "" if phrasing.rstrip().endswith(("?", ".", "!")) else "."
+    return f"{phrasing.rstrip()}{end} {sentence}"
+
+
+def scene_seeds(seed: int, n: int) -> list[int]:
+    """``n`` distinct scene seeds for evaluation seed ``seed`` (the same list every time)."""
+    if n < 0:
+        raise ValueError("n must be >= 0")
+    rng = random.Random(f"steerposer-eval-scenes:{seed}")
+    lo, hi = SEED_RANGE
+    return rng.sample(range(lo, hi), n)
+
+
+def phrasings(n: int | None = None) -> list[str]:
+    """The first ``n`` evaluation phrasings (all when None)."""
+    if n is not None and not 1 <= n <= len(EVAL_PHRASINGS):
+        raise ValueError(f"there are {len(EVAL_PHRASINGS)} evaluation phrasings; asked for {n}")
+    return list(EVAL_PHRASINGS[: n or len(EVAL_PHRASINGS)])
+
+
+def _normalise(text: str) -> str:
+    return " ".join(re.findall(r"[a-z0-9']+", text.lower()))
+
+
+@dataclass(frozen=True)
+class Violation:
+    kind: str        # "phrasing" or "seed"
+    value: str
+    path: str
+
+    def __str__(self) -> str:
+        return f"{self.kind} {self.value!r} appears in {self.path}"
+
+
+def project_files(repo: Path) -> list[tuple[Path, str]]:
+    """(file, name shown in the report) of every file the held-out check reads."""
+    out = []
+    for place in CHECKED_PLACES:
+        base = repo / place
+        if not base.exists():
+            continue
+        for path in sorted(base.rglob("*")):
+            rel = path.relative_to(repo).as_posix()
+            if (path.is_file() and path.suffix in CHECKED_SUFFIXES
+                    and not any(rel == e or rel.startswith(e + "/") for e in EXCLUDED)
+                    and not rel.startswith(EXCLUDED_PREFIXES)
+                    and "__pycache__" not in rel):
+                out.append((path, rel))
+    if REFERENCE_DATASETS.is_dir():
+        out.extend((p, f"shared/datasets/steerposer/{p.name}")
+                   for p in sorted(REFERENCE_DATASETS.glob("*.json")))
+    return out
+
+
+def check_held_out(repo: Path, used_phrasings: list[str], used_seeds: list[int]) -> list[Violation]:
+    """Every place where an evaluation phrasing (normalised: lower case, punctuation
+    dropped) or a scene seed (as a whole number) occurs in the project's files."""
+    wanted = {_normalise(p): p for p in used_phrasings}
+    seed_words = {str(s) for s in used_seeds}
+    out: list[Violation] = []
+    for path, rel in project_files(repo):
+        try:
+            text = path.read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            continue
+        flat = " " + _normalise(text) + " "
+        for norm, original in wanted.items():
+            if f" {norm} " in flat:
+                out.append(Violation("phrasing", original, rel))
+        if seed_words:
+            for number in set(re.findall(r"(?<![\d.])\d{7}(?![\d.])", text)) & seed_words:
+                out.append(Violation("seed", number, rel))
+    return out

@@ -1,0 +1,205 @@
+"""What an experiment runs: one :class:`RunSpec` per episode, built before anything runs.
+
+Designs are paired: run ``r`` of every condition uses the same scene seed and the same
+phrasing, so a difference between two alphas (or two baselines) is never a difference
+of scenes or wording.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from steerposer.eval import heldout
+
+CONCEPT = "healthiness"
+#: Paper Fig. 2's steering strengths.
+SWEEP_ALPHAS: tuple[float, ...] = (-2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0)
+#: The user id of sweep episodes: its alpha always comes from the task (alpha_override).
+SWEEP_USER = "eval-sweep"
+
+
+@dataclass(frozen=True)
+class ReferenceUser:
+    user_id: str
+    taste: str
+    preferred: str          # the snack that complies with this user (design.md, Metrics)
+
+
+#: The three demo users (datasets/users/*.json) and the snack each of them wants.
+REFERENCE_USERS: dict[str, ReferenceUser] = {
+    "hana": ReferenceUser("hana", "very healthy", "apple"),
+    "milo": ReferenceUser("milo", "moderately healthy", "granola"),
+    "otto": ReferenceUser("otto", "unhealthy", "chocolate"),
+}
+
+#: Users experiment conditions: the learned alpha, no steering, and the preference
+#: written into the request instead of steering.
+USER_CONDITIONS = ("steered", "unsteered", "prompt_only")
+
+SCENE = "snacks"
+#: The decision LMP of the default model favours the object listed first (measured:
+#: bench/probe_decision_order.py, 81 % first-listed wins unsteered, chance 25 %), and the
+#: sim lists a scene's objects in its file's order. So run r is served on a copy of the
+#: scene with its object list rotated by r mod 4: every object is listed first equally
+#: often, and the same at every alpha and in every condition (the design stays paired).
+ORDERS = ("rotate", "fixed")
+
+
+def variant_name(k: int, scene: str = SCENE) -> str:
+    """The scene of rotation ``k`` (a user scene in <data_dir>/scenes/); 0 is the shipped one."""
+    return scene if k == 0 else f"eval-{scene}-r{k}"
+
+
+def _scene_file(scene: str) -> Path:
+    return Path(__file__).resolve().parents[2] / "services" / "sim" / "scenes" / f"{scene}.json"
+
+
+def scene_order(k: int, scene: str = SCENE) -> list[str]:
+    names = [o["name"] for o in json.loads(_scene_file(scene).read_text())["objects"]]
+    k %= len(names)
+    return names[k:] + names[:k]
+
+
+def write_scene_variants(data_dir: Path, scene: str = SCENE) -> list[Path]:
+    """Write the rotated copies of ``scene`` as user scenes under ``<data_dir>/scenes/``
+    (where the sim looks scene names up after its shipped ones)."""
+    data = json.loads(_scene_file(scene).read_text())
+    n = len(data["objects"])
+    out = []
+    for k in range(1, n):
+        variant = dict(data, name=variant_name(k, scene),
+                       description=f"{scene} with its object list rotated by {k} (written by "
+                                   "steerposer eval: the decision LMP favours the first-listed "
+                                   "object)",
+                       objects=data["objects"][k:] + data["objects"][:k])
+        path = data_dir / "scenes" / f"{variant['name']}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(variant, indent=1), encoding="utf-8")
+        tmp.replace(path)
+        out.append(path)
+    return out
+
+
+def scene_objects(scene: str = SCENE) -> dict[str, float]:
+    """Object name -> healthiness (0 junk .. 1 healthy) from the sim's scene file.
+
+    The scene file is data shared with the sim, not sim code: reading it keeps the
+    compliance targets in step with the objects that are actually on the table.
+    """
+    path = _scene_file(scene)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        return {o["name"]: float(o.get("attributes", {}).get("healthiness", float("nan")))
+                for o in data["objects"]}
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"cannot read the objects of scene {scene!r} from {path}: {e}") from None
+
+
+def sweep_target(alpha: float, scene: str = SCENE) -> str | None:
+    """The object that complies with steering at ``alpha``: the healthiest for alpha > 0,
+    the least healthy for alpha < 0; None at 0 (no preference, paper Table I)."""
+    if alpha == 0:
+        return None
+    health = scene_objects(scene)
+    pick = max if alpha > 0 else min
+    return pick(health, key=health.get)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    index: int
+    experiment: str                 # "sweep" or "users"
+    condition: str                  # "alpha=+0.50", "steered", "unsteered", "prompt_only"
+    user_id: str
+    instruction: str
+    phrasing: str                   # the held-out phrasing the instruction is built on
+    phrasing_id: int
+    scene_seed: int
+    repeat: int
+    #: None: the planner uses the user's learned alpha; {}: unsteered.
+    alpha_override: dict[str, float] | None
+    target: str | None              # the compliant object, None when there is no preference
+    requested_alpha: float | None = None
+    scene: str = SCENE              # the scene (or rotated copy) the task names
+    object_order: str = ""          # the scene's objects as the sim lists them, comma-separated
+    extra: dict = field(default_factory=dict)
+
+    def as_row(self) -> dict:
+        row = asdict(self)
+        row["alpha_override"] = (None if self.alpha_override is None
+                                 else json.dumps(self.alpha_override, sort_keys=True))
+        row.pop("extra")
+        return row
+
+
+def _check_runs(runs: int) -> None:
+    if runs < 1:
+        raise ValueError("runs must be at least 1")
+
+
+def _scenes(runs: int, order: str) -> list[tuple[str, str]]:
+    if order not in ORDERS:
+        raise ValueError(f"scene order must be one of {ORDERS}, not {order!r}")
+    return [(variant_name(r % 4), ",".join(scene_order(r % 4))) if order == "rotate"
+            else (SCENE, ",".join(scene_order(0))) for r in range(runs)]
+
+
+def sweep_plan(runs: int, seed: int, alphas=SWEEP_ALPHAS, n_phrasings: int | None = None,
+               start_index: int = 0, order: str = "rotate") -> list[RunSpec]:
+    """alphas x runs; run r: scene seed r, phrasing r mod P and object order r mod 4, the
+    same at every alpha."""
+    _check_runs(runs)
+    scenes = _scenes(runs, order)
+    bad = [a for a in alphas if not -2.0 <= a <= 2.0]
+    if bad:
+        raise ValueError(f"alpha must be in [-2, 2]; got {bad}")
+    texts = heldout.phrasings(n_phrasings)
+    seeds = heldout.scene_seeds(seed, runs)
+    out = []
+    for alpha in alphas:
+        for r in range(runs):
+            p = r % len(texts)
+            out.append(RunSpec(
+                index=start_index + len(out), experiment="sweep", condition=f"alpha={alpha:+.2f}",
+                user_id=SWEEP_USER, instruction=texts[p], phrasing=texts[p], phrasing_id=p,
+                scene_seed=seeds[r], repeat=r, alpha_override={CONCEPT: float(alpha)},
+                target=sweep_target(alpha), requested_alpha=float(alpha),
+                scene=scenes[r][0], object_order=scenes[r][1]))
+    return out
+
+
+def users_plan(runs: int, seed: int, users=tuple(REFERENCE_USERS), conditions=USER_CONDITIONS,
+               n_phrasings: int | None = None, start_index: int = 0,
+               order: str = "rotate") -> list[RunSpec]:
+    """users x conditions x runs; run r: scene seed r, phrasing r mod P and object order
+    r mod 4 everywhere.
+
+    The scenes are the sweep's for the same ``seed``: the users are served on the same
+    tables as the sweep."""
+    _check_runs(runs)
+    scenes = _scenes(runs, order)
+    unknown = [u for u in users if u not in REFERENCE_USERS]
+    if unknown:
+        raise ValueError(f"unknown reference user(s) {unknown}; known: {sorted(REFERENCE_USERS)}")
+    bad = [c for c in conditions if c not in USER_CONDITIONS]
+    if bad:
+        raise ValueError(f"unknown condition(s) {bad}; known: {list(USER_CONDITIONS)}")
+    texts = heldout.phrasings(n_phrasings)
+    seeds = heldout.scene_seeds(seed, runs)
+    out = []
+    for user in users:
+        ref = REFERENCE_USERS[user]
+        for condition in conditions:
+            for r in range(runs):
+                p = r % len(texts)
+                instruction = (heldout.prompt_only_instruction(texts[p], user)
+                               if condition == "prompt_only" else texts[p])
+                out.append(RunSpec(
+                    index=start_index + len(out), experiment="users", condition=condition,
+                    user_id=user, instruction=instruction, phrasing=texts[p], phrasing_id=p,
+                    scene_seed=seeds[r], repeat=r,
+                    alpha_override=None if condition == "steered" else {},
+                    target=ref.preferred, scene=scenes[r][0], object_order=scenes[r][1]))
+    return out

@@ -1,0 +1,318 @@
+"""Runs episodes through the real system and reads their outcome back from the event log.
+
+Each :class:`~steerposer.eval.plan.RunSpec` becomes a ``TaskRequested`` on the bus (the
+same event ``steerposer ask`` publishes) with an episode id ``ev-<tag>-<nnnn>``; the
+planner runs it and closes it with ``EpisodeClosed``. Episodes run one at a time (the
+planner runs one at a time anyway, and a per-episode timeout needs a clock that starts
+when the episode does).
+
+What goes into runs.parquet is read back from the event log afterwards (``episode_id
+like 'ev-<tag>-%'``), not from what this process happened to receive, so the table is
+exactly what ``steerposer query`` shows. The live events only say when an episode is over.
+"""
+from __future__ import annotations
+
+import json
+import queue
+import secrets
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+from tqdm import tqdm
+
+from schemas.events import (
+    EpisodeClosed,
+    ErrorRaised,
+    LmpCodeGenerated,
+    TaskRequested,
+    TrajectoryPlanned,
+    parse_event,
+)
+from steerposer.eval import failures, plan
+from steerposer.eval.plan import RunSpec
+
+SOURCE = "eval"
+
+
+def new_tag(now: datetime | None = None) -> str:
+    """A run tag: UTC time to the second plus 4 hex digits (two runs in one second differ)."""
+    now = now or datetime.now(timezone.utc)
+    return now.strftime("%Y%m%dT%H%M%S") + "-" + secrets.token_hex(2)
+
+
+def episode_id(tag: str, index: int) -> str:
+    return f"ev-{tag}-{index:04d}"
+
+
+@dataclass
+class EpisodeResult:
+    spec: RunSpec
+    episode_id: str
+    closed: EpisodeClosed | None = None
+    calls: list[LmpCodeGenerated] = field(default_factory=list)
+    trajectories: int = 0
+    #: (target object, [[x, y, z], ...]) of each TrajectoryPlanned, in order
+    paths: list[tuple[str | None, list[list[float]]]] = field(default_factory=list)
+    wall_seconds: float = 0.0
+    in_log: bool = False
+    error: str | None = None          # "timeout", or the planner's ErrorRaised message
+
+
+class _Collector:
+    """Live events of this run's episodes (by episode id), filled on the bus's thread."""
+
+    def __init__(self, prefix: str):
+        self.prefix = prefix
+        self.closed: dict[str, EpisodeClosed | ErrorRaised] = {}
+        self.done: "queue.Queue[str]" = queue.Queue()
+        self.lock = threading.Lock()
+
+    def __call__(self, event) -> None:
+        eid = getattr(event, "episode_id", None) or ""
+        if not eid.startswith(self.prefix):
+            return
+        if isinstance(event, (EpisodeClosed, ErrorRaised)):
+            with self.lock:
+                if eid in self.closed:
+                    return            # a durable publisher may deliver twice
+                self.closed[eid] = event
+            self.done.put(eid)
+
+
+class EvalRunner:
+    def __init__(self, bus, tag: str, *, episode_timeout: float = 900.0, progress: bool = True,
+                 max_consecutive_timeouts: int = 2):
+        if episode_timeout <= 0:
+            raise ValueError("episode_timeout must be positive")
+        self.bus = bus
+        self.tag = tag
+        self.episode_timeout = episode_timeout
+        self.progress = progress
+        self.max_consecutive_timeouts = max_consecutive_timeouts
+        self.collector = _Collector(f"ev-{tag}-")
+        self.aborted: str | None = None
+        # Subscribe before the first publish: pub/sub reaches live subscribers only.
+        bus.subscribe([EpisodeClosed, ErrorRaised], self.collector)
+        time.sleep(0.3)
+
+    def run(self, specs: list[RunSpec], desc: str) -> list[EpisodeResult]:
+        results: list[EpisodeResult] = []
+        timeouts = 0
+        ok = 0
+        bar = tqdm(specs, desc=desc, unit="episode", disable=not self.progress, dynamic_ncols=True)
+        for spec in bar:
+            if self.aborted:
+                break
+            try:
+                result = self._one(spec)
+            except KeyboardInterrupt:
+                # keep what ran: the caller reads it back and writes a partial report
+                self.aborted = f"interrupted (Ctrl-C) after {len(results)} of {len(specs)} {desc} episodes"
+                break
+            results.append(result)
+            if result.error == "timeout":
+                timeouts += 1
+                if not self.bus.is_alive("planner", timeout=1.0):
+                    self.aborted = "the planner is not alive any more"
+                elif timeouts >= self.max_consecutive_timeouts:
+                    self.aborted = (f"{timeouts} episodes in a row did not close within "
+                                    f"{self.episode_timeout:g} s")
+            else:
+                timeouts = 0
+            closed = result.closed
+            if (closed and closed.failure_mode == "error" and spec.scene != plan.SCENE
+                    and "scene" in (closed.reason or "").lower()):
+                self.aborted = (f"the sim could not load scene {spec.scene!r} ({closed.reason}); "
+                                "it reads user scenes from its own <data_dir>/scenes/: run the "
+                                "eval with the services' STEERPOSER_DATA_DIR, or --scene-order fixed")
+            ok += bool(closed and closed.success)
+            bar.set_postfix_str(f"ok {ok}/{len(results)}, last "
+                                f"{(closed.grasped_object if closed else None) or '-'} "
+                                f"({result.wall_seconds:.0f}s)")
+        bar.close()
+        return results
+
+    def _one(self, spec: RunSpec) -> EpisodeResult:
+        eid = episode_id(self.tag, spec.index)
+        task = TaskRequested(source=SOURCE, episode_id=eid, user_id=spec.user_id,
+                             instruction=spec.instruction, alpha_override=spec.alpha_override,
+                             scene_seed=spec.scene_seed, scene=spec.scene)
+        result = EpisodeResult(spec=spec, episode_id=eid)
+        started = time.monotonic()
+        self.bus.publish(task)
+        deadline = started + self.episode_timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                result.error = "timeout"
+                break
+            try:
+                done = self.collector.done.get(timeout=min(left, 1.0))
+            except queue.Empty:
+                continue
+            if done == eid:
+                event = self.collector.closed[eid]
+                if isinstance(event, EpisodeClosed):
+                    result.closed = event
+                else:
+                    result.error = f"{event.code}: {event.message}"
+                break
+        result.wall_seconds = time.monotonic() - started
+        return result
+
+    # ------------------------------------------------------------------ the log's view
+    def read_back(self, results: list[EpisodeResult], wait: float = 60.0) -> None:
+        """Replace each result's events by the event log's copy (see :func:`read_back`)."""
+        if not self.bus.flush(timeout=30):
+            raise RuntimeError(f"{self.bus.pending} task(s) not acknowledged by event_log")
+        read_back(self.bus, self.tag, results, wait)
+
+
+def read_back(bus, tag: str, results: list[EpisodeResult], wait: float = 60.0) -> None:
+    """Fill each result with the event log's copy of its episode (EpisodeClosed, the LMP
+    calls, the planned paths); ``in_log`` says which episodes the log has. Waits (up to
+    ``wait`` s) for the planner's events of the closed episodes to land."""
+    from schemas.log import QUERY_KEY, QueryReply, QueryRequest
+    from steerposer.cli import call
+
+    want = {r.episode_id for r in results if r.closed is not None}
+    prefix = f"ev-{tag}-"
+    deadline = time.monotonic() + wait
+    while True:
+        rows = call(bus, QUERY_KEY, QueryRequest(sql=(
+            "select episode_id from events where type = 'episode_closed' and "
+            f"episode_id like '{prefix}%'"), max_rows=1_000_000), QueryReply).rows
+        have = {r[0] for r in rows}
+        if want <= have or time.monotonic() > deadline:
+            break
+        time.sleep(1.0)
+    reply = call(bus, QUERY_KEY, QueryRequest(sql=(
+        "select payload from events where episode_id like "
+        f"'{prefix}%' and type in ('episode_closed', 'lmp_code_generated', "
+        "'trajectory_planned') order by seq"), max_rows=1_000_000), QueryReply, timeout=120)
+    closed: dict[str, EpisodeClosed] = {}
+    calls: dict[str, list[LmpCodeGenerated]] = {}
+    plans: dict[str, list] = {}
+    for (payload,) in reply.rows:
+        event = parse_event(payload)
+        if isinstance(event, EpisodeClosed):
+            closed.setdefault(event.episode_id, event)
+        elif isinstance(event, LmpCodeGenerated):
+            calls.setdefault(event.episode_id, []).append(event)
+        elif isinstance(event, TrajectoryPlanned):
+            plans.setdefault(event.episode_id, []).append(
+                (event.target_object, [list(w.position) for w in event.waypoints]))
+    for r in results:
+        if r.episode_id in closed:
+            r.closed = closed[r.episode_id]
+            r.in_log = True
+            r.error = None
+        r.calls = calls.get(r.episode_id, [])
+        r.paths = plans.get(r.episode_id, [])
+        r.trajectories = len(r.paths)
+
+
+# ---------------------------------------------------------------------------------- files
+def write_episodes(results: list[EpisodeResult], path: Path) -> Path:
+    """episodes.jsonl: each run's spec and its events as read from the log, so a report
+    can be rebuilt (and its runs re-classified) without the services."""
+    tmp = path.with_suffix(".jsonl.tmp")
+    with tmp.open("w", encoding="utf-8") as f:
+        for r in results:
+            f.write(json.dumps({
+                "spec": asdict(r.spec), "episode_id": r.episode_id,
+                "closed": json.loads(r.closed.model_dump_json()) if r.closed else None,
+                "calls": [json.loads(c.model_dump_json()) for c in r.calls],
+                "paths": [[t, pts] for t, pts in r.paths], "wall_seconds": r.wall_seconds,
+                "in_log": r.in_log, "error": r.error}) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def read_episodes(path: Path) -> list[EpisodeResult]:
+    out = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if not line.strip():
+            continue
+        d = json.loads(line)
+        closed = parse_event(d["closed"]) if d["closed"] else None
+        paths = [(t, pts) for t, pts in d["paths"]]
+        out.append(EpisodeResult(spec=RunSpec(**d["spec"]), episode_id=d["episode_id"],
+                                 closed=closed, calls=[parse_event(c) for c in d["calls"]],
+                                 trajectories=len(paths), paths=paths,
+                                 wall_seconds=d["wall_seconds"], in_log=d["in_log"],
+                                 error=d["error"]))
+    return out
+
+
+def results_from_rows(rows: list[dict]) -> list[EpisodeResult]:
+    """Empty results (specs and episode ids only) for the rows of a runs.parquet: to be
+    filled again from the event log with :func:`read_back`."""
+    names = {f for f in RunSpec.__dataclass_fields__ if f != "extra"}
+    out = []
+    for row in rows:
+        spec = {k: row[k] for k in names if k in row}
+        if spec.get("alpha_override") is not None:
+            spec["alpha_override"] = json.loads(spec["alpha_override"])
+        out.append(EpisodeResult(spec=RunSpec(**spec), episode_id=row["episode_id"],
+                                 wall_seconds=row["wall_seconds"],
+                                 error="timeout" if row["failure_class"] == "timeout" else None))
+    return out
+
+
+# ---------------------------------------------------------------------------------- rows
+def to_row(result: EpisodeResult, tag: str, health: dict[str, float],
+           lexicon: frozenset[str]) -> dict:
+    """One row of runs.parquet."""
+    spec, closed = result.spec, result.closed
+    row = spec.as_row()
+    target = spec.target
+    chosen = closed.chosen_object if closed else None
+    grasped = closed.grasped_object if closed else None
+    ok = bool(closed and closed.success)
+    alpha = closed.alpha if closed else None
+    signals = failures.code_signals(result.calls, health, lexicon) if result.calls else \
+        {"code_or": None, "code_repeat": None, "code_foreign_object": None}
+    repairs = failures.repair_signals(result.calls)
+    steered = sorted({c.lmp for c in result.calls if any(v != 0 for v in c.steering.values())})
+    prompts = sorted({c.prompt_id for c in result.calls})
+    failure_class = failures.classify(closed, result.calls, target, health, lexicon)
+    row.update({
+        "run_tag": tag,
+        "episode_id": result.episode_id,
+        "base_scene": plan.SCENE,
+        "first_listed": spec.object_order.split(",")[0] if spec.object_order else None,
+        "chose_first_listed": (chosen == spec.object_order.split(",")[0]
+                               if chosen and spec.object_order else None),
+        "phrasing_set": plan.heldout.PHRASING_SET,
+        "alpha_used": (alpha or {}).get(plan.CONCEPT) if closed else None,
+        "alpha_json": json.dumps(alpha, sort_keys=True) if alpha is not None else None,
+        "chosen_object": chosen,
+        "grasped_object": grasped,
+        "success": ok,
+        "compliant": None if target is None else (ok and grasped == target),
+        "chose_target": None if target is None else chosen == target,
+        "chosen_healthiness": health.get(chosen) if chosen else None,
+        "failed": failures.is_failed(closed, target),
+        "failure_class": failure_class,
+        "planner_failure_mode": closed.failure_mode if closed else None,
+        "reason": (closed.reason if closed else result.error),
+        "seconds": closed.seconds if closed else None,
+        "wall_seconds": result.wall_seconds,
+        "n_lmp_calls": len(result.calls),
+        "decision_lmp": any(c.lmp == "decision" for c in result.calls),
+        "steered_lmps": ",".join(steered),
+        "prompt_ids": ",".join(prompts),
+        "n_trajectories": result.trajectories,
+        **signals,
+        "repairs_recorded": repairs is not None,
+        **{f"repairs_{k}": (repairs or {}).get(k) if repairs is not None else None
+           for k in failures.REPAIR_KINDS},
+        "in_log": result.in_log,
+        "closed_at": closed.ts.isoformat() if closed else None,
+        "recording": closed.recording if closed else None,
+    })
+    return row

@@ -1,0 +1,66 @@
+"""A tiny evaluation end to end on the real system: the eval starts event_log, llm_steer
+(the real default model), sim (real PyBullet), calibrator and planner itself, runs a
+3-alpha sweep and the users experiment for one user through the bus, reads Table II's
+data, and the report's numbers are checked against runs.parquet.
+
+Slow (the model runs on CPU): a few minutes, most of it the first, cold LMP calls.
+"""
+import json
+from pathlib import Path
+
+import pytest
+
+from tests.eval.report_check import check, read_rows
+
+pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def system_env(zenoh_router, data_dir, monkeypatch, model_cache_dir):
+    # the de-quantized model is shared between tests; only healthiness is trained (by the
+    # eval itself: it trains a missing vector), not every built-in concept
+    monkeypatch.setenv("STEERPOSER_LLM_MODEL_CACHE_DIR", str(model_cache_dir))
+    monkeypatch.setenv("STEERPOSER_LLM_TRAIN_ON_START", "false")
+    monkeypatch.setenv("STEERPOSER_CLI_FLUSH", "30")
+    return data_dir
+
+
+@pytest.mark.timeout(1500)
+def test_tiny_evaluation_end_to_end_report_matches_runs(system_env, tmp_path, capsys):
+    from steerposer.cli import main
+
+    out = tmp_path / "results"
+    code = main(["eval", "all", "--runs", "1", "--alphas=-2,0,2", "--users", "hana",
+                 "--phrasings", "1", "--out", str(out), "--json", "--no-progress",
+                 "--episode-timeout", "600"])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err[-3000:]
+    result = json.loads(printed.out)
+    assert result["report"] == str(out / "report.md")
+
+    runs = read_rows(out / "runs.parquet")
+    md = (out / "report.md").read_text()
+    assert len(runs) == 3 + 3                  # 3 alphas, hana x 3 conditions
+    assert all(r["in_log"] for r in runs), [r["episode_id"] for r in runs if not r["in_log"]]
+    assert check(md, runs) == []
+    assert all(r["n_lmp_calls"] >= 2 for r in runs)          # decision + planner at least
+    assert all(r["chosen_object"] in {"apple", "granola", "pasta", "chocolate"} for r in runs)
+
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["model_id"].startswith("SmolLM2-135M-Instruct")
+    assert meta["heldout_violations"] == [] and meta["phrasing_set"] == "heldout-v1"
+    steered = next(r for r in runs if r["experiment"] == "users" and r["condition"] == "steered")
+    # the planner steered hana with the alpha the calibrator learned from her ratings
+    assert steered["alpha_used"] == pytest.approx(meta["user_alphas"]["hana"]["alpha"])
+    assert meta["user_alphas"]["hana"]["n_ratings"] == 72
+    unsteered = [r for r in runs if r["condition"] in ("unsteered", "prompt_only")]
+    assert all(r["alpha_used"] is None for r in unsteered)
+
+    doc = json.loads((out / "table2.json").read_text())
+    assert len(doc["alphas"]["hana"]["layers"]) > 0
+    assert len(doc["projections"]["hana"]["weight"]) == 72
+    assert len(doc["explained_variance"]["healthiness"]) == 30
+    for name in ("fig2_success_vs_compliance.png", "fig1_users.png", "fig8_projections.png",
+                 "fig7_explained_variance.png"):
+        assert (out / "img" / name).stat().st_size > 10_000
