@@ -92,6 +92,11 @@ def cmd_timing(args) -> int:
         rows.append(("cold (empty prefix cache, no LMP cache)", run_episode(cold, INSTRUCTIONS[0], 7, {})))
         for i in range(args.repeats):
             rows.append((f"warm prefix cache #{i + 1}", run_episode(cold, INSTRUCTIONS[0], 7, {})))
+        lookup = engine.settings.lookup_tokens
+        engine.settings.lookup_tokens = 0          # the same episode, one token per pass
+        no_lookup = run_episode(cold, INSTRUCTIONS[0], 7, {})
+        engine.settings.lookup_tokens = lookup
+        rows.append(("warm prefix cache, prompt lookup off", no_lookup))
         cached = make_runner(engine, world, "decision", lmp_cache=True)
         run_episode(cached, INSTRUCTIONS[0], 7, {})            # fills the LMP cache
         rows.append(("warm + LMP cache, new request (planner regenerated)",
@@ -109,6 +114,9 @@ def cmd_timing(args) -> int:
     cold_llm = rows[0][1].timings["llm"]
     warm_llm = min(r.timings["llm"] for _, r in rows[1:1 + args.repeats]) if args.repeats else cold_llm
     print(f"\nratio warm/cold LLM time: {warm_llm / cold_llm:.2f}")
+    if args.repeats:
+        print(f"ratio warm LLM time with/without prompt lookup ({lookup} tokens): "
+              f"{warm_llm / no_lookup.timings['llm']:.2f}")
     print(f"ratio warm+LMP-cache/cold total: {rows[-1][1].timings['total'] / rows[0][1].timings['total']:.2f}")
     return 0
 

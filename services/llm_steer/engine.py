@@ -73,6 +73,24 @@ LogitsProcessor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 _CHAT_SENTINEL = "\u2063STEERPOSER_USER_CONTENT\u2063"
 
 
+def _lookup_draft(context: list[int], max_ngram: int, max_tokens: int) -> list[int]:
+    """Tokens that followed the latest earlier occurrence of the context's last n-gram.
+
+    Tries the longest n-gram first; [] when none recurs (or no budget is left).
+    """
+    if max_tokens <= 0:
+        return []
+    end = len(context)
+    for n in range(min(max_ngram, end - 1), 0, -1):
+        tail = context[end - n:]
+        for start in range(end - n - 1, -1, -1):     # latest occurrence first
+            if context[start:start + n] == tail:
+                follow = context[start + n:start + n + max_tokens]
+                if follow:
+                    return follow
+    return []
+
+
 @dataclass
 class ChoiceResult:
     options: dict[str, float]
@@ -467,6 +485,13 @@ class SteerEngine:
         texts = [""] * n
         eos = self._eos_ids
         pad = tok.pad_token_id
+        if (n == 1 and temperature <= 0 and options is None and not processors
+                and self.settings.lookup_tokens > 0):
+            # Greedy, one row, nothing rewriting the scores: verifying a draft gives the
+            # same tokens as one step at a time (see _decode_with_lookup).
+            generated[0], finish[0], texts[0] = self._decode_with_lookup(
+                logits, cache, next_pos, all_ids[0].tolist(), max_new_tokens, stop, plan)
+            max_new_tokens = 0
         for step in range(max_new_tokens):
             scores = logits
             for proc in processors:
@@ -510,6 +535,75 @@ class SteerEngine:
                                   new_tokens=len(generated[i]), cached_tokens=cached,
                                   steered=steered[i]))
         return out
+
+    def _decode_with_lookup(self, logits, cache, next_pos, context: list[int],
+                            max_new_tokens: int, stop: list[str], plan: SteeringPlan
+                            ) -> tuple[list[int], str, str]:
+        """Greedy decoding of one row with prompt-lookup drafts (exact, not sampled).
+
+        After each chosen token, the longest recent n-gram of the context (prompt and
+        output) that occurred earlier proposes the tokens that followed it there. One
+        forward pass over [chosen, draft...] yields the model's own greedy pick after each
+        of them; the draft is kept up to its first disagreement, plus the model's token
+        there, and the KV cache is cropped back to what was kept. Every kept token is the
+        argmax given the tokens before it, as in one-at-a-time decoding; only the number
+        of forward passes changes. Returns (token ids, finish reason, text).
+        """
+        tok = self.lm.tokenizer
+        eos = self._eos_ids
+        k_max, n_max = self.settings.lookup_tokens, self.settings.lookup_ngram
+        generated: list[int] = []
+        pos = int(next_pos.view(-1)[0])
+        next_logits = logits[0]
+
+        def accept(t: int) -> tuple[str | None, str]:
+            """Append one token; the finish reason (or None) and the stopped text."""
+            if t in eos:
+                return "eos", ""
+            generated.append(t)
+            context.append(t)
+            if stop:
+                text = tok.decode(generated, skip_special_tokens=True)
+                cut = min((text.find(s) for s in stop if s in text), default=-1)
+                if cut >= 0:
+                    return "stop", text[:cut]
+            if len(generated) >= max_new_tokens:
+                return "length", ""
+            return None, ""
+
+        while True:
+            chosen = int(torch.argmax(next_logits))
+            reason, text = accept(chosen)
+            if reason is not None:
+                break
+            draft = _lookup_draft(context, n_max, min(k_max, max_new_tokens - len(generated)))
+            step = torch.tensor([[chosen] + draft], dtype=torch.long)
+            seen = pos                     # tokens in the cache before this pass
+            mask = torch.ones((1, seen + step.shape[1]), dtype=torch.long)
+            positions = torch.arange(pos, pos + step.shape[1]).unsqueeze(0)
+            out, cache = self._forward(step, mask, positions, cache, plan,
+                                       logits_last_only=not draft)
+            out = out[0].float()
+            picks = torch.argmax(out, dim=-1).tolist()
+            kept = 0
+            for d, p in zip(draft, picks):
+                if d != p:
+                    break
+                reason, text = accept(d)
+                kept += 1
+                if reason is not None:
+                    break
+            if reason is not None:
+                break
+            pos += 1 + kept
+            next_logits = out[kept] if draft else out[-1]
+            if draft and kept < len(draft):
+                # Drop the rejected draft's keys and values. A negative count means "remove
+                # this many" in every transformers version (5.x accepts only that form).
+                cache.crop(-(len(draft) - kept))
+        if reason != "stop":
+            text = tok.decode(generated, skip_special_tokens=True)
+        return generated, reason, text
 
     def _constrain_to_options(self, scores, generated, option_ids):
         masked = torch.full_like(scores, -math.inf)

@@ -55,6 +55,14 @@ class LlmSteerSettings(BaseSettings):
     builtin_token_position: str = "mean_continuation"
     #: torch intra-op threads; 0 leaves torch's default.
     threads: int = Field(default=0, ge=0)
+    #: Prompt-lookup decoding (greedy, one row, no options/processors): up to this many
+    #: tokens copied from the prompt where its last n-gram recurs are checked in one
+    #: forward pass. LMP code mostly repeats its few-shot examples, and on CPU one pass
+    #: is bound by reading the weights (~50 ms on the default model), so a pass over 17
+    #: tokens costs about two of one. 0 turns it off (docs/benchmarks.md, "planner").
+    lookup_tokens: int = Field(default=16, ge=0, le=64)
+    #: Longest n-gram matched against the prompt for a lookup draft (tries n..1).
+    lookup_ngram: int = Field(default=5, ge=1, le=8)
 
     @field_validator("builtin_token_position")
     @classmethod

@@ -263,3 +263,40 @@ def test_bad_input_gives_clear_errors(engine, call, code):
     assert info.value.code == code and str(info.value)
     # The engine keeps working afterwards.
     assert engine.generate(["Hello"], None, max_new_tokens=2)[0].new_tokens >= 1
+
+
+def test_prompt_lookup_decoding_equals_one_token_at_a_time(engine, monkeypatch):
+    """Greedy output with lookup drafts is token for token the stepwise output, in fewer
+    forward passes on code that repeats its examples (the planner's LMP prompts)."""
+    prefix = "".join(f"# pick up the {o}\nmovable = parse_query_obj('{o}')\n"
+                     f"affordance_map = get_affordance_map('a point at the center of {o}')\n"
+                     f"execute(movable, affordance_map=affordance_map)\n# done\n\n"
+                     for o in ("apple", "bowl", "cup"))
+    cases = [dict(prompts=["# pick up the granola\n"], prefix=prefix, stop=["\n# done"]),
+             dict(prompts=["# pick up the pasta\n"], prefix=prefix, steering=Steering(alpha={H: 1.5})),
+             dict(prompts=["Count: one, two, three, four,"], stop=["ten"])]
+    passes, ratios = [], []
+    real_forward = engine._forward
+
+    def counting(*a, **kw):
+        passes[-1] += 1
+        return real_forward(*a, **kw)
+
+    monkeypatch.setattr(engine, "_forward", counting)
+    for case in cases:
+        kw = dict(case, max_new_tokens=40)
+        prompts, steering = kw.pop("prompts"), kw.pop("steering", None)
+        results = {}
+        for lookup in (0, 16):
+            monkeypatch.setattr(engine.settings, "lookup_tokens", lookup)
+            passes.append(0)
+            g = engine.generate(prompts, steering, use_prefix_cache=False, **kw)[0]
+            results[lookup] = (g, passes[-1])
+        (plain, plain_passes), (fast, fast_passes) = results[0], results[16]
+        assert (fast.text, fast.finish_reason, fast.new_tokens) == \
+            (plain.text, plain.finish_reason, plain.new_tokens), case
+        assert plain.new_tokens >= 5
+        assert fast_passes <= plain_passes
+        ratios.append(fast_passes / plain_passes)
+    # The code cases copy most of each line from the examples: far fewer passes.
+    assert ratios[0] < 0.6 and ratios[1] < 0.6, ratios
