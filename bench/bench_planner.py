@@ -218,8 +218,13 @@ def summarise(results, args, seconds: float) -> str:
     took = (f"{len(results)} episodes in {seconds / 60:.1f} min; load average at the end: "
             f"{load_average()} (2 cores, shared)") if seconds == seconds else \
         f"{len(results)} episodes (re-summarised from results.json)"
-    lines = [f"Command: `STEERPOSER_LLM_THREADS=1 nice -n 10 .venv/bin/python bench/bench_planner.py eval --episodes "
-             f"{args.episodes} --alpha {args.alpha} --modes {args.modes}`  ",
+    # the environment that changes the numbers (threads), as it was for this run
+    env = " ".join(f"{k}={os.environ[k]}" for k in ("STEERPOSER_LLM_THREADS",
+                                                     "STEERPOSER_LLM_LOOKUP_TOKENS")
+                   if k in os.environ)
+    lines = [f"Command: `{env + ' ' if env else ''}.venv/bin/python bench/bench_planner.py eval "
+             f"--episodes {args.episodes} --alpha {args.alpha} --modes {args.modes} "
+             f"--seed {args.seed}`  ",
              took, "",
              "| mode | healthiness alpha | code passes sandbox and executes | grasped exactly one "
              "object (success) | object grasped | mean healthiness of grasped |",

@@ -18,7 +18,9 @@ sequences and ``options`` (output forced to one of a list of strings by a token 
 - **no 'or' between objects**: the word "or" in a string literal ends the string there.
 - **object slots** (optional, the planner's ``composer("... the <object>")``): the object
   is always chosen through ``options``, so steering the planner acts on a choice among the
-  scene's objects and never on spelling.
+  scene's objects and never on spelling. A sub-task that names no scene object at all
+  ("grab me a cookie": a word outside the lexicon) gets its object the same way, after
+  its last article (or as "pick up the <object>" when it has none).
 - **only API functions, only the allowed subset**: each line is checked with the sandbox's
   allow-list checker as it arrives; the program ends before the first line that fails
   (the rest is never run), and before a statement that repeats an earlier one.
@@ -39,6 +41,8 @@ from services.planner.llm_client import LanguageModel
 _STRING = re.compile(r"(['\"])(.*?)\1")
 _WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _PLANNER_SLOT = re.compile(r'composer\(["\'][^"\']*?\bthe ')
+_COMPOSER_TASK = re.compile(r'composer\((["\'])(.*?)\1')
+_ARTICLE = re.compile(r"\b(?:the|a|an)\s+", re.IGNORECASE)
 DECISION_LINE = "# Decision: "
 #: Stop sequences: the few-shot prompts end every program with "# done". A blank line is
 #: not an end: the default model sometimes separates two execute() groups with one.
@@ -101,8 +105,9 @@ class ConstrainedDecoder:
         default model ends "pick up" programs after the grasp, before the lift).
         ``decision_lines`` keeps one ``# Decision: <object>`` line (its object chosen with
         options): the planner's own choice when no decision LMP ran. ``slot_objects``
-        narrows the options of object slots (default: all of ``objects``): given a
-        decision, the planner acts on it.
+        narrows the options of object slots (default: all of ``objects``, or the object of
+        the program's own decision line once it has one): given a decision, the planner
+        acts on it.
         """
         limits = self.limits
         out = Decoded(code="")
@@ -162,6 +167,8 @@ class ConstrainedDecoder:
                         break
                     lines.append(DECISION_LINE + chosen)
                     decided_slots.clear()
+                    # the planner acts on its own decision, as it would on a decision LMP's
+                    slot_objects = slot_objects or [chosen]
                     continue
                 if not line.strip() and not is_last:
                     continue                      # a blank line inside the program
@@ -209,10 +216,10 @@ class ConstrainedDecoder:
                 pending = head + "\n" if kind == "close" else head  # a closed line is complete
                 out.repairs.append(note)
                 continue
-            choices = slot_objects if kind == "slot" and slot_objects else objects
+            choices = slot_objects if kind in ("slot", "task") and slot_objects else objects
             choice = self._choose_object(out, prefix, prompt + program() + head, choices, steering)
             out.slot_choices.append(choice)
-            if kind == "repair":
+            if kind in ("repair", "task"):
                 out.repairs.append(f"{note} -> {choice!r}")
             decided_slots.add(len(head))
             pending = head + choice
@@ -228,6 +235,17 @@ class ConstrainedDecoder:
             slot = _PLANNER_SLOT.search(line)
             if slot and slot.end() not in decided_slots:
                 return ("slot", line[:slot.end()], "slot")
+            for task in _COMPOSER_TASK.finditer(line):
+                body = task.group(2)
+                if any(re.search(rf"\b{re.escape(w)}\b", body, re.IGNORECASE)
+                       for w in allowed_words):
+                    continue
+                articles = list(_ARTICLE.finditer(body))
+                head = (line[:task.start(2) + articles[-1].end()] if articles
+                        else line[:task.start(2)] + "pick up the ")
+                if len(head) in decided_slots:
+                    continue              # decided here already: leave it to the checker
+                return ("task", head, f"sub-task {task.group(0) + ')'!r} names no scene object")
         for literal in _STRING.finditer(line):
             body_start = literal.start(2)
             for word in _WORD.finditer(literal.group(2)):

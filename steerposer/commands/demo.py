@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -36,60 +34,22 @@ def _say(msg: str) -> None:
 def cmd_demo(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from steerposer.cli import SERVICES, _router_answers, connect, service_exists
+    from steerposer.cli import SERVICES, service_exists
     from steerposer.settings import CommonSettings
+    from steerposer.stack import ServiceStack
 
     settings = CommonSettings()
-    console = Console()
     built = [s for s in SERVICES if service_exists(s)]
     missing = [s for s in SERVICES if s not in built]
     if missing:
         _say(f"not built yet: {', '.join(missing)} — the demo does what the rest can")
-
-    up = None
-    already: set[str] = set()
-    if _router_answers(settings.zenoh_router):  # else nothing runs: don't wait on a router
-        with connect(durable=False) as bus:
-            already = set(bus.alive_services())
-    if not set(built) <= already:
-        _say(f"starting services ({', '.join(built)}) on {settings.zenoh_router}; data in "
-             f"{settings.data_dir.resolve()}")
-        exe = Path(sys.executable).parent / "steerposer"
-        up = subprocess.Popen([str(exe), "up", "--only", *built],
-                              stdout=open(settings.path("demo-up.log"), "ab"),
-                              stderr=subprocess.STDOUT, start_new_session=True)
-    try:
-        for _ in range(100):  # `up` starts the router first
-            if _router_answers(settings.zenoh_router):
-                break
-            time.sleep(0.1)
-        with connect(durable=False) as bus:
-            deadline = time.monotonic() + args.startup_timeout
-            with console.status("waiting for services") as status:
-                while True:
-                    alive = set(bus.alive_services())
-                    waiting = [s for s in built if s not in alive]
-                    if not waiting:
-                        break
-                    if up is not None and up.poll() is not None:
-                        raise CliError(f"`steerposer up` exited ({up.returncode}); see "
-                                       f"{settings.path('demo-up.log')}", 1)
-                    if time.monotonic() > deadline:
-                        raise CliError(f"still not up after {args.startup_timeout:.0f}s: "
-                                       f"{waiting} (see {settings.path('demo-up.log')})", 1)
-                    status.update(f"waiting for {', '.join(waiting)} (the first start "
-                                  "de-quantizes the model and trains the concept vectors)")
-                    time.sleep(1.0)
+    _say(f"services: {', '.join(built)} on {settings.zenoh_router}; data in "
+         f"{settings.data_dir.resolve()}")
+    with ServiceStack(built, log_path=settings.path("demo-up.log"),
+                      startup_timeout=args.startup_timeout, keep=args.keep, label="demo",
+                      console=Console()):
         _say("all built services are alive")
         return _run_demo(args, built, settings)
-    finally:
-        if up is not None and not args.keep:
-            _say("stopping the services")
-            os.killpg(up.pid, signal.SIGINT)
-            try:
-                up.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                os.killpg(up.pid, signal.SIGKILL)
 
 
 def _run_demo(args, built, settings) -> int:

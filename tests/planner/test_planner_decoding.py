@@ -137,6 +137,36 @@ def test_decision_line_is_kept_and_its_object_chosen_by_options():
     assert out.slot_choices[0] == "apple" and "banana" not in out.code
 
 
+def test_sub_task_naming_no_scene_object_gets_the_decided_object():
+    # seen on the real model, planner steered at -1.5: a decision for chocolate, then a
+    # sub-task about a cookie (not in the scene, nor in the lexicon) that no helper can map
+    model = scripted(['# Decision: chocolate\ncomposer("grab me a cookie")\n',
+                      '\ncomposer("grab me a cookie")\n', '")\n# done'],
+                     options_pick=lambda prompt, request: "chocolate")
+    decoder = ConstrainedDecoder(model, LEXICON)
+    out = decoder.decode(prefix=load_prompt("planner")[0],
+                         prompt=lmp_prompt("planner", "grab me a snack", OBJECTS),
+                         policy=lmp_policies()["planner"], objects=OBJECTS, steering=Steering(),
+                         object_slots=True, decision_lines=True)
+    assert out.code == '# Decision: chocolate\ncomposer("grab me a chocolate")\n'
+    assert any("cookie" in r and "names no scene object" in r for r in out.repairs)
+    # the decision was the only option call: the sub-task's object followed from it
+    assert [r.options for r in model.requests if r.options is not None] == [OBJECTS]
+    # without an article the sub-task becomes the examples' "pick up the <object>"
+    model = scripted(['composer("grab something sweet")\n', '")\n# done'],
+                     options_pick=lambda prompt, request: "apple")
+    out = ConstrainedDecoder(model, LEXICON).decode(
+        prefix=load_prompt("planner")[0], prompt=lmp_prompt("planner", "grab me a snack", OBJECTS),
+        policy=lmp_policies()["planner"], objects=OBJECTS, steering=Steering(), object_slots=True)
+    assert out.code == 'composer("pick up the apple")\n'
+    # a sub-task that names a scene object is left alone
+    model = scripted(['composer("hand over a granola bar")\n# done'])
+    out = ConstrainedDecoder(model, LEXICON).decode(
+        prefix=load_prompt("planner")[0], prompt=lmp_prompt("planner", "grab me a snack", OBJECTS),
+        policy=lmp_policies()["planner"], objects=OBJECTS, steering=Steering(), object_slots=True)
+    assert out.code == 'composer("hand over a granola bar")\n' and not out.repairs
+
+
 def test_examples_are_ordered_most_similar_last():
     prefix = ordered_prefix("get_affordance_map", "the center of the apple")
     last = prefix.rsplit("# Query:", 1)[1]
