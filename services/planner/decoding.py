@@ -14,7 +14,8 @@ sequences and ``options`` (output forced to one of a list of strings by a token 
 - **object names only from the scene**: every string literal is scanned; a word that names
   a known object (the prompts' and scenes' object lexicon) that is not in this scene is
   cut off and the model picks again with ``options`` = the scene's objects, under the
-  same steering; decoding then continues after the repaired name.
+  same steering; decoding then continues after the repaired name. A value-map helper
+  whose query names scene objects may name only those.
 - **no 'or' between objects**: the word "or" in a string literal ends the string there.
 - **object slots** (optional, the planner's ``composer("... the <object>")``): the object
   is always chosen through ``options``, so steering the planner acts on a choice among the
@@ -96,7 +97,8 @@ class ConstrainedDecoder:
 
     def decode(self, *, prefix: str, prompt: str, policy: CheckPolicy, objects: list[str],
                steering: Steering, object_slots: bool = False, skeleton: list[str] | None = None,
-               decision_lines: bool = False, slot_objects: list[str] | None = None) -> Decoded:
+               decision_lines: bool = False, slot_objects: list[str] | None = None,
+               literal_objects: list[str] | None = None) -> Decoded:
         """Generate a program after ``prefix + prompt``; return only lines that pass.
 
         ``skeleton`` holds how each line of the most similar example begins: when the
@@ -107,13 +109,17 @@ class ConstrainedDecoder:
         options): the planner's own choice when no decision LMP ran. ``slot_objects``
         narrows the options of object slots (default: all of ``objects``, or the object of
         the program's own decision line once it has one): given a decision, the planner
-        acts on it.
+        acts on it. ``literal_objects`` narrows the objects a string literal may name
+        (default: all of ``objects``): a value-map helper asked about "the chocolate" may
+        detect the chocolate, not the pasta beside it.
         """
         limits = self.limits
         out = Decoded(code="")
         started = time.perf_counter()
         scene_policy = policy.with_scene(objects)
-        allowed_words = {o.lower() for o in objects} | {"gripper", "table"}
+        literal_objects = [o for o in (literal_objects or ()) if o in objects] or list(objects)
+        allowed_words = {o.lower() for o in literal_objects} | {"gripper", "table"}
+        scene_words = {o.lower() for o in objects}
         lines: list[str] = []
         pending = ""                 # the current line's text that is already decided
         decided_slots: set[int] = set()   # lengths of line heads whose slot is decided
@@ -132,6 +138,8 @@ class ConstrainedDecoder:
                 forced += 1
                 opener = skeleton[statements]
                 if not opener.endswith(("'", '"', "(")):
+                    if _repeats(opener, lines):   # the program has it already: it is done
+                        return ("end", "end")
                     opener += "\n"           # a whole line: it is complete
                 return ("open", opener, f"line {statements + 1} started with {opener!r}")
             return ("end", "end")
@@ -175,7 +183,8 @@ class ConstrainedDecoder:
                 if not line.strip() or line.lstrip().startswith("#"):
                     action = end_or_continue()
                     break
-                repair = self._find_repair(line, allowed_words, object_slots, decided_slots)
+                repair = self._find_repair(line, allowed_words, object_slots, decided_slots,
+                                           scene_words)
                 if repair is not None:
                     action = repair
                     break
@@ -216,7 +225,8 @@ class ConstrainedDecoder:
                 pending = head + "\n" if kind == "close" else head  # a closed line is complete
                 out.repairs.append(note)
                 continue
-            choices = slot_objects if kind in ("slot", "task") and slot_objects else objects
+            choices = (slot_objects if kind in ("slot", "task") and slot_objects
+                       else literal_objects)
             choice = self._choose_object(out, prefix, prompt + program() + head, choices, steering)
             out.slot_choices.append(choice)
             if kind in ("repair", "task"):
@@ -229,7 +239,7 @@ class ConstrainedDecoder:
 
     # ------------------------------------------------------------------ helpers
     def _find_repair(self, line: str, allowed_words: set[str], object_slots: bool,
-                     decided_slots: set[int]):
+                     decided_slots: set[int], scene_words: set[str] = frozenset()):
         """The first place in ``line`` the constraints change, or None if it is fine."""
         if object_slots:
             slot = _PLANNER_SLOT.search(line)
@@ -256,7 +266,9 @@ class ConstrainedDecoder:
                     head = line[:at].rstrip() + quote + ")"
                     return ("close", head, f"cut 'or' in {literal.group(0)!r}")
                 if token in self.lexicon and token not in allowed_words:
-                    return ("repair", line[:at], f"object {word.group(0)!r} is not in the scene")
+                    why = ("is not named by the query" if token in scene_words
+                           else "is not in the scene")
+                    return ("repair", line[:at], f"object {word.group(0)!r} {why}")
         return None
 
     def _generate(self, out: Decoded, prefix: str, prompt: str, steering: Steering, **kw):

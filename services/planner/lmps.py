@@ -111,33 +111,65 @@ def ordered_prefix(lmp: str, query: str) -> str:
     return header + "".join(examples[i] for i in ranked)
 
 
-def line_opener(line: str, lexicon: frozenset[str]) -> str | None:
+def line_opener(line: str, lexicon: frozenset[str], allowed: frozenset[str] = frozenset()
+                ) -> str | None:
     """How a line begins, up to where the scene decides: through the first quote, or the
-    whole line when it names no object; None when even the opener names an object."""
+    whole line when it names no object; None when even the opener names an object (other
+    than one in ``allowed``)."""
     quote = min((i for i in (line.find("'"), line.find('"')) if i >= 0), default=-1)
     opener = line[:quote + 1] if quote >= 0 else line
-    if _words(opener, ()) & lexicon:
+    if (_words(opener, ()) & lexicon) - allowed:
         if quote >= 0:
             return None
         cut = line.find("(")
         opener = line[:cut + 1] if cut >= 0 else ""
-        if not opener or _words(opener, ()) & lexicon:
+        if not opener or (_words(opener, ()) & lexicon) - allowed:
             return None
     return opener
 
 
-def example_skeleton(prefix: str) -> list[str]:
+def _example_object_map(example_query: str, query: str, objects, lexicon) -> dict[str, str]:
+    """{example's object: this query's object} when each query names exactly one object.
+
+    "open everywhere except 1cm around the mug" (the example) and "... the chocolate"
+    (the query, chocolate in the scene) give {"mug": "chocolate"}: the example's
+    ``mug = detect('mug')`` then opens this program as ``chocolate = detect('``.
+    """
+    scene = {o.lower() for o in objects}
+    theirs = [w for w in _WORDS.findall(example_query.lower()) if w in lexicon]
+    ours = [w for w in _WORDS.findall(query.lower()) if w in scene]
+    if len(set(theirs)) == 1 and len(set(ours)) == 1:
+        return {theirs[0]: ours[0]}
+    return {}
+
+
+def _named_objects(query: str, objects) -> list[str]:
+    """The scene objects a query names, in scene order ("around the chocolate": chocolate)."""
+    words = set(_WORDS.findall(query.lower()))
+    return [o for o in objects if set(_WORDS.findall(o.lower())) <= words]
+
+
+def example_skeleton(prefix: str, query: str | None = None, objects=()) -> list[str]:
     """Openers of the code lines of the prompt's last (most similar) example, up to the
-    first line whose opener would name an example object."""
-    last = prefix.rsplit("# Query:", 1)[-1].split("\n")[1:]
+    first line whose opener would name an example object.
+
+    Given this call's ``query`` and scene ``objects``, the example's one object is read
+    as this query's one object first, so an opener such as ``mug = detect('`` is not a
+    dead end (the default model sometimes writes only a comment for a helper query)."""
+    example = prefix.rsplit("# Query:", 1)[-1].split("\n")
+    last = example[1:]
     lexicon = object_lexicon()
+    mapping = _example_object_map(example[0], query, objects, lexicon) if query else {}
+    allowed = frozenset(mapping.values())
     out = []
     for line in last:
         if line.startswith("#"):
             if line.startswith("# done"):
                 break
             continue
-        opener = line_opener(line, lexicon)
+        for theirs, ours in mapping.items():
+            line = re.sub(rf"\b{re.escape(theirs)}\b", ours, line)
+        opener = line_opener(line, lexicon, allowed)
         if opener is None:
             break
         out.append(opener)
@@ -240,9 +272,10 @@ class LmpRuntime:
             prefix=prefix, prompt=lmp_prompt(lmp, query, objects, decision),
             policy=self.policies[lmp], objects=objects, steering=steering,
             object_slots=(lmp == "planner" and self.planner_object_slots),
-            skeleton=example_skeleton(prefix),
+            skeleton=example_skeleton(prefix, query, objects),
             decision_lines=(lmp == "planner" and decision is None),
-            slot_objects=[decision] if decision in objects else None)
+            slot_objects=[decision] if decision in objects else None,
+            literal_objects=(_named_objects(query, objects) if lmp in MAP_LMPS else None))
         call = LmpCall(lmp=lmp, prompt_id=prompt_id, query=query, code=decoded.code,
                        steering=dict(steering.alpha), layers=list(steering.layers or []),
                        prompt_tokens=decoded.prompt_tokens, new_tokens=decoded.new_tokens,

@@ -59,7 +59,8 @@ _QUOTED = re.compile(r"'([^'\n]*)'|\"([^\"\n]*)\"")
 #: Kinds of decoder repairs, matched on the planner's repair notes.
 REPAIR_KINDS = {
     "or_cut": re.compile(r"^cut 'or'"),
-    "object_replaced": re.compile(r"is not in the scene"),
+    "object_replaced": re.compile(r"is not in the scene|names no scene object"),
+    "object_narrowed": re.compile(r"is not named by the query"),
     "repeat_dropped": re.compile(r"^dropped repeated line"),
     "line_dropped": re.compile(r"^dropped line"),
     "skeleton_continued": re.compile(r"started with"),

@@ -29,6 +29,7 @@ FIGURES = {
 SIGNALS = [("code_or", "'or' in code"), ("code_repeat", "repeated call in code"),
            ("code_foreign_object", "object not on the table in code")]
 REPAIRS = [("repairs_or_cut", "'or' cut"), ("repairs_object_replaced", "object replaced"),
+           ("repairs_object_narrowed", "object narrowed to the query's"),
            ("repairs_repeat_dropped", "repeat dropped"), ("repairs_line_dropped", "line dropped"),
            ("repairs_skeleton_continued", "continued along the example")]
 PEER_ROWS = [("VoxPoser (peer, published)", "90%", "28%"),

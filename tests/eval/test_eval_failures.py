@@ -109,9 +109,12 @@ def test_repair_signals_count_each_kind_and_none_when_unrecorded():
     assert failures.repair_signals(OK_CODE) is None
     calls = [code("x", repairs=["cut 'or' in \"'apple or pasta'\"",
                                 "object 'mug' is not in the scene -> 'apple'",
+                                "sub-task 'composer(\"get a cookie\")' names no scene object -> 'apple'",
+                                "object 'pasta' is not named by the query -> 'apple'",
                                 "dropped repeated line 'f()'", "dropped line 'import os': import",
                                 "line 2 started with 'execute('"]),
              code("y", repairs=["cut 'or' in 'a or b'"])]
-    assert failures.repair_signals(calls) == {"or_cut": 2, "object_replaced": 1, "repeat_dropped": 1,
+    assert failures.repair_signals(calls) == {"or_cut": 2, "object_replaced": 2, "object_narrowed": 1,
+                                              "repeat_dropped": 1,
                                               "line_dropped": 1, "skeleton_continued": 1}
     assert failures.repair_signals([code("x", repairs=[])]) == {k: 0 for k in failures.REPAIR_KINDS}

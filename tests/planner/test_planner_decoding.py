@@ -106,6 +106,35 @@ def test_skeletons_are_taken_from_the_most_similar_example():
     assert skeleton.count("execute(movable, affordance_map=affordance_map, gripper_map=gripper_map)") == 2
     # an opener that would name an example object is never forced
     assert example_skeleton(ordered_prefix("get_affordance_map", "the center of the apple")) == []
+    # ... unless the example's one object reads as this query's one scene object
+    query = "open everywhere except 1cm around the chocolate"
+    skeleton = example_skeleton(ordered_prefix("get_gripper_map", query), query, OBJECTS)
+    assert skeleton == ["chocolate = detect('", "gripper_map = get_empty_gripper_map()",
+                        "set_voxel_by_radius(gripper_map, chocolate.position, 1, 0)",
+                        "ret_val = gripper_map"]
+    # no object of this scene in the query: nothing to read it as
+    assert example_skeleton(ordered_prefix("get_gripper_map", "around the mug"), "around the mug",
+                            OBJECTS) == []
+
+
+def test_helper_literals_may_name_only_the_querys_objects():
+    # seen on the real model: asked about the chocolate, get_gripper_map detected the pasta
+    model = scripted(["pasta = detect('pasta')\n", "')\ngripper_map = get_empty_gripper_map()\n"
+                      "set_voxel_by_radius(gripper_map, pasta.position, 1, 0)\n"
+                      "ret_val = gripper_map\n# done"])
+    runtime = LmpRuntime(model)
+    call = runtime.code("get_gripper_map", "open everywhere except 1cm around the chocolate",
+                        ["pasta", "chocolate", "apple", "granola"], Steering())
+    assert call.code.splitlines()[0] == "pasta = detect('chocolate')"
+    assert call.repairs == ["object 'pasta' is not named by the query -> 'chocolate'"]
+    # one object allowed: chosen without a model call
+    assert all(r.options is None for r in model.requests)
+    # the composer is not narrowed: a step may well refer to another object on the table
+    model = scripted(["movable = parse_query_obj('gripper')\n"
+                      "avoidance_map = get_avoidance_map('10cm around the apple')\n# done"])
+    call = LmpRuntime(model).code("composer", "pick up the pasta", OBJECTS, Steering())
+    assert "get_avoidance_map('10cm around the apple')" in call.code
+    assert not any("named by the query" in r for r in call.repairs)
 
 
 def test_planner_object_slots_go_through_options_with_the_steering():
