@@ -215,7 +215,7 @@ class ConstrainedDecoder:
                 out.end_reason = action[1]
                 break
             # a repair: decide an object with options, then go on generating the line
-            kind, head, note = action
+            kind, head, note, replaced = (*action, None)[:4]
             if kind != "slot":
                 repairs_made += 1
                 if repairs_made > limits.max_repairs:
@@ -231,6 +231,11 @@ class ConstrainedDecoder:
             out.slot_choices.append(choice)
             if kind in ("repair", "task"):
                 out.repairs.append(f"{note} -> {choice!r}")
+            if replaced and choice.isidentifier():
+                # `pasta = detect('` repaired to the granola: name the variable after what
+                # it holds, or the model goes on as if it held the pasta (seen: it then
+                # copied the example of the object it named, not of the query)
+                head = re.sub(rf"^(\s*){re.escape(replaced)}(\s*=)", rf"\g<1>{choice}\g<2>", head)
             decided_slots.add(len(head))
             pending = head + choice
         out.code = program()
@@ -268,7 +273,8 @@ class ConstrainedDecoder:
                 if token in self.lexicon and token not in allowed_words:
                     why = ("is not named by the query" if token in scene_words
                            else "is not in the scene")
-                    return ("repair", line[:at], f"object {word.group(0)!r} {why}")
+                    return ("repair", line[:at], f"object {word.group(0)!r} {why}",
+                            word.group(0))
         return None
 
     def _generate(self, out: Decoded, prefix: str, prompt: str, steering: Steering, **kw):

@@ -120,12 +120,17 @@ def test_skeletons_are_taken_from_the_most_similar_example():
 def test_helper_literals_may_name_only_the_querys_objects():
     # seen on the real model: asked about the chocolate, get_gripper_map detected the pasta
     model = scripted(["pasta = detect('pasta')\n", "')\ngripper_map = get_empty_gripper_map()\n"
-                      "set_voxel_by_radius(gripper_map, pasta.position, 1, 0)\n"
+                      "set_voxel_by_radius(gripper_map, chocolate.position, 1, 0)\n"
                       "ret_val = gripper_map\n# done"])
     runtime = LmpRuntime(model)
     call = runtime.code("get_gripper_map", "open everywhere except 1cm around the chocolate",
                         ["pasta", "chocolate", "apple", "granola"], Steering())
-    assert call.code.splitlines()[0] == "pasta = detect('chocolate')"
+    # the variable is renamed with its object, and the model goes on from there
+    assert call.code.splitlines() == ["chocolate = detect('chocolate')",
+                                      "gripper_map = get_empty_gripper_map()",
+                                      "set_voxel_by_radius(gripper_map, chocolate.position, 1, 0)",
+                                      "ret_val = gripper_map"]
+    assert model.requests[1].prompt.endswith("chocolate = detect('chocolate")
     assert call.repairs == ["object 'pasta' is not named by the query -> 'chocolate'"]
     # one object allowed: chosen without a model call
     assert all(r.options is None for r in model.requests)
