@@ -146,17 +146,20 @@ def _scenes(runs: int, order: str) -> list[tuple[str, str]]:
             else (SCENE, ",".join(scene_order(0))) for r in range(runs)]
 
 
+def _run_inputs(runs: int, seed: int, n_phrasings: int | None, order: str):
+    """What run r of every condition shares: (scene name, object order), phrasing, seed."""
+    _check_runs(runs)
+    return _scenes(runs, order), heldout.phrasings(n_phrasings), heldout.scene_seeds(seed, runs)
+
+
 def sweep_plan(runs: int, seed: int, alphas=SWEEP_ALPHAS, n_phrasings: int | None = None,
                start_index: int = 0, order: str = "rotate") -> list[RunSpec]:
     """alphas x runs; run r: scene seed r, phrasing r mod P and object order r mod 4, the
     same at every alpha."""
-    _check_runs(runs)
-    scenes = _scenes(runs, order)
     bad = [a for a in alphas if not -2.0 <= a <= 2.0]
     if bad:
         raise ValueError(f"alpha must be in [-2, 2]; got {bad}")
-    texts = heldout.phrasings(n_phrasings)
-    seeds = heldout.scene_seeds(seed, runs)
+    scenes, texts, seeds = _run_inputs(runs, seed, n_phrasings, order)
     out = []
     for alpha in alphas:
         for r in range(runs):
@@ -178,16 +181,13 @@ def users_plan(runs: int, seed: int, users=tuple(REFERENCE_USERS), conditions=US
 
     The scenes are the sweep's for the same ``seed``: the users are served on the same
     tables as the sweep."""
-    _check_runs(runs)
-    scenes = _scenes(runs, order)
     unknown = [u for u in users if u not in REFERENCE_USERS]
     if unknown:
         raise ValueError(f"unknown reference user(s) {unknown}; known: {sorted(REFERENCE_USERS)}")
     bad = [c for c in conditions if c not in USER_CONDITIONS]
     if bad:
         raise ValueError(f"unknown condition(s) {bad}; known: {list(USER_CONDITIONS)}")
-    texts = heldout.phrasings(n_phrasings)
-    seeds = heldout.scene_seeds(seed, runs)
+    scenes, texts, seeds = _run_inputs(runs, seed, n_phrasings, order)
     out = []
     for user in users:
         ref = REFERENCE_USERS[user]

@@ -34,6 +34,13 @@ def decode(model, lmp="composer", **kw):
                           policy=lmp_policies()[lmp], objects=OBJECTS, steering=Steering(), **kw)
 
 
+def decode_planner(model, steering=None, **kw):
+    """The planner LMP on "grab me a snack" with the scene's objects."""
+    return ConstrainedDecoder(model, LEXICON).decode(
+        prefix=load_prompt("planner")[0], prompt=lmp_prompt("planner", "grab me a snack", OBJECTS),
+        policy=lmp_policies()["planner"], objects=OBJECTS, steering=steering or Steering(), **kw)
+
+
 def test_valid_program_passes_unchanged():
     code = ("movable = parse_query_obj('gripper')\n"
             "affordance_map = get_affordance_map('the center of the apple')\n"
@@ -147,12 +154,8 @@ def test_planner_object_slots_go_through_options_with_the_steering():
     model = scripted(['composer("grasp the apple")\ncomposer("lift the apple")\n# done',
                       '")\ncomposer("lift the apple")\n# done', '")\n# done'],
                      options_pick=lambda prompt, request: next(picks))
-    decoder = ConstrainedDecoder(model, LEXICON)
     steering = Steering(alpha={"healthiness": 1.5})
-    out = decoder.decode(prefix=load_prompt("planner")[0],
-                         prompt=lmp_prompt("planner", "grab me a snack", OBJECTS),
-                         policy=lmp_policies()["planner"], objects=OBJECTS, steering=steering,
-                         object_slots=True)
+    out = decode_planner(model, steering, object_slots=True)
     assert out.code == 'composer("grasp the pasta")\ncomposer("lift the pasta")\n'
     assert out.slot_choices == ["pasta", "pasta"]
     assert all(r.steering == steering for r in model.requests)
@@ -162,11 +165,7 @@ def test_decision_line_is_kept_and_its_object_chosen_by_options():
     model = scripted(["# Decision: banana\ncomposer(\"grasp the banana\")\n",
                       '\ncomposer("grasp the apple")\n# done', '")\n# done'],
                      options_pick=lambda prompt, request: "apple")
-    decoder = ConstrainedDecoder(model, LEXICON)
-    out = decoder.decode(prefix=load_prompt("planner")[0],
-                         prompt=lmp_prompt("planner", "grab me a snack", OBJECTS),
-                         policy=lmp_policies()["planner"], objects=OBJECTS, steering=Steering(),
-                         object_slots=True, decision_lines=True)
+    out = decode_planner(model, object_slots=True, decision_lines=True)
     assert out.code.splitlines()[0] == "# Decision: apple"
     assert out.slot_choices[0] == "apple" and "banana" not in out.code
 
@@ -177,11 +176,7 @@ def test_sub_task_naming_no_scene_object_gets_the_decided_object():
     model = scripted(['# Decision: chocolate\ncomposer("grab me a cookie")\n',
                       '\ncomposer("grab me a cookie")\n', '")\n# done'],
                      options_pick=lambda prompt, request: "chocolate")
-    decoder = ConstrainedDecoder(model, LEXICON)
-    out = decoder.decode(prefix=load_prompt("planner")[0],
-                         prompt=lmp_prompt("planner", "grab me a snack", OBJECTS),
-                         policy=lmp_policies()["planner"], objects=OBJECTS, steering=Steering(),
-                         object_slots=True, decision_lines=True)
+    out = decode_planner(model, object_slots=True, decision_lines=True)
     assert out.code == '# Decision: chocolate\ncomposer("grab me a chocolate")\n'
     assert any("cookie" in r and "names no scene object" in r for r in out.repairs)
     # the decision was the only option call: the sub-task's object followed from it
@@ -189,15 +184,11 @@ def test_sub_task_naming_no_scene_object_gets_the_decided_object():
     # without an article the sub-task becomes the examples' "pick up the <object>"
     model = scripted(['composer("grab something sweet")\n', '")\n# done'],
                      options_pick=lambda prompt, request: "apple")
-    out = ConstrainedDecoder(model, LEXICON).decode(
-        prefix=load_prompt("planner")[0], prompt=lmp_prompt("planner", "grab me a snack", OBJECTS),
-        policy=lmp_policies()["planner"], objects=OBJECTS, steering=Steering(), object_slots=True)
+    out = decode_planner(model, object_slots=True)
     assert out.code == 'composer("pick up the apple")\n'
     # a sub-task that names a scene object is left alone
     model = scripted(['composer("hand over a granola bar")\n# done'])
-    out = ConstrainedDecoder(model, LEXICON).decode(
-        prefix=load_prompt("planner")[0], prompt=lmp_prompt("planner", "grab me a snack", OBJECTS),
-        policy=lmp_policies()["planner"], objects=OBJECTS, steering=Steering(), object_slots=True)
+    out = decode_planner(model, object_slots=True)
     assert out.code == 'composer("hand over a granola bar")\n' and not out.repairs
 
 
