@@ -73,6 +73,13 @@ LogitsProcessor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 _CHAT_SENTINEL = "\u2063STEERPOSER_USER_CONTENT\u2063"
 
 
+def _stopped_text(tok, generated: list[int], stop: list[str]) -> str | None:
+    """The decoded text up to the earliest stop sequence in it, or None if none occurs."""
+    text = tok.decode(generated, skip_special_tokens=True)
+    cut = min((text.find(s) for s in stop if s in text), default=-1)
+    return text[:cut] if cut >= 0 else None
+
+
 def _lookup_draft(context: list[int], max_ngram: int, max_tokens: int) -> list[int]:
     """Tokens that followed the latest earlier occurrence of the context's last n-gram.
 
@@ -512,12 +519,9 @@ class SteerEngine:
                         len(o) > len(generated[i]) and o[:len(generated[i])] == tuple(generated[i])
                         for o in option_ids):
                     finish[i] = "option"
-                if stop:
-                    text = tok.decode(generated[i], skip_special_tokens=True)
-                    cut = min((text.find(s) for s in stop if s in text), default=-1)
-                    if cut >= 0:
-                        texts[i] = text[:cut]
-                        finish[i] = "stop"
+                if stop and (stopped := _stopped_text(tok, generated[i], stop)) is not None:
+                    texts[i] = stopped
+                    finish[i] = "stop"
             if all(f is not None for f in finish) or step == max_new_tokens - 1:
                 break
             step_ids = next_tokens.view(n, 1)
@@ -547,7 +551,8 @@ class SteerEngine:
         of them; the draft is kept up to its first disagreement, plus the model's token
         there, and the KV cache is cropped back to what was kept. Every kept token is the
         argmax given the tokens before it, as in one-at-a-time decoding; only the number
-        of forward passes changes. Returns (token ids, finish reason, text).
+        of forward passes changes. Returns (token ids, finish reason, text cut at the stop
+        sequence; "" unless the reason is "stop": the caller decodes the rest).
         """
         tok = self.lm.tokenizer
         eos = self._eos_ids
@@ -562,11 +567,8 @@ class SteerEngine:
                 return "eos", ""
             generated.append(t)
             context.append(t)
-            if stop:
-                text = tok.decode(generated, skip_special_tokens=True)
-                cut = min((text.find(s) for s in stop if s in text), default=-1)
-                if cut >= 0:
-                    return "stop", text[:cut]
+            if stop and (stopped := _stopped_text(tok, generated, stop)) is not None:
+                return "stop", stopped
             if len(generated) >= max_new_tokens:
                 return "length", ""
             return None, ""
@@ -578,8 +580,7 @@ class SteerEngine:
                 break
             draft = _lookup_draft(context, n_max, min(k_max, max_new_tokens - len(generated)))
             step = torch.tensor([[chosen] + draft], dtype=torch.long)
-            seen = pos                     # tokens in the cache before this pass
-            mask = torch.ones((1, seen + step.shape[1]), dtype=torch.long)
+            mask = torch.ones((1, pos + step.shape[1]), dtype=torch.long)  # pos: cached tokens
             positions = torch.arange(pos, pos + step.shape[1]).unsqueeze(0)
             out, cache = self._forward(step, mask, positions, cache, plan,
                                        logits_last_only=not draft)
@@ -601,8 +602,6 @@ class SteerEngine:
                 # Drop the rejected draft's keys and values. A negative count means "remove
                 # this many" in every transformers version (5.x accepts only that form).
                 cache.crop(-(len(draft) - kept))
-        if reason != "stop":
-            text = tok.decode(generated, skip_special_tokens=True)
         return generated, reason, text
 
     def _constrain_to_options(self, scores, generated, option_ids):
