@@ -653,49 +653,88 @@ class SteerEngine:
                chat: bool = False, system: str | None = None, history: Sequence[ChatMessage] = (),
                prefix: str | None = None, use_prefix_cache: bool = True) -> ChoiceResult:
         """Probability of each option as the answer (length-normalised likelihood)."""
-        options = list(options)
-        if not options:
-            raise LlmError("bad_request", "choose needs at least one option")
-        if any(not o for o in options):
-            raise LlmError("bad_request", "options must be non-empty strings")
-        if len(set(options)) != len(options):
-            raise LlmError("bad_request", "options must be distinct")
-        rows = self._row_steering(steering, 1)
+        return self.choose_batch([(prompt, options, steering)], chat=chat, system=system,
+                                 history=history, prefix=prefix,
+                                 use_prefix_cache=use_prefix_cache)[0]
+
+    def choose_batch(self, rows: Sequence[tuple[str, Sequence[str], Steering | None]], *,
+                     chat: bool = False, system: str | None = None,
+                     history: Sequence[ChatMessage] = (), prefix: str | None = None,
+                     use_prefix_cache: bool = True) -> list[ChoiceResult]:
+        """:meth:`choose` for many (prompt, options, steering) rows in two forward passes.
+
+        All rows share the frame (chat/system/history/prefix) and have the same number of
+        options; each row has its own prompt, options and steering. The result of a row is
+        the same as :meth:`choose` of that row alone (left padding, positions counted over
+        real tokens), which is what lets a decision average over option orders, or a
+        calibrator scan alphas, for about the price of one call.
+        """
+        if not rows:
+            raise LlmError("bad_request", "choose needs at least one row")
+        if len(rows) > self.settings.max_batch * 4:
+            raise LlmError("batch_too_large",
+                           f"{len(rows)} rows; at most {self.settings.max_batch * 4}")
+        option_lists = [list(options) for _, options, _ in rows]
+        for options in option_lists:
+            if not options:
+                raise LlmError("bad_request", "choose needs at least one option")
+            if any(not o for o in options):
+                raise LlmError("bad_request", "options must be non-empty strings")
+            if len(set(options)) != len(options):
+                raise LlmError("bad_request", "options must be distinct")
+        k = len(option_lists[0])
+        if any(len(options) != k for options in option_lists):
+            raise LlmError("bad_request", "every row of a batch needs the same number of options")
+        steerings = [steering for _, _, steering in rows]
+        for s in steerings:
+            self.check_steering(s)
         tok = self.lm.tokenizer
-        opt_ids = [tok(o, add_special_tokens=False)["input_ids"] for o in options]
+        opt_ids = [[tok(o, add_special_tokens=False)["input_ids"] for o in options]
+                   for options in option_lists]
+        n = len(rows)
         with self.lock:
-            longest = max(len(o) for o in opt_ids)
+            longest = max(len(o) for ids_ in opt_ids for o in ids_)
             prefix_ids, row_ids, plan, cache, _, steered = self._prepare(
-                [prompt], rows, chat, system, list(history), prefix, use_prefix_cache, longest)
+                [prompt for prompt, _, _ in rows], steerings, chat, system, list(history),
+                prefix, use_prefix_cache, longest)
             last_logits, cache, mask, next_pos, _ = self._prefill(prefix_ids, row_ids, plan, cache)
-            first_lp = torch.log_softmax(last_logits[0], -1)
-            k = len(options)
+            first_lp = torch.log_softmax(last_logits, -1)          # [n, V]
             width = longest
-            pad = tok.pad_token_id
-            ids = torch.full((k, width), pad, dtype=torch.long)
-            omask = torch.zeros((k, width), dtype=torch.long)
-            for i, o in enumerate(opt_ids):
-                ids[i, :len(o)] = torch.tensor(o)
-                omask[i, :len(o)] = 1
-            totals = []
+            lp = None
             if width > 1:
+                pad = tok.pad_token_id
+                ids = torch.full((n * k, width), pad, dtype=torch.long)
+                omask = torch.zeros((n * k, width), dtype=torch.long)
+                for r in range(n):
+                    for j, o in enumerate(opt_ids[r]):
+                        ids[r * k + j, :len(o)] = torch.tensor(o)
+                        omask[r * k + j, :len(o)] = 1
                 cache.batch_repeat_interleave(k)
-                full_mask = torch.cat([mask.repeat(k, 1), omask], 1)
-                positions = next_pos.view(1, 1) + torch.arange(width).view(1, -1).expand(k, -1)
-                logits, _ = self._forward(ids, full_mask, positions, cache, plan.repeat(k),
-                                          logits_last_only=False)
+                interleave = torch.arange(n).repeat_interleave(k)
+                full_mask = torch.cat([mask.index_select(0, interleave), omask], 1)
+                positions = (next_pos.index_select(0, interleave).view(-1, 1)
+                             + torch.arange(width).view(1, -1))
+                logits, _ = self._forward(ids, full_mask, positions, cache,
+                                          plan.select(interleave), logits_last_only=False)
                 lp = torch.log_softmax(logits.float(), -1)
-            for i, o in enumerate(opt_ids):
-                total = float(first_lp[o[0]])
-                for j in range(1, len(o)):
-                    total += float(lp[i, j - 1, o[j]])
+        results = []
+        for r in range(n):
+            totals = []
+            for j, o in enumerate(opt_ids[r]):
+                total = float(first_lp[r, o[0]])
+                for t in range(1, len(o)):
+                    total += float(lp[r * k + j, t - 1, o[t]])
                 totals.append(total)
-        means = torch.tensor([t / len(o) for t, o in zip(totals, opt_ids)], dtype=torch.float64)
-        probs = torch.softmax(means, 0).tolist()
-        scores = [OptionScore(option=o, probability=p, logprob_sum=t, mean_logprob=float(m),
-                              tokens=len(ids_))
-                  for o, p, t, m, ids_ in zip(options, probs, totals, means.tolist(), opt_ids)]
-        return ChoiceResult({s.option: s.probability for s in scores}, scores, steered[0])
+            means = torch.tensor([t / len(o) for t, o in zip(totals, opt_ids[r])],
+                                 dtype=torch.float64)
+            probs = torch.softmax(means, 0).tolist()
+            scores = [OptionScore(option=o, probability=p, logprob_sum=t, mean_logprob=float(m),
+                                  tokens=len(ids_))
+                      for o, p, t, m, ids_ in zip(option_lists[r], probs, totals,
+                                                  means.tolist(), opt_ids[r])]
+            results.append(ChoiceResult({s.option: s.probability for s in scores}, scores,
+                                        steered[r]))
+        return results
 
     def loglik(self, query: str, continuation: str, steering: Steering | None = None) -> float:
         """log p(continuation | query) under a steering setting (the calibrator's check)."""
