@@ -12,11 +12,15 @@ KEY_VALIDATE = "steerposer/calibrator/validate"
 class AlphaRequest(StrictModel):
     user_id: UserId
     concept: ConceptName | None = None
+    #: a rating's event id: the reply says whether the calibrator has taken it in yet
+    rating_event_id: str | None = Field(default=None, max_length=64)
 
 
 class AlphaReply(StrictModel):
     user_id: UserId
     alphas: list[AlphaUpdated]
+    #: with ``rating_event_id``: has that rating been applied (False: still queued)
+    rating_applied: bool | None = None
 
 
 class ValidateRequest(StrictModel):

@@ -172,6 +172,14 @@ class EpisodeClosed(EventBase):
     reason: str | None = Field(default=None, max_length=4000)
     seconds: float = Field(default=0.0, ge=0)
     recording: str | None = Field(default=None, max_length=1024)
+    #: The scene as the decision saw it: its name, its objects in the order they were
+    #: listed, and the numeric attributes they carry (healthiness, eco, ...). A rating of
+    #: this episode is evidence about exactly those concepts (the calibrator's search).
+    scene: str | None = Field(default=None, max_length=128)
+    objects: list[str] = Field(default_factory=list, max_length=64)
+    attributes: list[str] = Field(default_factory=list, max_length=64)
+    #: The decision's probability per object, as it was steered.
+    decision: dict[str, float] = Field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------------
@@ -250,6 +258,34 @@ class ProjectionsComputed(EventBase):
                    second=[p.second for p in layers], **kw)
 
 
+class DecisionCurveComputed(EventBase):
+    """What the decision gives one rated episode's request and scene at each candidate
+    alpha of one concept (the planner's ``decision_curve``).
+
+    Recorded so a replay rebuilds the calibrator's episode search without the model, as
+    long as the vector (``vector_id``) and the decision prompt (``prompt_id``) are
+    unchanged.
+    """
+
+    type: Literal["decision_curve_computed"] = "decision_curve_computed"
+    episode_id: EpisodeId
+    user_id: UserId
+    concept: ConceptName
+    vector_id: str = Field(max_length=128)
+    prompt_id: str = Field(max_length=128)
+    alphas: list[float] = Field(min_length=1, max_length=64)
+    #: per alpha, the probability of each of ``objects``
+    objects: list[str] = Field(min_length=1, max_length=64)
+    probabilities: list[list[float]] = Field(max_length=64)
+
+    @model_validator(mode="after")
+    def _aligned(self) -> "DecisionCurveComputed":
+        if len(self.probabilities) != len(self.alphas) or any(
+                len(row) != len(self.objects) for row in self.probabilities):
+            raise ValueError("probabilities must be [len(alphas)][len(objects)]")
+        return self
+
+
 class LayerAlpha(StrictModel):
     layer: int
     pos: float
@@ -267,6 +303,16 @@ class AlphaUpdated(EventBase):
     n_ratings: int = Field(ge=0)
     relevant: bool = True
     vector_id: str | None = Field(default=None, max_length=128)
+    #: Where ``alpha`` comes from: "texts" (the paper's projection formula over rated
+    #: texts) or "episodes" (the alpha whose decisions best explain the user's rated
+    #: episodes). ``text_alpha`` is the paper's value, kept beside it either way.
+    method: Literal["texts", "episodes"] = "texts"
+    text_alpha: float | None = Field(default=None, ge=-ALPHA_LIMIT, le=ALPHA_LIMIT)
+    #: Why the concept does not steer, when it doesn't ("too few ratings: ...").
+    reason: str | None = Field(default=None, max_length=500)
+    #: The episode search: rated episodes the chosen alpha explains, out of how many.
+    episodes_explained: int | None = Field(default=None, ge=0)
+    episodes_rated: int | None = Field(default=None, ge=0)
 
 
 class SteeringVectorTrained(EventBase):
@@ -309,6 +355,7 @@ Event = Annotated[
         EpisodeClosed,
         RatingSubmitted,
         ProjectionsComputed,
+        DecisionCurveComputed,
         AlphaUpdated,
         SteeringVectorTrained,
         ErrorRaised,
@@ -320,8 +367,8 @@ EVENT_ADAPTER: TypeAdapter[Event] = TypeAdapter(Event)
 EVENT_TYPES: dict[str, type[EventBase]] = {
     m.model_fields["type"].default: m
     for m in (TaskRequested, LmpCodeGenerated, TrajectoryPlanned, OutcomeRecorded,
-              EpisodeClosed, RatingSubmitted, ProjectionsComputed, AlphaUpdated,
-              SteeringVectorTrained, ErrorRaised)
+              EpisodeClosed, RatingSubmitted, ProjectionsComputed, DecisionCurveComputed,
+              AlphaUpdated, SteeringVectorTrained, ErrorRaised)
 }
 
 MAX_EVENT_BYTES = 1_000_000

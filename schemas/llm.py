@@ -25,6 +25,7 @@ from schemas.events import ConceptName, LayerProjection, StrictModel
 
 KEY_GENERATE = "steerposer/llm/generate"
 KEY_CHOOSE = "steerposer/llm/choose"
+KEY_CHOOSE_BATCH = "steerposer/llm/choose_batch"
 KEY_PROJECT = "steerposer/llm/project"
 KEY_VECTORS = "steerposer/llm/vectors"
 
@@ -158,6 +159,36 @@ class ChooseReply(StrictModel):
     steered: bool = False
     seconds: float
     vector_ids: dict[str, str] = Field(default_factory=dict)
+
+
+class ChooseRow(StrictModel):
+    """One row of a :class:`ChooseBatchRequest`: its own prompt, options and steering."""
+
+    prompt: str = Field(max_length=200_000)
+    options: list[str] = Field(min_length=1, max_length=256)
+    steering: Steering = Field(default_factory=Steering)
+
+
+class ChooseBatchRequest(StrictModel):
+    """Many ``choose`` rows in one forward pass (same frame, same number of options).
+
+    Each row's result equals a :class:`ChooseRequest` of that row alone. The decision
+    LMP sends one row per order of the scene's objects (order debiasing) and the
+    calibrator one per candidate alpha.
+    """
+
+    rows: list[ChooseRow] = Field(min_length=1, max_length=256)
+    chat: bool = False
+    system: str | None = Field(default=None, max_length=200_000)
+    history: list[ChatMessage] = Field(default_factory=list, max_length=256)
+    prefix: str | None = Field(default=None, max_length=200_000)
+    use_prefix_cache: bool = True
+
+
+class ChooseBatchReply(StrictModel):
+    results: list[ChooseReply]
+    model_id: str
+    seconds: float
 
 
 class ProjectItem(StrictModel):

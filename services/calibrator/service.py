@@ -26,6 +26,7 @@ from schemas.calibrator import (
 )
 from schemas.events import (
     AlphaUpdated,
+    DecisionCurveComputed,
     EpisodeClosed,
     ErrorRaised,
     EventBase,
@@ -49,6 +50,8 @@ from schemas.llm import (
     VectorsRequest,
 )
 from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
+from schemas.planner import KEY_DECISION_CURVE, DecisionCurveReply, DecisionCurveRequest
+from services.calibrator.episode_alpha import DEFAULT_GRID
 from services.calibrator.settings import CalibratorSettings
 from services.calibrator.state import CalibratorState, Rating
 from steerposer.bus import Bus, RequestFailed, ServiceError, Unavailable
@@ -56,7 +59,7 @@ from steerposer.bus import Bus, RequestFailed, ServiceError, Unavailable
 log = logging.getLogger("steerposer.calibrator")
 SERVICE = "calibrator"
 REPLAYED_TYPES = [TaskRequested, EpisodeClosed, RatingSubmitted, ProjectionsComputed,
-                  SteeringVectorTrained, AlphaUpdated]
+                  DecisionCurveComputed, SteeringVectorTrained, AlphaUpdated]
 
 
 class CalibratorService:
@@ -77,6 +80,10 @@ class CalibratorService:
         #: on every live rating cost the bus's 1 s "is anybody serving" grace each, so a
         #: burst of ratings while llm_steer was down stalled the loop for that many seconds.
         self._llm_retry_at = 0.0
+        #: the same for the planner's decision curves
+        self._planner_retry_at = 0.0
+        #: ratings fully taken in: applied, and the alpha they changed published
+        self._absorbed: set[str] = set()
         #: episode id -> [(deadline, rating)]: live ratings that came before their episode
         self._parked: dict[str, list[tuple[float, RatingSubmitted]]] = {}
 
@@ -98,6 +105,7 @@ class CalibratorService:
         self.replay()
         self.refresh_vectors()
         self.fill_projections()
+        self.fill_curves(wait=self.settings.planner_wait_seconds)
         self.publish_changed({(u, c) for u in self.state.user_ratings for c in self.state.vectors})
         self.bus.declare_alive(SERVICE)
         self.ready.set()
@@ -110,6 +118,7 @@ class CalibratorService:
             except queue.Empty:
                 self._expire_parked()
                 self._retry_missing_projections()
+                self._retry_missing_curves()
                 continue
             try:
                 self.handle_live(event)
@@ -171,6 +180,78 @@ class CalibratorService:
                 done += len(events)
         return done
 
+    def fill_curves(self, concepts: list[str] | None = None,
+                    among: list[Rating] | None = None, wait: float = 0.0) -> int:
+        """Ask the planner for the decision curve of every rated episode (of ``among``)
+        that has none for the current vector; record them as events."""
+        done = 0
+        waited = False
+        for concept in concepts or sorted(self.state.vectors):
+            with self.lock:
+                missing = self.state.missing_curves(concept, among)
+            for episode_id, info in missing:
+                if wait and not waited:
+                    waited = True
+                    if not self.bus.wait_alive("planner", timeout=wait):
+                        log.warning("calibrator: planner not alive; episode ratings wait")
+                ev = self._curve(episode_id, info, concept)
+                if ev is None:
+                    return done
+                with self.lock:
+                    self.state.apply(ev)
+                self.bus.publish(ev)
+                done += 1
+        return done
+
+    def _curve(self, episode_id: str, info, concept: str) -> DecisionCurveComputed | None:
+        if time.monotonic() < self._planner_retry_at:
+            return None
+        with self.lock:
+            vec = self.state.vectors[concept]
+        req = DecisionCurveRequest(instruction=info.instruction, objects=info.objects,
+                                   concept=concept, alphas=list(DEFAULT_GRID))
+        try:
+            reply = self.bus.request(KEY_DECISION_CURVE, req, DecisionCurveReply, timeout=300)
+        except (Unavailable, RequestFailed, TimeoutError) as e:
+            self._planner_retry_at = time.monotonic() + self.settings.llm_retry_seconds
+            log.warning("calibrator: no decision curve from the planner (%s); asking again "
+                        "in %gs", e, self.settings.llm_retry_seconds)
+            return None
+        self._planner_retry_at = 0.0
+        return DecisionCurveComputed(
+            source=SERVICE, episode_id=episode_id, user_id=info.user_id, concept=concept,
+            vector_id=vec.vector_id, prompt_id=reply.prompt_id, alphas=reply.alphas,
+            objects=list(info.objects),
+            probabilities=[[round(p.get(o, 0.0), 6) for o in info.objects]
+                           for p in reply.probabilities])
+
+    def _retry_missing_curves(self) -> None:
+        if not self._planner_retry_at or time.monotonic() < self._planner_retry_at:
+            return
+        self._planner_retry_at = 0.0
+        if self.fill_curves():
+            self.publish_changed({(u, c) for u in self.state.user_ratings
+                                  for c in self.state.vectors})
+
+    def precompute_curves(self, event: EpisodeClosed) -> None:
+        """Right after an episode closes, its curve for each concept its scene is about:
+        so that a rating of it steers the next ask within a second or two."""
+        if not self.settings.eager_curves or not event.chosen_object or len(event.objects) < 2:
+            return
+        with self.lock:
+            info = self.state.closed.get(event.episode_id)
+            concepts = [c for c in event.attributes if c in self.state.vectors]
+            todo = [c for c in concepts
+                    if (event.episode_id, c, self.state.vectors[c].vector_id)
+                    not in self.state.curves]
+        for concept in todo:
+            ev = self._curve(event.episode_id, info, concept)
+            if ev is None:
+                return
+            with self.lock:
+                self.state.apply(ev)
+            self.bus.publish(ev)
+
     def _expire_parked(self) -> None:
         """Ratings whose episode never came: rejected now, as they would be on replay.
 
@@ -216,15 +297,27 @@ class CalibratorService:
 
     # -- alpha -----------------------------------------------------------------------
     def alpha_event(self, user: str, concept: str) -> AlphaUpdated | None:
+        """The user's alpha for the concept: from their rated episodes when there are
+        any (the search, with the paper's text alpha as its prior), else the paper's."""
         with self.lock:
             res = self.state.alpha(user, concept)
             if res is None:
                 return None
             vec = self.state.vectors[concept]
+            prior = res.alpha if res.relevant else 0.0
+            episodes = self.state.episode_alpha(user, concept, prior)
+        text_alpha = round(res.alpha, 6)
+        if episodes is not None:
+            return AlphaUpdated(
+                source=SERVICE, user_id=user, concept=concept, alpha=round(episodes.alpha, 6),
+                layers=res.layers, n_ratings=res.n_ratings + 0, relevant=True,
+                vector_id=vec.vector_id, method="episodes", text_alpha=text_alpha,
+                episodes_explained=episodes.explained, episodes_rated=episodes.rated)
         return AlphaUpdated(source=SERVICE, user_id=user, concept=concept,
-                            alpha=round(res.alpha, 6), layers=res.layers,
+                            alpha=text_alpha, layers=res.layers,
                             n_ratings=res.n_ratings, relevant=res.relevant,
-                            vector_id=vec.vector_id)
+                            vector_id=vec.vector_id, method="texts", text_alpha=text_alpha,
+                            reason=getattr(res, "reason", "") or None)
 
     def publish_changed(self, pairs: set[tuple[str, str]]) -> list[AlphaUpdated]:
         out = []
@@ -262,15 +355,19 @@ class CalibratorService:
                     source=SERVICE, code=rejected.code, message=rejected.message,
                     user_id=event.user_id, episode_id=event.episode_id,
                     offending_event_id=event.event_id))
+                self._absorbed.add(event.event_id)
                 return
         with self.lock:
             changed, _ = self.state.apply(event)
         if isinstance(event, (TaskRequested, EpisodeClosed)):
             for _, rating in self._parked.pop(event.episode_id, []):
                 self.handle_live(rating, parked=True)
+        if isinstance(event, EpisodeClosed):
+            self.precompute_curves(event)
         if isinstance(event, SteeringVectorTrained):
             self.refresh_vectors()
             self.fill_projections([event.concept])
+            self.fill_curves([event.concept])
         elif isinstance(event, RatingSubmitted):
             # Only this rating is new, unless llm_steer failed before (then earlier ones
             # may be missing too): scanning every rating per live rating made importing
@@ -280,7 +377,11 @@ class CalibratorService:
                 self._retry_missing_projections()
             elif rating is not None:
                 self.fill_projections(among=[rating])
+            if rating is not None:
+                self.fill_curves(among=[rating])
         self.publish_changed(changed)
+        if isinstance(event, RatingSubmitted):
+            self._absorbed.add(event.event_id)
 
     # -- queryables ------------------------------------------------------------------
     def _alpha(self, req: AlphaRequest) -> AlphaReply:
@@ -297,7 +398,10 @@ class CalibratorService:
                                    f"{req.concept!r}; known: {concepts}")
             concepts = [req.concept]
         alphas = [ev for c in concepts if (ev := self.alpha_event(req.user_id, c))]
-        return AlphaReply(user_id=req.user_id, alphas=alphas)
+        applied = None
+        if req.rating_event_id is not None:
+            applied = req.rating_event_id in self._absorbed
+        return AlphaReply(user_id=req.user_id, alphas=alphas, rating_applied=applied)
 
     def _validate(self, req: ValidateRequest) -> ValidateReply:
         if not self.ready.wait(timeout=5):
@@ -313,7 +417,10 @@ class CalibratorService:
 
 def _same_alpha(a: AlphaUpdated, b: AlphaUpdated) -> bool:
     return (abs(a.alpha - b.alpha) < 1e-6 and a.n_ratings == b.n_ratings
-            and a.relevant == b.relevant and a.vector_id == b.vector_id)
+            and a.relevant == b.relevant and a.vector_id == b.vector_id
+            and a.method == b.method and a.text_alpha == b.text_alpha
+            and a.episodes_explained == b.episodes_explained
+            and a.episodes_rated == b.episodes_rated)
 
 
 def split_by_query(ratings: list[Rating], train_fraction: float, seed: int):

@@ -11,8 +11,8 @@ class CalibratorSettings(BaseSettings):
     #: eps of the paper's normalised score (p - n) / (|p| + |n| + eps).
     eps: float = Field(default=1e-6, gt=0)
     #: A concept is relevant to a user when the liked and disliked interactions'
-    #: projections (mean over the steering layers) differ by at least this many pooled
-    #: standard deviations (Cohen's d). Below it, alpha is 0 and the concept is marked
+    #: projections differ by at least this (the mean over the layers of each layer's Cohen's
+    #: d). Below it, alpha is 0 and the concept is marked
     #: irrelevant.
     min_separation: float = Field(default=0.3, ge=0)
     #: Fewer liked or disliked ratings than this: not enough to say, alpha 0.
@@ -30,6 +30,12 @@ class CalibratorSettings(BaseSettings):
     #: After llm_steer failed to answer, wait this long before asking it again (ratings
     #: meanwhile are stored and counted once it answers).
     llm_retry_seconds: float = Field(default=5.0, gt=0)
+
+    #: How long to wait on start for the planner (decision curves of rated episodes).
+    planner_wait_seconds: float = Field(default=30.0, ge=0)
+    #: Ask for a closed episode's decision curve right away, before anyone rates it, so
+    #: a rating steers the next ask within a second or two.
+    eager_curves: bool = True
 
     def explicit_layers(self) -> list[int] | None:
         if not self.layers.strip():

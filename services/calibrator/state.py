@@ -12,6 +12,7 @@ import numpy as np
 
 from schemas.events import (
     AlphaUpdated,
+    DecisionCurveComputed,
     EpisodeClosed,
     EventBase,
     ProjectionsComputed,
@@ -20,6 +21,7 @@ from schemas.events import (
     TaskRequested,
 )
 from services.calibrator.alpha import AlphaResult, compute_alpha
+from services.calibrator.episode_alpha import EpisodeAlphaResult, RatedEpisode, search_alpha
 
 
 @dataclass
@@ -31,6 +33,17 @@ class Rating:
     query: str
     continuation: str
     origin: str
+
+
+@dataclass
+class EpisodeInfo:
+    """What the calibrator needs of a closed episode to search alpha with it."""
+
+    user_id: str
+    instruction: str
+    chosen: str | None
+    objects: list[str]
+    attributes: list[str]
 
 
 @dataclass
@@ -64,6 +77,11 @@ class CalibratorState:
     projections: dict[tuple[str, str, str], np.ndarray] = field(default_factory=dict)
     second: dict[tuple[str, str, str], np.ndarray] = field(default_factory=dict)
     published: dict[tuple[str, str], AlphaUpdated] = field(default_factory=dict)
+    closed: dict[str, EpisodeInfo] = field(default_factory=dict)     # episode -> info
+    #: (episode, concept, vector id) -> the decision curve recorded for it
+    curves: dict[tuple[str, str, str], DecisionCurveComputed] = field(default_factory=dict)
+    #: pull of the text alpha on the episode search (episode_alpha.search_alpha)
+    prior_weight: float = 0.05
 
     # -- applying events ------------------------------------------------------------
     def apply(self, event: EventBase) -> tuple[set[tuple[str, str]], RatingRejected | None]:
@@ -78,6 +96,14 @@ class CalibratorState:
         elif isinstance(event, EpisodeClosed):
             self.episodes.setdefault(event.episode_id, event.user_id)
             self.user_ratings.setdefault(event.user_id, {})
+            self.closed[event.episode_id] = EpisodeInfo(
+                event.user_id, event.instruction, event.chosen_object, list(event.objects),
+                list(event.attributes))
+        elif isinstance(event, DecisionCurveComputed):
+            self.curves[(event.episode_id, event.concept, event.vector_id)] = event
+            owner = self.episodes.get(event.episode_id)
+            if owner is not None:
+                return {(owner, event.concept)}, None
         elif isinstance(event, RatingSubmitted):
             return self._apply_rating(event)
         elif isinstance(event, ProjectionsComputed):
@@ -155,6 +181,61 @@ class CalibratorState:
                      for eid in ids.values()]
         return [r for r in among if (r.event_id, concept, vec.vector_id) not in self.projections]
 
+    def about(self, rating: Rating, concept: str) -> bool:
+        """Is this rating evidence about ``concept``? An imported text: yes (the paper's
+        method asks every concept). An episode: only if its scene's objects carry the
+        concept as an attribute (a snack choice says nothing about safety); an episode
+        the log recorded no scene for (older logs) counts for every concept, as before."""
+        if rating.origin != "episode" or rating.episode_id is None:
+            return True
+        info = self.closed.get(rating.episode_id)
+        if info is None or not info.attributes:
+            return True
+        return concept in info.attributes
+
+    def searchable(self, rating: Rating, concept: str) -> bool:
+        """An episode rating the episode search can use for ``concept``."""
+        if rating.origin != "episode" or rating.episode_id is None or rating.weight == 0:
+            return False
+        info = self.closed.get(rating.episode_id)
+        return bool(info and info.chosen and len(info.objects) >= 2
+                    and concept in info.attributes)
+
+    def missing_curves(self, concept: str, among: list[Rating] | None = None
+                       ) -> list[tuple[str, EpisodeInfo]]:
+        """Rated episodes with no decision curve for the concept's current vector."""
+        vec = self.vectors.get(concept)
+        if vec is None:
+            return []
+        if among is None:
+            among = [self.ratings[eid] for ids in self.user_ratings.values()
+                     for eid in ids.values()]
+        out, seen = [], set()
+        for r in among:
+            if (self.searchable(r, concept) and r.episode_id not in seen
+                    and (r.episode_id, concept, vec.vector_id) not in self.curves):
+                seen.add(r.episode_id)
+                out.append((r.episode_id, self.closed[r.episode_id]))
+        return out
+
+    def episode_alpha(self, user: str, concept: str, prior: float
+                      ) -> EpisodeAlphaResult | None:
+        vec = self.vectors.get(concept)
+        if vec is None:
+            return None
+        rated = []
+        for r in self.active_ratings(user):
+            if not self.searchable(r, concept):
+                continue
+            curve = self.curves.get((r.episode_id, concept, vec.vector_id))
+            if curve is None:
+                continue
+            info = self.closed[r.episode_id]
+            rated.append(RatedEpisode(
+                r.episode_id, info.chosen, r.weight, tuple(curve.alphas),
+                tuple(dict(zip(curve.objects, row)) for row in curve.probabilities)))
+        return search_alpha(rated, prior=prior, prior_weight=self.prior_weight)
+
     def layers_for(self, concept: str) -> list[int]:
         vec = self.vectors[concept]
         return self.layer_override or vec.steering_layers
@@ -181,6 +262,7 @@ class CalibratorState:
         if concept not in self.vectors:
             return None
         ratings = self.active_ratings(user) if ratings is None else ratings
+        ratings = [r for r in ratings if self.about(r, concept)]
         x, w, _ = self.matrix(ratings, concept)
         return compute_alpha(x, w, self.layers_for(concept), eps=self.eps,
                              min_separation=self.min_separation, min_each=self.min_each)

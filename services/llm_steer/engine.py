@@ -11,6 +11,7 @@ padding and prefix caches, stop sequences, the options trie, and logits processo
 from __future__ import annotations
 
 import copy
+import hashlib
 import inspect
 import json
 import logging
@@ -66,6 +67,25 @@ log = logging.getLogger("steerposer.llm_steer.engine")
 #: The project's concept datasets (trained on first start; also the scale calibration text).
 BUILTIN_DATASETS = Path(__file__).resolve().parents[2] / "datasets" / "concepts"
 BUILTIN_CONCEPTS = ("healthiness", "eco", "safety")
+
+def builtin_dataset(concept: str) -> tuple[list[ContrastPair], str, list[Path]]:
+    """A built-in concept's pairs: ``<concept>.json`` (narrative sentences) plus, where it
+    exists, ``<concept>.decision.json`` (pairs in the decision LMP's format; see
+    datasets/concepts/make_decision_pairs.py). The digest covers both files."""
+    paths = [BUILTIN_DATASETS / f"{concept}.json"]
+    extra = BUILTIN_DATASETS / f"{concept}.decision.json"
+    if extra.is_file():
+        paths.append(extra)
+    pairs: list[ContrastPair] = []
+    digests = []
+    for path in paths:
+        part, digest = load_dataset(path)
+        pairs.extend(part)
+        digests.append(digest)
+    digest = digests[0] if len(digests) == 1 else hashlib.sha256(
+        "+".join(digests).encode()).hexdigest()
+    return pairs, digest, paths
+
 
 #: HF-style logits processor: (input_ids [B, T], scores [B, V]) -> scores [B, V].
 LogitsProcessor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -285,10 +305,10 @@ class SteerEngine:
     def train_builtin(self, concepts: Sequence[str] | None = None, progress: bool = True) -> list[SteeringVector]:
         out = []
         for concept in concepts if concepts is not None else BUILTIN_CONCEPTS:
-            pairs, digest = load_dataset(BUILTIN_DATASETS / f"{concept}.json")
+            pairs, digest, paths = builtin_dataset(concept)
             out.append(self.train(concept, pairs, dataset_hash=digest,
                                   position=self.settings.builtin_token_position,
-                                  dataset_path=str(BUILTIN_DATASETS / f"{concept}.json"),
+                                  dataset_path=",".join(str(p) for p in paths),
                                   progress=progress))
         return out
 

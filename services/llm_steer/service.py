@@ -13,9 +13,12 @@ from pathlib import Path
 from schemas.events import SteeringVectorTrained
 from schemas.llm import (
     KEY_CHOOSE,
+    KEY_CHOOSE_BATCH,
     KEY_GENERATE,
     KEY_PROJECT,
     KEY_VECTORS,
+    ChooseBatchReply,
+    ChooseBatchRequest,
     ChooseReply,
     ChooseRequest,
     GenerateReply,
@@ -59,6 +62,7 @@ class LlmSteerService:
     def start(self) -> None:
         self.bus.serve(KEY_GENERATE, GenerateRequest, self._guard(self.generate))
         self.bus.serve(KEY_CHOOSE, ChooseRequest, self._guard(self.choose))
+        self.bus.serve(KEY_CHOOSE_BATCH, ChooseBatchRequest, self._guard(self.choose_batch))
         self.bus.serve(KEY_PROJECT, ProjectRequest, self._guard(self.project))
         self.bus.serve(KEY_VECTORS, VectorsRequest, self._guard(self.vectors))
         self.bus.declare_alive(SERVICE)
@@ -100,6 +104,21 @@ class LlmSteerService:
         return ChooseReply(options=res.options, scores=res.scores, model_id=self.engine.lm.model_id,
                            steered=res.steered, seconds=time.perf_counter() - t0,
                            vector_ids=self.engine.vector_ids(req.steering))
+
+    def choose_batch(self, req: ChooseBatchRequest) -> ChooseBatchReply:
+        t0 = time.perf_counter()
+        results = self.engine.choose_batch(
+            [(row.prompt, row.options, row.steering) for row in req.rows], chat=req.chat,
+            system=req.system, history=req.history, prefix=req.prefix,
+            use_prefix_cache=req.use_prefix_cache)
+        seconds = time.perf_counter() - t0
+        model_id = self.engine.lm.model_id
+        return ChooseBatchReply(
+            results=[ChooseReply(options=r.options, scores=r.scores, model_id=model_id,
+                                 steered=r.steered, seconds=seconds,
+                                 vector_ids=self.engine.vector_ids(row.steering))
+                     for r, row in zip(results, req.rows)],
+            model_id=model_id, seconds=seconds)
 
     def project(self, req: ProjectRequest) -> ProjectReply:
         t0 = time.perf_counter()

@@ -123,6 +123,10 @@ class EpisodeRunner:
         failure_mode: str | None = None
         reason: str | None = None
         result: SandboxResult | None = None
+        scene_name: str | None = None
+        objects: list[str] = []
+        attributes: list[str] = []
+        decision_probs: dict[str, float] = {}
         if recorder:
             recorder.log_alpha(alpha)
         try:
@@ -131,6 +135,12 @@ class EpisodeRunner:
             reset = self.world.reset(seed=seed, scene=task.scene or self.options.default_scene,
                                      episode_id=episode)
             objects = [o.name for o in reset.objects]
+            scene_name = reset.scene
+            attributes = scene_attributes(reset)
+            if task.alpha_override is None and attributes:
+                # A learned alpha steers where its concept decides something: a user's
+                # safety alpha has no say over which snack is healthy.
+                alpha = {c: a for c, a in alpha.items() if c in attributes}
             state = _SceneState(self.world, episode, objects)
             state.observe()
             timings["sim"] += time.perf_counter() - t
@@ -143,6 +153,7 @@ class EpisodeRunner:
                 calls.append(call)
                 timings["llm"] += call.seconds
                 decision = chosen = call.code
+                decision_probs = dict(call.probabilities)
                 if recorder:
                     recorder.log_code(call)
 
@@ -188,11 +199,20 @@ class EpisodeRunner:
             instruction=task.instruction, chosen_object=chosen, grasped_object=grasped,
             success=success, alpha=dict(alpha), failure_mode=failure_mode,
             reason=(reason or None) and reason[:4000], seconds=time.perf_counter() - started,
-            recording=recording)
+            recording=recording, scene=scene_name, objects=objects, attributes=attributes,
+            decision={o: round(p, 6) for o, p in decision_probs.items()})
         self.publish(closed)
         timings["total"] = closed.seconds
         return EpisodeReport(closed=closed, calls=calls, executions=executions, sandbox=result,
                              timings=timings)
+
+
+def scene_attributes(reset: ResetReply) -> list[str]:
+    """The numeric attributes the scene's objects carry (healthiness, eco, ...): the
+    concepts a choice among them is about."""
+    names = {k for o in reset.objects for k, v in o.attributes.items()
+             if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    return sorted(names)
 
 
 class _SceneState:

@@ -17,7 +17,10 @@ from typing import Callable, Protocol
 
 from schemas.llm import (
     KEY_CHOOSE,
+    KEY_CHOOSE_BATCH,
     KEY_GENERATE,
+    ChooseBatchReply,
+    ChooseBatchRequest,
     ChooseReply,
     ChooseRequest,
     GenerateReply,
@@ -32,6 +35,8 @@ class LanguageModel(Protocol):
 
     def choose(self, request: ChooseRequest) -> ChooseReply: ...
 
+    def choose_batch(self, request: ChooseBatchRequest) -> ChooseBatchReply: ...
+
 
 class BusLanguageModel:
     """llm_steer's ``steerposer/llm/{generate,choose}`` through :class:`steerposer.bus.Bus`."""
@@ -45,6 +50,10 @@ class BusLanguageModel:
 
     def choose(self, request: ChooseRequest) -> ChooseReply:
         return self.bus.request(KEY_CHOOSE, request, ChooseReply, timeout=self.timeout)
+
+    def choose_batch(self, request: ChooseBatchRequest) -> ChooseBatchReply:
+        return self.bus.request(KEY_CHOOSE_BATCH, request, ChooseBatchReply,
+                                timeout=self.timeout)
 
 
 class ScriptedLanguageModel:
@@ -99,6 +108,13 @@ class ScriptedLanguageModel:
                                 mean_logprob=scores[o], tokens=1) for o, p in probs.items()],
             model_id="scripted", steered=not request.steering.is_zero(), seconds=0.0)
 
+    def choose_batch(self, request: ChooseBatchRequest) -> ChooseBatchReply:
+        results = [self.choose(ChooseRequest(prompt=(request.prefix or "") + row.prompt,
+                                             options=row.options, steering=row.steering,
+                                             chat=request.chat, system=request.system))
+                   for row in request.rows]
+        return ChooseBatchReply(results=results, model_id="scripted", seconds=0.0)
+
 
 class EngineLanguageModel:
     """llm_steer's :class:`~services.llm_steer.engine.SteerEngine` in this process.
@@ -131,3 +147,16 @@ class EngineLanguageModel:
         return ChooseReply(options=result.options, scores=result.scores,
                            model_id=str(self.engine.settings.model), steered=result.steered,
                            seconds=time.perf_counter() - started)
+
+    def choose_batch(self, request: ChooseBatchRequest) -> ChooseBatchReply:
+        started = time.perf_counter()
+        results = self.engine.choose_batch(
+            [(row.prompt, row.options, row.steering) for row in request.rows],
+            chat=request.chat, system=request.system, history=request.history,
+            prefix=request.prefix, use_prefix_cache=request.use_prefix_cache)
+        seconds = time.perf_counter() - started
+        model_id = str(self.engine.settings.model)
+        return ChooseBatchReply(
+            results=[ChooseReply(options=r.options, scores=r.scores, model_id=model_id,
+                                 steered=r.steered, seconds=seconds) for r in results],
+            model_id=model_id, seconds=seconds)

@@ -31,6 +31,7 @@ from pathlib import Path
 
 from schemas.llm import ChooseRequest, Steering
 from services.planner.code_check import CheckPolicy
+from services.planner.decision import DecisionScorer, DecisionScoring
 from services.planner.decoding import ConstrainedDecoder, Decoded, DecoderLimits
 from services.planner.llm_client import LanguageModel
 from services.planner.value_maps import MAP_KINDS
@@ -237,7 +238,8 @@ class LmpRuntime:
 
     def __init__(self, llm: LanguageModel, *, decoder_limits: DecoderLimits | None = None,
                  lmp_cache: bool = True, planner_object_slots: bool = True,
-                 order_examples: bool = True, decision_style: str = "narrative"):
+                 order_examples: bool = True, decision_style: str = "narrative",
+                 decision_scoring: DecisionScoring | None = None):
         self.llm = llm
         self.policies = lmp_policies()
         self.decoder = ConstrainedDecoder(llm, object_lexicon(), decoder_limits)
@@ -247,6 +249,8 @@ class LmpRuntime:
         if decision_style not in ("narrative", "chat"):
             raise ValueError(f"decision_style is 'narrative' or 'chat', not {decision_style!r}")
         self.decision_style = decision_style
+        self.decision_scorer = DecisionScorer(llm, load_prompt("decision")[0].rstrip("\n"),
+                                              decision_scoring or DecisionScoring())
         self._cache: dict[tuple, LmpCall] = {}
 
     def code(self, lmp: str, query: str, objects: list[str], steering: Steering,
@@ -298,16 +302,19 @@ class LmpRuntime:
         """
         lmp = "decision" if self.decision_style == "narrative" else "decision_chat"
         template, prompt_id = load_prompt(lmp)
-        listed = ", ".join(objects)
         started = time.perf_counter()
         if self.decision_style == "narrative":
-            request = ChooseRequest(prompt=template.rstrip("\n").format(request=instruction.strip(),
-                                                                        objects=listed),
-                                    options=[" " + o for o in objects], steering=steering)
-        else:
-            request = ChooseRequest(prompt=instruction, options=list(objects), chat=True,
-                                    system=template.strip().format(objects=listed),
-                                    steering=steering)
+            best, probabilities, _ = self.decision_scorer.decide(instruction.strip(),
+                                                                 list(objects), steering)
+            return LmpCall(lmp=DECISION_LMP, prompt_id=prompt_id, query=instruction, code=best,
+                           steering=dict(steering.alpha), layers=list(steering.layers or []),
+                           prompt_tokens=0, new_tokens=0,
+                           seconds=time.perf_counter() - started, llm_calls=1,
+                           probabilities=probabilities, slot_choices=[best])
+        listed = ", ".join(objects)
+        request = ChooseRequest(prompt=instruction, options=list(objects), chat=True,
+                                system=template.strip().format(objects=listed),
+                                steering=steering)
         reply = self.llm.choose(request)
         probabilities = {o.strip(): p for o, p in reply.options.items()}
         best = max(probabilities, key=probabilities.get)

@@ -15,14 +15,18 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from collections import OrderedDict
 
 from schemas.events import AlphaUpdated, ErrorRaised, TaskRequested, parse_event
+from schemas.llm import Steering
 from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
+from schemas.planner import KEY_DECISION_CURVE, DecisionCurveReply, DecisionCurveRequest
 from services.planner.alpha_book import AlphaBook
 from services.planner.episode import EpisodeOptions, EpisodeRunner
 from services.planner.llm_client import BusLanguageModel
-from services.planner.lmps import LmpRuntime
+from services.planner.decision import DecisionScoring
+from services.planner.lmps import LmpRuntime, load_prompt
 from services.planner.recording import recorder_factory
 from services.planner.sandbox import SandboxLimits
 from services.planner.settings import PlannerSettings
@@ -49,7 +53,10 @@ class PlannerService:
         self.runtime = LmpRuntime(BusLanguageModel(bus, timeout=self.settings.llm_timeout),
                                   lmp_cache=self.settings.lmp_cache,
                                   order_examples=self.settings.order_examples,
-                                  decision_style=self.settings.decision_style)
+                                  decision_style=self.settings.decision_style,
+                                  decision_scoring=DecisionScoring(
+                                      debias_order=self.settings.decision_debias_order,
+                                      calibration=self.settings.decision_calibration))
         self.world = BusWorld(bus, timeout=self.settings.sim_timeout)
         factory = (recorder_factory(self.settings.common.data_dir, serve_url)
                    if self.settings.record else None)
@@ -63,6 +70,7 @@ class PlannerService:
     def start(self) -> None:
         self.bus.subscribe([AlphaUpdated], self.alphas.update)
         self.bus.subscribe([TaskRequested], self._enqueue)
+        self.bus.serve(KEY_DECISION_CURVE, DecisionCurveRequest, self.decision_curve)
         self.replay_alphas()
         self._worker = threading.Thread(target=self._work, name="planner-episodes", daemon=True)
         self._worker.start()
@@ -86,6 +94,17 @@ class PlannerService:
         except Exception as e:  # no log yet: live updates still arrive
             log.warning("no alpha replay from the event log (%s); using live updates only", e)
         return count
+
+    def decision_curve(self, req: DecisionCurveRequest) -> DecisionCurveReply:
+        """What the decision LMP gives this request in this scene at each alpha."""
+        started = time.perf_counter()
+        layers = list(self.settings.layers) or None
+        curve = self.runtime.decision_scorer.curve(
+            req.instruction.strip(), list(req.objects), req.concept, list(req.alphas),
+            Steering(alpha=dict(req.base_alpha), layers=layers))
+        return DecisionCurveReply(alphas=list(req.alphas), probabilities=curve,
+                                  prompt_id=load_prompt("decision")[1],
+                                  seconds=time.perf_counter() - started)
 
     # ------------------------------------------------------------------ episodes
     def _enqueue(self, task: TaskRequested) -> None:

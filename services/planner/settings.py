@@ -19,6 +19,11 @@ class PlannerSettings(BaseSettings):
     #: Phrasing of the decision LMP: "narrative" (complete "...brought the user the")
     #: or "chat" (a system line, "Reply with the object name only"); docs/planner.md.
     decision_style: Literal["narrative", "chat"] = "narrative"
+    #: The decision lists the objects in every rotation and averages (order debiasing).
+    decision_debias_order: bool = True
+    #: Weight of the content-free baseline subtracted from each object's decision score
+    #: (contextual calibration; 0 turns it off). docs/steering.md, "The decision".
+    decision_calibration: float = Field(default=1.0, ge=0.0, le=2.0)
     #: Further LMPs to steer in either mode, e.g. ["composer"].
     extra_steered: list[str] = Field(default_factory=list)
     #: Steering layers for every steered call; empty: llm_steer's configured layers.

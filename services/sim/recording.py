@@ -82,7 +82,7 @@ class EpisodeRecording:
             s.log(f"world/objects/{obj.name}", _shape(obj), static=True)
         lines = [f"scene {world.scene.name!r}, seed {world.seed}"]
         lines += [f"- {o.name}: {o.shape} {o.size}, {o.mass} kg, {o.attributes}"
-                  for o in world.scene.objects]
+                  for o in map(world.scene.object, world.object_names())]  # as listed
         s.log("scene", rr.TextDocument("\n".join(lines)), static=True)
         self._log_poses(world)
         self._log_robot(world)

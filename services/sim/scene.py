@@ -16,12 +16,14 @@ A scene file (see ``services/sim/scenes/snacks.json``)::
 
 ``size`` is always the object's own bounding-box extents (x, y, z); a sphere has three
 equal extents, a cylinder or capsule equal x and y (the diameter). :func:`sample_placements`
-turns a seed into poses that never overlap, the same poses for the same seed.
+turns a seed into poses that never overlap, the same poses for the same seed;
+:func:`listing_order` turns it into the order in which a reset lists the objects.
 """
 from __future__ import annotations
 
 import json
 import math
+import random
 import re
 from pathlib import Path
 from typing import Iterable
@@ -199,3 +201,18 @@ def sample_placements(scene: SceneSpec, seed: int, max_tries: int = 2000) -> lis
                              f"{max_tries} tries with seed {seed}; widen placement or "
                              "lower min_gap")
     return [placed[i] for i in range(len(scene.objects))]
+
+
+def listing_order(scene: SceneSpec, seed: int, shuffle: bool = True) -> list[str]:
+    """The order in which a reset lists the scene's objects: a shuffle that is a pure
+    function of the scene's name and ``seed`` (the file's order when ``shuffle`` is off).
+
+    A language model choosing among the listed objects favours the first one, so a fixed
+    order would decide for it. ``random.Random`` seeded with a string is the same in every
+    process and run (it hashes the string with SHA-512, not with ``hash()``). Only the
+    listing changes: :func:`sample_placements` gives every object the same pose either way.
+    """
+    names = [o.name for o in scene.objects]
+    if shuffle:
+        random.Random(f"{scene.name}:{seed}").shuffle(names)
+    return names

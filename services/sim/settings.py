@@ -20,6 +20,10 @@ class SimSettings(BaseSettings):
     gui: bool = False
     #: Scene used when a reset names none (a file in services/sim/scenes/ or a path).
     default_scene: str = "snacks"
+    #: List a reset's objects in a seed-dependent shuffled order (the same for the same
+    #: seed and scene). False keeps the scene file's order, e.g. for debugging; object
+    #: poses are the same either way.
+    shuffle_order: bool = True
     camera_width: int = Field(default=160, ge=16, le=1024)
     camera_height: int = Field(default=120, ge=16, le=1024)
     #: Render the arm's links in camera images. Off by default in headless mode: the

@@ -47,6 +47,7 @@ from services.sim.scene import (
     GRIPPER_MAX_OPENING,
     ObjectSpec,
     SceneSpec,
+    listing_order,
     load_scene,
     sample_placements,
 )
@@ -155,6 +156,8 @@ class SimWorld:
         self.dt = 1.0 / s.physics_hz
         self.scene: SceneSpec | None = None
         self.seed: int | None = None
+        #: The scene's object names in the order a reset lists them (seed-shuffled).
+        self.order: list[str] = []
         self.robot: Panda | None = None
         self.shadow = KinematicShadow(ROBOT_BASE)
         self.objects: dict[str, _SimObject] = {}
@@ -172,7 +175,9 @@ class SimWorld:
         """A fresh world: the scene's objects at the seed's placements, robot at home.
 
         Everything is rebuilt from scratch, so a seed always gives the same poses
-        whatever ran before.
+        whatever ran before. The reply lists the objects in a seed-dependent order
+        (:func:`~services.sim.scene.listing_order`); bodies are still created in the scene
+        file's order, so the physics of a seed does not depend on the listing.
         """
         if not (isinstance(seed, int) and 0 <= seed <= 2**31 - 1):
             raise InvalidSeed(f"a seed is a whole number in 0..{2**31 - 1}, got {seed!r}")
@@ -215,6 +220,7 @@ class SimWorld:
             # (rest_z is measured again once contacts have settled, below)
             self._by_body[body] = obj.name
         self.scene, self.seed = spec, seed
+        self.order = listing_order(spec, seed, shuffle=self.settings.shuffle_order)
         self._bump()
         # Let contacts settle (objects were placed exactly on the table, so this is quiet).
         self._step(int(0.25 / self.dt))
@@ -262,7 +268,8 @@ class SimWorld:
         scene = self._require_scene()
         return ResetReply(
             scene=scene.name, seed=int(self.seed or 0), episode_id=self.episode_id,
-            objects=[o.describe() for o in scene.objects], workspace=self.workspace,
+            objects=[scene.object(name).describe() for name in self.order],
+            workspace=self.workspace,
             table=self.table_info(), robot_base=self.robot.base_position,
             gripper_max_opening=GRIPPER_MAX_OPENING)
 
@@ -298,7 +305,9 @@ class SimWorld:
         return np.array(pos), np.array(orn)
 
     def object_names(self) -> list[str]:
-        return [o.name for o in self._require_scene().objects]
+        """The scene's objects in the order the reset listed them."""
+        self._require_scene()
+        return list(self.order)
 
     def _object(self, name: str) -> _SimObject:
         self._require_scene()

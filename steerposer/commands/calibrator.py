@@ -53,6 +53,8 @@ def cmd_rate(args: argparse.Namespace) -> int:
     import re
 
     scale, score = _score(args)
+    if args.wait < 0:
+        raise CliError(f"--wait is a number of seconds >= 0, got {args.wait:g}", 2)
     if not re.match(NAME_PATTERN, args.episode):
         raise CliError(f"bad episode id {args.episode!r}", 2)
     with connect() as bus:
@@ -70,19 +72,83 @@ def cmd_rate(args: argparse.Namespace) -> int:
             raise CliError(f"episode {args.episode} belongs to {owner!r}, not "
                            f"{args.user!r}", 1)
         closed = [json.loads(r[2]) for r in rows if r[0] == "episode_closed"]
+        if not closed:
+            raise CliError(f"episode {args.episode} has not finished yet; rate it once "
+                           "`steerposer ask` has printed its result", 1)
+        earlier = call(bus, QUERY_KEY, QueryRequest(sql=(
+            "select payload->>'$.scale', payload->>'$.score' from events where type = "
+            f"'rating_submitted' and episode_id = '{args.episode}' and user_id = "
+            f"'{args.user}' order by seq")), QueryReply).rows
         task = json.loads(rows[0][2])
         query, continuation = episode_text(closed[-1] if closed else task)
         event = RatingSubmitted(source="cli", user_id=args.user, episode_id=args.episode,
                                 scale=scale, score=score, query=query,
                                 continuation=continuation, origin="episode")
         bus.publish(event)
+        if not bus.flush(timeout=10):
+            raise CliError("the rating was not acknowledged by event_log in 10 s; it is "
+                           "re-sent when the log is back only while this process runs", 1)
+        obj = closed[-1].get("chosen_object") or closed[-1].get("grasped_object")
+        after = _wait_for_alpha(bus, args.user, closed[-1].get("attributes") or [],
+                                event.event_id, args.wait)
+    replaced = [f"{_score_words(sc, float(v))}" for sc, v in earlier]
     if args.json:
         print(json.dumps({"rating_id": event.event_id, "episode_id": args.episode,
-                          "user": args.user, "score": score, "scale": scale}))
+                          "user": args.user, "score": score, "scale": scale, "object": obj,
+                          "replaces": replaced[-1] if replaced else None,
+                          "alpha": {a.concept: a.alpha for a in after}}))
     else:
-        print(f"rated {args.episode} for {args.user}: {score:g} ({scale}); the calibrator "
-              "updates alpha from it")
+        what = f" (the robot chose {obj})" if obj else ""
+        print(f"rated {args.episode}{what} for {args.user}: {_score_words(scale, score)}")
+        if replaced:
+            print(f"  this replaces your earlier rating of it ({replaced[-1]}); only the "
+                  "latest rating of an episode counts")
+        for a in after:
+            print(f"  {a.concept} alpha is now {a.alpha:+.2f} ({_alpha_origin(a)})")
+        if not after:
+            print("  the calibrator updates alpha from it in the background "
+                  "(`steerposer alpha --user " + args.user + "`)")
     return 0
+
+
+def _score_words(scale: str, score: float) -> str:
+    if scale == "binary":
+        return "like" if score > 0 else "dislike"
+    return f"{score:g} stars"
+
+
+def _alpha_origin(a) -> str:
+    if a.method == "episodes":
+        return (f"from rated episodes: explains {a.episodes_explained} of "
+                f"{a.episodes_rated}; the paper's text alpha is {a.text_alpha:+.2f}")
+    if not a.relevant:
+        return f"not steering: {a.reason or 'irrelevant to this user'}"
+    return f"the paper's formula over {a.n_ratings} rated texts"
+
+
+def _wait_for_alpha(bus, user: str, concepts: list[str], rating_id: str, seconds: float):
+    """The calibrator's alpha for the episode's concepts once it has taken in the rating
+    (or whatever it has after ``seconds``); [] without a calibrator."""
+    import time
+
+    from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
+    from steerposer.bus import RequestFailed, Unavailable
+
+    if seconds <= 0 or not concepts or not bus.is_alive("calibrator", timeout=1.0):
+        return []
+    deadline = time.monotonic() + seconds
+    current: list = []
+    while True:
+        try:
+            reply = bus.request(KEY_ALPHA, AlphaRequest(user_id=user, rating_event_id=rating_id),
+                                AlphaReply, timeout=5)
+            current = [a for a in reply.alphas if a.concept in concepts]
+            applied = bool(reply.rating_applied)
+        except (RequestFailed, Unavailable, TimeoutError):
+            current, applied = [], False
+        if applied or time.monotonic() > deadline:
+            return current
+        time.sleep(0.1)
 
 
 def load_rated_pairs(path: Path) -> list[dict]:
@@ -180,6 +246,9 @@ def cmd_alpha(args: argparse.Namespace) -> int:
         def one(a):
             return {"user": a.user_id, "concept": a.concept, "alpha": a.alpha,
                     "relevant": a.relevant, "n_ratings": a.n_ratings,
+                    "method": a.method, "text_alpha": a.text_alpha, "reason": a.reason,
+                    "episodes_explained": a.episodes_explained,
+                    "episodes_rated": a.episodes_rated,
                     "layers": [l.model_dump() for l in a.layers]}
         if args.concept or len(alphas) == 1:
             print(json.dumps(one(alphas[0]) if alphas else
@@ -190,9 +259,13 @@ def cmd_alpha(args: argparse.Namespace) -> int:
                               "concepts": [one(a) for a in alphas]}))
         return 0
     for a in alphas:
-        rel = "" if a.relevant else "  (irrelevant to this user: steering off)"
-        print(f"{a.user_id} / {a.concept}: alpha = {a.alpha:+.2f} from {a.n_ratings} "
-              f"ratings{rel}  [{origin}]")
+        print(f"{a.user_id} / {a.concept}: alpha = {a.alpha:+.2f} steers: {_alpha_origin(a)}"
+              f"  [{origin}]")
+        if a.method == "episodes":
+            print(f"  the paper's alpha from rated texts: {a.text_alpha:+.2f} (not steering; "
+                  "rated episodes win); its per-layer table:")
+        else:
+            print(f"  the paper's alpha from {a.n_ratings} rated interactions, per layer:")
         rows = [[l.layer, f"{l.pos:.3f}", f"{l.neg:.3f}", f"{l.score:+.3f}",
                  f"{l.strength:+.3f}"] for l in a.layers]
         if a.layers:
@@ -233,6 +306,8 @@ def register(sub) -> None:
     p.add_argument("--user", required=True, type=_user)
     p.add_argument("--score", required=True, help="like|dislike|+1|-1, or 1-5 with --stars")
     p.add_argument("--stars", action="store_true", help="score is 1-5 stars (3 neutral)")
+    p.add_argument("--wait", type=float, default=5.0,
+                   help="seconds to wait for the calibrator's new alpha (0: don't)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_rate)
 

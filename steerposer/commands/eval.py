@@ -204,9 +204,10 @@ def register(subparsers) -> None:
                    help="use the first N held-out phrasings (default all 8)")
     p.add_argument("--steering-mode", choices=["decision", "planner"],
                    help="start the planner in this mode (only when the eval starts it)")
-    p.add_argument("--scene-order", choices=["rotate", "fixed"], default="rotate",
-                   help="rotate the scene's object list per run (default: the small model "
-                        "favours the first-listed object) or keep the scene file's order")
+    p.add_argument("--scene-order", choices=["rotate", "fixed"], default="fixed",
+                   help="fixed (default): the shipped scene, whose objects the sim lists in "
+                        "a seed-dependent order; rotate: copies of the scene with the "
+                        "object list rotated per run (each copy shuffled by the sim too)")
     p.add_argument("--no-start", action="store_true",
                    help="do not start missing services; fail instead")
     p.add_argument("--episode-timeout", type=float, default=900.0,

@@ -41,7 +41,7 @@ class EvalConfig:
     out: Path | None = None
     start: bool = True
     steering_mode: str | None = None
-    scene_order: str = "rotate"
+    scene_order: str = "fixed"
     episode_timeout: float = 900.0
     startup_timeout: float = 1800.0
     progress: bool = True
@@ -62,7 +62,7 @@ class EvalConfig:
             parts += ["--phrasings", str(self.n_phrasings)]
         if self.steering_mode:
             parts += ["--steering-mode", self.steering_mode]
-        if self.scene_order != "rotate":
+        if self.scene_order != "fixed":
             parts += ["--scene-order", self.scene_order]
         return " ".join(shlex.quote(p) for p in parts)
 

@@ -38,11 +38,13 @@ REFERENCE_USERS: dict[str, ReferenceUser] = {
 USER_CONDITIONS = ("steered", "unsteered", "prompt_only")
 
 SCENE = "snacks"
-#: The decision LMP of the default model favours the object listed first (measured:
-#: bench/probe_decision_order.py, 81 % first-listed wins unsteered, chance 25 %), and the
-#: sim lists a scene's objects in its file's order. So run r is served on a copy of the
-#: scene with its object list rotated by r mod 4: every object is listed first equally
-#: often, and the same at every alpha and in every condition (the design stays paired).
+#: The old decision LMP favoured the object listed first (bench/probe_decision_order.py:
+#: 81 % first-listed wins unsteered, chance 25 %). The sim now lists a scene's objects in
+#: a seed-dependent order and the decision averages over orders, so "fixed" (the shipped
+#: scene; run r's order is its seed's) is the default. "rotate" serves run r on a copy of
+#: the scene with its object list rotated by r mod 4 (then shuffled by the sim, unless
+#: STEERPOSER_SIM_SHUFFLE_ORDER=false). Either way a run's scene is the same at every
+#: alpha and in every condition (the design stays paired).
 ORDERS = ("rotate", "fixed")
 
 

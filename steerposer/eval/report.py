@@ -131,7 +131,7 @@ def _header(meta: dict, rows: list[dict]) -> str:
         ("planner prompts", ", ".join(f"`{p}`" for p in sorted(
             {p for r in rows for p in (r.get("prompt_ids") or "").split(",") if p})) or "—"),
         ("scene", f"{plan.SCENE}, object list "
-                  f"{'rotated per run (every object listed first equally often)' if meta.get('scene_order', 'rotate') == 'rotate' else 'in the scene file order'}"),
+                  f"{'rotated per run, then listed by the sim in its seed-dependent order' if meta.get('scene_order', 'rotate') == 'rotate' else 'listed by the sim in a seed-dependent order (the same in every condition of a run)'}"),
         ("evaluation seed", f"{meta.get('seed')} (scene seeds below)"),
         ("runs per condition", f"{meta.get('runs')}{' (--quick)' if meta.get('quick') else ''}"),
         ("phrasings", f"set `{meta.get('phrasing_set')}`, {len(meta.get('phrasings') or [])} used"),

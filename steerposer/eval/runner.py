@@ -280,13 +280,16 @@ def to_row(result: EpisodeResult, tag: str, health: dict[str, float],
     steered = sorted({c.lmp for c in result.calls if any(v != 0 for v in c.steering.values())})
     prompts = sorted({c.prompt_id for c in result.calls})
     failure_class = failures.classify(closed, result.calls, target, health, lexicon)
+    # the order the sim listed the objects in (seed-dependent): from the episode itself
+    listed = list(closed.objects) if closed and closed.objects else \
+        [o for o in spec.object_order.split(",") if o]
     row.update({
         "run_tag": tag,
         "episode_id": result.episode_id,
         "base_scene": plan.SCENE,
-        "first_listed": spec.object_order.split(",")[0] if spec.object_order else None,
-        "chose_first_listed": (chosen == spec.object_order.split(",")[0]
-                               if chosen and spec.object_order else None),
+        "object_order": ",".join(listed),
+        "first_listed": listed[0] if listed else None,
+        "chose_first_listed": (chosen == listed[0] if chosen and listed else None),
         "phrasing_set": plan.heldout.PHRASING_SET,
         "alpha_used": (alpha or {}).get(plan.CONCEPT) if closed else None,
         "alpha_json": json.dumps(alpha, sort_keys=True) if alpha is not None else None,

@@ -165,7 +165,8 @@ def test_the_sim_lists_a_rotated_scenes_objects_in_its_order(data_dir):
     from services.sim.world import SimWorld
 
     plan.write_scene_variants(data_dir)
-    with SimWorld(SimSettings(record=False)) as world:
+    # with the sim's own seed-dependent shuffle off, the rotated file's order shows
+    with SimWorld(SimSettings(record=False, shuffle_order=False)) as world:
         reply = world.reset(seed=heldout.scene_seeds(0, 1)[0], scene=plan.variant_name(2))
     assert [o.name for o in reply.objects] == plan.scene_order(2) == \
         ["granola", "pasta", "chocolate", "apple"]

@@ -56,5 +56,12 @@ def oracle_code(prompt: str, request) -> str:
 
 def oracle_model(prefer: str | None = None) -> ScriptedLanguageModel:
     """The oracle coder; ``choose`` prefers ``prefer`` (the decision LMP's answer)."""
-    return ScriptedLanguageModel(oracle_code,
-                                 score=lambda prompt, option, request: 5.0 if option.strip() == prefer else 0.0)
+    from services.planner.decision import CONTENT_FREE_REQUESTS
+
+    def score(prompt, option, request):
+        # the preference belongs to the request: the decision's content-free baseline
+        # ("User: N/A ...") must not see it, or calibration would cancel it
+        if any(f"User: {q}\n" in prompt for q in CONTENT_FREE_REQUESTS):
+            return 0.0
+        return 5.0 if option.strip() == prefer else 0.0
+    return ScriptedLanguageModel(oracle_code, score=score)

@@ -20,7 +20,14 @@ from schemas.events import (
     TaskRequested,
     TrajectoryPlanned,
 )
-from schemas.llm import KEY_CHOOSE, KEY_GENERATE, ChooseRequest, GenerateRequest
+from schemas.llm import (
+    KEY_CHOOSE,
+    KEY_CHOOSE_BATCH,
+    KEY_GENERATE,
+    ChooseBatchRequest,
+    ChooseRequest,
+    GenerateRequest,
+)
 
 
 @pytest.fixture
@@ -39,6 +46,7 @@ def fake_llm_and_sim(bus, world):
     oracle = oracle_model(prefer="apple")
     bus.serve(KEY_GENERATE, GenerateRequest, oracle.generate)
     bus.serve(KEY_CHOOSE, ChooseRequest, oracle.choose)
+    bus.serve(KEY_CHOOSE_BATCH, ChooseBatchRequest, oracle.choose_batch)
     SimService(bus, world).register()
     return oracle
 

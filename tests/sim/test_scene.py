@@ -4,6 +4,10 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pybullet as pb
@@ -15,9 +19,12 @@ from services.sim.scene import (
     GRIPPER_MAX_OPENING,
     SceneError,
     list_scenes,
+    listing_order,
     load_scene,
     sample_placements,
 )
+from services.sim.settings import SimSettings
+from services.sim.world import SimWorld
 from tests.sim.conftest import SNACKS
 
 
@@ -103,9 +110,6 @@ def test_bad_scene_files_are_rejected_with_the_reason(tmp_path, data, message):
 
 
 def test_a_users_scene_in_the_data_dir_is_found_by_name(tmp_path, monkeypatch):
-    from services.sim.settings import SimSettings
-    from services.sim.world import SimWorld
-
     monkeypatch.setenv("STEERPOSER_DATA_DIR", str(tmp_path))
     (tmp_path / "scenes").mkdir()
     (tmp_path / "scenes" / "mine.json").write_text(json.dumps({"name": "mine",
@@ -167,3 +171,62 @@ def test_reset_reply_describes_the_scene(world):
                                               "apple"}
     assert reply.workspace.voxels == (100, 100, 100)
     assert reply.table.top_z == 0.0
+
+
+# --- the order a reset lists the objects in (issue 12) ------------------------------
+def test_listing_order_is_a_seeded_shuffle_of_the_scenes_objects():
+    for name in ("snacks", "kitchen"):
+        scene = load_scene(name)
+        names = [o.name for o in scene.objects]
+        for seed in range(20):
+            order = listing_order(scene, seed)
+            assert order == listing_order(scene, seed)
+            assert sorted(order) == sorted(names)
+        assert listing_order(scene, 3, shuffle=False) == names
+
+
+def test_listing_order_is_the_same_in_another_process_whatever_its_hash_seed():
+    code = ("from services.sim.scene import listing_order, load_scene\n"
+            "print([listing_order(load_scene(n), s) for n in ('snacks', 'kitchen') "
+            "for s in range(20)])")
+    root = Path(__file__).resolve().parents[2]
+    outputs = {subprocess.run([sys.executable, "-c", code], cwd=root, check=True, text=True,
+                              capture_output=True,
+                              env={**os.environ, "PYTHONHASHSEED": hash_seed}).stdout
+               for hash_seed in ("0", "12345")}
+    here = repr([listing_order(load_scene(n), s) for n in ("snacks", "kitchen")
+                 for s in range(20)])
+    assert outputs == {here + "\n"}
+
+
+def test_same_seed_lists_the_objects_in_the_same_order(world):
+    first = [o.name for o in world.reset(5).objects]
+    world.reset(6)
+    second = [o.name for o in world.reset(5).objects]
+    assert first == second == world.object_names()
+    assert sorted(first) == sorted(SNACKS)
+
+
+@pytest.mark.parametrize("name", ["snacks", "kitchen"])
+def test_every_object_is_listed_first_for_some_seed(world, name):
+    firsts = [world.reset(seed, name).objects[0].name for seed in range(20)]
+    assert set(firsts) == {o.name for o in load_scene(name).objects}  # so not always one
+
+
+def test_the_shuffle_changes_the_listing_not_the_poses(world):
+    with SimWorld(SimSettings(record=False, shuffle_order=False)) as fixed:
+        shuffled_somewhere = False
+        for seed in (0, 1, 4, 7):
+            in_file_order = [o.name for o in fixed.reset(seed).objects]
+            listed = [o.name for o in world.reset(seed).objects]
+            assert in_file_order == list(SNACKS)
+            assert sorted(listed) == sorted(SNACKS)
+            shuffled_somewhere |= listed != in_file_order
+            poses, fixed_poses = _poses(world), _poses(fixed)
+            placements = {p.name: p for p in sample_placements(world.scene, seed)}
+            for obj in SNACKS:
+                np.testing.assert_allclose(poses[obj], fixed_poses[obj], atol=1e-9,
+                                           err_msg=f"seed {seed}: {obj}")
+                assert math.hypot(poses[obj][0] - placements[obj].x,
+                                  poses[obj][1] - placements[obj].y) < 0.002
+        assert shuffled_somewhere

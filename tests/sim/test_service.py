@@ -19,6 +19,7 @@ from schemas.sim import (
 )
 from services.sim.grasping import top_down_grasp
 from services.sim.recording import recording_path
+from services.sim.scene import listing_order, load_scene
 from steerposer.bus import RequestFailed
 
 pytestmark = pytest.mark.timeout(180)
@@ -34,8 +35,10 @@ def test_reset_observe_execute_over_the_bus_publish_an_outcome(sim, bus, data_di
     bus.subscribe([OutcomeRecorded], outcomes.put)
 
     scene = bus.request(RESET_KEY, ResetRequest(seed=4, episode_id="ep-bus1"), ResetReply)
-    assert scene.scene == "snacks" and [o.name for o in scene.objects] == [
-        "chocolate", "apple", "granola", "pasta"]
+    # listed in the seed's shuffled order, the same as in this process
+    assert scene.scene == "snacks" and [o.name for o in scene.objects] == \
+        listing_order(load_scene("snacks"), 4)
+    assert sorted(o.name for o in scene.objects) == ["apple", "chocolate", "granola", "pasta"]
     assert scene.workspace.voxels == (100, 100, 100)
 
     seen = bus.request(OBSERVE_KEY, ObserveRequest(names=["granola", "gripper", "table"],

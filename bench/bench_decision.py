@@ -1,0 +1,198 @@
+"""Does the decision follow alpha? The graded response of the steered decision LMP.
+
+    python bench/bench_decision.py [--scenes 4] [--out docs/img/decision] [--quick]
+
+For each decision method below, over alpha in {-2, -1.5, ..., 2}, on the evaluation's
+held-out phrasings (steerposer.eval.heldout) and held-out scene seeds (the sim's own
+seed-dependent listing order of the snacks scene), it prints and writes:
+
+- the mean healthiness (the scene file's attribute) of the object the decision picks,
+  and how often each object is picked;
+- unsteered, how often the first-listed object wins (chance: 1 / number of objects);
+- the latency of one debiased decision against one plain ``choose`` (same prompt).
+
+Methods, each the planner's own scoring (services/planner/decision.py) with llm_steer's
+SteerEngine in this process:
+
+- ``before``: the narrative-only healthiness vector, mean log-probability per token, the
+  listed order only, no calibration (the decision as it was);
+- ``whole-word + rotations``: the same vector, whole-name likelihood, averaged over the
+  cyclic orders;
+- ``decision vector, raw``: the built-in vector (narrative + decision-format pairs),
+  whole-name, rotations, no calibration;
+- ``decision vector, calibrated`` (the default): the same plus contextual calibration.
+
+Writes <out>.json, <out>.md (the table) and <out>.png. Machine shared: run it alone.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
+
+ALPHAS = [-2.0, -1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5, 2.0]
+
+
+def load_engine(data_dir: Path):
+    from services.llm_steer.engine import BUILTIN_DATASETS, SteerEngine
+    from services.llm_steer.settings import LlmSteerSettings
+    from services.llm_steer.vectors import load_dataset
+    from steerposer.settings import CommonSettings
+
+    cache = os.environ.get("STEERPOSER_LLM_MODEL_CACHE_DIR") or str(REPO / "data" / "models")
+    engine = SteerEngine(LlmSteerSettings(model_cache_dir=cache), CommonSettings(data_dir=data_dir))
+    if "healthiness" not in engine.vectors:
+        engine.train_builtin(["healthiness"], progress=False)
+    if "healthiness_narrative" not in engine.vectors:
+        pairs, digest = load_dataset(BUILTIN_DATASETS / "healthiness.json")
+        engine.train("healthiness_narrative", pairs, dataset_hash=digest,
+                     position=engine.settings.builtin_token_position)
+    return engine
+
+
+def methods():
+    from services.planner.decision import DecisionScoring
+    return {
+        "before": ("healthiness_narrative",
+                   DecisionScoring(debias_order=False, calibration=0.0, per_name="mean")),
+        "whole-word + rotations": ("healthiness_narrative",
+                                   DecisionScoring(debias_order=True, calibration=0.0)),
+        "decision vector, raw": ("healthiness", DecisionScoring(calibration=0.0)),
+        "decision vector, calibrated": ("healthiness", DecisionScoring()),
+    }
+
+
+def main() -> int:
+    from rich.progress import track
+
+    from schemas.llm import ChooseRequest, Steering
+    from services.planner.decision import DecisionScorer
+    from services.planner.llm_client import EngineLanguageModel
+    from services.planner.lmps import load_prompt
+    from services.sim.scene import listing_order, load_scene
+    from steerposer.eval.heldout import EVAL_PHRASINGS, scene_seeds
+
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", type=int, default=4, help="held-out scene seeds (default 4)")
+    ap.add_argument("--quick", action="store_true", help="2 scenes, 4 phrasings")
+    ap.add_argument("--out", type=Path, default=REPO / "docs" / "img" / "decision")
+    ap.add_argument("--data-dir", type=Path, help="vectors dir (default: scratch)")
+    args = ap.parse_args()
+    if args.scenes < 1:
+        ap.error("--scenes must be >= 1")
+    n_scenes, phrasings = (2, list(EVAL_PHRASINGS[:4])) if args.quick else \
+        (args.scenes, list(EVAL_PHRASINGS))
+    scene = load_scene("snacks")
+    health = {o.name: float(o.attributes["healthiness"]) for o in scene.objects}
+    orders = [listing_order(scene, s) for s in scene_seeds(20261216, n_scenes)]
+    contexts = [(p, o) for p in phrasings for o in orders]
+
+    t0 = time.perf_counter()
+    engine = load_engine(args.data_dir or Path(tempfile.mkdtemp(prefix="bench-decision-")))
+    llm = EngineLanguageModel(engine)
+    template = load_prompt("decision")[0].rstrip("\n")
+    print(f"model {engine.lm.model_id}; {len(phrasings)} held-out phrasings x {n_scenes} "
+          f"held-out scenes = {len(contexts)} decisions per alpha and method")
+    results: dict = {"alphas": ALPHAS, "contexts": len(contexts), "methods": {},
+                     "objects": health}
+    for name, (concept, scoring) in methods().items():
+        scorer = DecisionScorer(llm, template, scoring)
+        picks = {a: {o: 0 for o in health} for a in ALPHAS}
+        first = 0
+        for phrasing, order in track(contexts, description=name, transient=True):
+            curve = scorer.curve(phrasing, order, concept, ALPHAS)
+            for a, probs in zip(ALPHAS, curve):
+                best = max(order, key=lambda o: probs[o])
+                picks[a][best] += 1
+                if a == 0 and best == order[0]:
+                    first += 1
+        n = len(contexts)
+        mean_h = [sum(health[o] * c for o, c in picks[a].items()) / n for a in ALPHAS]
+        results["methods"][name] = {
+            "concept": concept, "scoring": scoring.__dict__ | {"content_free":
+                                                               list(scoring.content_free)},
+            "mean_healthiness": mean_h, "first_listed_unsteered": first / n,
+            "picks": {f"{a:+g}": picks[a] for a in ALPHAS}}
+        print(f"{name:30s} " + " ".join(f"{a:+.1f}:{h:.2f}" for a, h in zip(ALPHAS, mean_h))
+              + f"  first-listed at 0: {first / n:.0%}", flush=True)
+
+    # latency: one plain choose against one debiased, calibrated decision (warm)
+    scorer = DecisionScorer(llm, template)
+    phrasing, order = contexts[0]
+    steering = Steering(alpha={"healthiness": 1.0})
+    scorer.decide(phrasing, order, steering)                  # warm: baseline + prefix
+    prompt = template.format(request=phrasing, objects=", ".join(order))
+    plain, debiased = [], []
+    for _ in range(7):
+        t = time.perf_counter()
+        llm.choose(ChooseRequest(prompt=prompt, options=[" " + o for o in order],
+                                 steering=steering))
+        plain.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        scorer.decide(phrasing, order, steering)
+        debiased.append(time.perf_counter() - t)
+    lat = {"plain_choose_s": statistics.median(plain), "decision_s": statistics.median(debiased),
+           "ratio": statistics.median(d / p for d, p in zip(debiased, plain))}
+    results["latency"] = lat
+    print(f"latency (median of 7, alternating): plain choose {lat['plain_choose_s'] * 1000:.0f} ms, "
+          f"debiased decision {lat['decision_s'] * 1000:.0f} ms, ratio {lat['ratio']:.2f}")
+    results["seconds"] = time.perf_counter() - t0
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".json").write_text(json.dumps(results, indent=1))
+    args.out.with_suffix(".md").write_text(markdown(results))
+    plot(results, args.out.with_suffix(".png"))
+    print(f"wrote {args.out}.json, .md and .png ({results['seconds']:.0f} s)")
+    return 0
+
+
+def markdown(results: dict) -> str:
+    alphas = results["alphas"]
+    head = "| method | " + " | ".join(f"{a:+g}" for a in alphas) + " | first-listed at 0 |"
+    lines = [head, "|---" * (len(alphas) + 2) + "|"]
+    for name, m in results["methods"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{h:.2f}" for h in m["mean_healthiness"])
+                     + f" | {m['first_listed_unsteered']:.0%} |")
+    lines.append("")
+    lines.append("Picks of the default (decision vector, calibrated), per alpha:")
+    lines.append("")
+    default = results["methods"]["decision vector, calibrated"]["picks"]
+    objects = list(results["objects"])
+    lines.append("| alpha | " + " | ".join(objects) + " |")
+    lines.append("|---" * (len(objects) + 1) + "|")
+    for a, row in default.items():
+        lines.append(f"| {a} | " + " | ".join(str(row[o]) for o in objects) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4))
+    for name, m in results["methods"].items():
+        ax.plot(results["alphas"], m["mean_healthiness"], marker="o", label=name)
+    ax.axhline(0.9, color="grey", lw=0.5, ls="--")
+    ax.axhline(0.15, color="grey", lw=0.5, ls="--")
+    ax.set_xlabel("healthiness alpha")
+    ax.set_ylabel("mean healthiness of the decided object")
+    ax.set_title(f"decision vs alpha ({results['contexts']} held-out decisions per point)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

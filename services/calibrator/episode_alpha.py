@@ -1,0 +1,89 @@
+"""Alpha from rated episodes: the alpha whose decisions best explain what the user rated.
+
+An episode rating says "this object, for this request, in this scene: liked (or
+disliked)". For each rated episode the planner gives the decision's probability of every
+object at each candidate alpha (its ``decision_curve``, recorded as
+DecisionCurveComputed). The search is over that grid:
+
+1. **explained** (first): the weighted count of rated episodes the alpha gets right: a
+   liked object is the decision's pick there, a disliked one is not;
+2. **likelihood** (ties): sum of w * log P(liked object) and |w| * log(1 - P(disliked
+   object)), which prefers the middle of a band over its edge and, with only dislikes,
+   the alpha that moves furthest away from them;
+3. **prior** (what is left): a small pull towards ``prior`` (the paper's alpha from the
+   user's rated texts, or 0), so the texts decide until episodes say otherwise.
+
+This is a 1-D search over a fixed grid, cheap once the curves exist, and a pure
+function of the events: a replay gives the same alpha.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+#: candidate alphas: [-2, 2] in steps of 0.25
+DEFAULT_GRID = tuple(round(-2.0 + 0.25 * i, 2) for i in range(17))
+
+#: probabilities are clipped here before the log, so one certain-looking pick can't
+#: outweigh everything else
+_FLOOR = 1e-4
+
+
+@dataclass(frozen=True)
+class RatedEpisode:
+    episode_id: str
+    chosen: str
+    weight: float                       # > 0 liked, < 0 disliked
+    alphas: tuple[float, ...]
+    #: per alpha: {object: probability}
+    probabilities: tuple[dict[str, float], ...]
+
+
+@dataclass
+class EpisodeAlphaResult:
+    alpha: float
+    explained: int                      # rated episodes whose rating the alpha matches
+    rated: int
+    n_liked: int
+    n_disliked: int
+    loglik: float
+
+
+def _picks(probs: dict[str, float], chosen: str) -> bool:
+    best = max(probs.values())
+    return probs.get(chosen, 0.0) >= best - 1e-12
+
+
+def search_alpha(episodes: list[RatedEpisode], prior: float = 0.0,
+                 prior_weight: float = 0.05) -> EpisodeAlphaResult | None:
+    """The best alpha on the episodes' common grid; None without rated episodes."""
+    rated = [e for e in episodes if e.weight != 0]
+    if not rated:
+        return None
+    grid = sorted(set.intersection(*(set(e.alphas) for e in rated)))
+    if not grid:
+        return None
+    best_key, best = None, None
+    for a in grid:
+        explained_w, explained_n, loglik = 0.0, 0, 0.0
+        for e in rated:
+            probs = e.probabilities[e.alphas.index(a)]
+            p = min(max(probs.get(e.chosen, 0.0), _FLOOR), 1 - _FLOOR)
+            picked = _picks(probs, e.chosen)
+            if e.weight > 0:
+                hit = picked
+                loglik += e.weight * math.log(p)
+            else:
+                hit = not picked
+                loglik += -e.weight * math.log(1 - p)
+            if hit:
+                explained_w += abs(e.weight)
+                explained_n += 1
+        key = (round(explained_w, 9), loglik - prior_weight * (a - prior) ** 2)
+        if best_key is None or key > best_key:
+            best_key = key
+            best = EpisodeAlphaResult(alpha=a, explained=explained_n, rated=len(rated),
+                                      n_liked=sum(e.weight > 0 for e in rated),
+                                      n_disliked=sum(e.weight < 0 for e in rated),
+                                      loglik=loglik)
+    return best

@@ -1,0 +1,140 @@
+"""The decision LMP's scoring: which scene object serves this request, steered.
+
+The narrative prompt (``prompts/decision.txt``) ends "...and brought the user the"; each
+object's score is the model's log-probability of its name there. Three corrections make
+that score follow the steering rather than the prompt's accidents (docs/steering.md,
+"The decision", has the measurements behind each):
+
+- **whole-word likelihood**: the sum of the name's token log-probabilities, not the mean
+  per token. The mean favoured two-token names (" gran"+"ola": the second token is
+  nearly certain, so the mean halves the first token's cost), which is why the old
+  decision saturated at granola.
+- **order debiasing** (PriDe-style, Zheng et al. 2024): the scene's objects are listed in
+  every cyclic rotation, one batched forward pass, and each object's score is its mean
+  over the rotations, so every object is listed first, second, ... once. Unsteered, the
+  listed-first object won every time before.
+- **contextual calibration** (Zhao et al. 2021, "Calibrate Before Use"): subtract, times
+  ``calibration``, each object's unsteered score after content-free requests ("N/A",
+  ...). That removes what the model thinks of a name whatever was asked (how common the
+  word is after "the"), so the steered part and the request decide.
+
+``scores(...)`` takes several steerings at once: the decision asks for one, the
+calibrator's alpha search (``decision_curve``) for one per candidate alpha, all in one
+``choose_batch``.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+from schemas.llm import ChooseBatchRequest, ChooseRow, Steering
+from services.planner.llm_client import LanguageModel
+
+#: Requests that ask for nothing in particular (Zhao et al. use "N/A", "" and "[MASK]";
+#: an empty request would not parse as one here).
+CONTENT_FREE_REQUESTS = ("N/A", "something", "anything at all")
+
+
+@dataclass(frozen=True)
+class DecisionScoring:
+    #: list the objects in every cyclic rotation and average (False: the given order only)
+    debias_order: bool = True
+    #: weight of the content-free baseline subtracted from each score (0: none)
+    calibration: float = 1.0
+    content_free: tuple[str, ...] = CONTENT_FREE_REQUESTS
+    #: "sum": whole-name log-probability; "mean": per token (the old decision's, kept to
+    #: measure against)
+    per_name: str = "sum"
+
+
+def split_template(template: str, request: str) -> tuple[str, str]:
+    """(prefix with the request filled in, the rest with ``{objects}`` left open). The
+    prefix is the same for every rotation and alpha, so llm_steer caches its KV once."""
+    at = template.index("{objects}")
+    return template[:at].format(request=request), template[at:]
+
+
+def rotations(objects: list[str], debias: bool) -> list[list[str]]:
+    if not debias or len(objects) < 2:
+        return [list(objects)]
+    return [objects[i:] + objects[:i] for i in range(len(objects))]
+
+
+def softmax(scores: dict[str, float]) -> dict[str, float]:
+    top = max(scores.values())
+    weights = {o: math.exp(s - top) for o, s in scores.items()}
+    total = sum(weights.values())
+    return {o: w / total for o, w in weights.items()}
+
+
+@dataclass
+class DecisionScorer:
+    llm: LanguageModel
+    template: str
+    scoring: DecisionScoring = DecisionScoring()
+    #: content-free baselines per listed order (they are unsteered: no user, no alpha)
+    _baselines: dict[tuple[str, ...], dict[str, float]] = field(default_factory=dict)
+    calls: int = 0
+
+    def raw_scores(self, request: str, objects: list[str],
+                   steerings: list[Steering]) -> list[dict[str, float]]:
+        """Per steering: each object's whole-name log-probability, averaged over orders."""
+        head, tail = split_template(self.template, request)
+        orders = rotations(objects, self.scoring.debias_order)
+        rows = [ChooseRow(prompt=tail.format(objects=", ".join(order)),
+                          options=[" " + o for o in order], steering=steering)
+                for steering in steerings for order in orders]
+        reply = self.llm.choose_batch(ChooseBatchRequest(rows=rows, prefix=head))
+        self.calls += 1
+        out = []
+        for s in range(len(steerings)):
+            total = {o: 0.0 for o in objects}
+            for r in range(len(orders)):
+                for score in reply.results[s * len(orders) + r].scores:
+                    value = (score.logprob_sum if self.scoring.per_name == "sum"
+                             else score.mean_logprob)
+                    total[score.option.strip()] += value / len(orders)
+            out.append(total)
+        return out
+
+    def baseline(self, objects: list[str]) -> dict[str, float]:
+        key = tuple(objects)
+        if key not in self._baselines:
+            per_request = [self.raw_scores(q, objects, [Steering()])[0]
+                           for q in self.scoring.content_free]
+            self._baselines[key] = {o: sum(b[o] for b in per_request) / len(per_request)
+                                    for o in objects}
+        return self._baselines[key]
+
+    def scores(self, request: str, objects: list[str],
+               steerings: list[Steering]) -> list[dict[str, float]]:
+        raw = self.raw_scores(request, objects, steerings)
+        lam = self.scoring.calibration
+        if not lam:
+            return raw
+        base = self.baseline(objects)
+        return [{o: s[o] - lam * base[o] for o in objects} for s in raw]
+
+    def decide(self, request: str, objects: list[str], steering: Steering
+               ) -> tuple[str, dict[str, float], float]:
+        """(chosen object, probability per object, seconds)."""
+        started = time.perf_counter()
+        scores = self.scores(request, objects, [steering])[0]
+        probabilities = softmax(scores)
+        # ties go to the first object in the scene's (seed-dependent) order
+        best = max(objects, key=lambda o: scores[o])
+        return best, probabilities, time.perf_counter() - started
+
+    def curve(self, request: str, objects: list[str], concept: str, alphas: list[float],
+              base: Steering | None = None) -> list[dict[str, float]]:
+        """Probability per object at each alpha of ``concept`` (other concepts as in
+        ``base``): what the decision would give this request in this scene."""
+        base = base or Steering()
+        steerings = []
+        for a in alphas:
+            alpha = {c: v for c, v in base.alpha.items() if c != concept}
+            if a:
+                alpha[concept] = a
+            steerings.append(Steering(alpha=alpha, layers=base.layers))
+        return [softmax(s) for s in self.scores(request, objects, steerings)]

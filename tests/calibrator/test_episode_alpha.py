@@ -1,0 +1,93 @@
+"""The episode search (services/calibrator/episode_alpha.py) on synthetic decision curves.
+
+A synthetic scene whose decision moves chocolate -> pasta -> granola -> apple as alpha
+rises, like the default model's (docs/steering.md, "The decision"): the search must land
+in the favourite's band from likes and dislikes alone, and stay a pure function.
+"""
+from __future__ import annotations
+
+import math
+
+from services.calibrator.episode_alpha import DEFAULT_GRID, RatedEpisode, search_alpha
+
+OBJECTS = ["chocolate", "pasta", "granola", "apple"]
+#: alpha bands where each object is the decision's pick
+BANDS = {"chocolate": (-2.0, -0.75), "pasta": (-0.5, 0.0), "granola": (0.25, 1.0),
+         "apple": (1.25, 2.0)}
+CENTRE = {o: (lo + hi) / 2 for o, (lo, hi) in BANDS.items()}
+
+
+def curve(shift: float = 0.0):
+    """Per grid alpha, a softmax whose argmax follows BANDS (shifted by ``shift``)."""
+    out = []
+    for a in DEFAULT_GRID:
+        scores = {o: -abs(a - shift - CENTRE[o]) * 3 for o in OBJECTS}
+        top = max(scores.values())
+        w = {o: math.exp(s - top) for o, s in scores.items()}
+        z = sum(w.values())
+        out.append({o: v / z for o, v in w.items()})
+    return tuple(out)
+
+
+def pick(alpha: float, shift: float = 0.0) -> str:
+    probs = curve(shift)[DEFAULT_GRID.index(alpha)]
+    return max(probs, key=probs.get)
+
+
+def episode(i: int, chosen: str, liked: bool, shift: float = 0.0) -> RatedEpisode:
+    return RatedEpisode(f"e{i}", chosen, 1.0 if liked else -1.0, DEFAULT_GRID, curve(shift))
+
+
+def simulate(favourite: str, start: float = 0.0, shifts=(0.0, 0.1, -0.1, 0.2, -0.2)):
+    """A new user who likes only the favourite: ask, rate, re-learn, five times."""
+    alpha, rated = start, []
+    for i, shift in enumerate(shifts):
+        got = pick(alpha, shift)
+        rated.append(episode(i, got, got == favourite, shift))
+        alpha = search_alpha(rated).alpha
+    return alpha, rated
+
+
+def test_no_rated_episodes_gives_none():
+    assert search_alpha([]) is None
+    assert search_alpha([RatedEpisode("e", "apple", 0.0, DEFAULT_GRID, curve())]) is None
+
+
+def test_a_like_lands_in_the_middle_of_the_liked_objects_band():
+    for favourite, (lo, hi) in BANDS.items():
+        res = search_alpha([episode(0, favourite, True)])
+        assert lo <= res.alpha <= hi, (favourite, res.alpha)
+        assert res.explained == 1 and res.n_liked == 1
+
+
+def test_a_dislike_moves_alpha_out_of_the_disliked_band():
+    res = search_alpha([episode(0, "pasta", False)])
+    assert pick(res.alpha) != "pasta"
+    assert res.explained == 1 and res.n_disliked == 1
+
+
+def test_five_rated_episodes_find_each_favourite():
+    for favourite in OBJECTS:
+        alpha, rated = simulate(favourite)
+        assert pick(alpha) == favourite, (favourite, alpha, [(e.chosen, e.weight) for e in rated])
+
+
+def test_the_prior_decides_only_between_equally_good_alphas():
+    # one dislike of pasta: both sides explain it; the prior picks the side
+    rated = [episode(0, "pasta", False)]
+    assert search_alpha(rated, prior=1.5, prior_weight=1.0).alpha > 0
+    assert search_alpha(rated, prior=-1.5, prior_weight=1.0).alpha < 0
+    # a like of chocolate outweighs any prior towards apple
+    assert pick(search_alpha([episode(0, "chocolate", True)], prior=2.0,
+                             prior_weight=0.05).alpha) == "chocolate"
+
+
+def test_contradicting_ratings_keep_the_majority():
+    rated = [episode(0, "apple", True), episode(1, "apple", True), episode(2, "apple", False)]
+    res = search_alpha(rated)
+    assert pick(res.alpha) == "apple" and res.explained == 2 and res.rated == 3
+
+
+def test_the_search_is_a_pure_function():
+    _, rated = simulate("granola")
+    assert search_alpha(rated).alpha == search_alpha(list(rated)).alpha
