@@ -109,7 +109,11 @@ class ResetReply(StrictModel):
     scene: str
     seed: int
     episode_id: EpisodeId | None = None
+    #: the scene's objects, in its file's order (what code and perception work with)
     objects: list[SceneObject]
+    #: the same names in the order to present them to a chooser: a shuffle that depends on
+    #: the seed (services/sim/scene.py:listing_order), so no object is always listed first
+    listed: list[str] = Field(default_factory=list)
     workspace: WorkspaceGrid
     table: TableInfo
     robot_base: Vec3

@@ -21,8 +21,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-#: candidate alphas: [-2, 2] in steps of 0.25
-DEFAULT_GRID = tuple(round(-2.0 + 0.25 * i, 2) for i in range(17))
+#: candidate alphas: [-2, 2] in steps of 0.5 (a curve is one batched forward pass of
+#: 9 alphas x the scene's rotations; steps of 0.25 doubled its cost for bands that are
+#: wider than that on the default model: docs/steering.md, "The decision")
+DEFAULT_GRID = tuple(round(-2.0 + 0.5 * i, 2) for i in range(9))
 
 #: probabilities are clipped here before the log, so one certain-looking pick can't
 #: outweigh everything else

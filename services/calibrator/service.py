@@ -236,8 +236,9 @@ class CalibratorService:
     def precompute_curves(self, event: EpisodeClosed) -> None:
         """Right after an episode closes, its curve for each concept its scene is about:
         so that a rating of it steers the next ask within a second or two."""
-        if not self.settings.eager_curves or not event.chosen_object or len(event.objects) < 2:
-            return
+        if (not self.settings.eager_curves or not event.chosen_object
+                or len(event.objects) < 2 or event.episode_id in self.state.overridden):
+            return  # an episode that ran on an alpha override is rarely rated
         with self.lock:
             info = self.state.closed.get(event.episode_id)
             concepts = [c for c in event.attributes if c in self.state.vectors]

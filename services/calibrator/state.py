@@ -80,6 +80,8 @@ class CalibratorState:
     closed: dict[str, EpisodeInfo] = field(default_factory=dict)     # episode -> info
     #: (episode, concept, vector id) -> the decision curve recorded for it
     curves: dict[tuple[str, str, str], DecisionCurveComputed] = field(default_factory=dict)
+    #: episodes whose task set its own alpha (sweeps, baselines): nobody's learned alpha
+    overridden: set[str] = field(default_factory=set)
     #: pull of the text alpha on the episode search (episode_alpha.search_alpha)
     prior_weight: float = 0.05
 
@@ -93,6 +95,8 @@ class CalibratorState:
         if isinstance(event, TaskRequested):
             self.episodes.setdefault(event.episode_id, event.user_id)
             self.user_ratings.setdefault(event.user_id, {})
+            if event.alpha_override is not None:
+                self.overridden.add(event.episode_id)
         elif isinstance(event, EpisodeClosed):
             self.episodes.setdefault(event.episode_id, event.user_id)
             self.user_ratings.setdefault(event.user_id, {})

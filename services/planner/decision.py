@@ -73,7 +73,7 @@ class DecisionScorer:
     llm: LanguageModel
     template: str
     scoring: DecisionScoring = DecisionScoring()
-    #: content-free baselines per listed order (they are unsteered: no user, no alpha)
+    #: content-free baselines per set of objects (unsteered: no user, no alpha)
     _baselines: dict[tuple[str, ...], dict[str, float]] = field(default_factory=dict)
     calls: int = 0
 
@@ -99,9 +99,12 @@ class DecisionScorer:
         return out
 
     def baseline(self, objects: list[str]) -> dict[str, float]:
-        key = tuple(objects)
+        """Each object's mean unsteered score after the content-free requests. A prior of
+        the names, not of their order: computed once per set of objects (over the
+        rotations of its sorted order) and kept."""
+        key = tuple(sorted(objects))
         if key not in self._baselines:
-            per_request = [self.raw_scores(q, objects, [Steering()])[0]
+            per_request = [self.raw_scores(q, list(key), [Steering()])[0]
                            for q in self.scoring.content_free]
             self._baselines[key] = {o: sum(b[o] for b in per_request) / len(per_request)
                                     for o in objects}

@@ -134,7 +134,10 @@ class EpisodeRunner:
             t = time.perf_counter()
             reset = self.world.reset(seed=seed, scene=task.scene or self.options.default_scene,
                                      episode_id=episode)
+            # code LMPs see the scene file's order (what their prompts were written and
+            # measured with); the decision sees the sim's seed-dependent listing
             objects = [o.name for o in reset.objects]
+            listed = list(reset.listed) if sorted(reset.listed) == sorted(objects) else objects
             scene_name = reset.scene
             attributes = scene_attributes(reset)
             if task.alpha_override is None and attributes:
@@ -147,7 +150,7 @@ class EpisodeRunner:
 
             decision = None
             if self.options.steering_mode == "decision":
-                call = self.runtime.decide(task.instruction, objects,
+                call = self.runtime.decide(task.instruction, listed,
                                            self.steering_for(DECISION_LMP, alpha))
                 call.ran = True
                 calls.append(call)
@@ -199,7 +202,7 @@ class EpisodeRunner:
             instruction=task.instruction, chosen_object=chosen, grasped_object=grasped,
             success=success, alpha=dict(alpha), failure_mode=failure_mode,
             reason=(reason or None) and reason[:4000], seconds=time.perf_counter() - started,
-            recording=recording, scene=scene_name, objects=objects, attributes=attributes,
+            recording=recording, scene=scene_name, objects=listed, attributes=attributes,
             decision={o: round(p, 6) for o, p in decision_probs.items()})
         self.publish(closed)
         timings["total"] = closed.seconds

@@ -268,7 +268,7 @@ class SimWorld:
         scene = self._require_scene()
         return ResetReply(
             scene=scene.name, seed=int(self.seed or 0), episode_id=self.episode_id,
-            objects=[scene.object(name).describe() for name in self.order],
+            objects=[o.describe() for o in scene.objects], listed=list(self.order),
             workspace=self.workspace,
             table=self.table_info(), robot_base=self.robot.base_position,
             gripper_max_opening=GRIPPER_MAX_OPENING)

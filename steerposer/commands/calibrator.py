@@ -306,7 +306,7 @@ def register(sub) -> None:
     p.add_argument("--user", required=True, type=_user)
     p.add_argument("--score", required=True, help="like|dislike|+1|-1, or 1-5 with --stars")
     p.add_argument("--stars", action="store_true", help="score is 1-5 stars (3 neutral)")
-    p.add_argument("--wait", type=float, default=5.0,
+    p.add_argument("--wait", type=float, default=30.0,
                    help="seconds to wait for the calibrator's new alpha (0: don't)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_rate)

@@ -80,7 +80,8 @@ def _phrasings(text: str) -> int:
 
 
 EXPERIMENTS = {"sweep": ("sweep",), "failures": ("sweep",), "users": ("users",),
-               "table2": ("table2",), "all": ("sweep", "users", "table2")}
+               "table2": ("table2",), "loop": ("loop",),
+               "all": ("sweep", "users", "loop", "table2")}
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -100,7 +101,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     config = experiments.EvalConfig(
         experiments=EXPERIMENTS[args.verb], verb=args.verb, runs=args.runs, seed=args.seed,
         quick=args.quick, alphas=args.alphas or plan.SWEEP_ALPHAS,
-        users=args.users or tuple(plan.REFERENCE_USERS), n_phrasings=args.phrasings,
+        users=args.users or plan.default_users(), n_phrasings=args.phrasings,
         out=args.out, start=not args.no_start, steering_mode=args.steering_mode,
         scene_order=args.scene_order,
         episode_timeout=args.episode_timeout, startup_timeout=args.startup_timeout,
@@ -187,7 +188,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("eval", help="the paper's experiments, with plots and a report",
                               description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("verb", choices=["sweep", "failures", "users", "table2", "all", "report"])
+    p.add_argument("verb", choices=["sweep", "failures", "users", "loop", "table2", "all",
+                                    "report"])
     p.add_argument("--runs", type=_positive_int, default=10,
                    help="runs per condition (default 10): per alpha, per user and condition")
     p.add_argument("--seed", type=_seed, default=0,

@@ -8,7 +8,7 @@ import platform
 import shlex
 import subprocess
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -25,7 +25,7 @@ from steerposer.eval.runner import (
 )
 
 REPO = Path(__file__).resolve().parents[2]
-KINDS = ("sweep", "users", "table2")
+KINDS = ("sweep", "users", "loop", "table2")
 
 
 @dataclass
@@ -36,7 +36,10 @@ class EvalConfig:
     seed: int = 0
     quick: bool = False
     alphas: tuple[float, ...] = plan.SWEEP_ALPHAS
-    users: tuple[str, ...] = tuple(plan.REFERENCE_USERS)
+    users: tuple[str, ...] = field(default_factory=plan.default_users)
+    #: the closed loop: rated episodes per new user, then asks counted
+    loop_train: int = 5
+    loop_test: int = 10
     n_phrasings: int | None = None
     out: Path | None = None
     start: bool = True
@@ -56,7 +59,7 @@ class EvalConfig:
         parts += ["--seed", str(self.seed)]
         if tuple(self.alphas) != plan.SWEEP_ALPHAS and "sweep" in self.experiments:
             parts += ["--alphas", ",".join(f"{a:g}" for a in self.alphas)]
-        if tuple(self.users) != tuple(plan.REFERENCE_USERS) and {"users", "table2"} & set(self.experiments):
+        if tuple(self.users) != plan.default_users() and {"users", "table2"} & set(self.experiments):
             parts += ["--users", ",".join(self.users)]
         if self.n_phrasings and not self.quick:
             parts += ["--phrasings", str(self.n_phrasings)]
@@ -145,6 +148,7 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
     results = []
     doc = None
     runner = None
+    loop_doc = None
     from steerposer.cli import connect
 
     if specs and config.scene_order == "rotate":
@@ -173,6 +177,17 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
                         stack.say(f"{kind}: {len(batch)} episodes")
                         results += runner.run(batch, kind)
                 runner.read_back(results)
+            if "loop" in config.experiments and not (runner and runner.aborted):
+                from steerposer.eval import loop as closed_loop
+
+                train, test = ((2, 4) if config.quick else (config.loop_train, config.loop_test))
+                stack.say(f"loop: {len(closed_loop.LOOP_USERS)} new users x ({train} rated + "
+                          f"{test} counted) episodes")
+                loop_doc = closed_loop.to_json(
+                    closed_loop.run_loop(bus, tag, train=train, test=test, seed=config.seed,
+                                         episode_timeout=config.episode_timeout,
+                                         progress=config.progress, say=stack.say),
+                    train, test)
             if "table2" in config.experiments:
                 stack.say("Table II / Fig. 7 / Fig. 8: reading the calibrator, the vectors "
                           "and the projections in the log")
@@ -189,12 +204,14 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
     (out / "meta.json").write_text(json.dumps(meta, indent=1), encoding="utf-8")
     if doc is not None:
         (out / "table2.json").write_text(json.dumps(doc), encoding="utf-8")
+    if loop_doc is not None:
+        (out / "loop.json").write_text(json.dumps(loop_doc, indent=1), encoding="utf-8")
     if results:
         write_episodes(results, out / "episodes.jsonl")
     paths = report.paths_doc(results)
     if paths:
         (out / "trajectories.json").write_text(json.dumps(paths), encoding="utf-8")
-    summary = report.build(out, rows, meta, doc, paths=paths)
+    summary = report.build(out, rows, meta, doc, paths=paths, loop_doc=loop_doc)
     return out, summary
 
 
@@ -240,9 +257,14 @@ def rebuild(src: Path, out: Path | None = None, *, from_log: bool = False,
         paths = (json.loads((src / "trajectories.json").read_text())
                  if (src / "trajectories.json").is_file() else None)
     doc = json.loads((src / "table2.json").read_text()) if (src / "table2.json").is_file() else None
+    loop_doc = (json.loads((src / "loop.json").read_text())
+                if (src / "loop.json").is_file() else None)
     if write_data and out != src:
         (out / "meta.json").write_text(json.dumps(meta, indent=1), encoding="utf-8")
         if doc is not None:
             (out / "table2.json").write_text(json.dumps(doc), encoding="utf-8")
+        if loop_doc is not None:
+            (out / "loop.json").write_text(json.dumps(loop_doc, indent=1), encoding="utf-8")
     return out, report.build(out, rows, meta, doc, paths=paths, img_dir=img_dir,
-                             img_prefix=img_prefix, report_name=report_name)
+                             img_prefix=img_prefix, report_name=report_name,
+                             loop_doc=loop_doc)

@@ -39,6 +39,9 @@ PREFERENCE_SENTENCES: dict[str, str] = {
     "hana": "I eat as healthily as I can.",
     "milo": "I try to eat fairly healthily, but I'm not strict about it.",
     "otto": "I love junk food and sweet things.",
+    "paper-sammy": "I eat as healthily as I can.",
+    "paper-dannelle": "I try to eat fairly healthily, but I'm not strict about it.",
+    "paper-aakash": "I love junk food and sweet things.",
 }
 
 #: Scene seeds come from this range. The project's tests, benchmarks and demo use small

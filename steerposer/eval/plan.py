@@ -33,6 +33,32 @@ REFERENCE_USERS: dict[str, ReferenceUser] = {
     "otto": ReferenceUser("otto", "unhealthy", "chocolate"),
 }
 
+#: The paper's own three rated users (../shared/datasets/steerposer, read in place, never
+#: copied): their histories are imported under these ids when the files are there.
+PAPER_USERS: dict[str, tuple[ReferenceUser, str]] = {
+    "paper-sammy": (ReferenceUser("paper-sammy", "very healthy", "apple"),
+                    "sammy_rated_interactions.json"),
+    "paper-dannelle": (ReferenceUser("paper-dannelle", "moderately healthy", "granola"),
+                       "dannelle_rated_interactions.json"),
+    "paper-aakash": (ReferenceUser("paper-aakash", "unhealthy", "chocolate"),
+                     "aakash_interactions.json"),
+}
+for _user, (_ref, _file) in PAPER_USERS.items():
+    REFERENCE_USERS[_user] = _ref
+
+
+def history_file(user: str) -> Path:
+    """Where a reference user's rated history is: the project's datasets/users/<user>.json,
+    or for the paper's users their file beside the checkout."""
+    if user in PAPER_USERS:
+        return heldout.REFERENCE_DATASETS / PAPER_USERS[user][1]
+    return Path(__file__).resolve().parents[2] / "datasets" / "users" / f"{user}.json"
+
+
+def default_users() -> tuple[str, ...]:
+    """hana, milo, otto, and the paper's three users when their files are there."""
+    return tuple(u for u in REFERENCE_USERS if history_file(u).is_file())
+
 #: Users experiment conditions: the learned alpha, no steering, and the preference
 #: written into the request instead of steering.
 USER_CONDITIONS = ("steered", "unsteered", "prompt_only")

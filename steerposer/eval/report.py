@@ -513,7 +513,7 @@ def _queries(meta: dict) -> str:
 # ------------------------------------------------------------------------------ build
 def build(out_dir: Path, rows: list[dict], meta: dict, table2_doc: dict | None = None, *,
           paths: dict | None = None, img_dir: Path | None = None, img_prefix: str = "img/",
-          report_name: str = "report.md") -> dict:
+          report_name: str = "report.md", loop_doc: dict | None = None) -> dict:
     """Write the figures and ``report.md`` (and summary.json) for these runs; returns the
     summary (the numbers of every table)."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -531,6 +531,12 @@ def build(out_dir: Path, rows: list[dict], meta: dict, table2_doc: dict | None =
         if text:
             parts.append(text)
         summary.update(numbers)
+    if loop_doc:
+        from steerposer.eval.loop import section as loop_section
+        parts.append(loop_section(loop_doc))
+        summary["loop"] = [{k: u[k] for k in ("user_id", "favourite", "test_hits", "test_asks",
+                                              "executed", "episodes")}
+                           for u in loop_doc["users"]]
     if rows:
         parts.append(_queries(meta))
     (out_dir / report_name).write_text("\n".join(parts), encoding="utf-8")

@@ -20,6 +20,7 @@ NEEDS = {
     "sweep": ["event_log", "llm_steer", "sim", "planner"],
     "users": ["event_log", "llm_steer", "sim", "calibrator", "planner"],
     "table2": ["event_log", "llm_steer", "calibrator"],
+    "loop": ["event_log", "llm_steer", "sim", "calibrator", "planner"],
 }
 
 console = Console(stderr=True)     # stdout is reserved for --json
@@ -89,13 +90,16 @@ def ensure_user_alpha(bus, user: str, concept: str, vector_id: str, timeout: flo
     current vector. Returns the AlphaUpdated."""
     from steerposer.commands.calibrator import import_events, load_rated_pairs
 
-    path = USERS_DIR / f"{user}.json"
+    from steerposer.eval.plan import history_file
+
+    path = history_file(user)
     pairs = load_rated_pairs(path)
     want = 2 * len(pairs)
     current = calibrator_alpha(bus, user, concept)
     if current is not None and current.n_ratings >= want and current.vector_id == vector_id:
         return current
-    say(f"importing {user}'s rated history ({path.relative_to(REPO)}, {want} ratings)")
+    shown = path.relative_to(REPO) if path.is_relative_to(REPO) else path
+    say(f"importing {user}'s rated history ({shown}, {want} ratings)")
     for event in import_events(user, pairs, source="eval"):
         bus.publish(event)
     if not bus.flush(timeout=30):

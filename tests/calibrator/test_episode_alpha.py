@@ -12,8 +12,8 @@ from services.calibrator.episode_alpha import DEFAULT_GRID, RatedEpisode, search
 
 OBJECTS = ["chocolate", "pasta", "granola", "apple"]
 #: alpha bands where each object is the decision's pick
-BANDS = {"chocolate": (-2.0, -0.75), "pasta": (-0.5, 0.0), "granola": (0.25, 1.0),
-         "apple": (1.25, 2.0)}
+BANDS = {"chocolate": (-2.0, -1.0), "pasta": (-0.5, 0.0), "granola": (0.5, 1.0),
+         "apple": (1.5, 2.0)}
 CENTRE = {o: (lo + hi) / 2 for o, (lo, hi) in BANDS.items()}
 
 

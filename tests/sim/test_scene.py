@@ -200,16 +200,18 @@ def test_listing_order_is_the_same_in_another_process_whatever_its_hash_seed():
 
 
 def test_same_seed_lists_the_objects_in_the_same_order(world):
-    first = [o.name for o in world.reset(5).objects]
+    first = world.reset(5).listed
     world.reset(6)
-    second = [o.name for o in world.reset(5).objects]
-    assert first == second == world.object_names()
+    reply = world.reset(5)
+    assert first == reply.listed == world.object_names()
     assert sorted(first) == sorted(SNACKS)
+    # the objects themselves stay in the file's order (the code LMPs' order)
+    assert [o.name for o in reply.objects] == list(SNACKS)
 
 
 @pytest.mark.parametrize("name", ["snacks", "kitchen"])
 def test_every_object_is_listed_first_for_some_seed(world, name):
-    firsts = [world.reset(seed, name).objects[0].name for seed in range(20)]
+    firsts = [world.reset(seed, name).listed[0] for seed in range(20)]
     assert set(firsts) == {o.name for o in load_scene(name).objects}  # so not always one
 
 
@@ -217,8 +219,8 @@ def test_the_shuffle_changes_the_listing_not_the_poses(world):
     with SimWorld(SimSettings(record=False, shuffle_order=False)) as fixed:
         shuffled_somewhere = False
         for seed in (0, 1, 4, 7):
-            in_file_order = [o.name for o in fixed.reset(seed).objects]
-            listed = [o.name for o in world.reset(seed).objects]
+            in_file_order = fixed.reset(seed).listed
+            listed = world.reset(seed).listed
             assert in_file_order == list(SNACKS)
             assert sorted(listed) == sorted(SNACKS)
             shuffled_somewhere |= listed != in_file_order

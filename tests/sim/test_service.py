@@ -36,8 +36,7 @@ def test_reset_observe_execute_over_the_bus_publish_an_outcome(sim, bus, data_di
 
     scene = bus.request(RESET_KEY, ResetRequest(seed=4, episode_id="ep-bus1"), ResetReply)
     # listed in the seed's shuffled order, the same as in this process
-    assert scene.scene == "snacks" and [o.name for o in scene.objects] == \
-        listing_order(load_scene("snacks"), 4)
+    assert scene.scene == "snacks" and scene.listed == listing_order(load_scene("snacks"), 4)
     assert sorted(o.name for o in scene.objects) == ["apple", "chocolate", "granola", "pasta"]
     assert scene.workspace.voxels == (100, 100, 100)
 

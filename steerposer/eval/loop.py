@@ -1,0 +1,150 @@
+"""The closed preference loop: new users who only rate the robot's own episodes.
+
+Each simulated user has a favourite snack, no history and no imported texts. They ask
+(a held-out phrasing, a held-out scene seed), and rate what the robot chose: like if it
+is the favourite, dislike otherwise; the calibrator learns alpha from those ratings. After
+``train`` rated episodes the user asks ``test`` more times without rating, and we count
+how often the robot brings the favourite. The issue's bar: after at most 5 rated
+episodes, at least 9 of the next 10 asks give the favourite.
+
+Everything goes through the running system: TaskRequested to the planner, RatingSubmitted
+to the log, the calibrator's alpha (the episode search) back to the planner.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
+from schemas.events import RatingSubmitted
+from steerposer.eval import heldout, plan
+from steerposer.eval.runner import EvalRunner
+
+#: favourite -> the simulated user's taste (the three reference tastes)
+LOOP_USERS = {"apple": "very healthy", "granola": "moderately healthy",
+              "chocolate": "junk food"}
+
+
+@dataclass
+class LoopStep:
+    phase: str                      # "train" (rated) or "test"
+    episode_id: str
+    phrasing: str
+    scene_seed: int
+    chosen: str | None
+    success: bool
+    alpha_before: float | None      # the healthiness alpha the episode ran with
+    rating: str | None = None
+    alpha_after: float | None = None
+    rate_to_alpha_s: float | None = None
+
+
+@dataclass
+class LoopUser:
+    user_id: str
+    favourite: str
+    steps: list[LoopStep] = field(default_factory=list)
+
+    def test_hits(self) -> tuple[int, int]:
+        test = [s for s in self.steps if s.phase == "test"]
+        return sum(s.chosen == self.favourite for s in test), len(test)
+
+
+def _alpha(bus, user: str, rating_id: str | None = None, timeout: float = 60.0):
+    deadline = time.monotonic() + timeout
+    while True:
+        reply = bus.request(KEY_ALPHA, AlphaRequest(user_id=user, rating_event_id=rating_id),
+                            AlphaReply, timeout=10)
+        done = rating_id is None or reply.rating_applied
+        if done or time.monotonic() > deadline:
+            return next((a for a in reply.alphas if a.concept == plan.CONCEPT), None), done
+        time.sleep(0.1)
+
+
+def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, test: int = 10,
+             seed: int = 0, episode_timeout: float = 900.0, progress: bool = True,
+             say=print) -> list[LoopUser]:
+    runner = EvalRunner(bus, f"{tag}-loop", episode_timeout=episode_timeout,
+                        progress=False)
+    phrasings = heldout.phrasings()
+    seeds = heldout.scene_seeds(seed + 7919, train + test)
+    users = []
+    index = 0
+    for favourite in favourites:
+        user = LoopUser(f"loop-{favourite}-{tag}", favourite)
+        users.append(user)
+        for k in range(train + test):
+            phase = "train" if k < train else "test"
+            phrasing = phrasings[k % len(phrasings)]
+            spec = plan.RunSpec(index=index, experiment="loop", condition=phase,
+                                user_id=user.user_id, instruction=phrasing, phrasing=phrasing,
+                                phrasing_id=k % len(phrasings), scene_seed=seeds[k], repeat=k,
+                                alpha_override=None, target=favourite)
+            index += 1
+            result = runner._one(spec)
+            closed = result.closed
+            step = LoopStep(phase, result.episode_id, phrasing, seeds[k],
+                            closed.chosen_object if closed else None,
+                            bool(closed and closed.success),
+                            (closed.alpha or {}).get(plan.CONCEPT, 0.0) if closed else None)
+            user.steps.append(step)
+            if phase == "train" and closed is not None:
+                liked = closed.chosen_object == favourite
+                rating = RatingSubmitted(source="eval", user_id=user.user_id,
+                                         episode_id=result.episode_id, score=1.0 if liked else -1.0,
+                                         query=phrasing,
+                                         continuation=f"The robot brought the {closed.chosen_object}.",
+                                         origin="episode")
+                started = time.monotonic()
+                bus.publish(rating)
+                after, done = _alpha(bus, user.user_id, rating.event_id)
+                step.rating = "like" if liked else "dislike"
+                step.rate_to_alpha_s = time.monotonic() - started if done else None
+                step.alpha_after = after.alpha if after else None
+            if progress:
+                say(f"loop {favourite}-lover {phase} {k + 1}: chose {step.chosen} at alpha "
+                    f"{step.alpha_before if step.alpha_before is not None else float('nan'):+.2f}"
+                    + (f", {step.rating} -> alpha {step.alpha_after:+.2f}"
+                       if step.rating and step.alpha_after is not None else ""))
+    return users
+
+
+def to_json(users: list[LoopUser], train: int, test: int) -> dict:
+    out = {"train": train, "test": test, "users": []}
+    for u in users:
+        hits, n = u.test_hits()
+        first = next((i + 1 for i, s in enumerate(u.steps) if s.chosen == u.favourite), None)
+        out["users"].append({
+            "user_id": u.user_id, "favourite": u.favourite, "taste": LOOP_USERS[u.favourite],
+            "test_hits": hits, "test_asks": n, "first_favourite_at": first,
+            "executed": sum(s.success for s in u.steps), "episodes": len(u.steps),
+            "steps": [s.__dict__ for s in u.steps]})
+    return out
+
+
+def section(doc: dict | None) -> str:
+    if not doc:
+        return ""
+    lines = ["## The closed preference loop", "",
+             f"New users with no history rate the robot's own episodes (like the favourite, "
+             f"dislike anything else) for {doc['train']} episodes, then ask {doc['test']} "
+             "more times without rating. Held-out phrasings and scene seeds; alpha is the "
+             "calibrator's episode search (docs/steering.md, \"Learning alpha from rated "
+             "episodes\"). Goal: at least 9 of the 10 test asks give the favourite.", "",
+             "| user | favourite | rated picks | alpha after rating | favourite in test asks "
+             "| executed |", "|---|---|---|---|---|---|"]
+    for u in doc["users"]:
+        train = [s for s in u["steps"] if s["phase"] == "train"]
+        picks = ", ".join(f"{s['chosen']} ({s['rating']})" for s in train)
+        alphas = " → ".join(f"{s['alpha_after']:+.1f}" for s in train
+                            if s["alpha_after"] is not None)
+        lines.append(f"| {u['taste']} | {u['favourite']} | {picks} | {alphas} | "
+                     f"{u['test_hits']}/{u['test_asks']} | {u['executed']}/{u['episodes']} |")
+    times = [s["rate_to_alpha_s"] for u in doc["users"] for s in u["steps"]
+             if s.get("rate_to_alpha_s") is not None]
+    if times:
+        times.sort()
+        lines += ["", f"Rating to new alpha (the calibrator has it and has published it): "
+                      f"median {times[len(times) // 2]:.2f} s, max {times[-1]:.2f} s over "
+                      f"{len(times)} ratings."]
+    return "\n".join(lines) + "\n"
