@@ -245,13 +245,15 @@ class CalibratorService:
             todo = [c for c in concepts
                     if (event.episode_id, c, self.state.vectors[c].vector_id)
                     not in self.state.curves]
+        changed: set[tuple[str, str]] = set()
         for concept in todo:
             ev = self._curve(event.episode_id, info, concept)
             if ev is None:
-                return
+                break
             with self.lock:
-                self.state.apply(ev)
+                changed |= self.state.apply(ev)[0]
             self.bus.publish(ev)
+        self.publish_changed(changed)
 
     def _expire_parked(self) -> None:
         """Ratings whose episode never came: rejected now, as they would be on replay.
@@ -358,13 +360,21 @@ class CalibratorService:
                     offending_event_id=event.event_id))
                 self._absorbed.add(event.event_id)
                 return
+            if (event.origin == "episode" and not parked
+                    and event.episode_id not in self.state.closed):
+                # The same race with the episode's EpisodeClosed: the search needs the
+                # episode's scene and pick, which only EpisodeClosed carries.
+                self._parked.setdefault(event.episode_id, []).append(
+                    (time.monotonic() + self.settings.episode_wait_seconds, event))
+                return
         with self.lock:
             changed, _ = self.state.apply(event)
-        if isinstance(event, (TaskRequested, EpisodeClosed)):
-            for _, rating in self._parked.pop(event.episode_id, []):
-                self.handle_live(rating, parked=True)
         if isinstance(event, EpisodeClosed):
             self.precompute_curves(event)
+        if isinstance(event, (TaskRequested, EpisodeClosed)):
+            # after a TaskRequested a rating may still wait for its EpisodeClosed
+            for _, rating in self._parked.pop(event.episode_id, []):
+                self.handle_live(rating, parked=isinstance(event, EpisodeClosed))
         if isinstance(event, SteeringVectorTrained):
             self.refresh_vectors()
             self.fill_projections([event.concept])
