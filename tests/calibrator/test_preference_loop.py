@@ -1,0 +1,41 @@
+"""The preference loop end to end on the real stack: a new user's ratings of the robot's
+own episodes bring the robot to what they like (issue 12).
+
+Every service runs as a real process (event_log, llm_steer on the default model, the
+PyBullet sim, calibrator, planner) on a loopback router. The user has no history; they
+rate each pick (like only the favourite), then ask without rating. The full three-user,
+10-ask version is `steerposer eval loop` (docs/results.md); this is its shortest honest
+form, within the suite's time.
+"""
+from __future__ import annotations
+
+import pytest
+
+from steerposer.eval.loop import run_loop, to_json
+from steerposer.eval.runner import new_tag
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1500)]
+
+
+def test_five_rated_episodes_bring_an_apple_lover_the_apple(bus, service, model_cache_dir):
+    llm_env = {"STEERPOSER_LLM_MODEL_CACHE_DIR": str(model_cache_dir)}
+    service("event_log", alive="event_log", bus=bus)
+    service("services.llm_steer", env=llm_env, alive="llm_steer", bus=bus, timeout=900)
+    service("services.sim", alive="sim", bus=bus, timeout=120)
+    service("services.planner", alive="planner", bus=bus, timeout=120)
+    service("services.calibrator", alive="calibrator", bus=bus, timeout=300)
+
+    users = run_loop(bus, new_tag(), favourites=("apple",), train=5, test=3,
+                     episode_timeout=600, progress=False)
+    doc = to_json(users, 5, 3)["users"][0]
+    steps = doc["steps"]
+    train = [s for s in steps if s["phase"] == "train"]
+    # every rating was taken in, and each changed what steers: the alpha after a rating
+    # is the episode search's (a dislike moves away from the disliked pick)
+    assert all(s["rate_to_alpha_s"] is not None for s in train), train
+    assert all(s["success"] for s in steps), steps
+    assert doc["first_favourite_at"] is not None and doc["first_favourite_at"] <= 5, train
+    hits, asks = doc["test_hits"], doc["test_asks"]
+    assert asks == 3 and hits == 3, steps
+    # the alpha the test asks ran with is the one learned from the ratings
+    assert steps[-1]["alpha_before"] == train[-1]["alpha_after"] > 1.0
