@@ -103,6 +103,10 @@ def cmd_rate(args: argparse.Namespace) -> int:
         if replaced:
             print(f"  this replaces your earlier rating of it ({replaced[-1]}); only the "
                   "latest rating of an episode counts")
+        listed = closed[-1].get("objects") or []
+        if listed and len(listed) < 2:
+            print(f"  the table held only {listed[0]}: there was nothing to choose, so this "
+                  "rating teaches no episode alpha (it still counts as a rated text)")
         for a in after:
             print(f"  {a.concept} alpha is now {a.alpha:+.2f} ({_alpha_origin(a)})")
         if not after:

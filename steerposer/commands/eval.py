@@ -103,7 +103,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         quick=args.quick, alphas=args.alphas or plan.SWEEP_ALPHAS,
         users=args.users or plan.default_users(), n_phrasings=args.phrasings,
         out=args.out, start=not args.no_start, steering_mode=args.steering_mode,
-        scene_order=args.scene_order,
+        scene_order=args.scene_order, loop_train=args.loop_train, loop_test=args.loop_test,
         episode_timeout=args.episode_timeout, startup_timeout=args.startup_timeout,
         progress=not args.no_progress)
     out, summary = experiments.run(config)
@@ -210,6 +210,10 @@ def register(subparsers) -> None:
                    help="fixed (default): the shipped scene, whose objects the sim lists in "
                         "a seed-dependent order; rotate: copies of the scene with the "
                         "object list rotated per run (each copy shuffled by the sim too)")
+    p.add_argument("--loop-train", type=_positive_int, default=5,
+                   help="loop: rated episodes per new user (default 5; --quick: 2)")
+    p.add_argument("--loop-test", type=_positive_int, default=10,
+                   help="loop: asks counted after the ratings (default 10; --quick: 4)")
     p.add_argument("--no-start", action="store_true",
                    help="do not start missing services; fail instead")
     p.add_argument("--episode-timeout", type=float, default=900.0,

@@ -65,6 +65,8 @@ class EvalConfig:
             parts += ["--phrasings", str(self.n_phrasings)]
         if self.steering_mode:
             parts += ["--steering-mode", self.steering_mode]
+        if "loop" in self.experiments and not self.quick and (self.loop_train, self.loop_test) != (5, 10):
+            parts += ["--loop-train", str(self.loop_train), "--loop-test", str(self.loop_test)]
         if self.scene_order != "fixed":
             parts += ["--scene-order", self.scene_order]
         return " ".join(shlex.quote(p) for p in parts)

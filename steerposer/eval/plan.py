@@ -33,6 +33,9 @@ REFERENCE_USERS: dict[str, ReferenceUser] = {
     "otto": ReferenceUser("otto", "unhealthy", "chocolate"),
 }
 
+#: The project's own three (datasets/users/): the default of a users plan.
+PROJECT_USERS: tuple[str, ...] = tuple(REFERENCE_USERS)
+
 #: The paper's own three rated users (../shared/datasets/steerposer, read in place, never
 #: copied): their histories are imported under these ids when the files are there.
 PAPER_USERS: dict[str, tuple[ReferenceUser, str]] = {
@@ -201,7 +204,7 @@ def sweep_plan(runs: int, seed: int, alphas=SWEEP_ALPHAS, n_phrasings: int | Non
     return out
 
 
-def users_plan(runs: int, seed: int, users=tuple(REFERENCE_USERS), conditions=USER_CONDITIONS,
+def users_plan(runs: int, seed: int, users=PROJECT_USERS, conditions=USER_CONDITIONS,
                n_phrasings: int | None = None, start_index: int = 0,
                order: str = "rotate") -> list[RunSpec]:
     """users x conditions x runs; run r: scene seed r, phrasing r mod P and object order

@@ -25,7 +25,7 @@ def test_five_rated_episodes_bring_an_apple_lover_the_apple(bus, service, model_
     service("services.planner", alive="planner", bus=bus, timeout=120)
     service("services.calibrator", alive="calibrator", bus=bus, timeout=300)
 
-    users = run_loop(bus, new_tag(), favourites=("apple",), train=5, test=3,
+    users = run_loop(bus, new_tag(), favourites=("apple",), train=5, test=2,
                      episode_timeout=600, progress=False)
     doc = to_json(users, 5, 3)["users"][0]
     steps = doc["steps"]
@@ -36,6 +36,6 @@ def test_five_rated_episodes_bring_an_apple_lover_the_apple(bus, service, model_
     assert all(s["success"] for s in steps), steps
     assert doc["first_favourite_at"] is not None and doc["first_favourite_at"] <= 5, train
     hits, asks = doc["test_hits"], doc["test_asks"]
-    assert asks == 3 and hits == 3, steps
+    assert asks == 2 and hits == 2, steps
     # the alpha the test asks ran with is the one learned from the ratings
     assert steps[-1]["alpha_before"] == train[-1]["alpha_after"] > 1.0

@@ -32,7 +32,8 @@ def test_tiny_evaluation_end_to_end_report_matches_runs(system_env, tmp_path, ca
 
     out = tmp_path / "results"
     code = main(["eval", "all", "--runs", "1", "--alphas=-2,0,2", "--users", "hana",
-                 "--phrasings", "1", "--out", str(out), "--json", "--no-progress",
+                 "--phrasings", "1", "--loop-train", "1", "--loop-test", "1",
+                 "--out", str(out), "--json", "--no-progress",
                  "--episode-timeout", "600"])
     printed = capsys.readouterr()
     assert code == 0, printed.err[-3000:]
@@ -64,3 +65,9 @@ def test_tiny_evaluation_end_to_end_report_matches_runs(system_env, tmp_path, ca
     for name in ("fig2_success_vs_compliance.png", "fig1_users.png", "fig8_projections.png",
                  "fig7_explained_variance.png"):
         assert (out / "img" / name).stat().st_size > 10_000
+
+    loop = json.loads((out / "loop.json").read_text())
+    assert [u["favourite"] for u in loop["users"]] == ["apple", "granola", "chocolate"]
+    assert all(len(u["steps"]) == 2 and u["steps"][0]["rating"] in ("like", "dislike")
+               for u in loop["users"])
+    assert "## The closed preference loop" in md

@@ -25,7 +25,8 @@ from pydantic import BaseModel
 from event_log.store import EVENTS_KEY_RE, error_for
 from schemas.calibrator import (KEY_ALPHA, KEY_VALIDATE, AlphaReply, AlphaRequest,
                                 ValidateReply, ValidateRequest)
-from schemas.events import (EVENT_TYPES, AlphaUpdated, EpisodeClosed, ErrorRaised, EventError,
+from schemas.events import (EVENT_TYPES, AlphaUpdated, DecisionCurveComputed, EpisodeClosed,
+                            ErrorRaised, EventError,
                             LmpCodeGenerated, OutcomeRecorded, ProjectionsComputed,
                             RatingSubmitted, SteeringVectorTrained, TaskRequested,
                             TrajectoryPlanned, parse_event)
@@ -158,6 +159,10 @@ def event_bases() -> dict[str, dict]:
         ProjectionsComputed(source="fuzz", user_id="fuzz-user", rating_event_id="r" * 10,
                             concept="healthiness", vector_id="v1", layer_ids=[1, 2],
                             first=[0.1, 0.2]),
+        DecisionCurveComputed(source="fuzz", episode_id="ep-f", user_id="fuzz-user",
+                              concept="healthiness", vector_id="v1", prompt_id="d",
+                              alphas=[-1.0, 1.0], objects=["apple", "pasta"],
+                              probabilities=[[0.3, 0.7], [0.8, 0.2]]),
         AlphaUpdated(source="fuzz", user_id="fuzz-user", concept="healthiness", alpha=0.5,
                      n_ratings=3),
         SteeringVectorTrained(source="fuzz", concept="healthiness", vector_id="v1", path="p",
