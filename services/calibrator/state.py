@@ -170,6 +170,10 @@ class CalibratorState:
     def known_user(self, user: str) -> bool:
         return user in self.user_ratings
 
+    def all_active_ratings(self) -> list[Rating]:
+        """Every user's current ratings (an episode's latest rating only)."""
+        return [self.ratings[eid] for ids in self.user_ratings.values() for eid in ids.values()]
+
     def active_ratings(self, user: str) -> list[Rating]:
         return [self.ratings[eid] for eid in self.user_ratings.get(user, {}).values()]
 
@@ -181,8 +185,7 @@ class CalibratorState:
         if vec is None:
             return []
         if among is None:
-            among = [self.ratings[eid] for ids in self.user_ratings.values()
-                     for eid in ids.values()]
+            among = self.all_active_ratings()
         return [r for r in among if (r.event_id, concept, vec.vector_id) not in self.projections]
 
     def about(self, rating: Rating, concept: str) -> bool:
@@ -212,8 +215,7 @@ class CalibratorState:
         if vec is None:
             return []
         if among is None:
-            among = [self.ratings[eid] for ids in self.user_ratings.values()
-                     for eid in ids.values()]
+            among = self.all_active_ratings()
         out, seen = [], set()
         for r in among:
             if (self.searchable(r, concept) and r.episode_id not in seen
