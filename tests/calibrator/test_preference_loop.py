@@ -17,8 +17,14 @@ from steerposer.eval.runner import new_tag
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1500)]
 
 
-def test_five_rated_episodes_bring_an_apple_lover_the_apple(bus, service, model_cache_dir):
-    llm_env = {"STEERPOSER_LLM_MODEL_CACHE_DIR": str(model_cache_dir)}
+def test_five_rated_episodes_bring_an_apple_lover_the_apple(bus, service, data_dir,
+                                                            steer_engine, model_cache_dir):
+    import shutil
+
+    # the session's built-in healthiness vector, instead of training all three on start
+    shutil.copytree(steer_engine.vectors_dir, data_dir / "vectors")
+    llm_env = {"STEERPOSER_LLM_MODEL_CACHE_DIR": str(model_cache_dir),
+               "STEERPOSER_LLM_TRAIN_ON_START": "false"}
     service("event_log", alive="event_log", bus=bus)
     service("services.llm_steer", env=llm_env, alive="llm_steer", bus=bus, timeout=900)
     service("services.sim", alive="sim", bus=bus, timeout=120)
