@@ -313,14 +313,14 @@ class CalibratorService:
         if episodes is not None:
             return AlphaUpdated(
                 source=SERVICE, user_id=user, concept=concept, alpha=round(episodes.alpha, 6),
-                layers=res.layers, n_ratings=res.n_ratings + 0, relevant=True,
+                layers=res.layers, n_ratings=res.n_ratings, relevant=True,
                 vector_id=vec.vector_id, method="episodes", text_alpha=text_alpha,
                 episodes_explained=episodes.explained, episodes_rated=episodes.rated)
         return AlphaUpdated(source=SERVICE, user_id=user, concept=concept,
                             alpha=text_alpha, layers=res.layers,
                             n_ratings=res.n_ratings, relevant=res.relevant,
                             vector_id=vec.vector_id, method="texts", text_alpha=text_alpha,
-                            reason=getattr(res, "reason", "") or None)
+                            reason=res.reason or None)
 
     def publish_changed(self, pairs: set[tuple[str, str]]) -> list[AlphaUpdated]:
         out = []

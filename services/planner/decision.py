@@ -25,7 +25,6 @@ calibrator's alpha search (``decision_curve``) for one per candidate alpha, all 
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 
 from schemas.llm import ChooseBatchRequest, ChooseRow, Steering
@@ -120,14 +119,11 @@ class DecisionScorer:
         return [{o: s[o] - lam * base[o] for o in objects} for s in raw]
 
     def decide(self, request: str, objects: list[str], steering: Steering
-               ) -> tuple[str, dict[str, float], float]:
-        """(chosen object, probability per object, seconds)."""
-        started = time.perf_counter()
+               ) -> tuple[str, dict[str, float]]:
+        """(chosen object, probability per object)."""
         scores = self.scores(request, objects, [steering])[0]
-        probabilities = softmax(scores)
         # ties go to the first object in the scene's (seed-dependent) order
-        best = max(objects, key=lambda o: scores[o])
-        return best, probabilities, time.perf_counter() - started
+        return max(objects, key=lambda o: scores[o]), softmax(scores)
 
     def curve(self, request: str, objects: list[str], concept: str, alphas: list[float],
               base: Steering | None = None) -> list[dict[str, float]]:

@@ -304,8 +304,8 @@ class LmpRuntime:
         template, prompt_id = load_prompt(lmp)
         started = time.perf_counter()
         if self.decision_style == "narrative":
-            best, probabilities, _ = self.decision_scorer.decide(instruction.strip(),
-                                                                 list(objects), steering)
+            best, probabilities = self.decision_scorer.decide(instruction.strip(),
+                                                              list(objects), steering)
             return LmpCall(lmp=DECISION_LMP, prompt_id=prompt_id, query=instruction, code=best,
                            steering=dict(steering.alpha), layers=list(steering.layers or []),
                            prompt_tokens=0, new_tokens=0,
