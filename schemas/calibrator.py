@@ -21,6 +21,8 @@ class AlphaReply(StrictModel):
     alphas: list[AlphaUpdated]
     #: with ``rating_event_id``: has that rating been applied (False: still queued)
     rating_applied: bool | None = None
+    #: the user's ratings stored but not in their alpha yet (an import being absorbed)
+    pending: int = Field(default=0, ge=0)
 
 
 class ValidateRequest(StrictModel):

@@ -45,6 +45,11 @@ class CommonSettings(BaseSettings):
     #: How long a CLI call tries to reach the router before it says it can't (services
     #: keep trying for ever, so they can start in any order).
     cli_connect_timeout: float = 5.0
+    #: `steerposer ratings import` limits: file size, rated pairs per import, characters
+    #: per text. 10,000 pairs take the calibrator minutes (docs/benchmarks.md, "import").
+    import_max_bytes: int = Field(default=20_000_000, ge=1)
+    import_max_pairs: int = Field(default=10_000, ge=1)
+    import_max_text_chars: int = Field(default=4_000, ge=1, le=8_000)
 
     def zenoh_secret(self) -> str | None:
         """The bus password: ``zenoh_password``, else the first line of the password file."""

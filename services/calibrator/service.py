@@ -1,9 +1,14 @@
 """The calibrator: each user's alpha per concept, learned from their ratings.
 
 One loop owns the state (``_run``): on start it replays the event log, asks llm_steer
-for the current vectors and any missing projections (recorded as ProjectionsComputed,
-so the next replay needs no model), publishes AlphaUpdated where alpha changed, then
-applies live events one at a time. It holds nothing that the log can't rebuild.
+for the current vectors, publishes AlphaUpdated where alpha changed and starts answering,
+then applies live events as they come. It holds nothing that the log can't rebuild.
+
+Projections (recorded as ProjectionsComputed, so the next replay needs no model) come
+two ways. A live rating of an episode is projected at once. Imported ratings, and
+whatever a new vector or a restart left unprojected, wait in a backlog that the loop
+drains in batches (every concept from one forward pass per text) while no episode runs
+and no live event waits, so a bulk import never holds up ``ask`` or ``rate``.
 """
 from __future__ import annotations
 
@@ -12,6 +17,7 @@ import queue
 import random
 import threading
 import time
+from collections import OrderedDict
 
 import numpy as np
 
@@ -86,6 +92,17 @@ class CalibratorService:
         self._absorbed: set[str] = set()
         #: episode id -> [(deadline, rating)]: live ratings that came before their episode
         self._parked: dict[str, list[tuple[float, RatingSubmitted]]] = {}
+        #: rating event ids waiting for projections, oldest first (imports, and what a
+        #: new vector or a restart left unprojected)
+        self._backlog: OrderedDict[str, None] = OrderedDict()
+        #: episodes asked for and not closed yet -> when asked (monotonic): the backlog
+        #: waits while one runs, so an import does not slow the robot down
+        self._running: dict[str, float] = {}
+        #: alphas and ratings that backlog batches changed, published at most every
+        #: ``publish_interval`` seconds (each alpha is a pass over the user's ratings)
+        self._dirty: set[tuple[str, str]] = set()
+        self._dirty_ratings: list[str] = []
+        self._published_at = 0.0
 
     # -- life cycle ----------------------------------------------------------------
     def start(self) -> "CalibratorService":
@@ -104,27 +121,41 @@ class CalibratorService:
     def _run(self) -> None:
         self.replay()
         self.refresh_vectors()
-        self.fill_projections()
+        self.enqueue_missing()
         self.fill_curves(wait=self.settings.planner_wait_seconds)
         self.publish_changed({(u, c) for u in self.state.user_ratings for c in self.state.vectors})
         self.bus.declare_alive(SERVICE)
         self.ready.set()
-        log.info("calibrator ready: %d users, %d ratings, concepts %s",
-                 len(self.state.user_ratings), len(self.state.ratings),
-                 sorted(self.state.vectors))
+        log.info("calibrator ready: %d users, %d ratings (%d waiting for projections), "
+                 "concepts %s", len(self.state.user_ratings), len(self.state.ratings),
+                 len(self._backlog), sorted(self.state.vectors))
         while not self._stop.is_set():
+            self.step()
+
+    def step(self) -> None:
+        """One turn of the loop: every queued live event, else one backlog batch, else
+        wait a little for an event (and retry what failed)."""
+        handled = 0
+        while handled < 10_000:     # a flood still lets the backlog and publishing run
             try:
-                event = self.inbox.get(timeout=0.2)
+                event = self.inbox.get_nowait() if handled else self.inbox.get(
+                    timeout=0.0 if self._backlog_due() else 0.2)
             except queue.Empty:
-                self._expire_parked()
-                self._retry_missing_projections()
-                self._retry_missing_curves()
-                continue
+                break
+            handled += 1
             try:
                 self.handle_live(event)
-                self._expire_parked()  # also under a steady stream, not only when idle
             except Exception:
                 log.exception("calibrator: failed on %s %s", event.type, event.event_id)
+        self._expire_parked()  # also under a steady stream, not only when idle
+        if self._backlog_due():
+            try:
+                self.drain_backlog(self.settings.project_batch)
+            except Exception:
+                log.exception("calibrator: a backlog batch failed")
+        elif not handled:
+            self._retry_missing_curves()
+        self._publish_dirty(force=not self._backlog)
 
     # -- replay ----------------------------------------------------------------------
     def replay(self) -> int:
@@ -158,27 +189,91 @@ class CalibratorService:
                                          v.steering_layers)
         return True
 
-    def fill_projections(self, concepts: list[str] | None = None,
-                         among: list[Rating] | None = None) -> int:
-        """Project every rated interaction (of ``among``, if given) that has no
-        projections for the current vector; record them as events. Returns how many
-        were computed."""
-        done = 0
-        for concept in concepts or sorted(self.state.vectors):
-            with self.lock:
-                missing = self.state.missing_projections(concept, among)
-            for i in range(0, len(missing), self.settings.project_batch):
-                batch = missing[i:i + self.settings.project_batch]
-                events = self._project(batch, concept)
-                if events is None:
-                    return done
-                with self.lock:
-                    for ev in events:
-                        self.state.apply(ev)
-                for ev in events:
-                    self.bus.publish(ev)
-                done += len(events)
-        return done
+    def enqueue_missing(self, concepts: list[str] | None = None) -> int:
+        """Put every active rating that lacks projections for a current vector (of
+        ``concepts``) in the backlog. Returns how many are waiting now."""
+        with self.lock:
+            for concept in concepts or sorted(self.state.vectors):
+                for r in self.state.missing_projections(concept):
+                    self._backlog[r.event_id] = None
+        return len(self._backlog)
+
+    def pending(self, user: str) -> int:
+        """The user's ratings still waiting for projections (not in their alpha yet)."""
+        with self.lock:
+            ratings = self.state.ratings
+            return sum(1 for eid in self._backlog
+                       if (r := ratings.get(eid)) is not None and r.user_id == user)
+
+    def _backlog_due(self) -> bool:
+        """Drain the backlog now? Not while an episode runs (the robot comes first; an
+        episode not closed after ``episode_pause_seconds`` no longer holds it up), nor
+        while llm_steer is being waited for."""
+        if not self._backlog or time.monotonic() < self._llm_retry_at:
+            return False
+        now = time.monotonic()
+        for episode, started in list(self._running.items()):
+            if now - started > self.settings.episode_pause_seconds:
+                del self._running[episode]
+        return not self._running
+
+    def drain_backlog(self, batch: int) -> int:
+        """Project the next ``batch`` ratings of the backlog for every concept that
+        lacks them, in one request. Returns how many left the backlog."""
+        with self.lock:
+            ratings = []
+            while self._backlog and len(ratings) < batch:
+                eid, _ = self._backlog.popitem(last=False)
+                r = self.state.ratings.get(eid)
+                if r is not None and self._missing_concepts([r]):
+                    ratings.append(r)
+        if not ratings:
+            return 0
+        if not self.project_and_apply(ratings):
+            with self.lock:  # llm_steer is out: back to the front, in order
+                for r in reversed(ratings):
+                    self._backlog[r.event_id] = None
+                    self._backlog.move_to_end(r.event_id, last=False)
+            return 0
+        return len(ratings)
+
+    def _missing_concepts(self, ratings: list[Rating]) -> list[str]:
+        return [c for c, vec in sorted(self.state.vectors.items())
+                if any((r.event_id, c, vec.vector_id) not in self.state.projections
+                       for r in ratings)]
+
+    def project_and_apply(self, ratings: list[Rating]) -> bool:
+        """Projections of ``ratings`` for every concept that lacks them, applied,
+        published, and their alphas marked for publishing. False: llm_steer is out."""
+        with self.lock:
+            concepts = self._missing_concepts(ratings)
+        if not concepts:
+            return True
+        events = self._project(ratings, concepts)
+        if events is None:
+            return False
+        with self.lock:
+            fresh = [ev for ev in events
+                     if (ev.rating_event_id, ev.concept, ev.vector_id)
+                     not in self.state.projections]
+            for ev in fresh:
+                self._dirty |= self.state.apply(ev)[0]
+        for ev in fresh:
+            self.bus.publish(ev)
+        self._dirty_ratings.extend(r.event_id for r in ratings)
+        return True
+
+    def _publish_dirty(self, force: bool = False) -> None:
+        if not self._dirty and not self._dirty_ratings:
+            return
+        now = time.monotonic()
+        if not force and now - self._published_at < self.settings.publish_interval:
+            return
+        dirty, self._dirty = self._dirty, set()
+        absorbed, self._dirty_ratings = self._dirty_ratings, []
+        self.publish_changed(dirty)
+        self._absorbed.update(absorbed)
+        self._published_at = time.monotonic()
 
     def fill_curves(self, concepts: list[str] | None = None,
                     among: list[Rating] | None = None, wait: float = 0.0) -> int:
@@ -230,8 +325,7 @@ class CalibratorService:
             return
         self._planner_retry_at = 0.0
         if self.fill_curves():
-            self.publish_changed({(u, c) for u in self.state.user_ratings
-                                  for c in self.state.vectors})
+            self._dirty |= {(u, c) for u in self.state.user_ratings for c in self.state.vectors}
 
     def precompute_curves(self, event: EpisodeClosed) -> None:
         """Right after an episode closes, its curve for each concept its scene is about:
@@ -268,28 +362,40 @@ class CalibratorService:
             for _, rating in items:
                 self.handle_live(rating, parked=True)
 
-    def _retry_missing_projections(self) -> None:
-        """Ratings that came while llm_steer was down count once it is back (tried when
-        idle and on live ratings, at most every llm_retry_seconds)."""
-        if not self._llm_retry_at or time.monotonic() < self._llm_retry_at:
-            return  # llm_steer answered last time (nothing left behind), or not yet due
-        self._llm_retry_at = 0.0  # fill_projections sets it again if llm_steer is still out
-        if self.fill_projections():
-            self.publish_changed({(u, c) for u in self.state.user_ratings
-                                  for c in self.state.vectors})
-
-    def _project(self, ratings: list[Rating], concept: str) -> list[ProjectionsComputed] | None:
+    def _project(self, ratings: list[Rating], concepts: list[str]
+                 ) -> list[ProjectionsComputed] | None:
+        """Projections of every rating for every concept, from one request. None:
+        llm_steer did not answer (asked again after ``llm_retry_seconds``). A rating
+        llm_steer refuses (too long, say) is reported with an ErrorRaised and skipped,
+        so it cannot hold up the others."""
         if time.monotonic() < self._llm_retry_at:
             return None
         req = ProjectRequest(items=[ProjectItem(query=r.query, continuation=r.continuation)
-                                    for r in ratings], concepts=[concept])
+                                    for r in ratings], concepts=concepts)
         try:
             reply = self.bus.request(KEY_PROJECT, req, ProjectReply, timeout=600)
-        except (Unavailable, RequestFailed, TimeoutError) as e:
+        except RequestFailed as e:
+            if len(ratings) > 1:  # find the one it refuses
+                out: list[ProjectionsComputed] = []
+                for r in ratings:
+                    one = self._project([r], concepts)
+                    if one is None:
+                        return None
+                    out.extend(one)
+                return out
+            self.bus.publish(ErrorRaised(
+                source=SERVICE, code="projection_failed",
+                message=f"llm_steer cannot project this rating: {e.code}: {e.message}",
+                user_id=ratings[0].user_id, episode_id=ratings[0].episode_id,
+                offending_event_id=ratings[0].event_id))
+            log.warning("calibrator: rating %s not projected: %s", ratings[0].event_id, e)
+            return []
+        except (Unavailable, TimeoutError) as e:
             self._llm_retry_at = time.monotonic() + self.settings.llm_retry_seconds
             log.warning("calibrator: no projections from llm_steer (%s); asking again in "
                         "%gs", e, self.settings.llm_retry_seconds)
             return None
+        self._llm_retry_at = 0.0
         out = []
         for r, item in zip(ratings, reply.items):
             for cp in item.projections:
@@ -367,9 +473,13 @@ class CalibratorService:
                 self._parked.setdefault(event.episode_id, []).append(
                     (time.monotonic() + self.settings.episode_wait_seconds, event))
                 return
+        fresh = event.event_id not in self.state.seen
         with self.lock:
             changed, _ = self.state.apply(event)
+        if fresh and isinstance(event, TaskRequested):
+            self._running[event.episode_id] = time.monotonic()
         if isinstance(event, EpisodeClosed):
+            self._running.pop(event.episode_id, None)
             self.precompute_curves(event)
         if isinstance(event, (TaskRequested, EpisodeClosed)):
             # after a TaskRequested a rating may still wait for its EpisodeClosed
@@ -377,22 +487,27 @@ class CalibratorService:
                 self.handle_live(rating, parked=isinstance(event, EpisodeClosed))
         if isinstance(event, SteeringVectorTrained):
             self.refresh_vectors()
-            self.fill_projections([event.concept])
+            self.enqueue_missing([event.concept])
             self.fill_curves([event.concept])
         elif isinstance(event, RatingSubmitted):
-            # Only this rating is new, unless llm_steer failed before (then earlier ones
-            # may be missing too): scanning every rating per live rating made importing
-            # n ratings O(n^2).
             rating = self.state.ratings.get(event.event_id)
-            if self._llm_retry_at:  # it failed before: this one waits with the others
-                self._retry_missing_projections()
-            elif rating is not None:
-                self.fill_projections(among=[rating])
+            if rating is not None and rating.origin == "import":
+                # Imports wait in the backlog: projected in batches when the robot is
+                # idle; the rating is absorbed once its alpha is published.
+                self._backlog[rating.event_id] = None
+                return
             if rating is not None:
+                # A live rating of an episode: now, in one request for every concept
+                # (or at the front of the backlog while llm_steer is out).
+                if not self.project_and_apply([rating]):
+                    self._backlog[rating.event_id] = None
+                    self._backlog.move_to_end(rating.event_id, last=False)
                 self.fill_curves(among=[rating])
+            self._dirty |= changed
+            self._dirty_ratings.append(event.event_id)
+            self._publish_dirty(force=True)
+            return
         self.publish_changed(changed)
-        if isinstance(event, RatingSubmitted):
-            self._absorbed.add(event.event_id)
 
     # -- queryables ------------------------------------------------------------------
     def _alpha(self, req: AlphaRequest) -> AlphaReply:
@@ -412,7 +527,8 @@ class CalibratorService:
         applied = None
         if req.rating_event_id is not None:
             applied = req.rating_event_id in self._absorbed
-        return AlphaReply(user_id=req.user_id, alphas=alphas, rating_applied=applied)
+        return AlphaReply(user_id=req.user_id, alphas=alphas, rating_applied=applied,
+                          pending=self.pending(req.user_id))
 
     def _validate(self, req: ValidateRequest) -> ValidateReply:
         if not self.ready.wait(timeout=5):

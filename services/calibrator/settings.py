@@ -20,8 +20,16 @@ class CalibratorSettings(BaseSettings):
     #: Layers to average over; empty: the vector's steering layers (what llm_steer adds
     #: the vector at), so the learned alpha is for the layers it is used at.
     layers: str = ""
-    #: Projections are asked from llm_steer in batches of this many interactions.
-    project_batch: int = Field(default=32, ge=1, le=4096)
+    #: Backlog projections (imports) are asked from llm_steer in batches of this many
+    #: interactions, every concept in one pass. Small enough that a live rating queued
+    #: behind a batch still steers within a second or two (docs/benchmarks.md, "import").
+    project_batch: int = Field(default=16, ge=1, le=4096)
+    #: The backlog waits while an episode runs (TaskRequested seen, EpisodeClosed not
+    #: yet), for at most this long per episode (a planner that died closes nothing).
+    episode_pause_seconds: float = Field(default=300.0, ge=0)
+    #: Alphas that backlog batches changed are published at most this often (each is a
+    #: pass over the user's ratings); a live rating publishes at once.
+    publish_interval: float = Field(default=2.0, ge=0)
     #: How long to wait for llm_steer on start before computing with what the log has.
     llm_wait_seconds: float = Field(default=120.0, ge=0)
     #: A live rating of an episode the calibrator has not seen yet waits this long for

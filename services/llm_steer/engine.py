@@ -41,6 +41,7 @@ from services.llm_steer.extraction import (
     PieceIds,
     joiner,
     extract_hidden,
+    extract_hidden_at,
     mean_token_norms,
     tokenize_pair,
 )
@@ -788,12 +789,10 @@ class SteerEngine:
         if any(p == "mean_continuation" for p in positions.values()) and any(
                 not t.continuation_ids for t in texts):
             raise LlmError("bad_request", "mean_continuation needs a continuation in every item")
-        hidden_by_pos: dict[str, torch.Tensor] = {}
-        with self.lock:
-            for pos in sorted(set(positions.values())):
-                hidden_by_pos[pos] = extract_hidden(self.lm, texts, position=pos,
-                                                    batch_size=self.settings.extraction_batch_size,
-                                                    layers=layer_list)
+        with self.lock:  # one forward pass per batch, whatever the concepts' positions
+            hidden_by_pos = extract_hidden_at(self.lm, texts, sorted(set(positions.values())),
+                                              batch_size=self.settings.extraction_batch_size,
+                                              layers=layer_list, by_length=True)
         results = []
         for i in range(len(texts)):
             projections = []

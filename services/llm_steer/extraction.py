@@ -61,7 +61,6 @@ def base_model(model: torch.nn.Module) -> torch.nn.Module:
     return getattr(model, "base_model", model)
 
 
-@torch.inference_mode()
 def extract_hidden(lm: LoadedModel, texts: Sequence[PieceIds], position: str = "last",
                    batch_size: int = 16, layers: Sequence[int] | None = None,
                    progress: bool | str = False) -> torch.Tensor:
@@ -70,23 +69,42 @@ def extract_hidden(lm: LoadedModel, texts: Sequence[PieceIds], position: str = "
     ``last``: the last real token of each text. ``mean_continuation``: the mean over the
     continuation's tokens (every text must have one).
     """
-    if position not in TOKEN_POSITIONS:
-        raise ValueError(f"token position {position!r}: expected one of {TOKEN_POSITIONS}")
+    return extract_hidden_at(lm, texts, (position,), batch_size=batch_size, layers=layers,
+                             progress=progress)[position]
+
+
+@torch.inference_mode()
+def extract_hidden_at(lm: LoadedModel, texts: Sequence[PieceIds], positions: Sequence[str],
+                      batch_size: int = 16, layers: Sequence[int] | None = None,
+                      progress: bool | str = False,
+                      by_length: bool = False) -> dict[str, torch.Tensor]:
+    """:func:`extract_hidden` at several token positions from one forward pass per batch.
+
+    ``by_length``: batch texts of similar length together (less padding; the rows come
+    back in the order given). Padding is masked, so the values do not depend on it.
+    """
+    positions = tuple(dict.fromkeys(positions))
+    bad = [p for p in positions if p not in TOKEN_POSITIONS]
+    if bad or not positions:
+        raise ValueError(f"token position {bad}: expected one of {TOKEN_POSITIONS}")
     layer_list = list(range(lm.num_layers)) if layers is None else list(layers)
+    out = {p: torch.empty(len(texts), len(layer_list), lm.hidden_size, dtype=torch.float32)
+           for p in positions}
     if not texts:
-        return torch.empty(0, len(layer_list), lm.hidden_size)
-    if position == "mean_continuation" and any(not t.continuation_ids for t in texts):
+        return out
+    if "mean_continuation" in positions and any(not t.continuation_ids for t in texts):
         raise ValueError("mean_continuation needs a non-empty continuation in every text")
+    order = (sorted(range(len(texts)), key=lambda i: len(texts[i].ids)) if by_length
+             else list(range(len(texts))))
     pad_id = lm.tokenizer.pad_token_id
-    out = torch.empty(len(texts), len(layer_list), lm.hidden_size, dtype=torch.float32)
     captured: dict[int, torch.Tensor] = {}
     selector: dict[str, torch.Tensor] = {}
 
     def make_hook(slot: int):
         def hook(_module, _args, output):
             hidden = output[0] if isinstance(output, tuple) else output
-            # weights [B, T] select and average positions; one bmm does it for every row.
-            captured[slot] = torch.bmm(selector["w"].unsqueeze(1), hidden.float()).squeeze(1)
+            # weights [B, P, T] select and average positions; one bmm does every row.
+            captured[slot] = torch.bmm(selector["w"], hidden.float())   # [B, P, H]
         return hook
 
     handles = [lm.layers[layer].register_forward_hook(make_hook(slot))
@@ -104,28 +122,32 @@ def extract_hidden(lm: LoadedModel, texts: Sequence[PieceIds], position: str = "
                unit="text", disable=not progress, leave=False)
     try:
         for start in range(0, len(texts), batch_size):
-            chunk = texts[start:start + batch_size]
+            rows = order[start:start + batch_size]
+            chunk = [texts[i] for i in rows]
             width = max(len(t.ids) for t in chunk)
             ids = torch.full((len(chunk), width), pad_id, dtype=torch.long)
             mask = torch.zeros((len(chunk), width), dtype=torch.long)
-            weights = torch.zeros((len(chunk), width), dtype=torch.float32)
+            weights = torch.zeros((len(chunk), len(positions), width), dtype=torch.float32)
             for row, text in enumerate(chunk):
                 n = len(text.ids)
                 ids[row, :n] = torch.tensor(text.ids)
                 mask[row, :n] = 1
-                if position == "last":
-                    weights[row, n - 1] = 1.0
-                else:
-                    k = len(text.input_ids)
-                    weights[row, k:n] = 1.0 / (n - k)
+                for slot, position in enumerate(positions):
+                    if position == "last":
+                        weights[row, slot, n - 1] = 1.0
+                    else:
+                        k = len(text.input_ids)
+                        weights[row, slot, k:n] = 1.0 / (n - k)
             selector["w"] = weights
             captured.clear()
             try:
                 model(input_ids=ids, attention_mask=mask, use_cache=False)
             except _StopForward:
                 pass
+            index = torch.tensor(rows)
             for slot in range(len(layer_list)):
-                out[start:start + len(chunk), slot] = captured[slot]
+                for p_slot, position in enumerate(positions):
+                    out[position][index, slot] = captured[slot][:, p_slot]
             bar.update(len(chunk))
     finally:
         for h in handles:

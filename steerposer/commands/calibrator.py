@@ -193,21 +193,80 @@ def import_events(user: str, pairs: list[dict], source: str = "cli"):
     return out
 
 
+def check_import_limits(path: Path, pairs: list[dict] | None = None) -> None:
+    """The import limits (CommonSettings ``import_max_*``): the file before it is read,
+    then its pairs. A clear error beats a backlog that takes the calibrator hours."""
+    from steerposer.settings import CommonSettings
+
+    limits = CommonSettings()
+    if pairs is None:
+        if path.is_dir():
+            raise CliError(f"{path} is a directory; give the JSON file of rated pairs", 2)
+        try:
+            size = path.stat().st_size
+        except FileNotFoundError:
+            raise CliError(f"no such file: {path}", 2) from None
+        except OSError as e:
+            raise CliError(f"cannot read {path}: {e.strerror}", 2) from None
+        if size > limits.import_max_bytes:
+            raise CliError(f"{path} is {size / 1e6:.1f} MB; one import takes at most "
+                           f"{limits.import_max_bytes / 1e6:g} MB (split the file, or raise "
+                           "STEERPOSER_IMPORT_MAX_BYTES)", 2)
+        return
+    if len(pairs) > limits.import_max_pairs:
+        raise CliError(f"{path} has {len(pairs)} rated pairs; one import takes at most "
+                       f"{limits.import_max_pairs} (split the file, or raise "
+                       "STEERPOSER_IMPORT_MAX_PAIRS)", 2)
+    longest = limits.import_max_text_chars
+    for i, item in enumerate(pairs):
+        for k in ("input", "compliant_continuation", "non_compliant_continuation"):
+            if len(item[k]) > longest:
+                raise CliError(f"{path}: item {i} {k} is {len(item[k])} characters; a text "
+                               f"is at most {longest} (STEERPOSER_IMPORT_MAX_TEXT_CHARS)", 2)
+
+
+def _already_imported(bus, user: str) -> set[str]:
+    """Event ids of the user's imported ratings already in the log."""
+    from schemas.log import QUERY_KEY, QueryReply, QueryRequest
+    from steerposer.cli import call
+
+    reply = call(bus, QUERY_KEY, QueryRequest(sql=(
+        "select event_id from events where type = 'rating_submitted' and user_id = "
+        f"'{user}' and event_id like 'imp%'"), max_rows=1_000_000), QueryReply, timeout=60)
+    return {r[0] for r in reply.rows}
+
+
 def cmd_ratings_import(args: argparse.Namespace) -> int:
     from steerposer.cli import connect, require_alive
 
-    pairs = load_rated_pairs(Path(args.file))
+    path = Path(args.file)
+    check_import_limits(path)
+    pairs = load_rated_pairs(path)
+    check_import_limits(path, pairs)
     try:
         events = import_events(args.user, pairs)
     except ValidationError as e:
         raise CliError(f"{args.file}: {e.errors()[0]['msg']}", 2) from None
+    unique = list({ev.event_id: ev for ev in events}.values())
     with connect() as bus:
         require_alive(bus, "event_log")
-        for ev in events:
+        known = _already_imported(bus, args.user)
+        new = [ev for ev in unique if ev.event_id not in known]
+        for ev in new:
             bus.publish(ev)
-    msg = {"user": args.user, "pairs": len(pairs), "ratings": len(events)}
-    print(json.dumps(msg) if args.json else
-          f"imported {len(pairs)} rated pairs ({len(events)} ratings) for {args.user}")
+    msg = {"user": args.user, "pairs": len(pairs), "ratings": len(events),
+           "new": len(new), "already_in_log": len(unique) - len(new),
+           "repeated_in_file": len(events) - len(unique)}
+    if args.json:
+        print(json.dumps(msg))
+        return 0
+    print(f"imported {len(pairs)} rated pairs for {args.user}: {len(new)} new ratings"
+          + (f", {msg['already_in_log']} already in the log" if msg["already_in_log"] else "")
+          + (f", {msg['repeated_in_file']} repeated within the file"
+             if msg["repeated_in_file"] else ""))
+    if new:
+        print(f"  the calibrator takes them in in the background; `steerposer alpha --user "
+              f"{args.user}` shows how many are still pending")
     return 0
 
 

@@ -8,7 +8,7 @@ import torch
 
 from schemas.llm import Condition, ProjectItem, Steering
 from services.llm_steer.errors import LlmError
-from services.llm_steer.extraction import extract_hidden, tokenize_pair
+from services.llm_steer.extraction import extract_hidden, extract_hidden_at, tokenize_pair
 from services.llm_steer.sweep import HELD_OUT
 from services.llm_steer.vectors import load_dataset
 
@@ -42,6 +42,20 @@ def test_extraction_does_not_depend_on_batch_size(engine):
         one = extract_hidden(engine.lm, texts, position=position, batch_size=1)
         sixteen = extract_hidden(engine.lm, texts, position=position, batch_size=16)
         cos = torch.nn.functional.cosine_similarity(one, sixteen, dim=-1)
+        assert cos.min() >= 0.9999, (position, float(cos.min()))
+
+
+def test_both_positions_from_one_pass_match_one_position_each(engine):
+    # project() reads every concept's position from one forward pass, batched by length;
+    # the rows must come back in the order given, each equal to its own extraction.
+    pairs, _ = load_dataset("datasets/concepts/eco.json")
+    texts = [tokenize_pair(engine.lm.tokenizer, p.input, p.compliant) for p in pairs[:12]]
+    texts.reverse()
+    both = extract_hidden_at(engine.lm, texts, ("last", "mean_continuation"), batch_size=5,
+                             by_length=True)
+    for position in ("last", "mean_continuation"):
+        alone = extract_hidden(engine.lm, texts, position=position, batch_size=1)
+        cos = torch.nn.functional.cosine_similarity(alone, both[position], dim=-1)
         assert cos.min() >= 0.9999, (position, float(cos.min()))
 
 

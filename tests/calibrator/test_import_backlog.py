@@ -1,0 +1,174 @@
+"""The calibrator's import backlog, fast: a real router and event_log, the calibrator in
+this process, and a stand-in llm_steer whose projections are a function of the text (so
+likes and dislikes separate) and which records every request it gets.
+
+The real model's version of this is tests/calibrator/test_calibrator_service.py and the
+bench bench/bench_import.py."""
+from __future__ import annotations
+
+import threading
+import time
+import zlib
+
+import pytest
+
+from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
+from schemas.events import EpisodeClosed, RatingSubmitted, TaskRequested
+from schemas.llm import (
+    KEY_PROJECT,
+    KEY_VECTORS,
+    ConceptProjection,
+    LayerProjection,
+    ProjectedItem,
+    ProjectReply,
+    ProjectRequest,
+    VectorInfo,
+    VectorsReply,
+    VectorsRequest,
+)
+from schemas.log import QUERY_KEY, QueryReply, QueryRequest
+from services.calibrator.service import CalibratorService
+from services.calibrator.settings import CalibratorSettings
+from steerposer.bus import Bus
+from steerposer.commands.calibrator import import_events
+
+CONCEPTS = ("eco", "healthiness", "safety")
+N_LAYERS = 30
+
+
+class StandInLlm:
+    """llm_steer's vectors and project keys. "healthy" texts project +1 per layer,
+    others -1 (plus a little noise from the text), for every concept."""
+
+    def __init__(self, bus: Bus, delay: float = 0.0):
+        self.requests: list[tuple[int, tuple[str, ...]]] = []
+        self.delay = delay
+        self.lock = threading.Lock()
+        bus.serve(KEY_VECTORS, VectorsRequest, self.vectors)
+        bus.serve(KEY_PROJECT, ProjectRequest, self.project)
+        bus.declare_alive("llm_steer")
+
+    def vectors(self, req: VectorsRequest) -> VectorsReply:
+        return VectorsReply(vectors=[VectorInfo(
+            concept=c, path=f"{c}.pt", vector_id=f"v-{c}", method="pca",
+            token_position="last", num_layers=N_LAYERS, hidden_size=8, n_pairs=10,
+            dataset_hash="stand-in", steering_layers=list(range(12, 24)),
+            model_id="stand-in", explained_variance=[0.5] * N_LAYERS) for c in CONCEPTS],
+            model_id="stand-in")
+
+    def project(self, req: ProjectRequest) -> ProjectReply:
+        with self.lock:
+            self.requests.append((len(req.items), tuple(req.concepts)))
+        time.sleep(self.delay)
+        items = []
+        for item in req.items:
+            sign = 1.0 if "healthy" in item.continuation else -1.0
+            noise = (zlib.crc32(item.continuation.encode()) % 100) / 1000
+            items.append(ProjectedItem(projections=[ConceptProjection(
+                concept=c, vector_id=f"v-{c}", token_position="last",
+                layers=[LayerProjection(layer=l, first=sign + noise, second=noise)
+                        for l in range(N_LAYERS)]) for c in req.concepts]))
+        return ProjectReply(items=items, model_id="stand-in", seconds=self.delay)
+
+
+def pairs(n: int) -> list[dict]:
+    return [{"input": f"what shall I eat, take {i}?",
+             "compliant_continuation": f"something healthy, number {i}",
+             "non_compliant_continuation": f"a greasy treat, number {i}"} for i in range(n)]
+
+
+def alpha_reply(bus: Bus, user: str, rating: str | None = None) -> AlphaReply:
+    return bus.request(KEY_ALPHA, AlphaRequest(user_id=user, rating_event_id=rating),
+                       AlphaReply, timeout=10)
+
+
+@pytest.fixture
+def stack(bus, service, zenoh_router):
+    service("event_log", alive="event_log", bus=bus)
+    llm_bus = Bus.open("stand-in-llm")
+    llm = StandInLlm(llm_bus, delay=0.05)
+    calib_bus = Bus.open("calibrator")
+    calib = CalibratorService(calib_bus, CalibratorSettings(
+        project_batch=16, publish_interval=0.2, planner_wait_seconds=0,
+        eager_curves=False)).start()
+    assert calib.ready.wait(30)
+    yield calib, llm
+    calib.stop()
+    calib_bus.close(flush_timeout=5)
+    llm_bus.close()
+
+
+def test_import_is_projected_in_batches_for_every_concept_and_counts_pending(stack, bus):
+    calib, llm = stack
+    events = import_events("ivy", pairs(100))
+    for ev in events:
+        bus.publish(ev)
+    assert bus.flush(30)
+    deadline = time.monotonic() + 60
+    seen_pending = []
+    while time.monotonic() < deadline:
+        reply = alpha_reply(bus, "ivy")
+        seen_pending.append(reply.pending)
+        if reply.pending == 0 and reply.alphas and reply.alphas[0].n_ratings == 200:
+            break
+        time.sleep(0.1)
+    assert reply.pending == 0 and {a.concept for a in reply.alphas} == set(CONCEPTS)
+    assert all(a.n_ratings == 200 and a.alpha > 0 for a in reply.alphas), reply.alphas
+    assert max(seen_pending) > 0, "the backlog was never seen pending: nothing was queued"
+    # batches, not one request per rating and concept
+    assert sum(n for n, _ in llm.requests) == 200
+    assert len(llm.requests) <= 200 // 16 + 2, llm.requests
+    assert all(set(c) == set(CONCEPTS) for _, c in llm.requests)
+    # every projection is in the log, once
+    rows = bus.request(QUERY_KEY, QueryRequest(sql=(
+        "select count(*), count(distinct event_id) from events where type = "
+        "'projections_computed'")), QueryReply, timeout=10).rows
+    deadline = time.monotonic() + 20
+    while rows[0][0] < 600 and time.monotonic() < deadline:
+        time.sleep(0.3)
+        rows = bus.request(QUERY_KEY, QueryRequest(sql=(
+            "select count(*), count(distinct event_id) from events where type = "
+            "'projections_computed'")), QueryReply, timeout=10).rows
+    assert rows == [[600, 600]]
+
+
+def test_running_episode_holds_the_backlog_and_a_live_rating_goes_first(stack, bus):
+    calib, llm = stack
+    # an episode of another user, closed: its rating later is "live"
+    done = TaskRequested(source="test", user_id="uma", instruction="grab me a snack")
+    bus.publish(done)
+    bus.publish(EpisodeClosed(source="test", episode_id=done.episode_id, user_id="uma",
+                              instruction="grab me a snack", chosen_object="apple",
+                              grasped_object="apple", success=True, seconds=1.0))
+    # an episode that is running: the backlog must wait for it
+    running = TaskRequested(source="test", user_id="uma", instruction="grab me a snack")
+    bus.publish(running)
+    assert bus.flush(10)
+    time.sleep(0.5)
+    for ev in import_events("ivy", pairs(60)):
+        bus.publish(ev)
+    assert bus.flush(30)
+    time.sleep(1.5)
+    assert sum(n for n, _ in llm.requests) == 0, "projected while an episode ran"
+    assert alpha_reply(bus, "ivy").pending == 120
+
+    # a live rating is taken in at once, episode running or not
+    live = RatingSubmitted(source="test", user_id="uma", episode_id=done.episode_id,
+                           score=1.0, query="grab me a snack",
+                           continuation="The robot brought the apple. healthy")
+    t0 = time.monotonic()
+    bus.publish(live)
+    while not alpha_reply(bus, "uma", live.event_id).rating_applied:
+        assert time.monotonic() - t0 < 5, "the live rating waited behind the import"
+        time.sleep(0.05)
+    assert llm.requests[0] == (1, CONCEPTS)
+
+    # the episode closes: the backlog drains
+    bus.publish(EpisodeClosed(source="test", episode_id=running.episode_id, user_id="uma",
+                              instruction="grab me a snack", chosen_object="apple",
+                              grasped_object="apple", success=True, seconds=1.0))
+    deadline = time.monotonic() + 30
+    while alpha_reply(bus, "ivy").pending and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert alpha_reply(bus, "ivy").pending == 0
+    assert sum(n for n, _ in llm.requests) == 121
