@@ -23,6 +23,7 @@ from contextlib import contextmanager
 from datetime import datetime
 from typing import Iterator
 
+from steerposer.cli_args import between, name, non_empty, positive_seconds
 from steerposer.cli_errors import CliError
 
 #: What `steerposer up` starts, in order (the event log first: others publish to it).
@@ -43,17 +44,22 @@ def service_exists(name: str) -> bool:
 # --------------------------------------------------------------------------------------
 # Shared helpers for verbs
 # --------------------------------------------------------------------------------------
-@contextmanager
-def connect(service: str = "cli", durable: bool = True) -> Iterator["Bus"]:  # noqa: F821
-    """A bus for one CLI call; flushes published events before returning."""
+def open_bus(service: str = "cli", durable: bool = True) -> "Bus":  # noqa: F821
+    """A bus for a CLI call, or CliError (exit 1) within the connect timeout."""
     from steerposer.bus import Bus, Unavailable
     from steerposer.settings import CommonSettings
 
     try:  # a CLI call must not wait for ever for a router that is down or refuses it
-        bus = Bus.open(service, durable=durable,
-                       connect_timeout=CommonSettings().cli_connect_timeout)
+        return Bus.open(service, durable=durable,
+                        connect_timeout=CommonSettings().cli_connect_timeout)
     except (Unavailable, ValueError) as e:  # ValueError: an unreadable password file
         raise CliError(str(e), 1) from None
+
+
+@contextmanager
+def connect(service: str = "cli", durable: bool = True) -> Iterator["Bus"]:  # noqa: F821
+    """A bus for one CLI call; flushes published events before returning."""
+    bus = open_bus(service, durable)
     try:
         yield bus
     finally:
@@ -176,7 +182,16 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    with connect(durable=False) as bus:
+    try:
+        bus = open_bus(durable=False)
+    except CliError as e:
+        if not args.json:
+            raise
+        # scripts parse stdout: the same shape, with every service down
+        print_json({"services": {s: "down" if service_exists(s) else "not built"
+                                 for s in SERVICES}, "event_log": None, "error": str(e)})
+        return 1
+    try:
         alive = bus.alive_services(timeout=args.timeout)
         log_status = None
         if "event_log" in alive:
@@ -185,6 +200,8 @@ def cmd_status(args: argparse.Namespace) -> int:
                 log_status = call(bus, STATUS_KEY, StatusRequest(), LogStatus, timeout=5)
             except CliError:
                 pass
+    finally:
+        bus.close()
     rows = [[s, "alive" if s in alive else ("down" if service_exists(s) else "not built")]
             for s in SERVICES]
     rows += [[s, "alive"] for s in alive if s not in SERVICES]
@@ -200,16 +217,36 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_health(args: argparse.Namespace) -> int:
+    """Exit 0 when the service's liveliness token is up (compose's healthcheck)."""
+    bus = open_bus(durable=False)
+    try:
+        alive = bus.is_alive(args.service, timeout=args.timeout)
+    finally:
+        bus.close()
+    if not alive:
+        raise CliError(f"{args.service} is not alive on the bus", 1)
+    print(f"{args.service} is alive")
+    return 0
+
+
 # --------------------------------------------------------------------------------------
 # query / replay
 # --------------------------------------------------------------------------------------
 def cmd_query(args: argparse.Namespace) -> int:
     from schemas.log import QUERY_KEY, QueryReply, QueryRequest
 
+    from pydantic import ValidationError
+
+    from schemas.events import describe_validation_error
+
+    try:
+        request = QueryRequest(sql=args.sql, max_rows=args.max_rows)
+    except ValidationError as e:  # e.g. a statement over the length limit
+        raise CliError(f"bad query: {describe_validation_error(e)}", 2) from None
     with connect(durable=False) as bus:
         require_alive(bus, "event_log")
-        reply = call(bus, QUERY_KEY, QueryRequest(sql=args.sql, max_rows=args.max_rows),
-                     QueryReply)
+        reply = call(bus, QUERY_KEY, request, QueryReply)
     if args.json:
         print_json({"columns": reply.columns, "types": reply.types,
                     "rows": [dict(zip(reply.columns, r)) for r in reply.rows],
@@ -262,10 +299,55 @@ def cmd_replay(args: argparse.Namespace) -> int:
     for raw in events:
         ev = parse_event(raw)
         rows.append([ev.ts.strftime("%Y-%m-%d %H:%M:%S"), ev.type, ev.user() or "",
-                     ev.episode() or "", ev.source])
-    print_table(["ts", "type", "user", "episode", "source"], rows)
+                     ev.episode() or "", ev.source, what(ev)])
+    print_table(["ts", "type", "user", "episode", "source", "what"], rows)
     print(f"{len(rows)} event(s)")
     return 0
+
+
+def _short(text: str | None, n: int = 48) -> str:
+    text = " ".join((text or "").split())
+    return text if len(text) <= n else text[:n - 1] + "…"
+
+
+def _alphas(alpha: dict | None) -> str:
+    return ", ".join(f"{c}={v:+.2f}" for c, v in (alpha or {}).items())
+
+
+def what(ev) -> str:
+    """One short line of an event's payload for `replay` (the rest: `replay --json`)."""
+    t = ev.type
+    if t == "task_requested":
+        extra = [x for x in (_alphas(ev.alpha_override), ev.scene and f"scene {ev.scene}")
+                 if x]
+        return f'"{_short(ev.instruction, 40)}"' + (f" ({'; '.join(extra)})" if extra else "")
+    if t == "lmp_code_generated":
+        return f"{ev.lmp}: {_short(ev.code, 40)}" + (f" [error: {_short(ev.error, 30)}]"
+                                                       if ev.error else "")
+    if t == "trajectory_planned":
+        return f"to {ev.target_object or '?'}, {len(ev.waypoints)} waypoints"
+    if t == "outcome_recorded":
+        done = "completed" if ev.completed else f"failed ({ev.failure or ev.reason or '?'})"
+        return f"{done}; grasped {ev.grasped_object or 'nothing'}"
+    if t == "episode_closed":
+        verdict = "success" if ev.success else f"failure ({ev.failure_mode})"
+        return (f"chose {ev.chosen_object or '-'}, grasped {ev.grasped_object or '-'}: "
+                f"{verdict}; alpha {_alphas(ev.alpha) or 'none'}")
+    if t == "rating_submitted":
+        score = (("like" if ev.score > 0 else "dislike") if ev.scale == "binary"
+                 else f"{ev.score:g} stars")
+        text = _short(ev.continuation or ev.query, 40)
+        return f"{score}: {text}" if text else score
+    if t == "alpha_updated":
+        return f"{ev.concept}={ev.alpha:+.2f} ({ev.method}, {ev.n_ratings} ratings" + (
+            "" if ev.relevant else ", not steering") + ")"
+    if t in ("projections_computed", "decision_curve_computed"):
+        return ev.concept
+    if t == "steering_vector_trained":
+        return f"{ev.concept} ({ev.method}, {ev.n_pairs} pairs)"
+    if t == "error_raised":
+        return f"{ev.code}: {_short(ev.message)}"
+    return ""
 
 
 # --------------------------------------------------------------------------------------
@@ -290,22 +372,28 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("status", help="which services are alive")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--timeout", type=float, default=1.0)
+    p.add_argument("--timeout", type=positive_seconds, default=1.0,
+                   help="seconds to collect liveliness tokens (default 1)")
     p.set_defaults(func=cmd_status)
 
+    p = sub.add_parser("health", help="exit 0 if SERVICE is alive on the bus (healthchecks)")
+    p.add_argument("service", help=f"e.g. {', '.join(SERVICES)}")
+    p.add_argument("--timeout", type=positive_seconds, default=2.0)
+    p.set_defaults(func=cmd_health)
+
     p = sub.add_parser("query", help="read-only SQL over the event log (view `events`)")
-    p.add_argument("sql")
+    p.add_argument("sql", type=non_empty)
     p.add_argument("--json", action="store_true")
-    p.add_argument("--max-rows", type=int, default=1000)
+    p.add_argument("--max-rows", type=between(1, 1_000_000, kind=int), default=1000)
     p.set_defaults(func=cmd_query)
 
     p = sub.add_parser("replay", help="events in log order, filtered")
     p.add_argument("--type", action="append", help="event type (repeatable)")
-    p.add_argument("--user")
-    p.add_argument("--episode")
+    p.add_argument("--user", type=name("user"))
+    p.add_argument("--episode", type=name("episode id"))
     p.add_argument("--since", type=_iso, help="ISO time, UTC if no zone")
     p.add_argument("--until", type=_iso)
-    p.add_argument("--limit", type=int)
+    p.add_argument("--limit", type=between(1, 10_000_000, kind=int))
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_replay)
 
@@ -327,7 +415,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         code = args.func(args)
     except CliError as e:
-        print(f"steerposer {args.command}: {e}", file=sys.stderr)
+        # the whole verb ("vectors export", "sim grasp"), as argparse's own errors say it
+        sub = [getattr(args, k, None) for k in ("vectors_command", "sim_verb",
+                                                 "ratings_command", "action")]
+        verb = " ".join([args.command, *[s for s in sub if isinstance(s, str)]])
+        # one line: a multi-line message (DuckDB's) up to its first blank line, joined
+        message = " ".join(str(e).strip().split("\n\n")[0].split())
+        print(f"steerposer {verb}: {message}", file=sys.stderr)
         return e.exit_code
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -125,6 +125,7 @@ class EpisodeRunner:
         result: SandboxResult | None = None
         scene_name: str | None = None
         objects: list[str] = []
+        listed: list[str] = []  # a failed reset still closes the episode
         attributes: list[str] = []
         decision_probs: dict[str, float] = {}
         if recorder:
@@ -178,7 +179,7 @@ class EpisodeRunner:
                 failure_mode = _failure_mode(result)
                 reason = f"{result.kind}: {result.error}"
         except Exception as e:  # sim/model down, planning bug: the episode closes with it
-            failure_mode = failure_mode or "error"
+            failure_mode = failure_mode or ("bad_request" if _bad_input(task, e) else "error")
             reason = f"{type(e).__name__}: {e}"[:4000]
 
         last = executions[-1] if executions else None
@@ -208,6 +209,15 @@ class EpisodeRunner:
         timings["total"] = closed.seconds
         return EpisodeReport(closed=closed, calls=calls, executions=executions, sandbox=result,
                              timings=timings)
+
+
+def _bad_input(task: TaskRequested, error: Exception) -> bool:
+    """The task's own scene or alpha override was refused (by the sim or llm_steer), not
+    a failure of the robot: `steerposer ask` exits 2 for it."""
+    code = getattr(error, "code", None)
+    return bool((code == "invalid_scene" and task.scene)
+                or (code in ("unknown_concept", "alpha_out_of_range")
+                    and task.alpha_override is not None))
 
 
 def scene_attributes(reset: ResetReply) -> list[str]:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from steerposer.cli_args import between, name
 from steerposer.cli_errors import CliError
 
 LIKE_WORDS = {"like": 1.0, "+1": 1.0, "1": 1.0, "up": 1.0,
@@ -47,16 +48,11 @@ def episode_text(payload: dict) -> tuple[str, str]:
 
 
 def cmd_rate(args: argparse.Namespace) -> int:
-    from schemas.events import NAME_PATTERN, RatingSubmitted
+    from schemas.events import RatingSubmitted
     from schemas.log import QUERY_KEY, QueryReply, QueryRequest
     from steerposer.cli import call, connect, require_alive
-    import re
 
     scale, score = _score(args)
-    if args.wait < 0:
-        raise CliError(f"--wait is a number of seconds >= 0, got {args.wait:g}", 2)
-    if not re.match(NAME_PATTERN, args.episode):
-        raise CliError(f"bad episode id {args.episode!r}", 2)
     with connect() as bus:
         require_alive(bus, "event_log")
         rows = call(bus, QUERY_KEY, QueryRequest(sql=(
@@ -94,7 +90,7 @@ def cmd_rate(args: argparse.Namespace) -> int:
     replaced = [f"{_score_words(sc, float(v))}" for sc, v in earlier]
     if args.json:
         print(json.dumps({"rating_id": event.event_id, "episode_id": args.episode,
-                          "user": args.user, "score": score, "scale": scale, "object": obj,
+                          "user_id": args.user, "score": score, "scale": scale, "object": obj,
                           "replaces": replaced[-1] if replaced else None,
                           "alpha": {a.concept: a.alpha for a in after}}))
     else:
@@ -307,19 +303,15 @@ def cmd_alpha(args: argparse.Namespace) -> int:
                            "(`steerposer up`)", 1)
     if args.json:
         def one(a):
-            return {"user": a.user_id, "concept": a.concept, "alpha": a.alpha,
+            return {"concept": a.concept, "alpha": a.alpha,
                     "relevant": a.relevant, "n_ratings": a.n_ratings,
                     "method": a.method, "text_alpha": a.text_alpha, "reason": a.reason,
                     "episodes_explained": a.episodes_explained,
                     "episodes_rated": a.episodes_rated,
                     "layers": [l.model_dump() for l in a.layers]}
-        if args.concept or len(alphas) == 1:
-            print(json.dumps(one(alphas[0]) if alphas else
-                             {"user": args.user, "concept": args.concept, "alpha": None,
-                              "layers": []}))
-        else:
-            print(json.dumps({"user": args.user, "alpha": {a.concept: a.alpha for a in alphas},
-                              "concepts": [one(a) for a in alphas]}))
+        # one shape with or without --concept, so scripts need not guess
+        print(json.dumps({"user_id": args.user, "alpha": {a.concept: a.alpha for a in alphas},
+                          "concepts": [one(a) for a in alphas]}))
         return 0
     for a in alphas:
         print(f"{a.user_id} / {a.concept}: alpha = {a.alpha:+.2f} steers: {_alpha_origin(a)}"
@@ -365,11 +357,11 @@ def cmd_alpha_validate(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     p = sub.add_parser("rate", help="rate an episode (like/dislike, or --stars 1-5)")
-    p.add_argument("episode")
+    p.add_argument("episode", type=name("episode id"))
     p.add_argument("--user", required=True, type=_user)
     p.add_argument("--score", required=True, help="like|dislike|+1|-1, or 1-5 with --stars")
     p.add_argument("--stars", action="store_true", help="score is 1-5 stars (3 neutral)")
-    p.add_argument("--wait", type=float, default=30.0,
+    p.add_argument("--wait", type=between(0, None), default=30.0,
                    help="seconds to wait for the calibrator's new alpha (0: don't)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_rate)
@@ -389,6 +381,8 @@ def register(sub) -> None:
     p.add_argument("--user", required=True, type=_user)
     p.add_argument("--concept", type=_user)
     p.add_argument("--json", action="store_true")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--train-fraction", type=float, default=0.7)
+    p.add_argument("--seed", type=between(0, None, kind=int), default=0,
+                   help="validate: which ratings are held out")
+    p.add_argument("--train-fraction", type=between(0, 1, open_lo=True, open_hi=True),
+                   default=0.7, help="validate: share of ratings to learn from (0-1)")
     p.set_defaults(func=cmd_alpha)

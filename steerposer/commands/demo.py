@@ -105,8 +105,8 @@ def _wait_alpha(user: str, timeout: float) -> dict:
     while time.monotonic() < deadline:
         r = _cli("alpha", "--user", user, "--concept", "healthiness", "--json", timeout=60)
         if r.returncode == 0:
-            last = json.loads(r.stdout)
-            if last.get("n_ratings") == want:
+            last = next(iter(json.loads(r.stdout)["concepts"]), None)
+            if last and last.get("n_ratings") == want:
                 return last
         time.sleep(2.0)
     raise CliError(f"the calibrator did not learn {user}'s alpha in {timeout:.0f}s "
@@ -117,8 +117,11 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="start everything, teach two users, ask for a snack",
                        description=__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--instruction", default="grab me a snack")
-    p.add_argument("--seed", type=int, default=7, help="scene seed")
+    from steerposer.cli_args import non_empty, positive_seconds, seed
+
+    # checked here: a bad value must not wait for every service to start
+    p.add_argument("--instruction", type=non_empty, default="grab me a snack")
+    p.add_argument("--seed", type=seed, default=7, help="scene seed")
     p.add_argument("--keep", action="store_true", help="leave the services running")
-    p.add_argument("--startup-timeout", type=float, default=1800.0)
+    p.add_argument("--startup-timeout", type=positive_seconds, default=1800.0)
     p.set_defaults(func=cmd_demo)

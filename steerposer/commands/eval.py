@@ -21,6 +21,7 @@ import json
 import re
 from pathlib import Path
 
+from steerposer.cli_args import positive_seconds
 from steerposer.cli_errors import CliError
 
 DOCS = Path(__file__).resolve().parents[2] / "docs"
@@ -96,8 +97,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise CliError("--from-log goes with --from DIR (`eval report` / `eval failures`)", 2)
     if args.from_dir:
         raise CliError(f"--from is for `eval report` and `eval failures`, not `eval {args.verb}`", 2)
-    if args.episode_timeout <= 0 or args.startup_timeout <= 0:
-        raise CliError("timeouts must be positive", 2)
     config = experiments.EvalConfig(
         experiments=EXPERIMENTS[args.verb], verb=args.verb, runs=args.runs, seed=args.seed,
         quick=args.quick, alphas=args.alphas or plan.SWEEP_ALPHAS,
@@ -195,7 +194,8 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=_seed, default=0,
                    help="evaluation seed: picks the held-out scene seeds (default 0)")
     p.add_argument("--quick", action="store_true",
-                   help="a small run (2 runs per condition, 2 phrasings; ~10 min on 2 CPU cores)")
+                   help="a small run (2 runs per condition, 2 phrasings): `eval all --quick` "
+                        "took 2.9 min on a quiet 2-core CPU, 9.6 under load (docs/benchmarks.md)")
     p.add_argument("--out", type=Path, help="results folder (default results/<timestamp>/)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--alphas", type=_alphas, default=None,
@@ -216,9 +216,9 @@ def register(subparsers) -> None:
                    help="loop: asks counted after the ratings (default 10; --quick: 4)")
     p.add_argument("--no-start", action="store_true",
                    help="do not start missing services; fail instead")
-    p.add_argument("--episode-timeout", type=float, default=900.0,
+    p.add_argument("--episode-timeout", type=positive_seconds, default=900.0,
                    help="seconds one episode may take (default 900: the first ones are cold)")
-    p.add_argument("--startup-timeout", type=float, default=1800.0)
+    p.add_argument("--startup-timeout", type=positive_seconds, default=1800.0)
     p.add_argument("--from", dest="from_dir", type=Path,
                    help="report/failures: an existing results folder to rebuild from")
     p.add_argument("--from-log", action="store_true",

@@ -22,7 +22,9 @@ USAGE_CODES = {"unknown_concept", "alpha_out_of_range", "empty_prompt", "prompt_
 def parse_alpha(items: list[str] | None) -> dict[str, float]:
     """``CONCEPT=VALUE`` items, range-checked here so a typo fails before a model loads."""
     import math
+    import re
 
+    from schemas.events import NAME_PATTERN
     from services.llm_steer.settings import LlmSteerSettings
     limit = LlmSteerSettings().alpha_limit
     out: dict[str, float] = {}
@@ -30,6 +32,8 @@ def parse_alpha(items: list[str] | None) -> dict[str, float]:
         concept, sep, value = item.partition("=")
         if not sep or not concept:
             raise CliError(f"--alpha {item!r}: expected CONCEPT=VALUE, e.g. healthiness=1.5", 2)
+        if not re.fullmatch(NAME_PATTERN, concept):
+            raise CliError(f"--alpha {item!r}: {concept!r} is not a concept name", 2)
         try:
             out[concept] = float(value)
         except ValueError:
@@ -37,6 +41,16 @@ def parse_alpha(items: list[str] | None) -> dict[str, float]:
         if not math.isfinite(out[concept]) or abs(out[concept]) > limit:
             raise CliError(f"alpha_out_of_range: --alpha {item!r} is outside [-{limit}, {limit}]", 2)
     return out
+
+
+def local_concepts() -> set[str]:
+    """Concepts an in-process engine can steer: the built-in ones (trained on first use)
+    and the vectors saved under <data_dir>/vectors/."""
+    from services.llm_steer.engine import BUILTIN_CONCEPTS
+    from steerposer.settings import CommonSettings
+
+    saved = {p.stem for p in (CommonSettings().data_dir / "vectors").glob("*.safetensors")}
+    return set(BUILTIN_CONCEPTS) | saved
 
 
 def _emit(args, obj: dict, human: str) -> None:
@@ -49,7 +63,8 @@ def _emit(args, obj: dict, human: str) -> None:
 class _Backend:
     """The running service over the bus, or an in-process engine."""
 
-    def __init__(self, local: bool):
+    def __init__(self, local: bool, concepts=()):
+        """``concepts``: what the call steers; checked before an in-process model loads."""
         self.bus = None
         self.engine = None
         if not local:
@@ -57,10 +72,13 @@ class _Backend:
                 from steerposer.bus import Bus
                 from steerposer.cli import _router_answers
                 from steerposer.settings import CommonSettings
-                # Probe first: opening a session towards a dead router does not fail fast.
-                if not _router_answers(CommonSettings().zenoh_router):
+                settings = CommonSettings()
+                # Probe first: no 5 s connect timeout when nothing listens at all.
+                if not _router_answers(settings.zenoh_router):
                     raise ConnectionError("no router")
-                bus = Bus.open("cli-llm", durable=False)
+                # A router that listens but refuses us must not hang the call either.
+                bus = Bus.open("cli-llm", durable=False,
+                               connect_timeout=settings.cli_connect_timeout)
                 if bus.is_alive("llm_steer", timeout=0.7):
                     self.bus = bus
                 else:
@@ -68,6 +86,10 @@ class _Backend:
             except Exception:     # no router, bad endpoint: fall back to in-process
                 self.bus = None
         if self.bus is None:
+            unknown = sorted(set(concepts) - local_concepts())
+            if unknown:  # the engine would say so too, after a model load
+                raise CliError(f"unknown_concept: no steering vector for {', '.join(unknown)}; "
+                               f"known: {', '.join(sorted(local_concepts()))}", 2)
             print("loading the model in this process" + ("" if local else " (llm_steer is not running)"),
                   file=sys.stderr)
             from services.llm_steer.engine import SteerEngine
@@ -114,6 +136,17 @@ def _ensure_builtin(backend: _Backend, concepts) -> None:
         backend.local(eng.train_builtin, missing, progress=True)
 
 
+def _check_request(model, fields: dict) -> None:
+    """The request's own limits, before a bus call or a model load."""
+    from pydantic import ValidationError
+
+    from schemas.events import describe_validation_error
+    try:
+        model(**fields)
+    except ValidationError as e:
+        raise CliError(f"bad request: {describe_validation_error(e)}", 2) from None
+
+
 # ------------------------------------------------------------------------------ generate
 def cmd_generate(args) -> int:
     from schemas.llm import KEY_GENERATE, GenerateReply, GenerateRequest, Steering
@@ -121,7 +154,8 @@ def cmd_generate(args) -> int:
     req = dict(prompt=args.prompt, steering=steering, max_new_tokens=args.max_new_tokens,
                temperature=args.temperature, seed=args.seed, stop=args.stop or [],
                chat=args.chat, system=args.system)
-    backend = _Backend(args.local)
+    _check_request(GenerateRequest, req)
+    backend = _Backend(args.local, steering.alpha)
     try:
         if backend.remote:
             reply = backend.request(KEY_GENERATE, GenerateRequest(**req), GenerateReply)
@@ -149,12 +183,13 @@ def cmd_choose(args) -> int:
     if len(options) < 2:
         raise CliError("--options needs at least two comma-separated options", 2)
     steering = Steering(alpha=parse_alpha(args.alpha))
-    backend = _Backend(args.local)
+    req = dict(prompt=args.prompt, options=options, steering=steering, chat=args.chat,
+               system=args.system)
+    _check_request(ChooseRequest, req)
+    backend = _Backend(args.local, steering.alpha)
     try:
         if backend.remote:
-            reply = backend.request(KEY_CHOOSE, ChooseRequest(
-                prompt=args.prompt, options=options, steering=steering, chat=args.chat,
-                system=args.system), ChooseReply)
+            reply = backend.request(KEY_CHOOSE, ChooseRequest(**req), ChooseReply)
             probs, model_id = reply.options, reply.model_id
         else:
             _ensure_builtin(backend, steering.alpha)
@@ -209,6 +244,13 @@ def cmd_vectors_train(args) -> int:
     dataset = Path(args.dataset)
     if not dataset.is_file():
         raise CliError(f"dataset {dataset} does not exist", 2)
+    from services.llm_steer.vectors import DatasetError, load_dataset
+    try:  # before the backend: a bad file must not wait for a model load
+        pairs, digest = load_dataset(dataset)
+    except DatasetError as e:
+        raise CliError(str(e), 2) from None
+    except OSError as e:
+        raise CliError(f"cannot read dataset {dataset}: {e.strerror}", 2) from None
     backend = _Backend(args.local)
     published = False
     try:
@@ -216,11 +258,6 @@ def cmd_vectors_train(args) -> int:
             # The pairs travel inline: the service reads no client-named files (only its
             # own data directory), and it may run on another machine anyway.
             from schemas.llm import ContrastPairModel
-            from services.llm_steer.vectors import DatasetError, load_dataset
-            try:
-                pairs, _ = load_dataset(dataset)
-            except DatasetError as e:
-                raise CliError(str(e), 2) from None
             reply = backend.request(KEY_VECTORS, VectorsRequest(
                 action="train", concept=args.concept, dataset_name=str(dataset.resolve()),
                 pairs=[ContrastPairModel(input=p.input, compliant_continuation=p.compliant,
@@ -231,9 +268,7 @@ def cmd_vectors_train(args) -> int:
             info = reply.trained
             published = True
         else:
-            from services.llm_steer.vectors import load_dataset
             eng = backend.engine
-            pairs, digest = backend.local(load_dataset, dataset)
             vector = backend.local(eng.train, args.concept, pairs, method=args.method,
                                    position=args.position, pairing=args.pairing,
                                    dataset_hash=digest, dataset_path=str(dataset.resolve()),
@@ -260,7 +295,7 @@ def _publish_trained(engine, vector) -> bool:
         from steerposer.settings import CommonSettings
         if not _router_answers(CommonSettings().zenoh_router):
             return False
-        bus = Bus.open("cli")
+        bus = Bus.open("cli", connect_timeout=CommonSettings().cli_connect_timeout)
         try:
             bus.publish(trained_event(engine, vector, source="cli"))
             return bus.flush(timeout=float(os.environ.get("STEERPOSER_CLI_FLUSH", "3")))
@@ -272,22 +307,37 @@ def _publish_trained(engine, vector) -> bool:
 
 def cmd_vectors_export(args) -> int:
     from services.llm_steer.settings import LlmSteerSettings
+    from steerposer.settings import CommonSettings
+    # Everything that can be checked without the model first: loading it takes a while.
+    out = Path(args.out or f"{args.concept}.gguf")
+    if out.is_dir() or not out.parent.is_dir():
+        raise CliError(f"--out {out}: " + ("is a directory" if out.is_dir() else
+                                           f"no directory {out.parent}"), 2)
+    vectors_dir = CommonSettings().data_dir / "vectors"
+    if not (vectors_dir / f"{args.concept}.safetensors").is_file():  # vectors.vector_paths
+        have = sorted(p.stem for p in vectors_dir.glob("*.safetensors"))
+        raise CliError(f"no vector {args.concept!r} in {vectors_dir}; have "
+                       f"{', '.join(have) or 'none'} (`steerposer vectors list`)", 2)
+    try:
+        settings = LlmSteerSettings(layers=args.layers) if args.layers else None
+    except ValueError as e:
+        raise CliError(f"--layers: {e}", 2) from None
     from services.llm_steer.vectors import VectorError, export_control_vector
     backend = _Backend(local=True)        # needs the model's layer scales and identity
     eng = backend.engine
     if args.concept not in eng.vectors:
         raise CliError(f"no vector {args.concept!r}; have {sorted(eng.vectors)}", 2)
     try:
-        layers = LlmSteerSettings(layers=args.layers).steering_layers(eng.lm.num_layers) \
-            if args.layers else eng.layers
+        layers = settings.steering_layers(eng.lm.num_layers) if settings else eng.layers
     except ValueError as e:
         raise CliError(str(e), 2) from None
-    out = Path(args.out or f"{args.concept}.gguf")
     hint = getattr(eng.lm.model.config, "model_type", "llama")
     try:
         written = export_control_vector(eng.vectors[args.concept], out, eng.scales, layers, hint)
     except VectorError as e:
         raise CliError(str(e), 2) from None
+    except OSError as e:  # e.g. a directory we may not write to
+        raise CliError(f"cannot write {out}: {e.strerror}", 1) from None
     _emit(args, {"path": str(out), "layers": written, "concept": args.concept},
           f"wrote {out}: llama.cpp control vector, direction.N for layers {written[0]}-{written[-1]} "
           f"(scaled by s_L; use --control-vector-scaled {out} ALPHA)")
@@ -301,13 +351,20 @@ def register(subparsers) -> None:
         p.add_argument("--local", action="store_true",
                        help="load the model in this process even if llm_steer is running")
 
+    from steerposer.cli_args import between, name, non_empty
+
+    def max_new_tokens(text: str) -> int:  # the limit read only when the option is given
+        from services.llm_steer.settings import LlmSteerSettings
+        return between(1, LlmSteerSettings().max_new_tokens_limit, kind=int)(text)
+
     p = subparsers.add_parser("generate", help="steered text from the language model")
-    p.add_argument("prompt")
+    p.add_argument("prompt", type=non_empty)
     p.add_argument("--alpha", action="append", metavar="CONCEPT=VALUE",
                    help="steering strength per concept (repeatable)")
-    p.add_argument("--max-new-tokens", type=int, default=64)
-    p.add_argument("--temperature", type=float, default=0.0, help="0 = greedy")
-    p.add_argument("--seed", type=int)
+    p.add_argument("--max-new-tokens", type=max_new_tokens, default=64,
+                   help="1 up to STEERPOSER_LLM_MAX_NEW_TOKENS_LIMIT (1024)")
+    p.add_argument("--temperature", type=between(0, 10), default=0.0, help="0 = greedy")
+    p.add_argument("--seed", type=between(0, 2**63 - 1, kind=int))
     p.add_argument("--stop", action="append", help="stop sequence (repeatable)")
     p.add_argument("--chat", action="store_true", help="wrap the prompt in the chat template")
     p.add_argument("--system", help="system message (with --chat)")
@@ -315,7 +372,7 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_generate)
 
     p = subparsers.add_parser("choose", help="probability of each option as the answer")
-    p.add_argument("prompt")
+    p.add_argument("prompt", type=non_empty)
     p.add_argument("--options", required=True, help="comma-separated, e.g. apple,chocolate")
     p.add_argument("--alpha", action="append", metavar="CONCEPT=VALUE")
     p.add_argument("--chat", action="store_true")
@@ -326,7 +383,7 @@ def register(subparsers) -> None:
     vp = subparsers.add_parser("vectors", help="steering vectors: train, list, export")
     vsub = vp.add_subparsers(dest="vectors_command", required=True)
     p = vsub.add_parser("train", help="train a concept vector from a contrastive dataset")
-    p.add_argument("--concept", required=True)
+    p.add_argument("--concept", required=True, type=name("concept"))
     p.add_argument("--dataset", required=True, help="JSON list of {input, compliant_continuation, "
                                                     "non_compliant_continuation}")
     p.add_argument("--method", choices=["pca", "mean_diff"], default="pca")
@@ -339,7 +396,7 @@ def register(subparsers) -> None:
     common(p)
     p.set_defaults(func=cmd_vectors_list)
     p = vsub.add_parser("export", help="write a llama.cpp control vector (GGUF)")
-    p.add_argument("--concept", required=True)
+    p.add_argument("--concept", required=True, type=name("concept"))
     p.add_argument("--out", help="output file (default CONCEPT.gguf)")
     p.add_argument("--layers", help="e.g. 12-23 (default: the steering layers)")
     p.add_argument("--json", action="store_true")

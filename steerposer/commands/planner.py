@@ -8,12 +8,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import queue
 import time
 
 from pydantic import ValidationError
 
+from steerposer.cli_args import positive_seconds, seed
 from steerposer.cli_errors import CliError
+
+#: While it waits, `ask` checks the planner's liveliness this often (seconds).
+PLANNER_POLL_SECONDS = 2.0
 
 
 def register(subparsers) -> None:
@@ -24,9 +29,10 @@ def register(subparsers) -> None:
     p.add_argument("--user", required=True, help="who asks (their alpha steers the choice)")
     p.add_argument("--alpha", action="append", metavar="CONCEPT=VALUE",
                    help="override the user's alpha for this episode (repeatable)")
-    p.add_argument("--scene", help="sim scene name or file (default: the sim's)")
-    p.add_argument("--seed", type=int, help="scene seed (default: random)")
-    p.add_argument("--timeout", type=float, default=900.0,
+    p.add_argument("--scene", help="sim scene name: shipped (`steerposer sim scenes`) or "
+                   "<data_dir>/scenes/<name>.json (default: the sim's)")
+    p.add_argument("--seed", type=seed, help="scene seed (default: random)")
+    p.add_argument("--timeout", type=positive_seconds, default=900.0,
                    help="seconds to wait for the episode (default 900: a CPU model is slow)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_ask)
@@ -34,7 +40,7 @@ def register(subparsers) -> None:
 
 def cmd_ask(args: argparse.Namespace) -> int:
     from schemas.events import EpisodeClosed, ErrorRaised, TaskRequested, describe_validation_error
-    from steerposer.bus import Bus
+    from steerposer.cli import open_bus
     from steerposer.commands.llm import parse_alpha
 
     override = parse_alpha(args.alpha) if args.alpha else None
@@ -43,11 +49,15 @@ def cmd_ask(args: argparse.Namespace) -> int:
                              alpha_override=override, scene=args.scene, scene_seed=args.seed)
     except ValidationError as e:
         raise CliError(f"bad request: {describe_validation_error(e)}", 2) from None
-    if args.timeout <= 0:
-        raise CliError("--timeout must be positive", 2)
+    # Bad arguments are refused before TaskRequested is published: a published task is
+    # an episode in the log for good, even one that could never run.
+    if args.scene is not None:
+        check_scene(args.scene)
 
-    bus = Bus.open("cli")
+    bus = open_bus("cli")
     try:
+        if override:
+            check_concepts(bus, override)
         if not bus.is_alive("planner", timeout=2.0):
             raise CliError("the planner is not running (start it: `steerposer up`)", 1)
         results: queue.Queue = queue.Queue()
@@ -60,15 +70,14 @@ def cmd_ask(args: argparse.Namespace) -> int:
         bus.subscribe([EpisodeClosed, ErrorRaised], on_event)
         time.sleep(0.2)
         bus.publish(task)
-        try:
-            event = results.get(timeout=args.timeout)
-        except queue.Empty:
-            raise CliError(f"episode {task.episode_id} did not finish within {args.timeout:g} s", 1) from None
-        bus.flush(timeout=5.0)
+        event = wait_for_episode(bus, results, task.episode_id, args.timeout)
+        bus.flush(timeout=float(os.environ.get("STEERPOSER_CLI_FLUSH", "5")))
     finally:
         bus.close()
     if isinstance(event, ErrorRaised):
         raise CliError(f"episode {task.episode_id} failed: {event.message}", 1)
+    if event.failure_mode == "bad_request":  # what only the sim or llm_steer could check
+        raise CliError(f"episode {task.episode_id} refused: {event.reason}", 2)
     out = {"episode_id": event.episode_id, "object": event.grasped_object,
            "success": event.success, "alpha": event.alpha, "chosen_object": event.chosen_object,
            "failure_mode": event.failure_mode, "reason": event.reason,
@@ -85,3 +94,65 @@ def cmd_ask(args: argparse.Namespace) -> int:
     # The episode ran and its result is printed: a robot that failed is an answer, not a
     # CLI error (scripts read "success").
     return 0
+
+
+def wait_for_episode(bus, results: queue.Queue, episode_id: str, timeout: float):
+    """The episode's EpisodeClosed (or ErrorRaised); CliError when the timeout passes or
+    the planner goes away (`up` stopped, a crash): then the episode never closes."""
+    deadline = time.monotonic() + timeout
+    missed = 0
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise CliError(f"episode {episode_id} did not finish within {timeout:g} s", 1)
+        try:
+            return results.get(timeout=min(left, PLANNER_POLL_SECONDS))
+        except queue.Empty:
+            pass
+        # two misses in a row: a loaded machine can miss one liveliness reply
+        missed = 0 if bus.is_alive("planner", timeout=1.0) else missed + 1
+        if missed >= 2:
+            try:  # closed just before it went away
+                return results.get_nowait()
+            except queue.Empty:
+                raise CliError(f"episode {episode_id}: the planner stopped before the episode "
+                               "closed; it will not finish (ask again once `steerposer status` "
+                               "shows the planner alive)", 1) from None
+
+
+def check_scene(scene: str) -> None:
+    """Refuse a scene the sim would refuse: a path, or a name it has no file for (the CLI
+    sees the sim's scene files: shipped ones, and <data_dir>/scenes/ which they share)."""
+    from services.sim.scene import is_scene_name, list_scenes, load_scene
+    from steerposer.settings import CommonSettings
+
+    scenes_dir = CommonSettings().data_dir / "scenes"
+    if not is_scene_name(scene):
+        raise CliError(f"--scene {scene!r}: give a scene name, not a path (the sim reads no "
+                       f"paths sent over the bus); put the file in {scenes_dir}/", 2)
+    known = list_scenes([scenes_dir])
+    if scene not in known:
+        raise CliError(f"--scene: unknown scene {scene!r}; known: {', '.join(known)} "
+                       f"(shipped, or {scenes_dir}/<name>.json)", 2)
+    try:  # a file that is there but broken
+        load_scene(scene, extra_dirs=[scenes_dir])
+    except ValueError as e:  # SceneError: unknown name, unreadable or invalid file
+        raise CliError(f"--scene: {e}", 2) from None
+
+
+def check_concepts(bus, alpha: dict[str, float]) -> None:
+    """Refuse --alpha concepts without a steering vector: llm_steer's list, or (when it
+    does not answer) the built-in concepts and <data_dir>/vectors/."""
+    from schemas.llm import KEY_VECTORS, VectorsReply, VectorsRequest
+    from steerposer.bus import RequestFailed, Unavailable
+    from steerposer.commands.llm import local_concepts
+
+    try:
+        reply = bus.request(KEY_VECTORS, VectorsRequest(), VectorsReply, timeout=10, grace=0.5)
+        known = {v.concept for v in reply.vectors}
+    except (Unavailable, RequestFailed, TimeoutError):
+        known = local_concepts()
+    unknown = sorted(set(alpha) - known)
+    if unknown:
+        raise CliError(f"--alpha: no steering vector for {', '.join(unknown)}; known: "
+                       f"{', '.join(sorted(known)) or 'none yet'}", 2)

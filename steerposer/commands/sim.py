@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from schemas.events import new_episode_id
-from steerposer.cli_errors import CliError
+from steerposer.cli_args import between, name
 
 
 def register(subparsers) -> None:
@@ -24,20 +23,21 @@ def register(subparsers) -> None:
     s = verbs.add_parser("reset", help="build a new scene from a seed")
     s.add_argument("--seed", type=_seed, default=0)
     s.add_argument("--scene", help="scene name: shipped, or <data_dir>/scenes/<name>.json (default: the sim's)")
-    s.add_argument("--episode", help="episode id (starts its Rerun recording)")
+    s.add_argument("--episode", type=name("episode id"),
+                   help="episode id (starts its Rerun recording)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_reset)
 
     s = verbs.add_parser("observe", help="detect objects (and 'gripper', 'table')")
-    s.add_argument("names", nargs="+")
-    s.add_argument("--max-points", type=int, default=0,
+    s.add_argument("names", nargs="+", type=_object_name)
+    s.add_argument("--max-points", type=between(0, 20_000, kind=int), default=0,
                    help="points per object in the reply (default 0: summary only)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_observe)
 
     s = verbs.add_parser("grasp", help="pick an object up with a scripted top-down grasp")
-    s.add_argument("name")
-    s.add_argument("--episode", help="episode id (default: a new one)")
+    s.add_argument("name", type=_object_name)
+    s.add_argument("--episode", type=name("episode id"), help="episode id (default: a new one)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_grasp)
 
@@ -50,6 +50,12 @@ def _seed(text: str) -> int:
     if not 0 <= value <= 2**31 - 1:
         raise argparse.ArgumentTypeError(f"a seed is between 0 and {2**31 - 1}")
     return value
+
+
+def _object_name(text: str) -> str:
+    if not 1 <= len(text) <= 128:  # what ObserveRequest takes
+        raise argparse.ArgumentTypeError("an object name is 1 to 128 characters")
+    return text
 
 
 def cmd_scenes(args) -> int:
@@ -73,7 +79,10 @@ def cmd_scenes(args) -> int:
 def cmd_reset(args) -> int:
     from schemas.sim import RESET_KEY, ResetReply, ResetRequest
     from steerposer.cli import call, connect, print_json, print_table, require_alive
+    from steerposer.commands.planner import check_scene
 
+    if args.scene is not None:
+        check_scene(args.scene)
     with connect(durable=False) as bus:
         require_alive(bus, "sim")
         reply = call(bus, RESET_KEY, ResetRequest(seed=args.seed, scene=args.scene,
@@ -91,8 +100,6 @@ def cmd_observe(args) -> int:
     from schemas.sim import OBSERVE_KEY, ObserveReply, ObserveRequest
     from steerposer.cli import call, connect, print_json, print_table, require_alive
 
-    if not 0 <= args.max_points <= 20_000:
-        raise CliError("--max-points must be between 0 and 20000", 2)
     with connect(durable=False) as bus:
         require_alive(bus, "sim")
         reply = call(bus, OBSERVE_KEY, ObserveRequest(names=args.names,
@@ -113,6 +120,7 @@ def cmd_observe(args) -> int:
 def cmd_grasp(args) -> int:
     from schemas.sim import (EXECUTE_KEY, OBSERVE_KEY, ExecuteReply, ExecuteRequest,
                              ObserveReply, ObserveRequest)
+    from schemas.events import new_episode_id
     from services.sim.grasping import top_down_grasp
     from steerposer.cli import call, connect, print_json, require_alive
 

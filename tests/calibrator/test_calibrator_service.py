@@ -25,7 +25,11 @@ def cli(*args, timeout=120):
 
 def alpha_json(user):
     r = cli("alpha", "--user", user, "--concept", "healthiness", "--json")
-    return r, (json.loads(r.stdout) if r.returncode == 0 else None)
+    if r.returncode:
+        return r, None
+    out = json.loads(r.stdout)
+    assert out["user_id"] == user and list(out["alpha"]) == ["healthiness"]
+    return r, out["concepts"][0]
 
 
 def wait_alpha(user, n_ratings, timeout=300):

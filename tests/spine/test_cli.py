@@ -63,6 +63,12 @@ def test_status_query_and_replay(bus, service):
                                                                     "rating_submitted"]
     r = steerposer("replay", "--type", "rating_submitted")
     assert r.returncode == 0 and "1 event(s)" in r.stdout
+    assert "like" in r.stdout                           # the "what" column: the score
+    r = steerposer("replay", "--type", "task_requested")
+    assert r.returncode == 0 and '"grab me a snack"' in r.stdout
+
+    r = steerposer("health", "event_log")               # compose's healthcheck
+    assert r.returncode == 0 and "event_log is alive" in r.stdout
 
 
 def test_up_starts_router_and_log_and_stops_on_ctrl_c(data_dir, monkeypatch):
