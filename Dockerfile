@@ -3,9 +3,11 @@ FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 RERUN_TELEMETRY_ENABLED=false \
     STEERPOSER_DATA_DIR=/data
-# PyTorch pinned like the rest of the project; pass TORCH_INDEX_URL (PyTorch's CPU wheel
-# index) to avoid pulling the CUDA build on machines without a GPU.
-ARG TORCH_INDEX_URL=
+# PyTorch pinned like the rest of the project, from PyTorch's CPU wheel index by default:
+# the default model runs on a CPU, and PyPI's torch wheel pulls ~3 GB of CUDA libraries.
+# For a GPU: --build-arg TORCH_INDEX_URL= (empty: PyPI's wheel, built with CUDA), or the
+# PyTorch index of your CUDA version.
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 WORKDIR /app
 RUN if [ -n "$TORCH_INDEX_URL" ]; then \
       pip install --no-cache-dir torch==2.13.0 --index-url "$TORCH_INDEX_URL"; \

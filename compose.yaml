@@ -10,6 +10,15 @@
 # user publish events. A read-only client uses user `viewer` and /secrets/viewer.password.
 name: steerposer
 
+# A service is healthy once its liveliness token is on the bus (`steerposer health NAME`),
+# so `depends_on: condition: service_healthy` waits for the service, not its container.
+x-health: &health
+  interval: 30s
+  timeout: 15s
+  retries: 3
+  start_period: 5m
+  start_interval: 5s
+
 x-service: &service
   build: .
   image: steerposer:latest
@@ -56,26 +65,54 @@ services:
   event_log:
     <<: *service
     command: ["python", "-m", "event_log"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "steerposer", "health", "event_log"]
 
   llm_steer:
     <<: *service
-    depends_on: [router, event_log]
+    depends_on:
+      router: {condition: service_started}
+      event_log: {condition: service_healthy}
     command: ["python", "-m", "services.llm_steer"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "steerposer", "health", "llm_steer"]
+      # a first start de-quantizes the model and trains the concept vectors
+      start_period: 60m
 
   sim:
     <<: *service
-    depends_on: [router, event_log]
+    depends_on:
+      router: {condition: service_started}
+      event_log: {condition: service_healthy}
     command: ["python", "-m", "services.sim"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "steerposer", "health", "sim"]
 
   calibrator:
     <<: *service
-    depends_on: [router, event_log, llm_steer]
+    depends_on:
+      router: {condition: service_started}
+      event_log: {condition: service_healthy}
+      llm_steer: {condition: service_healthy}
     command: ["python", "-m", "services.calibrator"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "steerposer", "health", "calibrator"]
 
   planner:
     <<: *service
-    depends_on: [router, event_log, llm_steer, sim]
+    depends_on:
+      router: {condition: service_started}
+      event_log: {condition: service_healthy}
+      llm_steer: {condition: service_healthy}
+      sim: {condition: service_healthy}
     command: ["python", "-m", "services.planner"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "steerposer", "health", "planner"]
 
   # The CLI, for `docker compose run --rm cli <verb> ...`
   cli:

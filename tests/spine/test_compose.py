@@ -37,6 +37,22 @@ def test_compose_file_is_valid_and_wires_every_service_to_the_router():
     assert "steerposer-data" in cfg["volumes"]
 
 
+def test_services_wait_for_each_other_being_alive_not_just_started():
+    """Each service's healthcheck is its liveliness token (`steerposer health NAME`), and
+    a service that needs another waits for it to be healthy."""
+    from steerposer.cli import SERVICES, build_parser
+
+    services = json.loads(config(REPO / "compose.yaml").stdout)["services"]
+    for name in SERVICES:
+        test = services[name]["healthcheck"]["test"]
+        assert test == ["CMD", "steerposer", "health", name], (name, test)
+        build_parser().parse_args(test[2:])          # a verb the CLI has
+        for dep, how in services[name].get("depends_on", {}).items():
+            want = "service_started" if dep == "router" else "service_healthy"
+            assert how["condition"] == want, (name, dep, how)
+    assert set(services["planner"]["depends_on"]) == {"router", "event_log", "llm_steer", "sim"}
+
+
 def test_the_validator_does_reject_a_broken_file(tmp_path):
     broken = tmp_path / "compose.yaml"
     broken.write_text("services:\n  x:\n    image: a\n    ports: {not: a list}\n")
