@@ -129,15 +129,18 @@ def cmd_up(args: argparse.Namespace) -> int:
     unknown = [s for s in wanted if s not in SERVICES]
     if unknown:
         raise CliError(f"unknown service(s) {unknown}; known: {SERVICES}", 2)
-    procs: list[tuple[str, subprocess.Popen]] = []
+    from steerposer.supervisor import Supervisor
+
+    sup = Supervisor()
     if not _router_answers(settings.zenoh_router):
         print(f"up: starting a Zenoh router on {settings.zenoh_router}", flush=True)
-        procs.append(("router", subprocess.Popen([sys.executable, "-m", "steerposer.router"])))
+        sup.start("router", [sys.executable, "-m", "steerposer.router"])
         for _ in range(50):
             if _router_answers(settings.zenoh_router):
                 break
             time.sleep(0.1)
         else:
+            sup.stop()
             raise CliError(f"the router did not come up on {settings.zenoh_router}", 1)
     missing = []
     for name in wanted:
@@ -145,10 +148,11 @@ def cmd_up(args: argparse.Namespace) -> int:
             missing.append(name)
             continue
         print(f"up: starting {name} (python -m {service_module(name)})", flush=True)
-        procs.append((name, subprocess.Popen([sys.executable, "-m", service_module(name)])))
+        sup.start(name, [sys.executable, "-m", service_module(name)])
     if missing:
         print(f"up: not built yet, not started: {', '.join(missing)}", flush=True)
-    print(f"up: data in {settings.data_dir.resolve()}; Ctrl-C stops everything", flush=True)
+    print(f"up: data in {settings.data_dir.resolve()}; a service that exits is restarted; "
+          "Ctrl-C stops everything", flush=True)
 
     stopping = False
 
@@ -158,27 +162,25 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
-    code = 0
+    bus = None
+    try:
+        # `steerposer status` asks this for restarts (optional: up works without it)
+        from schemas.supervisor import KEY_UP_STATUS, UpStatusRequest
+        bus = open_bus("up", durable=False)
+        bus.serve(KEY_UP_STATUS, UpStatusRequest, lambda _req: sup.status())
+    except CliError as e:
+        print(f"up: restarts will not show in `steerposer status` ({e})", file=sys.stderr)
     try:
         while not stopping:
-            for name, p in procs:
-                if p.poll() is not None:
-                    print(f"up: {name} exited with {p.returncode}; stopping the rest",
-                          file=sys.stderr, flush=True)
-                    stopping, code = True, 1
-                    break
+            sup.poll()
             time.sleep(0.3)
     finally:
-        for name, p in reversed(procs):  # services first, router last
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for name, p in reversed(procs):
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        if bus is not None:
+            bus.close()
+        # services first (the reverse of their start), the router last
+        sup.stop(order=list(reversed([i.name for i in sup.items])))
         print("up: stopped", flush=True)
-    return code
+    return 0
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -189,7 +191,8 @@ def cmd_status(args: argparse.Namespace) -> int:
             raise
         # scripts parse stdout: the same shape, with every service down
         print_json({"services": {s: "down" if service_exists(s) else "not built"
-                                 for s in SERVICES}, "event_log": None, "error": str(e)})
+                                 for s in SERVICES}, "event_log": None, "up": None,
+                    "error": str(e)})
         return 1
     try:
         alive = bus.alive_services(timeout=args.timeout)
@@ -200,21 +203,48 @@ def cmd_status(args: argparse.Namespace) -> int:
                 log_status = call(bus, STATUS_KEY, StatusRequest(), LogStatus, timeout=5)
             except CliError:
                 pass
+        supervised = _up_status(bus)
     finally:
         bus.close()
     rows = [[s, "alive" if s in alive else ("down" if service_exists(s) else "not built")]
             for s in SERVICES]
     rows += [[s, "alive"] for s in alive if s not in SERVICES]
+    by_name = {p.name: p for p in supervised.processes} if supervised else {}
     if args.json:
         print_json({"services": {r[0]: r[1] for r in rows},
-                    "event_log": log_status.model_dump() if log_status else None})
+                    "event_log": log_status.model_dump() if log_status else None,
+                    "up": supervised.model_dump() if supervised else None})
     else:
-        print_table(["service", "state"], rows, title="steerposer status")
+        def restarts(name: str) -> str:
+            p = by_name.get(name)
+            if p is None:
+                return ""
+            if p.state == "failed":
+                return f"failed: exited {p.restarts + 1} times (last {p.last_exit}); left down"
+            if not p.restarts and p.state == "running":
+                return "running"
+            return (f"{p.state}; restarted {p.restarts}x, last exit {p.last_exit}, up "
+                    f"{p.seconds:.0f} s")
+        columns = ["service", "state"] + (["under `steerposer up`"] if by_name else [])
+        print_table(columns, [r + ([restarts(r[0])] if by_name else []) for r in rows],
+                    title="steerposer status")
         if log_status:
             print(f"event log: {log_status.events} events ({log_status.wal_events} in the "
                   f"WAL), {log_status.parquet_files} Parquet files, under "
                   f"{log_status.data_dir}")
     return 0
+
+
+def _up_status(bus):
+    """What `steerposer up` supervises (restarts), or None when no `up` runs."""
+    from schemas.supervisor import KEY_UP_STATUS, UpStatusReply, UpStatusRequest
+    from steerposer.bus import BusError
+
+    try:
+        return bus.request(KEY_UP_STATUS, UpStatusRequest(), UpStatusReply, timeout=2,
+                           grace=0.3)
+    except (BusError, TimeoutError):
+        return None
 
 
 def cmd_health(args: argparse.Namespace) -> int:

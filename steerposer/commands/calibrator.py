@@ -250,7 +250,7 @@ def cmd_ratings_import(args: argparse.Namespace) -> int:
         new = [ev for ev in unique if ev.event_id not in known]
         for ev in new:
             bus.publish(ev)
-    msg = {"user": args.user, "pairs": len(pairs), "ratings": len(events),
+    msg = {"user_id": args.user, "pairs": len(pairs), "ratings": len(events),
            "new": len(new), "already_in_log": len(unique) - len(new),
            "repeated_in_file": len(events) - len(unique)}
     if args.json:
@@ -287,10 +287,11 @@ def cmd_alpha(args: argparse.Namespace) -> int:
     from steerposer.cli import call, connect, print_table
 
     with connect(durable=False) as bus:
+        pending = None
         if bus.is_alive("calibrator", timeout=1.0):
-            alphas = call(bus, KEY_ALPHA, AlphaRequest(user_id=args.user,
-                                                       concept=args.concept),
-                          AlphaReply).alphas
+            reply = call(bus, KEY_ALPHA, AlphaRequest(user_id=args.user, concept=args.concept),
+                         AlphaReply)
+            alphas, pending = reply.alphas, reply.pending
             origin = "calibrator"
         elif bus.is_alive("event_log", timeout=1.0):
             alphas = _alpha_from_log(bus, args.user, args.concept)
@@ -311,8 +312,12 @@ def cmd_alpha(args: argparse.Namespace) -> int:
                     "layers": [l.model_dump() for l in a.layers]}
         # one shape with or without --concept, so scripts need not guess
         print(json.dumps({"user_id": args.user, "alpha": {a.concept: a.alpha for a in alphas},
-                          "concepts": [one(a) for a in alphas]}))
+                          "pending": pending, "concepts": [one(a) for a in alphas]}))
         return 0
+    if pending:
+        print(f"{pending} of {args.user}'s ratings are still being taken in (an import is "
+              "absorbed in the background, behind live episodes): the alphas below do not "
+              "count them yet")
     for a in alphas:
         print(f"{a.user_id} / {a.concept}: alpha = {a.alpha:+.2f} steers: {_alpha_origin(a)}"
               f"  [{origin}]")

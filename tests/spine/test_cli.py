@@ -94,3 +94,69 @@ def test_up_starts_router_and_log_and_stops_on_ctrl_c(data_dir, monkeypatch):
         out, _ = up.communicate(timeout=30)
     assert up.returncode == 0, out
     assert "starting a Zenoh router" in out and "up: stopped" in out
+
+
+def test_up_restarts_a_service_that_dies_and_status_says_so(data_dir):
+    from tests.conftest import free_port
+    import signal
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "STEERPOSER_ZENOH_ROUTER": endpoint}
+
+    def status():
+        r = subprocess.run([STEERPOSER, "status", "--json"], capture_output=True, text=True,
+                           env=env)
+        return json.loads(r.stdout) if r.returncode == 0 else None
+
+    def wait_for(check, what, timeout=30.0):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            s = status()
+            if s and check(s):
+                return s
+            time.sleep(0.2)
+        raise AssertionError(f"{what}: {status()}")
+
+    up = subprocess.Popen([STEERPOSER, "up", "--only", "event_log"], env=env,
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        s = wait_for(lambda s: s["services"]["event_log"] == "alive" and s["up"],
+                     "event_log never came up under up")
+        log = next(p for p in s["up"]["processes"] if p["name"] == "event_log")
+        assert log["state"] == "running" and log["restarts"] == 0
+        os.kill(log["pid"], signal.SIGKILL)
+        s = wait_for(lambda s: s["services"]["event_log"] == "alive" and any(
+            p["name"] == "event_log" and p["restarts"] == 1 and p["state"] == "running"
+            for p in s["up"]["processes"]), "event_log was not restarted")
+        again = next(p for p in s["up"]["processes"] if p["name"] == "event_log")
+        assert again["pid"] != log["pid"] and again["last_exit"] == -signal.SIGKILL
+        r = subprocess.run([STEERPOSER, "status"], capture_output=True, text=True, env=env)
+        assert "restarted 1x" in r.stdout, r.stdout
+    finally:
+        up.send_signal(signal.SIGINT)
+        out, _ = up.communicate(timeout=30)
+    assert up.returncode == 0, out
+    assert "event_log exited with -9" in out and "restarted event_log" in out, out
+
+
+def test_supervisor_leaves_a_service_down_that_keeps_exiting_at_once():
+    import io
+    import sys
+
+    from steerposer.supervisor import Supervisor
+
+    out = io.StringIO()
+    sup = Supervisor(base_delay=0.01, max_delay=0.05, max_quick_restarts=2, out=out)
+    sup.start("broken", [sys.executable, "-c", "raise SystemExit(3)"])
+    steady = sup.start("steady", [sys.executable, "-c", "import time; time.sleep(30)"])
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and sup.items[0].state != "failed":
+        sup.poll()
+        time.sleep(0.02)
+    st = {p.name: p for p in sup.status().processes}
+    assert st["broken"].state == "failed" and st["broken"].restarts == 2
+    assert st["broken"].last_exit == 3
+    assert st["steady"].state == "running" and steady.proc.poll() is None
+    assert "leaving it down" in out.getvalue()
+    sup.stop()
+    assert steady.proc.poll() is not None
