@@ -149,5 +149,16 @@ def main() -> int:
         signal.signal(sig, lambda *_: stop.set())
     while not stop.wait(0.5):
         pass
+    # Last to leave: Ctrl-C stops every service at once, and what they publish while
+    # stopping must still be stored and acknowledged. (The local router waits for us.)
+    bus = service.bus
+    try:
+        bus.declare_stopping()
+        left = bus.linger_while_stopping(grace=service.settings.stop_grace_seconds,
+                                         limit=service.settings.stop_wait_seconds)
+        if left:
+            log.warning("event_log: stopping although %s still are", ", ".join(left))
+    except Exception:  # the router is gone: nobody can reach us anyway
+        pass
     service.stop()
     return 0

@@ -24,6 +24,12 @@ class EventLogSettings(CommonSettings):
     query_threads: int = 2
     #: fsync the WAL. Off only for benchmarks that measure the cost of it.
     fsync: bool = True
+    #: On SIGINT/SIGTERM the log keeps storing and acknowledging while other processes
+    #: are stopping (their ``steerposer/stopping/*`` tokens), at most this long (s), so
+    #: what they publish on the way out (an interrupted EpisodeClosed) is stored.
+    stop_wait_seconds: float = 12.0
+    #: ... after giving processes signalled with it this long to say they are stopping.
+    stop_grace_seconds: float = 0.3
 
     @classmethod
     def load(cls) -> "EventLogSettings":

@@ -171,7 +171,13 @@ class EpisodeClosed(EventBase):
     failure_mode: str | None = Field(default=None, max_length=64)
     reason: str | None = Field(default=None, max_length=4000)
     seconds: float = Field(default=0.0, ge=0)
+    #: The planner's Rerun file (``<episode>.planner.rrd``), as before ``recordings``.
     recording: str | None = Field(default=None, max_length=1024)
+    #: Every Rerun file of the episode, complete when this event is published: the
+    #: planner's and the sim's (``rerun <files>`` shows them as one recording). Events
+    #: logged before it existed parse with [].
+    recordings: list[Annotated[str, Field(max_length=1024)]] = Field(default_factory=list,
+                                                                     max_length=8)
     #: The scene as the decision saw it: its name, its objects in the order they were
     #: listed, and the numeric attributes they carry (healthiness, eco, ...). A rating of
     #: this episode is evidence about exactly those concepts (the calibrator's search).

@@ -22,6 +22,8 @@ from schemas.events import EpisodeId, StrictModel, UserId, Waypoint
 RESET_KEY = "steerposer/sim/reset"
 OBSERVE_KEY = "steerposer/sim/observe"
 EXECUTE_KEY = "steerposer/sim/execute"
+#: Finish an episode's recording (the planner calls it before it closes the episode).
+CLOSE_EPISODE_KEY = "steerposer/sim/close_episode"
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -204,3 +206,14 @@ class ExecuteReply(StrictModel):
     ee_path: list[Vec3] = Field(default_factory=list)
     #: The OutcomeRecorded event the service published for this execution.
     outcome_event_id: str | None = None
+
+
+class CloseEpisodeRequest(StrictModel):
+    episode_id: EpisodeId
+
+
+class CloseEpisodeReply(StrictModel):
+    episode_id: EpisodeId
+    #: The episode's finished recording (``<episode>.sim.rrd``; it passes ``rerun rrd
+    #: verify``), or None when the sim recorded nothing for it (recording off, never seen).
+    recording: str | None = None

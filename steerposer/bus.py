@@ -16,6 +16,10 @@ No service touches raw Zenoh payloads. What this module gives:
   error replies ``{"code", "message"}`` that become :class:`RequestFailed`.
 - :meth:`Bus.declare_alive` / :meth:`Bus.alive_services` — liveliness tokens on
   ``steerposer/alive/<service>``.
+- :meth:`Bus.run_forever` — a service's life until SIGINT/SIGTERM, and its orderly stop:
+  a ``steerposer/stopping/<instance>`` token while it finishes and flushes what it owes
+  (the event log and the local router stay up while such tokens exist,
+  :func:`linger_while_stopping`).
 """
 
 from __future__ import annotations
@@ -52,6 +56,8 @@ log = logging.getLogger("steerposer.bus")
 EVENTS_PREFIX = "steerposer/events"
 ACK_PREFIX = "steerposer/log/ack"
 ALIVE_PREFIX = "steerposer/alive"
+#: A process that is stopping holds a liveliness token here until its bus is closed.
+STOPPING_PREFIX = "steerposer/stopping"
 MAX_REQUEST_BYTES = 4_000_000
 
 M = TypeVar("M", bound=BaseModel)
@@ -75,6 +81,11 @@ class RequestFailed(BusError):
         super().__init__(f"{code}: {message}")
         self.code = code
         self.message = message
+
+
+class Cancelled(Unavailable):
+    """The request was cancelled by :meth:`Bus.cancel_requests` (this process is stopping).
+    An :class:`Unavailable`: callers that handle a peer being away handle this too."""
 
 
 class ServiceError(Exception):
@@ -253,6 +264,9 @@ class Bus:
         self._threads: list[threading.Thread] = []
         self._queriers: dict[str, zenoh.Querier] = {}
         self._tokens: list[Any] = []
+        #: requests in flight: (key, cancellation token), for cancel_requests
+        self._inflight: set[tuple[str, zenoh.CancellationToken]] = set()
+        self._inflight_lock = threading.Lock()
         self._ack_sub = None
         #: Called with the ids of events the log has just acknowledged (tests use it).
         self.on_ack: Callable[[list[str]], None] | None = None
@@ -490,25 +504,34 @@ class Bus:
         if not self._matching(key, grace):
             raise Unavailable(f"nobody serves {key} (is the service running? "
                               "`steerposer status`)")
-        replies = self.session.get(key, payload=request.model_dump_json().encode(),
-                                   target=zenoh.QueryTarget.ALL,
-                                   consolidation=zenoh.ConsolidationMode.NONE,
-                                   timeout=timeout)
-        start = time.monotonic()
-        got = 0
-        for reply in replies:
-            if reply.ok is not None:
-                got += 1
-                raw = reply.ok.payload.to_bytes()
-                try:
-                    yield reply_model.model_validate_json(raw)
-                except ValidationError as e:
-                    raise RequestFailed("bad_reply", describe_validation_error(e)) from None
-            else:
-                err = reply.err.payload.to_bytes()
-                if b"Timeout" in err[:200] and not err.startswith(b"{"):
-                    raise TimeoutError(f"{key} did not answer within {timeout}s")
-                raise _decode_error(err)
+        cancel = (key, zenoh.CancellationToken())
+        with self._inflight_lock:
+            self._inflight.add(cancel)
+        try:
+            replies = self.session.get(key, payload=request.model_dump_json().encode(),
+                                       target=zenoh.QueryTarget.ALL,
+                                       consolidation=zenoh.ConsolidationMode.NONE,
+                                       timeout=timeout, cancellation_token=cancel[1])
+            start = time.monotonic()
+            got = 0
+            for reply in replies:
+                if reply.ok is not None:
+                    got += 1
+                    raw = reply.ok.payload.to_bytes()
+                    try:
+                        yield reply_model.model_validate_json(raw)
+                    except ValidationError as e:
+                        raise RequestFailed("bad_reply", describe_validation_error(e)) from None
+                else:
+                    err = reply.err.payload.to_bytes()
+                    if b"Timeout" in err[:200] and not err.startswith(b"{"):
+                        raise TimeoutError(f"{key} did not answer within {timeout}s")
+                    raise _decode_error(err)
+            if cancel[1].is_cancelled:
+                raise Cancelled(f"{key}: request cancelled ({self.service} is stopping)")
+        finally:
+            with self._inflight_lock:
+                self._inflight.discard(cancel)
         if got == 0:
             if time.monotonic() - start >= timeout * 0.9:
                 raise TimeoutError(f"{key} did not answer within {timeout}s")
@@ -521,6 +544,16 @@ class Bus:
                                         grace=grace):
             return item
         raise Unavailable(f"nobody answered on {key}")  # pragma: no cover
+
+    def cancel_requests(self, prefix: str = "") -> int:
+        """Cancel the requests in flight now whose key starts with ``prefix``: each raises
+        :class:`Cancelled` at once (requests sent later are not affected). How a stopping
+        service stops waiting for a slow peer (a model generating for a minute)."""
+        with self._inflight_lock:
+            chosen = [c for c in self._inflight if c[0].startswith(prefix)]
+        for _, token in chosen:
+            token.cancel()
+        return len(chosen)
 
     # -- liveliness ----------------------------------------------------------------------
     def declare_alive(self, name: str | None = None) -> None:
@@ -541,6 +574,17 @@ class Bus:
                 return True
         return False
 
+    def declare_stopping(self) -> None:
+        """Say on the bus that this process is stopping, until :meth:`close`: the event log
+        and the local router stay up meanwhile (:func:`linger_while_stopping`)."""
+        token = self.session.liveliness().declare_token(f"{STOPPING_PREFIX}/{self.instance_id}")
+        self._tokens.append(token)
+
+    def linger_while_stopping(self, grace: float = 0.3, limit: float = 15.0) -> list[str]:
+        """:func:`linger_while_stopping` for the processes other than this one."""
+        return linger_while_stopping(self.session, grace=grace, limit=limit,
+                                     exclude=(self.instance_id,))
+
     def wait_alive(self, service: str, timeout: float = 30.0) -> bool:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -550,8 +594,12 @@ class Bus:
         return False
 
     # -- life cycle ----------------------------------------------------------------------
-    def run_forever(self, on_stop: Callable[[], None] | None = None) -> None:
-        """Block until SIGINT/SIGTERM, then close cleanly (flushing the outbox briefly)."""
+    def run_forever(self, on_stop: Callable[[], None] | None = None,
+                    flush_timeout: float = 10.0) -> None:
+        """Block until SIGINT/SIGTERM, then stop in order: declare a stopping token (the
+        event log and the router wait for it), ``on_stop()`` (the service finishes or
+        cancels its work and publishes what it owes), flush until the event log has
+        acknowledged everything (at most ``flush_timeout`` s), close the session."""
         stop = threading.Event()
 
         def handle(signum, frame):  # noqa: ARG001
@@ -561,16 +609,28 @@ class Bus:
             signal.signal(sig, handle)
         while not stop.wait(0.5):
             pass
+        try:
+            self.declare_stopping()
+        except Exception:  # the session is already gone: nothing to announce
+            pass
         if on_stop:
             on_stop()
-        self.close(flush_timeout=3.0)
+        self.close(flush_timeout=flush_timeout)
 
-    def close(self, flush_timeout: float = 0.0) -> None:
+    def close(self, flush_timeout: float = 0.0) -> bool:
+        """Close the session; with ``flush_timeout``, first wait (that long at most, and
+        only while the event log is on the bus) for it to acknowledge every published
+        event. False: some were not (logged)."""
         if self._closing.is_set():
-            return
+            return True
         _OPEN_BUSES.discard(self)
+        flushed = True
         if flush_timeout and self.durable:
-            self.flush(flush_timeout)
+            why = self._flush_while_log_alive(flush_timeout)
+            flushed = why is None
+            if not flushed:
+                log.warning("%s: closing with %d event(s) not acknowledged (%s): they are not "
+                            "in the log", self.service, self.pending, why)
         self._closing.set()
         for t in self._threads:
             t.join(timeout=1.0)
@@ -583,12 +643,59 @@ class Bus:
             self.session.close()
         except Exception:
             pass
+        return flushed
+
+    def _flush_while_log_alive(self, timeout: float) -> str | None:
+        """:meth:`flush`, but give up as soon as no event log is alive to acknowledge.
+        None when everything is acknowledged, else why not."""
+        deadline = time.monotonic() + timeout
+        wait = min(0.1, timeout)  # acknowledgements already on their way
+        while not self.flush(wait):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return f"event_log did not acknowledge them within {timeout:g}s"
+            try:
+                alive = self.is_alive("event_log", timeout=0.5)
+            except Exception:  # the session is gone
+                alive = False
+            if not alive:
+                return None if self.flush(0) else "no event_log is running"
+            wait = min(0.5, left)
+        return None
 
     def __enter__(self) -> "Bus":
         return self
 
     def __exit__(self, *exc) -> None:
         self.close(flush_timeout=5.0)
+
+
+def stopping_processes(session: zenoh.Session, timeout: float = 1.0) -> list[str]:
+    """Instances (``<service>-<id>``) holding a stopping token (:meth:`Bus.declare_stopping`)."""
+    names = set()
+    for reply in session.liveliness().get(f"{STOPPING_PREFIX}/**", timeout=timeout):
+        if reply.ok is not None:
+            names.add(str(reply.ok.key_expr)[len(STOPPING_PREFIX) + 1:])
+    return sorted(names)
+
+
+def linger_while_stopping(session: zenoh.Session, *, grace: float = 0.3, limit: float = 15.0,
+                          exclude: Sequence[str] = ()) -> list[str]:
+    """Block while other processes on the bus are stopping (at most ``limit`` s), so what
+    they publish on the way out still reaches the log: how the event log and the local
+    router leave last when Ctrl-C stops them all at once. ``grace``: time for processes
+    signalled at the same moment to declare their tokens. Returns who was still stopping
+    at the limit (empty: nobody)."""
+    time.sleep(grace)
+    deadline = time.monotonic() + limit
+    while True:
+        try:
+            names = [n for n in stopping_processes(session, timeout=1.0) if n not in exclude]
+        except Exception:  # the session is gone: nobody to wait for
+            return []
+        if not names or time.monotonic() >= deadline:
+            return names
+        time.sleep(0.1)
 
 
 def open_router(settings: CommonSettings | None = None,

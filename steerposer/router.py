@@ -20,7 +20,7 @@ import sys
 import threading
 from pathlib import Path
 
-from steerposer.bus import open_router
+from steerposer.bus import linger_while_stopping, open_router
 from steerposer.settings import CommonSettings
 
 #: The users of zenoh/router.json5: services and the operator's CLI, and read-only viewers.
@@ -85,6 +85,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"router: listening on {args.listen or [settings.zenoh_router]}{auth}", flush=True)
     while not stop.wait(0.5):
         pass
+    # Ctrl-C reaches every process of `steerposer up` at once: keep routing while the
+    # others stop (their steerposer/stopping/* tokens), so the events they publish on
+    # the way out reach the event log and its acknowledgements come back.
+    linger_while_stopping(session, limit=20.0)
     session.close()
     return 0
 

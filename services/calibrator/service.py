@@ -116,6 +116,7 @@ class CalibratorService:
 
     def stop(self) -> None:
         self._stop.set()
+        self.bus.cancel_requests()  # a projection or curve in flight: retried at next start
         self._thread.join(timeout=10)
 
     def _run(self) -> None:

@@ -35,7 +35,18 @@ def main() -> int:
     for concept, err in engine.vector_errors.items():
         logging.getLogger("steerposer.llm_steer").warning("vector %s not loaded: %s", concept, err)
     service.start()
-    bus.run_forever()
+    idle = []
+    bus.run_forever(on_stop=lambda: idle.append(service.stop()))
+    if idle and not idle[0]:
+        # A request is still inside torch (a vector being trained): the interpreter's
+        # teardown would abort under it ("terminate called without an active exception").
+        # The bus is closed and nothing else is owed: leave without that teardown.
+        logging.getLogger("steerposer.llm_steer").warning(
+            "a request was still computing at stop; exiting without waiting for it")
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     return 0
 
 

@@ -201,6 +201,9 @@ class SteerEngine:
         self.vectors: dict[str, SteeringVector] = {}
         self.vector_errors: dict[str, str] = {}
         self.lock = threading.RLock()
+        #: Set when the service stops: the next forward pass raises LlmError("stopping"),
+        #: so a generation in progress ends within one step (llm_steer's stop waits for it).
+        self.stopping = threading.Event()
         self.prefix_cache = PrefixCache(self.settings.prefix_cache_entries)
         forward_params = inspect.signature(self.lm.model.forward).parameters
         # transformers 5 renamed past_key_values to cache; support both spellings.
@@ -360,6 +363,8 @@ class SteerEngine:
     # ------------------------------------------------------------------ forward helpers
     def _forward(self, ids: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor,
                  cache, plan: SteeringPlan, logits_last_only: bool = True):
+        if self.stopping.is_set():
+            raise LlmError("stopping", "llm_steer is stopping")
         kwargs = {self._cache_kw: cache}
         with plan.applied(self.lm.layers):
             out = self.lm.model(input_ids=ids, attention_mask=mask, position_ids=positions,

@@ -7,6 +7,7 @@ service keeps serving; the bus answers malformed JSON before a handler runs.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from pathlib import Path
 
@@ -58,6 +59,23 @@ class LlmSteerService:
     def __init__(self, engine: SteerEngine, bus: Bus):
         self.engine = engine
         self.bus = bus
+        #: requests being computed; stop() waits for them (see stop)
+        self._busy = 0
+        self._idle = threading.Condition()
+        self._stopping = False
+
+    def stop(self, timeout: float = 10.0) -> bool:
+        """Refuse new requests, end the ones in progress at their next forward pass, and
+        wait for them (at most ``timeout`` s). True when none is left computing.
+
+        A thread still inside torch when the interpreter exits makes it abort with
+        ``terminate called without an active exception`` (torch's C++ threads are torn
+        down under it): that was the noise at shutdown. ``__main__`` exits without the
+        interpreter's teardown if this returns False."""
+        with self._idle:
+            self._stopping = True
+            self.engine.stopping.set()
+            return self._idle.wait_for(lambda: self._busy == 0, timeout)
 
     def start(self) -> None:
         self.bus.serve(KEY_GENERATE, GenerateRequest, self._guard(self.generate))
@@ -67,9 +85,12 @@ class LlmSteerService:
         self.bus.serve(KEY_VECTORS, VectorsRequest, self._guard(self.vectors))
         self.bus.declare_alive(SERVICE)
 
-    @staticmethod
-    def _guard(handler):
+    def _guard(self, handler):
         def run(request):
+            with self._idle:
+                if self._stopping:
+                    raise ServiceError("stopping", "llm_steer is stopping")
+                self._busy += 1
             try:
                 return handler(request)
             except LlmError as e:
@@ -78,6 +99,10 @@ class LlmSteerService:
                 raise ServiceError("bad_dataset", str(e)) from None
             except ValueError as e:      # request-level validation (e.g. prompt vs prompts)
                 raise ServiceError("bad_request", str(e)) from None
+            finally:
+                with self._idle:
+                    self._busy -= 1
+                    self._idle.notify_all()
         return run
 
     # ------------------------------------------------------------------ handlers

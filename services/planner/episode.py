@@ -12,8 +12,10 @@ what the sandbox child receives; it never sees the sim.
 """
 from __future__ import annotations
 
+import logging
 import math
 import random
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
@@ -37,6 +39,14 @@ from services.planner.value_maps import GRID, Workspace
 from services.sim.grasping import grasp_point, top_down_orientation  # pure functions
 
 SOURCE = "planner"
+log = logging.getLogger("steerposer.planner")
+#: EpisodeClosed.failure_mode of an episode the planner's stop cut short (or never ran).
+INTERRUPTED = "interrupted"
+STOPPING_REASON = "the planner is stopping"
+
+
+class EpisodeInterrupted(Exception):
+    """Raised at the episode's next step once :attr:`EpisodeRunner.stopping` is set."""
 
 
 class World(Protocol):
@@ -47,6 +57,9 @@ class World(Protocol):
                 episode_id: str | None = None) -> ObserveReply: ...
 
     def execute(self, waypoints: list[Waypoint], episode_id: str | None = None) -> ExecuteReply: ...
+
+    # Optional: ``close_episode(episode_id) -> str | None`` finishes the world's recording
+    # of the episode and returns its path (the sim's; BusWorld, SimWorld).
 
 
 class Recorder(Protocol):
@@ -98,6 +111,23 @@ class EpisodeRunner:
         self.publish = publish
         self.options = options or EpisodeOptions()
         self.recorder_factory = recorder_factory
+        #: Set when the planner stops: the running episode ends at its next step (model
+        #: call, execute) as ``interrupted``; episodes run afterwards close at once.
+        self.stopping = threading.Event()
+
+    def check_stopping(self) -> None:
+        if self.stopping.is_set():
+            raise EpisodeInterrupted(STOPPING_REASON)
+
+    def interrupted(self, task: TaskRequested, alpha: dict[str, float],
+                    reason: str = STOPPING_REASON, publish: bool = True) -> EpisodeClosed:
+        """The EpisodeClosed of a task the stop left unrun (or unfinished)."""
+        closed = EpisodeClosed(source=SOURCE, episode_id=task.episode_id, user_id=task.user_id,
+                               instruction=task.instruction, success=False, alpha=dict(alpha),
+                               failure_mode=INTERRUPTED, reason=reason)
+        if publish:
+            self.publish(closed)
+        return closed
 
     # ------------------------------------------------------------------ steering
     def steered_lmps(self) -> set[str]:
@@ -112,6 +142,8 @@ class EpisodeRunner:
 
     # ------------------------------------------------------------------ the episode
     def run(self, task: TaskRequested, alpha: dict[str, float]) -> EpisodeReport:
+        if self.stopping.is_set():
+            return EpisodeReport(closed=self.interrupted(task, alpha), calls=[])
         started = time.perf_counter()
         episode = task.episode_id
         recorder = self.recorder_factory(episode) if self.recorder_factory else None
@@ -150,6 +182,7 @@ class EpisodeRunner:
             timings["sim"] += time.perf_counter() - t
 
             decision = None
+            self.check_stopping()
             if self.options.steering_mode == "decision":
                 call = self.runtime.decide(task.instruction, listed,
                                            self.steering_for(DECISION_LMP, alpha))
@@ -162,6 +195,7 @@ class EpisodeRunner:
                     recorder.log_code(call)
 
             host = _Host(self, task, alpha, state, calls, executions, plans, timings, recorder)
+            self.check_stopping()
             planner_call = self.runtime.code("planner", task.instruction, objects,
                                              self.steering_for("planner", alpha), decision)
             calls.append(planner_call)
@@ -170,6 +204,7 @@ class EpisodeRunner:
                 recorder.log_code(planner_call)
             if chosen is None and planner_call.slot_choices:
                 chosen = planner_call.slot_choices[0]
+            self.check_stopping()
             with Sandbox(self.runtime.policies, self.options.sandbox) as box:
                 box.start(state.scene)
                 result = box.run("planner", planner_call.code or "pass", host)
@@ -192,23 +227,43 @@ class EpisodeRunner:
             failure_mode = "no_grasp" if grasped is None else "not_lifted"
             reason = reason or (last.reason if last and last.reason else
                                 "the code ran but nothing was grasped and lifted")
+        if self.stopping.is_set() and not success:
+            # whatever the step that was cut short said (a cancelled model call, code
+            # whose execute() was refused), the cause is the stop
+            failure_mode, reason = INTERRUPTED, STOPPING_REASON
 
         for call in calls:
             self.publish(_code_event(task, call))
         for event in plans:
             self.publish(event)
         recording = recorder.close() if recorder else None
+        # The sim's file is finished before the episode closes: `ask` prints both.
+        sim_recording = self._close_world_episode(episode) if scene_name is not None else None
         closed = EpisodeClosed(
             source=SOURCE, episode_id=episode, user_id=task.user_id,
             instruction=task.instruction, chosen_object=chosen, grasped_object=grasped,
             success=success, alpha=dict(alpha), failure_mode=failure_mode,
             reason=(reason or None) and reason[:4000], seconds=time.perf_counter() - started,
-            recording=recording, scene=scene_name, objects=listed, attributes=attributes,
+            recording=recording, recordings=[r for r in (recording, sim_recording) if r],
+            scene=scene_name, objects=listed, attributes=attributes,
             decision={o: round(p, 6) for o, p in decision_probs.items()})
         self.publish(closed)
         timings["total"] = closed.seconds
         return EpisodeReport(closed=closed, calls=calls, executions=executions, sandbox=result,
                              timings=timings)
+
+    def _close_world_episode(self, episode: str) -> str | None:
+        """The world's finished recording of the episode, or None (no such call, sim down
+        or stopping: the episode closes anyway)."""
+        close = getattr(self.world, "close_episode", None)
+        if close is None:
+            return None
+        try:
+            return close(episode)
+        except Exception as e:
+            log.warning("episode %s: the sim did not finish its recording (%s: %s)", episode,
+                        type(e).__name__, e)
+            return None
 
 
 def _bad_input(task: TaskRequested, error: Exception) -> bool:
@@ -277,6 +332,7 @@ class _Host:
         self.timings, self.recorder = timings, recorder
 
     def lmp_code(self, lmp: str, query: str) -> str:
+        self.runner.check_stopping()
         call = self.runner.runtime.code(lmp, query, self.state.objects,
                                         self.runner.steering_for(lmp, self.alpha))
         self.calls.append(call)
@@ -288,6 +344,7 @@ class _Host:
         return call.code
 
     def execute(self, movable: str, maps: dict[str, np.ndarray]) -> dict:
+        self.runner.check_stopping()
         state, options = self.state, self.runner.options
         t = time.perf_counter()
         held = state.observation.gripper.holding

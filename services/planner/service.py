@@ -9,6 +9,12 @@
   (``steerposer/sim/{reset,observe,execute}``) by request/reply;
 - publishes LmpCodeGenerated per LMP call, TrajectoryPlanned per execute call and
   EpisodeClosed per episode; a task that cannot be run at all gets an ErrorRaised.
+
+Stopping (:meth:`PlannerService.stop`, on SIGINT/SIGTERM): no new episode starts (a task
+that arrives or waits is closed at once as ``interrupted``); the running one has its model
+calls cancelled and ends at its next step, closed as ``interrupted`` ("the planner is
+stopping"), or the planner closes it so itself after ``stop_seconds``. ``__main__`` then
+flushes until the event log has acknowledged every EpisodeClosed, and closes the bus.
 """
 from __future__ import annotations
 
@@ -18,12 +24,19 @@ import threading
 import time
 from collections import OrderedDict
 
-from schemas.events import AlphaUpdated, ErrorRaised, TaskRequested, parse_event
+from schemas.events import (
+    AlphaUpdated,
+    EpisodeClosed,
+    ErrorRaised,
+    EventBase,
+    TaskRequested,
+    parse_event,
+)
 from schemas.llm import Steering
 from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
 from schemas.planner import KEY_DECISION_CURVE, DecisionCurveReply, DecisionCurveRequest
 from services.planner.alpha_book import AlphaBook
-from services.planner.episode import EpisodeOptions, EpisodeRunner
+from services.planner.episode import STOPPING_REASON, EpisodeOptions, EpisodeRunner
 from services.planner.llm_client import BusLanguageModel
 from services.planner.decision import DecisionScoring
 from services.planner.lmps import LmpRuntime, load_prompt
@@ -34,6 +47,8 @@ from services.planner.world_client import BusWorld
 
 log = logging.getLogger("steerposer.planner")
 SERVICE = "planner"
+#: llm_steer's keys: the requests a stop cancels (a generation can take a minute)
+LLM_KEYS = "steerposer/llm/"
 
 
 def episode_options(settings: PlannerSettings) -> EpisodeOptions:
@@ -60,11 +75,16 @@ class PlannerService:
         self.world = BusWorld(bus, timeout=self.settings.sim_timeout)
         factory = (recorder_factory(self.settings.common.data_dir, serve_url)
                    if self.settings.record else None)
-        self.runner = EpisodeRunner(self.runtime, self.world, bus.publish,
+        self.runner = EpisodeRunner(self.runtime, self.world, self._publish,
                                     episode_options(self.settings), factory)
         self._tasks: queue.Queue[TaskRequested | None] = queue.Queue()
         self._seen: OrderedDict[str, None] = OrderedDict()
         self._worker: threading.Thread | None = None
+        self._stopping = threading.Event()
+        #: the task being run, and the episodes closed (by the runner, or for it by stop)
+        self._current: TaskRequested | None = None
+        self._closed: OrderedDict[str, None] = OrderedDict()
+        self._close_lock = threading.Lock()
 
     # ------------------------------------------------------------------ wiring
     def start(self) -> None:
@@ -75,10 +95,53 @@ class PlannerService:
         self._worker = threading.Thread(target=self._work, name="planner-episodes", daemon=True)
         self._worker.start()
 
-    def stop(self) -> None:
+    def stop(self, timeout: float | None = None) -> None:
+        """Stop taking work; end the running episode (at most ``timeout`` s, default
+        ``stop_seconds``) so that every task received has its EpisodeClosed published."""
+        timeout = self.settings.stop_seconds if timeout is None else timeout
+        self._stopping.set()
+        self.runner.stopping.set()
+        self.bus.cancel_requests(LLM_KEYS)  # sim calls are short: they finish
         self._tasks.put(None)
         if self._worker is not None:
-            self._worker.join(timeout=5.0)
+            self._worker.join(timeout=timeout)
+        for task in [self._current, *self._drain()]:
+            if task is not None:   # still running (a call that ignores cancelling) or queued
+                self._close_interrupted(task)
+
+    def _drain(self) -> list[TaskRequested]:
+        left = []
+        while True:
+            try:
+                task = self._tasks.get_nowait()
+            except queue.Empty:
+                return left
+            if task is not None:
+                left.append(task)
+
+    def _publish(self, event: EventBase) -> None:
+        """The runner's publish: at most one EpisodeClosed per episode, and nothing more for
+        an episode that stop already closed on the runner's behalf."""
+        episode = getattr(event, "episode_id", None)
+        with self._close_lock:
+            if episode in self._closed:
+                return
+            if isinstance(event, EpisodeClosed):
+                self._mark_closed(episode)
+        self.bus.publish(event)
+
+    def _mark_closed(self, episode: str) -> None:
+        self._closed[episode] = None
+        while len(self._closed) > 1000:
+            self._closed.popitem(last=False)
+
+    def _close_interrupted(self, task: TaskRequested) -> None:
+        with self._close_lock:
+            if task.episode_id in self._closed:
+                return
+            self._mark_closed(task.episode_id)
+        self.bus.publish(self.runner.interrupted(task, self.alpha_for(task), publish=False))
+        log.info("episode %s: interrupted (%s)", task.episode_id, STOPPING_REASON)
 
     def replay_alphas(self) -> int:
         """Read past AlphaUpdated events from the log; 0 if the log is not running."""
@@ -113,6 +176,9 @@ class PlannerService:
         self._seen[task.episode_id] = None
         while len(self._seen) > 10_000:
             self._seen.popitem(last=False)
+        if self._stopping.is_set():  # `ask` gets an answer rather than a timeout
+            self._close_interrupted(task)
+            return
         self._tasks.put(task)
 
     def alpha_for(self, task: TaskRequested) -> dict[str, float]:
@@ -125,6 +191,10 @@ class PlannerService:
             task = self._tasks.get()
             if task is None:
                 return
+            if self._stopping.is_set():
+                self._close_interrupted(task)
+                continue
+            self._current = task
             try:
                 report = self.runner.run(task, self.alpha_for(task))
                 closed = report.closed
@@ -137,3 +207,5 @@ class PlannerService:
                                              message=f"{type(e).__name__}: {e}"[:4000],
                                              episode_id=task.episode_id, user_id=task.user_id,
                                              offending_event_id=task.event_id))
+            finally:
+                self._current = None

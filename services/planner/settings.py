@@ -43,6 +43,10 @@ class PlannerSettings(BaseSettings):
     #: Seconds to wait for one llm_steer / sim request.
     llm_timeout: float = Field(default=300.0, gt=0)
     sim_timeout: float = Field(default=120.0, gt=0)
+    #: On SIGINT/SIGTERM, how long the episode in progress may take to end (its model
+    #: calls are cancelled, so usually well under a second) before the planner closes it
+    #: as interrupted itself; then the log must acknowledge within 10 s.
+    stop_seconds: float = Field(default=5.0, gt=0, le=60)
     #: Write <data_dir>/recordings/<episode_id>.planner.rrd for every episode.
     record: bool = True
     #: Port of the Rerun web viewer that ``--serve`` starts on 127.0.0.1 (the sim's

@@ -3,9 +3,12 @@ from __future__ import annotations
 
 from schemas.events import Waypoint
 from schemas.sim import (
+    CLOSE_EPISODE_KEY,
     EXECUTE_KEY,
     OBSERVE_KEY,
     RESET_KEY,
+    CloseEpisodeReply,
+    CloseEpisodeRequest,
     ExecuteReply,
     ExecuteRequest,
     ObserveReply,
@@ -35,3 +38,10 @@ class BusWorld:
     def execute(self, waypoints: list[Waypoint], episode_id: str | None = None) -> ExecuteReply:
         request = ExecuteRequest(episode_id=episode_id, user_id=self.user_id, waypoints=waypoints)
         return self.bus.request(EXECUTE_KEY, request, ExecuteReply, timeout=self.timeout)
+
+    def close_episode(self, episode_id: str) -> str | None:
+        """Have the sim finish the episode's recording; its path. Bounded (10 s at most): a
+        sim that is down (Unavailable at once) or hung must not hold up the episode."""
+        reply = self.bus.request(CLOSE_EPISODE_KEY, CloseEpisodeRequest(episode_id=episode_id),
+                                 CloseEpisodeReply, timeout=min(self.timeout, 10.0), grace=0.5)
+        return reply.recording

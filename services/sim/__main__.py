@@ -68,11 +68,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"sim: {e}", file=sys.stderr)
             return 2
         bus = Bus.open(SERVICE)
-        SimService(bus, world).register()
+        service = SimService(bus, world)
+        service.register()
         bus.declare_alive()
-        logging.info("serving steerposer/sim/{reset,observe,execute} (scene %s, %s)",
+        logging.info("serving steerposer/sim/{reset,observe,execute,close_episode} (scene %s, %s)",
                      settings.default_scene, "GUI" if settings.gui else "headless")
-        bus.run_forever()
+        # on stop: the request in progress ends and the recording is finished before the
+        # bus flushes its OutcomeRecorded events and closes; the world closes after
+        bus.run_forever(on_stop=service.stop)
     finally:
         if world is not None:
             world.close()

@@ -22,6 +22,7 @@ import shutil
 import socket
 import subprocess
 import sys
+from collections import OrderedDict
 from pathlib import Path
 
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
@@ -196,20 +197,41 @@ class EpisodeRecording:
 
 
 class Recordings:
-    """Opens a recording the first time an episode is named; one open at a time."""
+    """Opens a recording the first time an episode is named; one open at a time.
+
+    A recording is finished (footer written, ``rerun rrd verify`` passes) when its episode
+    is closed (:meth:`close_episode`, the planner's call), when another episode starts,
+    or when the sim stops. A closed episode is not recorded again: a late call for it
+    must not overwrite its finished file.
+    """
 
     def __init__(self, data_dir: Path, serve_url: str | None = None):
         self.data_dir = Path(data_dir)
         self.serve_url = serve_url
         self.current: EpisodeRecording | None = None
+        self._closed: OrderedDict[str, None] = OrderedDict()
 
-    def get(self, episode_id: str) -> EpisodeRecording:
+    def get(self, episode_id: str) -> EpisodeRecording | None:
+        if episode_id in self._closed:
+            return None
         if self.current is None or self.current.episode_id != episode_id:
             if self.current is not None:
                 self.current.close()
             self.current = EpisodeRecording(episode_id, recording_path(self.data_dir, episode_id),
                                             self.serve_url)
         return self.current
+
+    def close_episode(self, episode_id: str) -> Path | None:
+        """Finish ``episode_id``'s recording; its path, or None if it was never recorded."""
+        path = recording_path(self.data_dir, episode_id)
+        if self.current is not None and self.current.episode_id == episode_id:
+            self.close()
+        elif episode_id not in self._closed and not path.exists():
+            return None
+        self._closed[episode_id] = None
+        while len(self._closed) > 10_000:
+            self._closed.popitem(last=False)
+        return path
 
     def close(self) -> None:
         if self.current is not None:

@@ -1,8 +1,13 @@
-"""The sim behind the bus: ``steerposer/sim/{reset,observe,execute}`` and OutcomeRecorded.
+"""The sim behind the bus: ``steerposer/sim/{reset,observe,execute,close_episode}`` and
+OutcomeRecorded.
 
 All the behaviour is in :class:`~services.sim.world.SimWorld`; this module only maps
 requests to it, its :class:`~services.sim.world.SimError` to clean error replies, and
 publishes an :class:`~schemas.events.OutcomeRecorded` for every executed trajectory.
+``close_episode`` finishes the episode's recording (the planner calls it before it
+publishes EpisodeClosed, so the file is complete when ``ask`` prints it). On stop, the
+request in progress ends, later ones are refused (but ``close_episode``), and the open
+recording is finished.
 """
 from __future__ import annotations
 
@@ -12,9 +17,12 @@ from contextlib import contextmanager
 
 from schemas.events import OutcomeRecorded
 from schemas.sim import (
+    CLOSE_EPISODE_KEY,
     EXECUTE_KEY,
     OBSERVE_KEY,
     RESET_KEY,
+    CloseEpisodeReply,
+    CloseEpisodeRequest,
     ExecuteReply,
     ExecuteRequest,
     ObserveReply,
@@ -35,13 +43,42 @@ class SimService:
     def __init__(self, bus: Bus, world: SimWorld):
         self.bus = bus
         self.world = world
-        # One PyBullet world, three queryables with their own worker threads.
+        # One PyBullet world, four queryables with their own worker threads.
         self._lock = threading.Lock()
+        self._stopped = False
 
     def register(self) -> None:
         self.bus.serve(RESET_KEY, ResetRequest, self.reset)
         self.bus.serve(OBSERVE_KEY, ObserveRequest, self.observe)
         self.bus.serve(EXECUTE_KEY, ExecuteRequest, self.execute)
+        self.bus.serve(CLOSE_EPISODE_KEY, CloseEpisodeRequest, self.close_episode)
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Let the request in progress finish (at most ``timeout`` s), refuse the rest, and
+        finish the open recording; the world is closed after the bus (``__main__``)."""
+        got = self._lock.acquire(timeout=timeout)
+        try:
+            self._stopped = True
+            if got and self.world.recordings is not None:
+                self.world.recordings.close()
+        finally:
+            if got:
+                self._lock.release()
+
+    @contextmanager
+    def _world(self):
+        """The world, one request at a time; refused once the service is stopping."""
+        with self._lock:
+            if self._stopped:
+                raise ServiceError("stopping", "the sim is stopping")
+            with _as_service_errors():
+                yield self.world
+
+    def close_episode(self, request: CloseEpisodeRequest) -> CloseEpisodeReply:
+        # also while stopping: it only finishes (or names) a recording
+        with self._lock, _as_service_errors():
+            path = self.world.close_episode(request.episode_id)
+        return CloseEpisodeReply(episode_id=request.episode_id, recording=path)
 
     def reset(self, request: ResetRequest) -> ResetReply:
         if request.scene is not None and not is_scene_name(request.scene):
@@ -49,18 +86,18 @@ class SimService:
             raise ServiceError("invalid_scene", f"over the bus a scene is a name, not a path "
                                f"({request.scene!r}); put scene files in "
                                f"{self.world.settings.common.data_dir / 'scenes'}/")
-        with self._lock, _as_service_errors():
-            return self.world.reset(request.seed, request.scene, request.episode_id)
+        with self._world() as world:
+            return world.reset(request.seed, request.scene, request.episode_id)
 
     def observe(self, request: ObserveRequest) -> ObserveReply:
-        with self._lock, _as_service_errors():
-            return self.world.observe(request.names, max_points=request.max_points,
-                                      include_occupancy=request.include_occupancy,
-                                      episode_id=request.episode_id)
+        with self._world() as world:
+            return world.observe(request.names, max_points=request.max_points,
+                                 include_occupancy=request.include_occupancy,
+                                 episode_id=request.episode_id)
 
     def execute(self, request: ExecuteRequest) -> ExecuteReply:
-        with self._lock, _as_service_errors():
-            reply = self.world.execute(request.waypoints, episode_id=request.episode_id)
+        with self._world() as world:
+            reply = world.execute(request.waypoints, episode_id=request.episode_id)
         event = OutcomeRecorded(
             source=SERVICE, episode_id=request.episode_id, user_id=request.user_id,
             completed=reply.completed, grasped_object=reply.grasped_object,

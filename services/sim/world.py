@@ -599,6 +599,12 @@ class SimWorld:
         self.state_version += 1
 
     # ------------------------------------------------------------------------------
+    def close_episode(self, episode_id: str) -> str | None:
+        """Finish the episode's recording (the world itself stays as it is); its path, or
+        None when nothing was recorded for it."""
+        path = self.recordings.close_episode(episode_id) if self.recordings is not None else None
+        return str(path) if path is not None else None
+
     def close(self) -> None:
         self.robot = None
         self.shadow.close()

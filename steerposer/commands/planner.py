@@ -78,10 +78,17 @@ def cmd_ask(args: argparse.Namespace) -> int:
         raise CliError(f"episode {task.episode_id} failed: {event.message}", 1)
     if event.failure_mode == "bad_request":  # what only the sim or llm_steer could check
         raise CliError(f"episode {task.episode_id} refused: {event.reason}", 2)
+    # Both files are complete once the episode is closed (the sim finishes its own
+    # first); one viewer shows them as one recording (same recording id).
+    from shlex import join as shell_join
+
+    recordings = list(event.recordings) or ([event.recording] if event.recording else [])
+    view = shell_join(["rerun", *recordings]) if recordings else None
     out = {"episode_id": event.episode_id, "object": event.grasped_object,
            "success": event.success, "alpha": event.alpha, "chosen_object": event.chosen_object,
            "failure_mode": event.failure_mode, "reason": event.reason,
-           "seconds": round(event.seconds, 2), "recording": event.recording}
+           "seconds": round(event.seconds, 2), "recording": event.recording,
+           "recordings": recordings, "view": view}
     if args.json:
         print(json.dumps(out))
     else:
@@ -89,8 +96,10 @@ def cmd_ask(args: argparse.Namespace) -> int:
         verdict = "success" if event.success else f"failure ({event.failure_mode}: {event.reason})"
         print(f"{event.episode_id}: chose {event.chosen_object}, grasped {event.grasped_object} — "
               f"{verdict}; alpha {alpha}; {event.seconds:.1f} s")
-        if event.recording:
-            print(f"recording: {event.recording}")
+        for path in recordings:
+            print(f"recording: {path}")
+        if view:
+            print(f"view: {view}")
     # The episode ran and its result is printed: a robot that failed is an answer, not a
     # CLI error (scripts read "success").
     return 0

@@ -6,9 +6,11 @@ out, alpha from AlphaUpdated or the override, the Rerun recording, and `steerpos
 """
 import json
 import queue
+import shlex
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -31,9 +33,10 @@ from schemas.llm import (
 
 
 @pytest.fixture
-def world():
+def world(data_dir):
+    from services.sim.recording import Recordings
     from services.sim.world import SimWorld
-    w = SimWorld()
+    w = SimWorld(recordings=Recordings(data_dir))
     yield w
     w.close()
 
@@ -127,6 +130,15 @@ def test_steerposer_ask_runs_one_episode_with_an_alpha_override(bus, fake_llm_an
     assert result["success"] is True and result["object"] == "apple"
     assert result["alpha"] == {"healthiness": -1.5}
     assert result["episode_id"].startswith("ep-")
+    # both recordings are complete when ask returns, and one command opens them together
+    episode = result["episode_id"]
+    files = result["recordings"]
+    assert [Path(f).name for f in files] == [f"{episode}.planner.rrd", f"{episode}.sim.rrd"]
+    assert result["recording"] == files[0] and result["view"] == shlex.join(["rerun", *files])
+    for f in files:
+        verify = subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify",
+                                 f], capture_output=True, text=True, timeout=60)
+        assert verify.returncode == 0, (f, verify.stderr[-2000:])
 
 
 def test_ask_refuses_bad_arguments_with_exit_code_2(zenoh_router):

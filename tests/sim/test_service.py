@@ -2,14 +2,20 @@
 from __future__ import annotations
 
 import queue
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
 from schemas.events import OutcomeRecorded, Waypoint
 from schemas.sim import (
+    CLOSE_EPISODE_KEY,
     EXECUTE_KEY,
     OBSERVE_KEY,
     RESET_KEY,
+    CloseEpisodeReply,
+    CloseEpisodeRequest,
     ExecuteReply,
     ExecuteRequest,
     ObserveReply,
@@ -55,9 +61,27 @@ def test_reset_observe_execute_over_the_bus_publish_an_outcome(sim, bus, data_di
     assert (event.episode_id, event.user_id, event.source) == ("ep-bus1", "ann", "sim")
     assert event.completed and event.grasped_object == "granola" and event.lifted
 
-    # the next episode closes this one's recording
-    bus.request(RESET_KEY, ResetRequest(seed=5, episode_id="ep-bus2"), ResetReply)
-    assert recording_path(data_dir, "ep-bus1").stat().st_size > 10_000
+    # the recording is finished when the episode is closed (the planner's call before its
+    # EpisodeClosed), not only when the next episode starts: rerun verifies it at once
+    path = recording_path(data_dir, "ep-bus1")
+    assert rerun_verify(path).returncode != 0       # still open: no footer yet
+    closed = bus.request(CLOSE_EPISODE_KEY, CloseEpisodeRequest(episode_id="ep-bus1"),
+                         CloseEpisodeReply)
+    assert closed.recording == str(path) and path.stat().st_size > 10_000
+    verify = rerun_verify(path)
+    assert verify.returncode == 0, verify.stderr[-2000:]
+    # a late call for the closed episode does not reopen (and overwrite) its file
+    size = path.stat().st_size
+    bus.request(OBSERVE_KEY, ObserveRequest(names=["apple"], episode_id="ep-bus1"), ObserveReply)
+    assert path.stat().st_size == size and rerun_verify(path).returncode == 0
+    # an episode the sim never saw has no recording
+    assert bus.request(CLOSE_EPISODE_KEY, CloseEpisodeRequest(episode_id="ep-never"),
+                       CloseEpisodeReply).recording is None
+
+
+def rerun_verify(path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify",
+                           str(path)], capture_output=True, text=True, timeout=60)
 
 
 def test_bad_requests_get_clean_errors_and_the_service_keeps_serving(sim, bus):
