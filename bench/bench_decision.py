@@ -20,7 +20,13 @@ SteerEngine in this process:
   cyclic orders;
 - ``decision vector, raw``: the built-in vector (narrative + decision-format pairs),
   whole-name, rotations, no calibration;
-- ``decision vector, calibrated`` (the default): the same plus contextual calibration.
+- ``decision vector, calibrated``: the same plus contextual calibration (the default
+  until 16 December);
+- ``contrastive, 2 rotations`` (the default, ``DEFAULT_SCORING``): the same vector; each
+  object's score is its steered log-probability minus ``contrast`` (0.8) times its
+  *unsteered* log-probability for the same request and the same orders, minus
+  ``calibration`` (0.3) times the content-free baseline. Two of the cyclic orders
+  (positions p and p+2), steered and unsteered, are four rows of one ``choose_batch``.
 
 Writes <out>.json, <out>.md (the table) and <out>.png. Machine shared: run it alone.
 """
@@ -60,7 +66,7 @@ def load_engine(data_dir: Path):
 
 
 def methods():
-    from services.planner.decision import DecisionScoring
+    from services.planner.decision import DEFAULT_SCORING, DecisionScoring
     return {
         "before": ("healthiness_narrative",
                    DecisionScoring(debias_order=False, calibration=0.0, per_name="mean")),
@@ -68,6 +74,8 @@ def methods():
                                    DecisionScoring(debias_order=True, calibration=0.0)),
         "decision vector, raw": ("healthiness", DecisionScoring(calibration=0.0)),
         "decision vector, calibrated": ("healthiness", DecisionScoring()),
+        # the default: steered - 0.8 x unsteered - 0.3 x content-free, orders p and p+2
+        DEFAULT_METHOD: ("healthiness", DEFAULT_SCORING),
     }
 
 
@@ -126,13 +134,20 @@ def main() -> int:
         print(f"{name:30s} " + " ".join(f"{a:+.1f}:{h:.2f}" for a, h in zip(ALPHAS, mean_h))
               + f"  first-listed at 0: {first / n:.0%}", flush=True)
 
-    # latency: one plain choose against one debiased, calibrated decision (warm)
+    # latency: one plain choose against one decision of the default (warm), and against
+    # each other debiased method
     scorer = DecisionScorer(llm, template)
+    others = {name: DecisionScorer(llm, template, scoring)
+              for name, (_, scoring) in methods().items()
+              if name not in PLAIN_METHODS and name != DEFAULT_METHOD}
     phrasing, order = contexts[0]
     steering = Steering(alpha={"healthiness": 1.0})
     scorer.decide(phrasing, order, steering)                  # warm: baseline + prefix
+    for other in others.values():
+        other.decide(phrasing, order, steering)
     prompt = template.format(request=phrasing, objects=", ".join(order))
     plain, debiased = [], []
+    timed = {name: [] for name in others}
     for _ in range(7):
         t = time.perf_counter()
         llm.choose(ChooseRequest(prompt=prompt, options=[" " + o for o in order],
@@ -141,11 +156,20 @@ def main() -> int:
         t = time.perf_counter()
         scorer.decide(phrasing, order, steering)
         debiased.append(time.perf_counter() - t)
+        for name, other in others.items():
+            t = time.perf_counter()
+            other.decide(phrasing, order, steering)
+            timed[name].append(time.perf_counter() - t)
     lat = {"plain_choose_s": statistics.median(plain), "decision_s": statistics.median(debiased),
            "ratio": statistics.median(d / p for d, p in zip(debiased, plain))}
+    for name, ts in timed.items():
+        lat[name] = {"decision_s": statistics.median(ts),
+                     "ratio": statistics.median(d / p for d, p in zip(ts, plain))}
     results["latency"] = lat
     print(f"latency (median of 7, alternating): plain choose {lat['plain_choose_s'] * 1000:.0f} ms, "
           f"debiased decision {lat['decision_s'] * 1000:.0f} ms, ratio {lat['ratio']:.2f}")
+    for name in timed:
+        print(f"  {name}: {lat[name]['decision_s'] * 1000:.0f} ms, ratio {lat[name]['ratio']:.2f}")
     results["seconds"] = time.perf_counter() - t0
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -163,16 +187,22 @@ def markdown(results: dict) -> str:
     for name, m in results["methods"].items():
         lines.append(f"| {name} | " + " | ".join(f"{h:.2f}" for h in m["mean_healthiness"])
                      + f" | {m['first_listed_unsteered']:.0%} |")
-    lines.append("")
-    lines.append("Picks of the default (decision vector, calibrated), per alpha:")
-    lines.append("")
-    default = results["methods"]["decision vector, calibrated"]["picks"]
     objects = list(results["objects"])
-    lines.append("| alpha | " + " | ".join(objects) + " |")
-    lines.append("|---" * (len(objects) + 1) + "|")
-    for a, row in default.items():
-        lines.append(f"| {a} | " + " | ".join(str(row[o]) for o in objects) + " |")
+    for name in [n for n in results["methods"] if n not in PLAIN_METHODS]:
+        lines.append("")
+        lines.append(f"Picks of {name}" + (" (the default)" if name == DEFAULT_METHOD else "")
+                     + ", per alpha:")
+        lines.append("")
+        lines.append("| alpha | " + " | ".join(objects) + " |")
+        lines.append("|---" * (len(objects) + 1) + "|")
+        for a, row in results["methods"][name]["picks"].items():
+            lines.append(f"| {a} | " + " | ".join(str(row[o]) for o in objects) + " |")
     return "\n".join(lines) + "\n"
+
+
+DEFAULT_METHOD = "contrastive, 2 rotations"
+#: methods whose picks table the markdown leaves out (the default's is kept)
+PLAIN_METHODS = ("before", "whole-word + rotations", "decision vector, raw")
 
 
 def plot(results: dict, path: Path) -> None:

@@ -250,9 +250,10 @@ class VectorsRequest(StrictModel):
     """``list`` the vectors, or ``train`` one from inline ``pairs`` (what the CLI sends) or
     a dataset file the service holds: ``dataset_path`` must lie under the service's
     ``<data_dir>/datasets/`` or the project's ``datasets/concepts/`` (any other path is
-    refused: a bus client may not make the service read its files)."""
+    refused: a bus client may not make the service read its files). ``train_builtin``
+    trains a built-in concept from its own datasets, exactly as a first start does."""
 
-    action: Literal["list", "train"] = "list"
+    action: Literal["list", "train", "train_builtin"] = "list"
     concept: ConceptName | None = None
     dataset_path: str | None = Field(default=None, max_length=4096)
     pairs: list[ContrastPairModel] | None = Field(default=None, max_length=100_000)

@@ -1,6 +1,6 @@
 """``python -m examples.table_robot``: a scripted table behind the robot contract.
 
-Serves ``steerposer/sim/{reset,observe,execute}`` (schemas/sim.py), publishes an
+Serves ``steerposer/sim/{reset,observe,execute,close_episode}`` (schemas/sim.py), publishes an
 OutcomeRecorded per execution, and declares the liveliness token ``steerposer/alive/sim``
 once it serves: to the planner and the CLI it is "the sim". Run it instead of
 ``python -m services.sim``, never beside it (two servers of one key both answer and the
@@ -17,8 +17,9 @@ from pydantic import ValidationError
 
 from schemas.events import OutcomeRecorded, describe_validation_error
 from schemas.sim import (
-    EXECUTE_KEY, OBSERVE_KEY, RESET_KEY, ExecuteReply, ExecuteRequest, ObserveReply,
-    ObserveRequest, ResetReply, ResetRequest,
+    CLOSE_EPISODE_KEY, EXECUTE_KEY, OBSERVE_KEY, RESET_KEY, CloseEpisodeReply,
+    CloseEpisodeRequest, ExecuteReply, ExecuteRequest, ObserveReply, ObserveRequest,
+    ResetReply, ResetRequest,
 )
 from steerposer.bus import Bus
 
@@ -39,6 +40,11 @@ class TableRobotService:
         self.bus.serve(RESET_KEY, ResetRequest, self.reset)
         self.bus.serve(OBSERVE_KEY, ObserveRequest, self.observe)
         self.bus.serve(EXECUTE_KEY, ExecuteRequest, self.execute)
+        self.bus.serve(CLOSE_EPISODE_KEY, CloseEpisodeRequest, self.close_episode)
+
+    def close_episode(self, request: CloseEpisodeRequest) -> CloseEpisodeReply:
+        # nothing recorded here; answering spares the planner the "anybody there?" wait
+        return CloseEpisodeReply(episode_id=request.episode_id, recording=None)
 
     def reset(self, request: ResetRequest) -> ResetReply:
         with self._lock:

@@ -29,7 +29,7 @@ from schemas.llm import (
     VectorsReply,
     VectorsRequest,
 )
-from services.llm_steer.engine import BUILTIN_DATASETS, SteerEngine
+from services.llm_steer.engine import BUILTIN_CONCEPTS, BUILTIN_DATASETS, SteerEngine
 from services.llm_steer.errors import LlmError
 from services.llm_steer.vectors import (
     DatasetError,
@@ -155,6 +155,13 @@ class LlmSteerService:
         trained = None
         if req.action == "train":
             trained = self.train(req)
+        elif req.action == "train_builtin":
+            if req.concept not in BUILTIN_CONCEPTS:
+                raise ServiceError("unknown_concept", f"{req.concept!r} is not a built-in "
+                                   f"concept; built-in: {list(BUILTIN_CONCEPTS)}")
+            vector = self.engine.train_builtin([req.concept], progress=False)[0]
+            self.bus.publish(trained_event(self.engine, vector))
+            trained = self.engine.vector_info(vector)
         return VectorsReply(vectors=self.engine.list_vectors(), errors=dict(self.engine.vector_errors),
                             trained=trained, model_id=self.engine.lm.model_id)
 

@@ -17,6 +17,15 @@ that score follow the steering rather than the prompt's accidents (docs/steering
   ``calibration``, each object's unsteered score after content-free requests ("N/A",
   ...). That removes what the model thinks of a name whatever was asked (how common the
   word is after "the"), so the steered part and the request decide.
+- **contrastive scoring** (the default): subtract, times ``contrast``, each object's
+  *unsteered* score for this same request and the same orders. What is left is the
+  steering's change of each name (nearly the same for every phrasing) plus a scaled-down
+  calibrated prior: score = s_alpha - contrast * s_0 - calibration * content_free. Each
+  request's own unsteered opinion of the names is what moved the in-between object's
+  band from phrasing to phrasing; without it granola won at most 13 of 32 held-out
+  decisions at any alpha, with it 32 of 32 at 0 and +0.5. Two evenly spaced cyclic
+  orders (``rotations``), steered and unsteered, are four rows: the cost of the
+  four-rotation decision it replaces.
 
 ``scores(...)`` takes several steerings at once: the decision asks for one, the
 calibrator's alpha search (``decision_curve``) for one per candidate alpha, all in one
@@ -45,6 +54,16 @@ class DecisionScoring:
     #: "sum": whole-name log-probability; "mean": per token (the old decision's, kept to
     #: measure against)
     per_name: str = "sum"
+    #: weight of the request's own unsteered score subtracted from each steered score
+    #: (0: no contrast, no unsteered rows)
+    contrast: float = 0.0
+    #: how many evenly spaced cyclic orders to average over with ``debias_order`` (None:
+    #: every rotation). The content-free baseline always uses every rotation.
+    rotations: int | None = None
+
+
+#: The planner's default (docs/steering.md, "The decision": bench/bench_decision.py).
+DEFAULT_SCORING = DecisionScoring(calibration=0.3, contrast=0.8, rotations=2)
 
 
 def split_template(template: str, request: str) -> tuple[str, str]:
@@ -54,10 +73,15 @@ def split_template(template: str, request: str) -> tuple[str, str]:
     return template[:at].format(request=request), template[at:]
 
 
-def rotations(objects: list[str], debias: bool) -> list[list[str]]:
+def rotations(objects: list[str], debias: bool, count: int | None = None) -> list[list[str]]:
+    """The cyclic orders of ``objects`` (``count`` of them, evenly spaced: 2 of 4 objects
+    are the orders starting at positions 0 and 2), or the order given."""
     if not debias or len(objects) < 2:
         return [list(objects)]
-    return [objects[i:] + objects[:i] for i in range(len(objects))]
+    n = len(objects)
+    count = min(count or n, n)
+    starts = sorted({k * n // count for k in range(count)})
+    return [objects[i:] + objects[:i] for i in starts]
 
 
 def softmax(scores: dict[str, float]) -> dict[str, float]:
@@ -71,16 +95,18 @@ def softmax(scores: dict[str, float]) -> dict[str, float]:
 class DecisionScorer:
     llm: LanguageModel
     template: str
-    scoring: DecisionScoring = DecisionScoring()
+    scoring: DecisionScoring = DEFAULT_SCORING
     #: content-free baselines per set of objects (unsteered: no user, no alpha)
     _baselines: dict[tuple[str, ...], dict[str, float]] = field(default_factory=dict)
     calls: int = 0
 
-    def raw_scores(self, request: str, objects: list[str],
-                   steerings: list[Steering]) -> list[dict[str, float]]:
-        """Per steering: each object's whole-name log-probability, averaged over orders."""
+    def raw_scores(self, request: str, objects: list[str], steerings: list[Steering],
+                   all_orders: bool = False) -> list[dict[str, float]]:
+        """Per steering: each object's whole-name log-probability, averaged over orders
+        (the scoring's rotations, or every rotation with ``all_orders``)."""
         head, tail = split_template(self.template, request)
-        orders = rotations(objects, self.scoring.debias_order)
+        orders = rotations(objects, self.scoring.debias_order,
+                           None if all_orders else self.scoring.rotations)
         rows = [ChooseRow(prompt=tail.format(objects=", ".join(order)),
                           options=[" " + o for o in order], steering=steering)
                 for steering in steerings for order in orders]
@@ -103,7 +129,7 @@ class DecisionScorer:
         rotations of its sorted order) and kept."""
         key = tuple(sorted(objects))
         if key not in self._baselines:
-            per_request = [self.raw_scores(q, list(key), [Steering()])[0]
+            per_request = [self.raw_scores(q, list(key), [Steering()], all_orders=True)[0]
                            for q in self.scoring.content_free]
             self._baselines[key] = {o: sum(b[o] for b in per_request) / len(per_request)
                                     for o in objects}
@@ -111,12 +137,14 @@ class DecisionScorer:
 
     def scores(self, request: str, objects: list[str],
                steerings: list[Steering]) -> list[dict[str, float]]:
-        raw = self.raw_scores(request, objects, steerings)
+        contrast = self.scoring.contrast
+        raw = self.raw_scores(request, objects,
+                              list(steerings) + ([Steering()] if contrast else []))
+        unsteered = raw.pop() if contrast else {o: 0.0 for o in objects}
         lam = self.scoring.calibration
-        if not lam:
-            return raw
-        base = self.baseline(objects)
-        return [{o: s[o] - lam * base[o] for o in objects} for s in raw]
+        base = self.baseline(objects) if lam else {o: 0.0 for o in objects}
+        return [{o: s[o] - contrast * unsteered[o] - lam * base[o] for o in objects}
+                for s in raw]
 
     def decide(self, request: str, objects: list[str], steering: Steering
                ) -> tuple[str, dict[str, float]]:

@@ -31,7 +31,7 @@ from pathlib import Path
 
 from schemas.llm import ChooseRequest, Steering
 from services.planner.code_check import CheckPolicy
-from services.planner.decision import DecisionScorer, DecisionScoring
+from services.planner.decision import DEFAULT_SCORING, DecisionScorer, DecisionScoring
 from services.planner.decoding import ConstrainedDecoder, Decoded, DecoderLimits
 from services.planner.llm_client import LanguageModel
 from services.planner.value_maps import MAP_KINDS
@@ -250,7 +250,7 @@ class LmpRuntime:
             raise ValueError(f"decision_style is 'narrative' or 'chat', not {decision_style!r}")
         self.decision_style = decision_style
         self.decision_scorer = DecisionScorer(llm, load_prompt("decision")[0].rstrip("\n"),
-                                              decision_scoring or DecisionScoring())
+                                              decision_scoring or DEFAULT_SCORING)
         self._cache: dict[tuple, LmpCall] = {}
 
     def code(self, lmp: str, query: str, objects: list[str], steering: Steering,

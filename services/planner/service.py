@@ -71,7 +71,9 @@ class PlannerService:
                                   decision_style=self.settings.decision_style,
                                   decision_scoring=DecisionScoring(
                                       debias_order=self.settings.decision_debias_order,
-                                      calibration=self.settings.decision_calibration))
+                                      rotations=self.settings.decision_rotations or None,
+                                      calibration=self.settings.decision_calibration,
+                                      contrast=self.settings.decision_contrast))
         self.world = BusWorld(bus, timeout=self.settings.sim_timeout)
         factory = (recorder_factory(self.settings.common.data_dir, serve_url)
                    if self.settings.record else None)

@@ -19,11 +19,16 @@ class PlannerSettings(BaseSettings):
     #: Phrasing of the decision LMP: "narrative" (complete "...brought the user the")
     #: or "chat" (a system line, "Reply with the object name only"); docs/planner.md.
     decision_style: Literal["narrative", "chat"] = "narrative"
-    #: The decision lists the objects in every rotation and averages (order debiasing).
+    #: The decision lists the objects in several cyclic orders and averages (order
+    #: debiasing): ``decision_rotations`` evenly spaced ones (0: every rotation).
     decision_debias_order: bool = True
+    decision_rotations: int = Field(default=2, ge=0, le=64)
     #: Weight of the content-free baseline subtracted from each object's decision score
     #: (contextual calibration; 0 turns it off). docs/steering.md, "The decision".
-    decision_calibration: float = Field(default=1.0, ge=0.0, le=2.0)
+    decision_calibration: float = Field(default=0.3, ge=0.0, le=2.0)
+    #: Weight of the request's own unsteered score subtracted from the steered one
+    #: (contrastive scoring; 0 turns it off, and the unsteered rows with it).
+    decision_contrast: float = Field(default=0.8, ge=0.0, le=1.0)
     #: Further LMPs to steer in either mode, e.g. ["composer"].
     extra_steered: list[str] = Field(default_factory=list)
     #: Steering layers for every steered call; empty: llm_steer's configured layers.

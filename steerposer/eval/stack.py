@@ -59,10 +59,12 @@ def ensure_vector(bus, concept: str):
     if not dataset.is_file():
         raise CliError(f"llm_steer has no {concept!r} vector and there is no {dataset} to "
                        "train it from", 1)
-    say(f"llm_steer has no {concept!r} vector: training it from {dataset.relative_to(REPO)}")
+    # the built-in way (its narrative and decision-format datasets), so the eval measures
+    # the vector a first start trains, not a variant of it
+    say(f"llm_steer has no {concept!r} vector: training the built-in one "
+        f"({dataset.relative_to(REPO).parent}/{concept}*.json)")
     with console.status(f"training the {concept} vector"):
-        reply = call(bus, KEY_VECTORS, VectorsRequest(action="train", concept=concept,
-                                                      dataset_path=str(dataset)),
+        reply = call(bus, KEY_VECTORS, VectorsRequest(action="train_builtin", concept=concept),
                      VectorsReply, timeout=1800)
     return reply, reply.trained
 

@@ -6,6 +6,7 @@ data, and the report's numbers are checked against runs.parquet.
 Slow (the model runs on CPU): a few minutes, most of it the first, cold LMP calls.
 """
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -17,9 +18,11 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture
-def system_env(zenoh_router, data_dir, monkeypatch, model_cache_dir):
-    # the de-quantized model is shared between tests; only healthiness is trained (by the
-    # eval itself: it trains a missing vector), not every built-in concept
+def system_env(zenoh_router, data_dir, monkeypatch, model_cache_dir, steer_engine):
+    # the de-quantized model and the session's built-in healthiness vector are shared
+    # between tests (the eval's own training of a missing vector is what
+    # test_ensure_vector_trains_the_builtin covers)
+    shutil.copytree(steer_engine.vectors_dir, data_dir / "vectors")
     monkeypatch.setenv("STEERPOSER_LLM_MODEL_CACHE_DIR", str(model_cache_dir))
     monkeypatch.setenv("STEERPOSER_LLM_TRAIN_ON_START", "false")
     monkeypatch.setenv("STEERPOSER_CLI_FLUSH", "30")

@@ -72,6 +72,21 @@ def test_training_over_the_bus_publishes_the_event(served, engine):
     assert (engine.vectors_dir / "weather_test.safetensors").is_file()
 
 
+def test_train_builtin_over_the_bus_is_what_a_first_start_trains(served, engine):
+    # what `steerposer eval` asks for when the stack has no vector for its concept
+    from services.llm_steer.engine import builtin_dataset
+
+    reply = served.request(KEY_VECTORS, VectorsRequest(action="train_builtin", concept="safety"),
+                           VectorsReply, timeout=300)
+    _, digest, paths = builtin_dataset("safety")
+    assert reply.trained.concept == "safety" and reply.trained.dataset_hash == digest
+    assert reply.trained.n_pairs == 45 and {p.name for p in paths} == {"safety.json"}
+    with pytest.raises(RequestFailed) as info:
+        served.request(KEY_VECTORS, VectorsRequest(action="train_builtin", concept="weather"),
+                       VectorsReply, timeout=30)
+    assert info.value.code == "unknown_concept"
+
+
 @pytest.mark.parametrize("request_, code", [
     (GenerateRequest(prompt="hi", steering=Steering(alpha={"nope": 1.0})), "unknown_concept"),
     (GenerateRequest(prompt="hi", steering=Steering(alpha={"healthiness": 3.0})), "alpha_out_of_range"),

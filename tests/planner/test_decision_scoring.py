@@ -9,7 +9,12 @@ from __future__ import annotations
 import re
 
 from schemas.llm import Steering
-from services.planner.decision import DecisionScorer, DecisionScoring, rotations
+from services.planner.decision import (
+    DEFAULT_SCORING,
+    DecisionScorer,
+    DecisionScoring,
+    rotations,
+)
 from services.planner.llm_client import ScriptedLanguageModel
 from services.planner.lmps import load_prompt
 
@@ -44,6 +49,27 @@ def test_rotations_list_every_object_first_once():
     assert sorted(r[0] for r in rots) == sorted(OBJECTS)
     assert all(sorted(r) == sorted(OBJECTS) for r in rots)
     assert rotations(OBJECTS, False) == [OBJECTS]
+    # two evenly spaced orders: each object at opposite positions
+    assert rotations(OBJECTS, True, 2) == [OBJECTS, OBJECTS[2:] + OBJECTS[:2]]
+    assert len(rotations(OBJECTS[:2], True, 2)) == 2 and len(rotations(OBJECTS, True, 9)) == 4
+
+
+def test_contrast_cancels_what_this_request_thinks_of_a_name():
+    # "cocoa" makes this phrasing favour pasta whatever the steering; the steering's
+    # change of each name (alpha * h) is what the contrastive score keeps
+    lm = model(first_bonus=0.0, request_bonus={"cocoa": ("pasta", 1.0)})
+    steered = Steering(alpha={"healthiness": 0.5})
+    plain = DecisionScorer(lm, TEMPLATE, DecisionScoring(calibration=0))
+    contrastive = DecisionScorer(lm, TEMPLATE, DecisionScoring(calibration=0, contrast=0.8))
+    assert plain.decide("cocoa please", OBJECTS, steered)[0] == "pasta"
+    assert contrastive.decide("cocoa please", OBJECTS, steered)[0] == "apple"
+    assert contrastive.decide("cocoa please", OBJECTS, Steering(
+        alpha={"healthiness": -0.5}))[0] == "chocolate"
+    # one request: the steered and the unsteered rows in one batch
+    calls = contrastive.calls
+    contrastive.decide("more cocoa", OBJECTS, steered)
+    assert contrastive.calls == calls + 1
+    assert DEFAULT_SCORING.contrast > 0 and DEFAULT_SCORING.rotations == 2
 
 
 def test_order_debiasing_cancels_a_first_listed_bias():
@@ -76,8 +102,9 @@ def test_the_curve_moves_one_concept_and_keeps_the_others():
     assert max(curve[0], key=curve[0].get) == "chocolate"
     assert max(curve[2], key=curve[2].get) == "apple"
     assert all(abs(sum(p.values()) - 1) < 1e-9 for p in curve)
-    # 3 alphas x 4 orders steered, then the content-free baseline, unsteered
+    # 3 alphas x the default's 2 orders steered; unsteered: the contrast rows and the
+    # content-free baseline
     steerings = [r.steering for r in lm.requests if not r.steering.is_zero()]
-    assert len(steerings) == 12
+    assert len(steerings) == 6
     assert {s.alpha.get("eco") for s in steerings} == {0.5}
     assert sorted({s.alpha.get("healthiness", 0.0) for s in steerings}) == [-2.0, 0.0, 2.0]

@@ -221,22 +221,27 @@ def test_runtime_caches_helper_code_but_not_planner_code():
 
 
 def test_decision_lmp_uses_choose_over_the_scene_objects_in_words():
-    # apple is what this request asks for (the content-free baseline does not see it)
-    model = ScriptedLanguageModel(lambda p, r: "", score=lambda prompt, option, request:
-                                  2.0 if option.strip() == "apple" and "snack" in prompt else 0.0)
+    # steered towards health, this request gets the apple (the contrastive score keeps
+    # what the steering changes; the content-free baseline does not see the request)
+    def score(prompt, option, request):
+        healthy = request.steering.alpha.get("healthiness", 0.0) > 0
+        return 2.0 if option.strip() == "apple" and "snack" in prompt and healthy else 0.0
+
+    model = ScriptedLanguageModel(lambda p, r: "", score=score)
     call = LmpRuntime(model).decide("grab me a snack", OBJECTS, Steering(alpha={"healthiness": 1.0}))
     assert call.code == "apple" and call.lmp == "decision"
     assert call.probabilities["apple"] > 0.5 and set(call.probabilities) == set(OBJECTS)
     steered = [r for r in model.requests if not r.steering.is_zero()]
-    # one row per rotation of the scene's objects, each with every object as an option
-    assert len(steered) == len(OBJECTS)
-    assert sorted(r.prompt.split("(")[1].split(",")[0] for r in steered) == sorted(OBJECTS)
+    # one row per order (the default's two, evenly spaced), each with every object
+    assert len(steered) == 2
+    assert [r.prompt.split("(")[1].split(",")[0] for r in steered] == [OBJECTS[0], OBJECTS[2]]
     for request in steered:
         assert "grab me a snack" in request.prompt and all(o in request.prompt for o in OBJECTS)
         assert sorted(request.options) == sorted(" " + o for o in OBJECTS)
         assert request.steering.alpha == {"healthiness": 1.0}
     # the design's chat phrasing stays available
-    chat = LmpRuntime(model, decision_style="chat").decide("grab me a snack", OBJECTS, Steering())
+    chat = LmpRuntime(model, decision_style="chat").decide(
+        "grab me a snack", OBJECTS, Steering(alpha={"healthiness": 1.0}))
     assert chat.code == "apple"
     assert model.requests[-1].chat and "Reply with the object name only" in model.requests[-1].system
 
