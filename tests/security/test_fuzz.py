@@ -34,7 +34,8 @@ from schemas.llm import (ChooseReply, ChooseRequest, GenerateReply, ProjectReply
                          VectorsReply)
 from schemas.log import (QUERY_KEY, REPLAY_KEY, STATUS_KEY, LogStatus, QueryReply,
                          QueryRequest, ReplayChunk, StatusRequest)
-from schemas.sim import (EXECUTE_KEY, OBSERVE_KEY, RESET_KEY, ExecuteReply, ObserveReply,
+from schemas.sim import (CLOSE_EPISODE_KEY, EXECUTE_KEY, OBSERVE_KEY, RESET_KEY, CloseEpisodeReply,
+                         ExecuteReply, ObserveReply,
                          ResetReply, ResetRequest)
 from steerposer.bus import MAX_REQUEST_BYTES, RequestFailed
 from tests.security.fuzzing import garbage, hostile, oversized, raw_query
@@ -70,6 +71,8 @@ CHEAP = [
               fields=("include_occupancy", "episode_id"), cases=700),
     Queryable(key=EXECUTE_KEY, reply=ExecuteReply,
               base={"episode_id": "ep-fuzz", "waypoints": [{"position": [0.45, 0.0, 0.35]}]},
+              cases=300),
+    Queryable(key=CLOSE_EPISODE_KEY, reply=CloseEpisodeReply, base={"episode_id": "ep-fuzz"},
               cases=300),
 ]
 
