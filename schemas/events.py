@@ -292,35 +292,6 @@ class DecisionCurveComputed(EventBase):
         return self
 
 
-class TextCurveComputed(EventBase):
-    """How well each candidate alpha explains a user's rated texts of one concept: for
-    each (liked, disliked) pair of imported ratings of one query, the steered model's
-    probability of writing the liked continuation rather than the disliked one.
-
-    The calibrator's text search reads it (services/calibrator/text_alpha.py); recorded
-    so a replay rebuilds that alpha without the model while ``vector_id`` is unchanged.
-    """
-
-    type: Literal["text_curve_computed"] = "text_curve_computed"
-    user_id: UserId
-    concept: ConceptName
-    vector_id: str = Field(max_length=128)
-    alphas: list[float] = Field(min_length=1, max_length=64)
-    #: (liked rating event id, disliked rating event id) per pair
-    pairs: list[tuple[str, str]] = Field(min_length=1, max_length=256)
-    #: digest of every pair the user had when it was computed (``pairs`` may be a sample)
-    pairs_digest: str = Field(max_length=64)
-    #: per alpha, per pair: P(liked continuation | the pair's two continuations)
-    p_liked: list[list[float]] = Field(max_length=64)
-
-    @model_validator(mode="after")
-    def _aligned(self) -> "TextCurveComputed":
-        if len(self.p_liked) != len(self.alphas) or any(
-                len(row) != len(self.pairs) for row in self.p_liked):
-            raise ValueError("p_liked must be [len(alphas)][len(pairs)]")
-        return self
-
-
 class LayerAlpha(StrictModel):
     layer: int
     pos: float
@@ -339,21 +310,15 @@ class AlphaUpdated(EventBase):
     relevant: bool = True
     vector_id: str | None = Field(default=None, max_length=128)
     #: Where ``alpha`` comes from: "texts" (the paper's projection formula over rated
-    #: texts), "text_search" (the alpha at which the steered model best explains the
-    #: user's liked over disliked texts) or "episodes" (the alpha whose decisions best
-    #: explain the user's rated episodes). ``text_alpha`` is the paper's value, kept
-    #: beside it either way.
-    method: Literal["texts", "text_search", "episodes"] = "texts"
+    #: texts) or "episodes" (the alpha whose decisions best explain the user's rated
+    #: episodes). ``text_alpha`` is the paper's value, kept beside it either way.
+    method: Literal["texts", "episodes"] = "texts"
     text_alpha: float | None = Field(default=None, ge=-ALPHA_LIMIT, le=ALPHA_LIMIT)
     #: Why the concept does not steer, when it doesn't ("too few ratings: ...").
     reason: str | None = Field(default=None, max_length=500)
     #: The episode search: rated episodes the chosen alpha explains, out of how many.
     episodes_explained: int | None = Field(default=None, ge=0)
     episodes_rated: int | None = Field(default=None, ge=0)
-    #: The text search: rated text pairs whose liked continuation the steered model
-    #: prefers at ``alpha``, out of how many pairs it searched over.
-    texts_explained: int | None = Field(default=None, ge=0)
-    texts_searched: int | None = Field(default=None, ge=0)
 
 
 class SteeringVectorTrained(EventBase):
@@ -397,7 +362,6 @@ Event = Annotated[
         RatingSubmitted,
         ProjectionsComputed,
         DecisionCurveComputed,
-        TextCurveComputed,
         AlphaUpdated,
         SteeringVectorTrained,
         ErrorRaised,
@@ -410,7 +374,7 @@ EVENT_TYPES: dict[str, type[EventBase]] = {
     m.model_fields["type"].default: m
     for m in (TaskRequested, LmpCodeGenerated, TrajectoryPlanned, OutcomeRecorded,
               EpisodeClosed, RatingSubmitted, ProjectionsComputed, DecisionCurveComputed,
-              TextCurveComputed, AlphaUpdated, SteeringVectorTrained, ErrorRaised)
+              AlphaUpdated, SteeringVectorTrained, ErrorRaised)
 }
 
 MAX_EVENT_BYTES = 1_000_000

@@ -13,7 +13,6 @@ and no live event waits, so a bulk import never holds up ``ask`` or ``rate``.
 from __future__ import annotations
 
 import logging
-import math
 import queue
 import random
 import threading
@@ -41,19 +40,14 @@ from schemas.events import (
     RatingSubmitted,
     SteeringVectorTrained,
     TaskRequested,
-    TextCurveComputed,
     parse_event,
 )
 from schemas.llm import (
     KEY_CHOOSE,
-    KEY_CHOOSE_BATCH,
     KEY_PROJECT,
     KEY_VECTORS,
-    ChooseBatchReply,
-    ChooseBatchRequest,
     ChooseReply,
     ChooseRequest,
-    ChooseRow,
     ProjectItem,
     ProjectReply,
     ProjectRequest,
@@ -66,14 +60,12 @@ from schemas.planner import KEY_DECISION_CURVE, DecisionCurveReply, DecisionCurv
 from services.calibrator.episode_alpha import DEFAULT_GRID
 from services.calibrator.settings import CalibratorSettings
 from services.calibrator.state import CalibratorState, Rating
-from services.calibrator.text_alpha import pairs_digest, sample
 from steerposer.bus import Bus, RequestFailed, ServiceError, Unavailable
 
 log = logging.getLogger("steerposer.calibrator")
 SERVICE = "calibrator"
 REPLAYED_TYPES = [TaskRequested, EpisodeClosed, RatingSubmitted, ProjectionsComputed,
-                  DecisionCurveComputed, TextCurveComputed, SteeringVectorTrained,
-                  AlphaUpdated]
+                  DecisionCurveComputed, SteeringVectorTrained, AlphaUpdated]
 
 
 class CalibratorService:
@@ -111,8 +103,6 @@ class CalibratorService:
         self._dirty: set[tuple[str, str]] = set()
         self._dirty_ratings: list[str] = []
         self._published_at = 0.0
-        #: users whose imported pairs (or the vectors) changed since their text curves
-        self._text_dirty: set[str] = set()
 
     # -- life cycle ----------------------------------------------------------------
     def start(self) -> "CalibratorService":
@@ -133,8 +123,6 @@ class CalibratorService:
         self.replay()
         self.refresh_vectors()
         self.enqueue_missing()
-        self._text_dirty |= {r.user_id for r in self.state.all_active_ratings()
-                             if r.origin == "import"}
         self.fill_curves(wait=self.settings.planner_wait_seconds)
         self.publish_changed({(u, c) for u in self.state.user_ratings for c in self.state.vectors})
         self.bus.declare_alive(SERVICE)
@@ -166,11 +154,6 @@ class CalibratorService:
                 self.drain_backlog(self.settings.project_batch)
             except Exception:
                 log.exception("calibrator: a backlog batch failed")
-        elif not handled and self._text_due():
-            try:
-                self.fill_text_curves()
-            except Exception:
-                log.exception("calibrator: a text curve failed")
         elif not handled:
             self._retry_missing_curves()
         self._publish_dirty(force=not self._backlog)
@@ -217,77 +200,11 @@ class CalibratorService:
         return len(self._backlog)
 
     def pending(self, user: str) -> int:
-        """The user's ratings not in their alpha yet: waiting for projections, or (all
-        their rated texts) for the text search."""
+        """The user's ratings still waiting for projections (not in their alpha yet)."""
         with self.lock:
             ratings = self.state.ratings
-            waiting = sum(1 for eid in self._backlog
-                          if (r := ratings.get(eid)) is not None and r.user_id == user)
-            if user in self._text_dirty:
-                waiting += 2 * len(self.state.text_pairs(user))
-            return waiting
-
-    def _text_due(self) -> bool:
-        return bool(self._text_dirty and not self._backlog and not self._running
-                    and time.monotonic() >= self._llm_retry_at)
-
-    def fill_text_curves(self, budget: int = 1) -> int:
-        """Text curves (text_alpha.py) of users whose imported pairs changed, for each
-        concept their texts are relevant to, ``budget`` (user, concept) at a time: the
-        loop comes back between them for live events."""
-        done = 0
-        while self._text_dirty and done < budget:
-            user = min(self._text_dirty)
-            with self.lock:
-                pairs = self.state.text_pairs(user)
-                todo = [c for c in sorted(self.state.vectors)
-                        if (res := self.state.alpha(user, c)) is not None and res.relevant
-                        and not self.state.text_curve_current(user, c)]
-            if not pairs or not todo:
-                self._text_dirty.discard(user)
-                self._dirty |= {(user, c) for c in self.state.vectors}
-                continue
-            event = self._text_curve(user, todo[0], pairs)
-            if event is None:
-                return done
-            with self.lock:
-                self._dirty |= self.state.apply(event)[0]
-            self.bus.publish(event)
-            done += 1
-        return done
-
-    def _text_curve(self, user: str, concept: str, pairs) -> TextCurveComputed | None:
-        """P(liked | the pair) at each grid alpha, from llm_steer's choose_batch."""
-        sampled = sample(pairs)
-        with self.lock:
-            vec = self.state.vectors[concept]
-        p_liked = []
-        for a in DEFAULT_GRID:
-            steering = Steering(alpha={concept: a}) if a else Steering()
-            rows = [ChooseRow(prompt=liked.query, options=[" " + liked.continuation.strip(),
-                                                           " " + disliked.continuation.strip()],
-                              steering=steering) for liked, disliked in sampled]
-            try:
-                reply = self.bus.request(KEY_CHOOSE_BATCH, ChooseBatchRequest(rows=rows),
-                                         ChooseBatchReply, timeout=600)
-            except RequestFailed as e:  # e.g. two identical continuations
-                log.warning("calibrator: no text curve for %s/%s: %s", user, concept, e)
-                self._text_dirty.discard(user)
-                return None
-            except (Unavailable, TimeoutError) as e:
-                self._llm_retry_at = time.monotonic() + self.settings.llm_retry_seconds
-                log.warning("calibrator: no text curve from llm_steer (%s)", e)
-                return None
-            row = []
-            for result in reply.results:
-                liked, disliked = (s.logprob_sum for s in result.scores)
-                row.append(round(1.0 / (1.0 + math.exp(disliked - liked)), 6))
-            p_liked.append(row)
-        return TextCurveComputed(
-            source=SERVICE, user_id=user, concept=concept, vector_id=vec.vector_id,
-            alphas=list(DEFAULT_GRID),
-            pairs=[(liked.event_id, disliked.event_id) for liked, disliked in sampled],
-            pairs_digest=pairs_digest(pairs), p_liked=p_liked)
+            return sum(1 for eid in self._backlog
+                       if (r := ratings.get(eid)) is not None and r.user_id == user)
 
     def _backlog_due(self) -> bool:
         """Drain the backlog now? Not while an episode runs (the robot comes first; an
@@ -345,7 +262,6 @@ class CalibratorService:
         for ev in fresh:
             self.bus.publish(ev)
         self._dirty_ratings.extend(r.event_id for r in ratings)
-        self._text_dirty |= {r.user_id for r in ratings if r.origin == "import"}
         return True
 
     def _publish_dirty(self, force: bool = False) -> None:
@@ -492,33 +408,21 @@ class CalibratorService:
     # -- alpha -----------------------------------------------------------------------
     def alpha_event(self, user: str, concept: str) -> AlphaUpdated | None:
         """The user's alpha for the concept: from their rated episodes when there are
-        any (the search, with the texts' alpha as its prior); else, when the paper's
-        relevance test says the texts are about the concept, the text search's; else the
-        paper's formula (0 when irrelevant, with the reason)."""
+        any (the search, with the paper's text alpha as its prior), else the paper's."""
         with self.lock:
             res = self.state.alpha(user, concept)
             if res is None:
                 return None
             vec = self.state.vectors[concept]
-            texts = self.state.text_search(user, concept) if res.relevant else None
-            prior = texts.alpha if texts else (res.alpha if res.relevant else 0.0)
+            prior = res.alpha if res.relevant else 0.0
             episodes = self.state.episode_alpha(user, concept, prior)
         text_alpha = round(res.alpha, 6)
-        searched = dict(texts_explained=texts.explained, texts_searched=texts.pairs) \
-            if texts else {}
         if episodes is not None:
             return AlphaUpdated(
                 source=SERVICE, user_id=user, concept=concept, alpha=round(episodes.alpha, 6),
                 layers=res.layers, n_ratings=res.n_ratings, relevant=True,
                 vector_id=vec.vector_id, method="episodes", text_alpha=text_alpha,
-                episodes_explained=episodes.explained, episodes_rated=episodes.rated,
-                **searched)
-        if texts is not None:
-            return AlphaUpdated(
-                source=SERVICE, user_id=user, concept=concept, alpha=round(texts.alpha, 6),
-                layers=res.layers, n_ratings=res.n_ratings, relevant=True,
-                vector_id=vec.vector_id, method="text_search", text_alpha=text_alpha,
-                **searched)
+                episodes_explained=episodes.explained, episodes_rated=episodes.rated)
         return AlphaUpdated(source=SERVICE, user_id=user, concept=concept,
                             alpha=text_alpha, layers=res.layers,
                             n_ratings=res.n_ratings, relevant=res.relevant,
@@ -585,8 +489,6 @@ class CalibratorService:
         if isinstance(event, SteeringVectorTrained):
             self.refresh_vectors()
             self.enqueue_missing([event.concept])
-            self._text_dirty |= {r.user_id for r in self.state.all_active_ratings()
-                                 if r.origin == "import"}
             self.fill_curves([event.concept])
         elif isinstance(event, RatingSubmitted):
             rating = self.state.ratings.get(event.event_id)
@@ -646,9 +548,7 @@ def _same_alpha(a: AlphaUpdated, b: AlphaUpdated) -> bool:
             and a.relevant == b.relevant and a.vector_id == b.vector_id
             and a.method == b.method and a.text_alpha == b.text_alpha
             and a.episodes_explained == b.episodes_explained
-            and a.episodes_rated == b.episodes_rated
-            and a.texts_explained == b.texts_explained
-            and a.texts_searched == b.texts_searched)
+            and a.episodes_rated == b.episodes_rated)
 
 
 def split_by_query(ratings: list[Rating], train_fraction: float, seed: int):

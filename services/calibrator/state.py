@@ -19,16 +19,9 @@ from schemas.events import (
     RatingSubmitted,
     SteeringVectorTrained,
     TaskRequested,
-    TextCurveComputed,
 )
 from services.calibrator.alpha import AlphaResult, compute_alpha
 from services.calibrator.episode_alpha import EpisodeAlphaResult, RatedEpisode, search_alpha
-from services.calibrator.text_alpha import (
-    TextAlphaResult,
-    pairs_digest,
-    rating_pairs,
-    search_text_alpha,
-)
 
 
 @dataclass
@@ -89,8 +82,6 @@ class CalibratorState:
     curves: dict[tuple[str, str, str], DecisionCurveComputed] = field(default_factory=dict)
     #: episodes whose task set its own alpha (sweeps, baselines): nobody's learned alpha
     overridden: set[str] = field(default_factory=set)
-    #: (user, concept) -> the latest text curve recorded for it (text_alpha.py)
-    text_curves: dict[tuple[str, str], TextCurveComputed] = field(default_factory=dict)
     #: pull of the text alpha on the episode search (episode_alpha.search_alpha)
     prior_weight: float = 0.05
 
@@ -112,9 +103,6 @@ class CalibratorState:
             self.closed[event.episode_id] = EpisodeInfo(
                 event.user_id, event.instruction, event.chosen_object, list(event.objects),
                 list(event.attributes))
-        elif isinstance(event, TextCurveComputed):
-            self.text_curves[(event.user_id, event.concept)] = event
-            return {(event.user_id, event.concept)}, None
         elif isinstance(event, DecisionCurveComputed):
             self.curves[(event.episode_id, event.concept, event.vector_id)] = event
             owner = self.episodes.get(event.episode_id)
@@ -253,23 +241,6 @@ class CalibratorState:
                 r.episode_id, info.chosen, r.weight, tuple(curve.alphas),
                 tuple(dict(zip(curve.objects, row)) for row in curve.probabilities)))
         return search_alpha(rated, prior=prior, prior_weight=self.prior_weight)
-
-    def text_pairs(self, user: str) -> list[tuple[Rating, Rating]]:
-        return rating_pairs(self.active_ratings(user))
-
-    def text_curve_current(self, user: str, concept: str) -> bool:
-        """Is the recorded text curve of (user, concept) for the current vector and the
-        user's current pairs?"""
-        vec = self.vectors.get(concept)
-        curve = self.text_curves.get((user, concept))
-        return bool(vec and curve and curve.vector_id == vec.vector_id
-                    and curve.pairs_digest == pairs_digest(self.text_pairs(user)))
-
-    def text_search(self, user: str, concept: str) -> TextAlphaResult | None:
-        if not self.text_curve_current(user, concept):
-            return None
-        curve = self.text_curves[(user, concept)]
-        return search_text_alpha(curve.alphas, curve.p_liked, prior_weight=self.prior_weight)
 
     def layers_for(self, concept: str) -> list[int]:
         vec = self.vectors[concept]

@@ -121,10 +121,6 @@ def _alpha_origin(a) -> str:
     if a.method == "episodes":
         return (f"from rated episodes: explains {a.episodes_explained} of "
                 f"{a.episodes_rated}; the paper's text alpha is {a.text_alpha:+.2f}")
-    if a.method == "text_search":
-        return (f"the search over rated texts: the steered model prefers the liked "
-                f"continuation in {a.texts_explained} of {a.texts_searched} pairs; the "
-                f"paper's formula gives {a.text_alpha:+.2f}")
     if not a.relevant:
         return f"not steering: {a.reason or 'irrelevant to this user'}"
     return f"the paper's formula over {a.n_ratings} rated texts"
@@ -313,8 +309,6 @@ def cmd_alpha(args: argparse.Namespace) -> int:
                     "method": a.method, "text_alpha": a.text_alpha, "reason": a.reason,
                     "episodes_explained": a.episodes_explained,
                     "episodes_rated": a.episodes_rated,
-                    "texts_explained": a.texts_explained,
-                    "texts_searched": a.texts_searched,
                     "layers": [l.model_dump() for l in a.layers]}
         # one shape with or without --concept, so scripts need not guess
         print(json.dumps({"user_id": args.user, "alpha": {a.concept: a.alpha for a in alphas},
@@ -327,10 +321,9 @@ def cmd_alpha(args: argparse.Namespace) -> int:
     for a in alphas:
         print(f"{a.user_id} / {a.concept}: alpha = {a.alpha:+.2f} steers: {_alpha_origin(a)}"
               f"  [{origin}]")
-        if a.method in ("episodes", "text_search"):
-            winner = "rated episodes win" if a.method == "episodes" else "the search wins"
+        if a.method == "episodes":
             print(f"  the paper's alpha from rated texts: {a.text_alpha:+.2f} (not steering; "
-                  f"{winner}); its per-layer table:")
+                  "rated episodes win); its per-layer table:")
         else:
             print(f"  the paper's alpha from {a.n_ratings} rated interactions, per layer:")
         rows = [[l.layer, f"{l.pos:.3f}", f"{l.neg:.3f}", f"{l.score:+.3f}",

@@ -15,12 +15,7 @@ import pytest
 from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
 from schemas.events import EpisodeClosed, RatingSubmitted, TaskRequested
 from schemas.llm import (
-    KEY_CHOOSE_BATCH,
     KEY_PROJECT,
-    ChooseBatchReply,
-    ChooseBatchRequest,
-    ChooseReply,
-    OptionScore,
     KEY_VECTORS,
     ConceptProjection,
     LayerProjection,
@@ -51,22 +46,7 @@ class StandInLlm:
         self.lock = threading.Lock()
         bus.serve(KEY_VECTORS, VectorsRequest, self.vectors)
         bus.serve(KEY_PROJECT, ProjectRequest, self.project)
-        bus.serve(KEY_CHOOSE_BATCH, ChooseBatchRequest, self.choose_batch)
-        self.choose_rows = 0
         bus.declare_alive("llm_steer")
-
-    def choose_batch(self, req: ChooseBatchRequest) -> ChooseBatchReply:
-        """Steering towards any concept makes "healthy" continuations likelier."""
-        self.choose_rows += len(req.rows)
-        results = []
-        for row in req.rows:
-            alpha = sum(row.steering.alpha.values())
-            scores = [OptionScore(option=o, probability=0.5, tokens=3, mean_logprob=0.0,
-                                  logprob_sum=(alpha if "healthy" in o else -alpha) - 2.0)
-                      for o in row.options]
-            results.append(ChooseReply(options={s.option: 0.5 for s in scores}, scores=scores,
-                                       model_id="stand-in", seconds=0.0))
-        return ChooseBatchReply(results=results, model_id="stand-in", seconds=0.0)
 
     def vectors(self, req: VectorsRequest) -> VectorsReply:
         return VectorsReply(vectors=[VectorInfo(
@@ -134,11 +114,6 @@ def test_import_is_projected_in_batches_for_every_concept_and_counts_pending(sta
         time.sleep(0.1)
     assert reply.pending == 0 and {a.concept for a in reply.alphas} == set(CONCEPTS)
     assert all(a.n_ratings == 200 and a.alpha > 0 for a in reply.alphas), reply.alphas
-    # the text search: every like is "healthy", so the grid's healthy end explains them
-    # best (a sample of 48 of the 100 pairs, 9 alphas, per concept)
-    assert all(a.method == "text_search" and a.alpha == 2.0 and a.texts_searched == 48
-               and a.texts_explained == 48 for a in reply.alphas), reply.alphas
-    assert llm.choose_rows == 3 * 9 * 48
     assert max(seen_pending) > 0, "the backlog was never seen pending: nothing was queued"
     # batches, not one request per rating and concept
     assert sum(n for n, _ in llm.requests) == 200
@@ -192,7 +167,7 @@ def test_running_episode_holds_the_backlog_and_a_live_rating_goes_first(stack, b
     bus.publish(EpisodeClosed(source="test", episode_id=running.episode_id, user_id="uma",
                               instruction="grab me a snack", chosen_object="apple",
                               grasped_object="apple", success=True, seconds=1.0))
-    deadline = time.monotonic() + 90
+    deadline = time.monotonic() + 30
     while alpha_reply(bus, "ivy").pending and time.monotonic() < deadline:
         time.sleep(0.1)
     assert alpha_reply(bus, "ivy").pending == 0

@@ -26,7 +26,6 @@ from event_log.store import EVENTS_KEY_RE, error_for
 from schemas.calibrator import (KEY_ALPHA, KEY_VALIDATE, AlphaReply, AlphaRequest,
                                 ValidateReply, ValidateRequest)
 from schemas.events import (EVENT_TYPES, AlphaUpdated, DecisionCurveComputed, EpisodeClosed,
-                            TextCurveComputed,
                             ErrorRaised, EventError,
                             LmpCodeGenerated, OutcomeRecorded, ProjectionsComputed,
                             RatingSubmitted, SteeringVectorTrained, TaskRequested,
@@ -167,9 +166,6 @@ def event_bases() -> dict[str, dict]:
                               concept="healthiness", vector_id="v1", prompt_id="d",
                               alphas=[-1.0, 1.0], objects=["apple", "pasta"],
                               probabilities=[[0.3, 0.7], [0.8, 0.2]]),
-        TextCurveComputed(source="fuzz", user_id="fuzz-user", concept="healthiness",
-                          vector_id="v1", alphas=[-1.0, 1.0], pairs=[("r" * 10, "s" * 10)],
-                          pairs_digest="d", p_liked=[[0.3], [0.8]]),
         AlphaUpdated(source="fuzz", user_id="fuzz-user", concept="healthiness", alpha=0.5,
                      n_ratings=3),
         SteeringVectorTrained(source="fuzz", concept="healthiness", vector_id="v1", path="p",
