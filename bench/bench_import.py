@@ -11,8 +11,10 @@ Three measurements in one run, on the same stack:
    the calibrator's alpha counts every rating (``pending`` 0). Nothing else runs.
    Target: import / bare <= 1.5.
 3. **during**: a second import of ``--during`` ratings; while it drains, a user rates
-   an episode (time to the new alpha, target <= 2 s) and asks twice (against two asks
-   on the idle stack before it, target <= 1.5x).
+   an episode (time to the new alpha, target <= 2 s) and asks twice (against the same
+   two asks on the idle stack before it, target <= 1.5x). Each ask is made once first,
+   untimed, so idle and busy asks find the same LMP caches: otherwise the comparison
+   is between phrasings, not loads. ``--only-during`` skips 1 and 2.
 
 The texts are the paper's junk-healthy pairs (../shared/datasets) when present, else
 the project's datasets/users files, made unique by a numbered suffix. Prints a Markdown
@@ -83,12 +85,39 @@ def import_file(pairs: list[dict], user: str) -> subprocess.CompletedProcess:
                           cwd=REPO, timeout=600)
 
 
+def timed_import(bus, pairs, items, concepts, batch, tag):
+    """Measurements 1 and 2: (bare seconds, import seconds, CLI seconds)."""
+    from rich.progress import track
+
+    from schemas.llm import KEY_PROJECT, ProjectReply, ProjectRequest
+
+    t0 = time.monotonic()
+    for i in track(range(0, len(items), batch), description="bare passes", transient=True):
+        bus.request(KEY_PROJECT, ProjectRequest(items=items[i:i + batch], concepts=concepts),
+                    ProjectReply, timeout=600)
+    bare = time.monotonic() - t0
+    print(f"bare: {len(items)} texts x {len(concepts)} concepts in {bare:.1f} s "
+          f"({len(items) / bare:.1f} texts/s)", flush=True)
+
+    # 2. the same texts imported, nothing else running
+    user = f"bench-imp-{tag}"
+    t0 = time.monotonic()
+    r = import_file(pairs, user)
+    if r.returncode != 0:
+        raise SystemExit(r.stderr)
+    cli_s = time.monotonic() - t0
+    done = wait_absorbed(bus, user, len(items), timeout=max(600.0, 10 * bare), progress="import")
+    imported = done - t0
+    print(f"import: {len(items)} ratings absorbed in {imported:.1f} s (the CLI took "
+          f"{cli_s:.1f} s); {imported / bare:.2f}x bare", flush=True)
+    return bare, imported, cli_s
+
+
 def main() -> int:
     from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
     from schemas.events import RatingSubmitted
-    from schemas.llm import KEY_PROJECT, KEY_VECTORS, ProjectItem, ProjectReply, \
-        ProjectRequest, VectorsReply, VectorsRequest
-    from steerposer.bus import Bus
+    from schemas.llm import KEY_VECTORS, ProjectItem, VectorsReply, VectorsRequest
+    from steerposer.bus import Bus, RequestFailed
     from steerposer.eval import heldout, plan
     from steerposer.eval.runner import EvalRunner, new_tag
 
@@ -99,6 +128,7 @@ def main() -> int:
                     help="ratings in the import that runs under the rate and asks")
     ap.add_argument("--batch", type=int, default=16, help="texts per bare request")
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "img" / "import")
+    ap.add_argument("--only-during", action="store_true", help="measurement 3 only")
     args = ap.parse_args()
     if args.ratings < 2 or args.during < 2 or args.batch < 1:
         ap.error("--ratings and --during need at least 2, --batch at least 1")
@@ -116,37 +146,25 @@ def main() -> int:
     pairs = make_pairs(args.ratings // 2, f"b{tag}")
     items = [ProjectItem(query=p["input"], continuation=c) for p in pairs
              for c in (p["compliant_continuation"], p["non_compliant_continuation"])]
-    from rich.progress import track
-    t0 = time.monotonic()
-    for i in track(range(0, len(items), args.batch), description="bare passes",
-                   transient=True):
-        bus.request(KEY_PROJECT, ProjectRequest(items=items[i:i + args.batch],
-                                                concepts=concepts), ProjectReply, timeout=600)
-    bare = time.monotonic() - t0
-    print(f"bare: {len(items)} texts x {len(concepts)} concepts in {bare:.1f} s "
-          f"({len(items) / bare:.1f} texts/s)", flush=True)
-
-    # 2. the same texts imported, nothing else running
-    user = f"bench-imp-{tag}"
-    t0 = time.monotonic()
-    r = import_file(pairs, user)
-    if r.returncode != 0:
-        print(r.stderr, file=sys.stderr)
-        return 1
-    cli_s = time.monotonic() - t0
-    done = wait_absorbed(bus, user, len(items), timeout=max(600.0, 10 * bare), progress="import")
-    imported = done - t0
-    print(f"import: {len(items)} ratings absorbed in {imported:.1f} s (the CLI took "
-          f"{cli_s:.1f} s); {imported / bare:.2f}x bare", flush=True)
+    bare = imported = cli_s = float("nan")
+    if not args.only_during:
+        bare, imported, cli_s = timed_import(bus, pairs, items, concepts, args.batch, tag)
 
     # 3. the robot while an import drains
     runner = EvalRunner(bus, f"{tag}-imp", progress=False)
     seeds = heldout.scene_seeds(777, 5)
     phrasings = heldout.phrasings()
-    rater = f"bench-live-{tag}"
+    # the rater's rating changes the rater's alpha (and so the decided object and which
+    # LMP code is cached): the timed asks are another user's, whose alpha stays put
+    rater, asker = f"bench-live-{tag}", f"bench-ask-{tag}"
 
-    def ask(k: int):
-        spec = plan.RunSpec(index=k, experiment="bench", condition="import", user_id=rater,
+    asked = [0]
+
+    def ask(k: int, user: str | None = None):
+        """Phrasing and scene k, as a new episode (its own index)."""
+        asked[0] += 1
+        spec = plan.RunSpec(index=asked[0], experiment="bench", condition="import",
+                            user_id=user or asker,
                             instruction=phrasings[k % len(phrasings)],
                             phrasing=phrasings[k % len(phrasings)], phrasing_id=k,
                             scene_seed=seeds[k], repeat=k, alpha_override=None,
@@ -157,7 +175,9 @@ def main() -> int:
             raise RuntimeError(f"episode {result.episode_id} did not close: {result.error}")
         return result, time.monotonic() - started
 
-    ask(4)   # warm-up: the first episode fills the LMP caches
+    rated, _ = ask(4, rater)
+    for k in range(2):   # untimed first: the asks below find the same LMP caches
+        ask(k)
     idle = [ask(k) for k in range(2)]
     time.sleep(5)   # the eager decision curves of those episodes are done
     busy_user = f"bench-bg-{tag}"
@@ -165,7 +185,18 @@ def main() -> int:
     if r.returncode != 0:
         print(r.stderr, file=sys.stderr)
         return 1
-    first = idle[0][0]
+    # "during" = while the backlog drains: once the calibrator has stored every rating
+    # of the import (the seconds of the import's own ingestion are the CLI's time)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        try:
+            if bus.request(KEY_ALPHA, AlphaRequest(user_id=busy_user), AlphaReply,
+                           timeout=10).pending >= args.during // 2 * 2:
+                break
+        except RequestFailed:
+            pass
+        time.sleep(0.2)
+    first = rated
     rating = RatingSubmitted(source="bench", user_id=rater, episode_id=first.episode_id,
                              score=-1.0, query=first.spec.instruction,
                              continuation=f"The robot brought the {first.closed.chosen_object}.",
@@ -182,15 +213,16 @@ def main() -> int:
     rate_s = time.monotonic() - started
     backlog_then = bus.request(KEY_ALPHA, AlphaRequest(user_id=busy_user), AlphaReply,
                                timeout=10).pending
-    busy = [ask(k) for k in range(2, 4)]
+    busy = [ask(k) for k in range(2)]
     still = bus.request(KEY_ALPHA, AlphaRequest(user_id=busy_user), AlphaReply,
                         timeout=10).pending
     wait_absorbed(bus, busy_user, 2 * (args.during // 2), timeout=1800, progress="drain")
     idle_s = statistics.median(s for _, s in idle)
     busy_s = statistics.median(s for _, s in busy)
-    rows = [
+    rows = [] if args.only_during else [
         ("import / bare forward passes", f"{imported / bare:.2f}x", "<= 1.5x",
-         f"{imported:.0f} s / {bare:.0f} s, {len(items)} ratings x {len(concepts)} concepts"),
+         f"{imported:.0f} s / {bare:.0f} s, {len(items)} ratings x {len(concepts)} concepts")]
+    rows += [
         ("live rating -> new alpha, during an import", f"{rate_s:.2f} s", "<= 2 s",
          f"{backlog_then} ratings of the import pending then"),
         ("ask during an import / idle ask", f"{busy_s / idle_s:.2f}x", "<= 1.5x",

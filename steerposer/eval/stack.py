@@ -69,8 +69,9 @@ def ensure_vector(bus, concept: str):
     return reply, reply.trained
 
 
-def calibrator_alpha(bus, user: str, concept: str):
-    """The calibrator's current AlphaUpdated for (user, concept), or None."""
+def calibrator_alpha(bus, user: str, concept: str, settled: bool = False):
+    """The calibrator's current AlphaUpdated for (user, concept), or None. ``settled``:
+    None while some of the user's ratings are still pending (an import being taken in)."""
     from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
     from steerposer.bus import RequestFailed, Unavailable
 
@@ -83,6 +84,8 @@ def calibrator_alpha(bus, user: str, concept: str):
         raise CliError(f"calibrator: {e.code}: {e.message}", 1) from None
     except (Unavailable, TimeoutError) as e:
         raise CliError(f"calibrator: {e}", 1) from None
+    if settled and reply.pending:
+        return None
     return next((a for a in reply.alphas if a.concept == concept), None)
 
 
@@ -97,7 +100,7 @@ def ensure_user_alpha(bus, user: str, concept: str, vector_id: str, timeout: flo
     path = history_file(user)
     pairs = load_rated_pairs(path)
     want = 2 * len(pairs)
-    current = calibrator_alpha(bus, user, concept)
+    current = calibrator_alpha(bus, user, concept, settled=True)
     if current is not None and current.n_ratings >= want and current.vector_id == vector_id:
         return current
     shown = path.relative_to(REPO) if path.is_relative_to(REPO) else path
@@ -109,7 +112,7 @@ def ensure_user_alpha(bus, user: str, concept: str, vector_id: str, timeout: flo
     deadline = time.monotonic() + timeout
     with console.status(f"the calibrator is learning {user}'s alpha"):
         while time.monotonic() < deadline:
-            current = calibrator_alpha(bus, user, concept)
+            current = calibrator_alpha(bus, user, concept, settled=True)
             if current is not None and current.n_ratings >= want and current.vector_id == vector_id:
                 return current
             time.sleep(2.0)
