@@ -190,8 +190,10 @@ def main() -> int:
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         try:
-            if bus.request(KEY_ALPHA, AlphaRequest(user_id=busy_user), AlphaReply,
-                           timeout=10).pending >= args.during // 2 * 2:
+            reply = bus.request(KEY_ALPHA, AlphaRequest(user_id=busy_user), AlphaReply,
+                                timeout=10)
+            counted = max((a.n_ratings for a in reply.alphas), default=0)
+            if counted + reply.pending >= args.during // 2 * 2:
                 break
         except RequestFailed:
             pass
