@@ -395,12 +395,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("-v", "--verbose", action="store_true", help="log what happens")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    p = sub.add_parser("up", help="start every service as local processes (Ctrl-C stops)")
+    p = sub.add_parser("up", help="start every service as local processes, restart any "
+                       "that exits (Ctrl-C stops)")
     p.add_argument("--only", nargs="+", metavar="SERVICE", help=f"of {SERVICES}")
     p.add_argument("--without", nargs="+", metavar="SERVICE")
     p.set_defaults(func=cmd_up)
 
-    p = sub.add_parser("status", help="which services are alive")
+    p = sub.add_parser("status", help="which services are alive (and restarts under `up`)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--timeout", type=positive_seconds, default=1.0,
                    help="seconds to collect liveliness tokens (default 1)")
