@@ -98,6 +98,7 @@ class CalibratorService:
         #: episodes asked for and not closed yet -> when asked (monotonic): the backlog
         #: waits while one runs, so an import does not slow the robot down
         self._running: dict[str, float] = {}
+        self._planner_check_at = 0.0
         #: alphas and ratings that backlog batches changed, published at most every
         #: ``publish_interval`` seconds (each alpha is a pass over the user's ratings)
         self._dirty: set[tuple[str, str]] = set()
@@ -216,6 +217,11 @@ class CalibratorService:
         for episode, started in list(self._running.items()):
             if now - started > self.settings.episode_pause_seconds:
                 del self._running[episode]
+        if self._running and now >= self._planner_check_at:
+            # a task no planner runs (the planner is down) must not hold imports up
+            self._planner_check_at = now + 5.0
+            if not self.bus.is_alive("planner", timeout=0.5):
+                self._running.clear()
         return not self._running
 
     def drain_backlog(self, batch: int) -> int:

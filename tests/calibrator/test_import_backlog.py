@@ -134,6 +134,7 @@ def test_import_is_projected_in_batches_for_every_concept_and_counts_pending(sta
 
 def test_running_episode_holds_the_backlog_and_a_live_rating_goes_first(stack, bus):
     calib, llm = stack
+    bus.declare_alive("planner")  # a task nobody plans would not hold the backlog
     # an episode of another user, closed: its rating later is "live"
     done = TaskRequested(source="test", user_id="uma", instruction="grab me a snack")
     bus.publish(done)
