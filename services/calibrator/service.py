@@ -483,7 +483,9 @@ class CalibratorService:
         fresh = event.event_id not in self.state.seen
         with self.lock:
             changed, _ = self.state.apply(event)
-        if fresh and isinstance(event, TaskRequested):
+        if (fresh and isinstance(event, TaskRequested)
+                and event.episode_id not in self.state.closed):
+            # (its EpisodeClosed can overtake it: deliveries are per event type)
             self._running[event.episode_id] = time.monotonic()
         if isinstance(event, EpisodeClosed):
             self._running.pop(event.episode_id, None)
