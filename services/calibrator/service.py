@@ -237,12 +237,16 @@ class CalibratorService:
         if not ratings:
             return 0
         if not self.project_and_apply(ratings):
-            with self.lock:  # llm_steer is out: back to the front, in order
-                for r in reversed(ratings):
-                    self._backlog[r.event_id] = None
-                    self._backlog.move_to_end(r.event_id, last=False)
+            self._requeue_first(ratings)  # llm_steer is out
             return 0
         return len(ratings)
+
+    def _requeue_first(self, ratings: list[Rating]) -> None:
+        """Back to the front of the backlog, in order: next when llm_steer answers."""
+        with self.lock:
+            for r in reversed(ratings):
+                self._backlog[r.event_id] = None
+                self._backlog.move_to_end(r.event_id, last=False)
 
     def _missing_concepts(self, ratings: list[Rating]) -> list[str]:
         return [c for c, vec in sorted(self.state.vectors.items())
@@ -509,8 +513,7 @@ class CalibratorService:
                 # A live rating of an episode: now, in one request for every concept
                 # (or at the front of the backlog while llm_steer is out).
                 if not self.project_and_apply([rating]):
-                    self._backlog[rating.event_id] = None
-                    self._backlog.move_to_end(rating.event_id, last=False)
+                    self._requeue_first([rating])
                 self.fill_curves(among=[rating])
             self._dirty |= changed
             self._dirty_ratings.append(event.event_id)
