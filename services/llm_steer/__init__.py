@@ -40,5 +40,6 @@ Errors are :class:`services.llm_steer.errors.LlmError` with a stable ``code``
 
 Modules: model_loading (default GGUF -> cached safetensors), extraction (padding-safe
 hidden states), vectors (training, files, llama.cpp export), steering (hooks), engine
-(generation, choose, projections, prefix cache), service (bus), sweep (docs' sweep).
+(generation, choose, projections, prefix cache), fast_decode (the decode steps on the
+GGUF's own 4-bit weights, static KV cache), service (bus), sweep (docs' sweep).
 """

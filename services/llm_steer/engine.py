@@ -7,6 +7,12 @@ concurrent forwards, and it keeps the hooks of two requests from ever overlappin
 Decoding is our own loop over the model's forward (not ``model.generate``) so that we own
 the things steering must get right: per-row alphas, explicit position ids under left
 padding and prefix caches, stop sequences, the options trie, and logits processors.
+
+Prompts (prefill, the prefix cache), ``choose``, ``project`` and extraction run on the
+float32 transformers model. The token-by-token steps after the prompt run on
+:class:`services.llm_steer.fast_decode.FastDecoder` (4-bit weights, static KV cache) when
+``STEERPOSER_LLM_DECODER=int4`` (the default) and the model allows it, otherwise on the
+float32 model too; both take the same steering plan (docs/steering.md, "Fast decoding").
 """
 from __future__ import annotations
 
@@ -36,6 +42,7 @@ from schemas.llm import (
     VectorInfo,
 )
 from services.llm_steer.errors import LlmError
+from services.llm_steer.fast_decode import FastDecoder, FastKV, build_fast_decoder
 from services.llm_steer.extraction import (
     TOKEN_POSITIONS,
     PieceIds,
@@ -186,6 +193,47 @@ class PrefixCache:
         return len(self._entries)
 
 
+class _FloatSteps:
+    """Decode steps on the float32 transformers model, extending its KV cache."""
+
+    def __init__(self, engine: "SteerEngine", cache, mask: torch.Tensor, plan: SteeringPlan):
+        self.engine, self.cache, self.mask, self.plan = engine, cache, mask, plan
+
+    def step(self, ids: torch.Tensor, positions: torch.Tensor, last_only: bool = True
+             ) -> torch.Tensor:
+        """Logits [B, T or 1, V] (float32) of ``ids`` [B, T] at ``positions``."""
+        n, t = ids.shape
+        self.mask = torch.cat([self.mask, torch.ones((n, t), dtype=torch.long)], 1)
+        logits, self.cache = self.engine._forward(ids, self.mask, positions, self.cache,
+                                                  self.plan, logits_last_only=last_only)
+        return logits.float()
+
+    def crop(self, drop: int) -> None:
+        """Forget the last ``drop`` tokens (a rejected lookup draft)."""
+        # A negative count means "remove this many" in every transformers version.
+        self.cache.crop(-drop)
+        self.mask = self.mask[:, :-drop]
+
+
+class _FastSteps:
+    """Decode steps on the FastDecoder, from a copy of the prefill's KV state."""
+
+    def __init__(self, engine: "SteerEngine", fast: FastDecoder, cache, mask: torch.Tensor,
+                 plan: SteeringPlan, new_tokens: int):
+        self.engine, self.fast = engine, fast
+        self.kv = FastKV.from_cache(cache, mask, mask.shape[1] + new_tokens + 1)
+        self.offsets = {layer: t.float() for layer, t in plan.offsets.items()}
+
+    def step(self, ids: torch.Tensor, positions: torch.Tensor, last_only: bool = True
+             ) -> torch.Tensor:
+        if self.engine.stopping.is_set():
+            raise LlmError("stopping", "llm_steer is stopping")
+        return self.fast.forward(ids, positions, self.kv, self.offsets, last_only=last_only)
+
+    def crop(self, drop: int) -> None:
+        self.kv.crop(self.kv.length - drop)
+
+
 class SteerEngine:
     def __init__(self, settings: LlmSteerSettings | None = None,
                  common: CommonSettings | None = None, lm: LoadedModel | None = None):
@@ -210,6 +258,16 @@ class SteerEngine:
         self._cache_kw = "cache" if "cache" in forward_params else "past_key_values"
         self._eos_ids = self._eos_token_ids()
         self.scales = self._layer_scales()
+        self.fast: FastDecoder | None = None
+        #: Why decode steps run on the float32 model ("" when the fast decoder serves).
+        self.fast_reason = "STEERPOSER_LLM_DECODER=float32"
+        if self.settings.decoder == "int4":
+            if self.lm.dtype != torch.float32:
+                self.fast_reason = f"the model is loaded as {self.lm.dtype}, not float32"
+            else:
+                self.fast, self.fast_reason = build_fast_decoder(self.lm.model)
+        if self.fast is None:
+            log.info("decoding with the float32 model: %s", self.fast_reason)
         self.reload_vectors()
 
     # ------------------------------------------------------------------ setup
@@ -479,6 +537,15 @@ class SteerEngine:
         steered = [bool(k) for k in keys]
         return prefix_ids, row_ids, plan, cache, cached, steered
 
+    def _steps(self, cache, mask: torch.Tensor, plan: SteeringPlan, new_tokens: int):
+        """The decode-step runner for one request: fast when available, else float32."""
+        if self.fast is not None and cache is not None:
+            try:
+                return _FastSteps(self, self.fast, cache, mask, plan, new_tokens)
+            except (AttributeError, ValueError) as e:    # a cache type it cannot copy
+                log.warning("fast decoding unavailable for this request: %s", e)
+        return _FloatSteps(self, cache, mask, plan)
+
     def _prefill(self, prefix_ids, row_ids, plan, cache):
         """Forward each row's ids after the prefix, left-padded; returns last logits etc."""
         pad = self.lm.tokenizer.pad_token_id
@@ -518,12 +585,15 @@ class SteerEngine:
         texts = [""] * n
         eos = self._eos_ids
         pad = tok.pad_token_id
-        if (n == 1 and temperature <= 0 and options is None and not processors
-                and self.settings.lookup_tokens > 0):
+        lookup = (n == 1 and temperature <= 0 and options is None and not processors
+                  and self.settings.lookup_tokens > 0)
+        steps = self._steps(cache, mask, plan,
+                            max_new_tokens + (self.settings.lookup_tokens if lookup else 0))
+        if lookup:
             # Greedy, one row, nothing rewriting the scores: verifying a draft gives the
             # same tokens as one step at a time (see _decode_with_lookup).
             generated[0], finish[0], texts[0] = self._decode_with_lookup(
-                logits, cache, next_pos, all_ids[0].tolist(), max_new_tokens, stop, plan)
+                logits, steps, next_pos, all_ids[0].tolist(), max_new_tokens, stop)
             max_new_tokens = 0
         for step in range(max_new_tokens):
             scores = logits
@@ -552,9 +622,7 @@ class SteerEngine:
                 break
             step_ids = next_tokens.view(n, 1)
             all_ids = torch.cat([all_ids, step_ids], 1)
-            mask = torch.cat([mask, torch.ones((n, 1), dtype=torch.long)], 1)
-            logits, cache = self._forward(step_ids, mask, next_pos.view(n, 1), cache, plan)
-            logits = logits[:, -1].float()
+            logits = steps.step(step_ids, next_pos.view(n, 1))[:, -1]
             next_pos = next_pos + 1
         out = []
         for i in range(n):
@@ -566,8 +634,8 @@ class SteerEngine:
                                   steered=steered[i]))
         return out
 
-    def _decode_with_lookup(self, logits, cache, next_pos, context: list[int],
-                            max_new_tokens: int, stop: list[str], plan: SteeringPlan
+    def _decode_with_lookup(self, logits, steps, next_pos, context: list[int],
+                            max_new_tokens: int, stop: list[str]
                             ) -> tuple[list[int], str, str]:
         """Greedy decoding of one row with prompt-lookup drafts (exact, not sampled).
 
@@ -606,11 +674,8 @@ class SteerEngine:
                 break
             draft = _lookup_draft(context, n_max, min(k_max, max_new_tokens - len(generated)))
             step = torch.tensor([[chosen] + draft], dtype=torch.long)
-            mask = torch.ones((1, pos + step.shape[1]), dtype=torch.long)  # pos: cached tokens
             positions = torch.arange(pos, pos + step.shape[1]).unsqueeze(0)
-            out, cache = self._forward(step, mask, positions, cache, plan,
-                                       logits_last_only=not draft)
-            out = out[0].float()
+            out = steps.step(step, positions, last_only=not draft)[0]
             picks = torch.argmax(out, dim=-1).tolist()
             kept = 0
             for d, p in zip(draft, picks):
@@ -625,9 +690,7 @@ class SteerEngine:
             pos += 1 + kept
             next_logits = out[kept] if draft else out[-1]
             if draft and kept < len(draft):
-                # Drop the rejected draft's keys and values. A negative count means "remove
-                # this many" in every transformers version (5.x accepts only that form).
-                cache.crop(-(len(draft) - kept))
+                steps.crop(len(draft) - kept)      # drop the rejected draft's keys and values
         return generated, reason, text
 
     def _constrain_to_options(self, scores, generated, option_ids):

@@ -25,6 +25,12 @@ class LlmSteerSettings(BaseSettings):
     model_cache_dir: str = ""
     #: torch dtype for the weights: float32 (CPU default), bfloat16 or float16.
     dtype: str = "float32"
+    #: How the tokens after the prompt are decoded. ``int4``: the fast decoder (the GGUF's
+    #: own 4-bit weights, reproduced exactly, in torch's int4 kernel with bfloat16
+    #: activations; float32 elsewhere; a static KV cache). ``float32``: the transformers
+    #: model, as prompts are. Prompts, choose, project and extraction always use float32
+    #: (docs/steering.md, "Fast decoding").
+    decoder: str = "int4"
     #: Explicit steering layers ("12-23" or "12,14,16"); empty: use the depth fractions.
     layers: str = ""
     #: Default steering layers as [start, end) fractions of the number of decoder blocks.
@@ -69,6 +75,13 @@ class LlmSteerSettings(BaseSettings):
     def _known_position(cls, value: str) -> str:
         if value not in ("last", "mean_continuation"):
             raise ValueError("builtin_token_position must be last or mean_continuation")
+        return value
+
+    @field_validator("decoder")
+    @classmethod
+    def _known_decoder(cls, value: str) -> str:
+        if value not in ("int4", "float32"):
+            raise ValueError("decoder must be int4 or float32")
         return value
 
     @field_validator("dtype")

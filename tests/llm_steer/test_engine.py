@@ -118,7 +118,17 @@ def test_batch_rows_equal_their_single_row_results(engine):
     assert (batch_logits[0] - plain).abs().max() > 0.1
 
 
-def test_steered_decoding_with_kv_cache_equals_full_recompute(engine):
+@pytest.fixture(params=["int4", "float32"])
+def decoder(request, engine, monkeypatch):
+    """Run a test with each decoder: the fast one (default) and the float32 model."""
+    if request.param == "float32":
+        monkeypatch.setattr(engine, "fast", None)
+    else:
+        assert engine.fast is not None, engine.fast_reason
+    return request.param
+
+
+def test_steered_decoding_with_kv_cache_equals_full_recompute(engine, decoder):
     s = Steering(alpha={H: 1.0})
     prompt = "My favourite snack is"
     g = engine.generate([prompt], s, max_new_tokens=10)[0]
@@ -279,7 +289,7 @@ def test_bad_input_gives_clear_errors(engine, call, code):
     assert engine.generate(["Hello"], None, max_new_tokens=2)[0].new_tokens >= 1
 
 
-def test_prompt_lookup_decoding_equals_one_token_at_a_time(engine, monkeypatch):
+def test_prompt_lookup_decoding_equals_one_token_at_a_time(engine, decoder, monkeypatch):
     """Greedy output with lookup drafts is token for token the stepwise output, in fewer
     forward passes on code that repeats its examples (the planner's LMP prompts)."""
     prefix = "".join(f"# pick up the {o}\nmovable = parse_query_obj('{o}')\n"
@@ -290,13 +300,20 @@ def test_prompt_lookup_decoding_equals_one_token_at_a_time(engine, monkeypatch):
              dict(prompts=["# pick up the pasta\n"], prefix=prefix, steering=Steering(alpha={H: 1.5})),
              dict(prompts=["Count: one, two, three, four,"], stop=["ten"])]
     passes, ratios = [], []
-    real_forward = engine._forward
+    real_steps = engine._steps
 
-    def counting(*a, **kw):
-        passes[-1] += 1
-        return real_forward(*a, **kw)
+    def counting_steps(*a, **kw):
+        # Count decode passes (the prefill is one pass for both; not counted).
+        steps = real_steps(*a, **kw)
+        real_step = steps.step
 
-    monkeypatch.setattr(engine, "_forward", counting)
+        def step(*sa, **skw):
+            passes[-1] += 1
+            return real_step(*sa, **skw)
+        steps.step = step
+        return steps
+
+    monkeypatch.setattr(engine, "_steps", counting_steps)
     for case in cases:
         kw = dict(case, max_new_tokens=40)
         prompts, steering = kw.pop("prompts"), kw.pop("steering", None)

@@ -1,0 +1,335 @@
+"""Fast decoding steps: the Llama forward for a few new tokens on the GGUF's own 4-bit weights.
+
+What it gives: :class:`FastDecoder` runs the decoder for ``T`` new tokens per row (one
+decode step, or a prompt-lookup draft) on top of a KV state the float32 model wrote
+(the prefill, the prefix cache), with the same steering offsets at the output of each
+block, and returns float32 logits. Prompts, ``choose``, ``project``, conditions and
+extraction stay on the float32 transformers model; only the token-by-token loop comes here.
+
+Why it is faster. A decode step of the 135M model on CPU is bound by reading its weights
+(540 MB in float32) and by the Python overhead of transformers' generic forward (mask
+building, ``torch.cat`` of the cache per layer). Here:
+
+- every Linear of the blocks is 4-bit codes with a scale and a minimum per group of 32
+  inputs, multiplied by torch's own ``_weight_int4pack_mm_for_cpu``. The default model is
+  a Q4_1 GGUF, so its weights *are* 16 levels ``d*q + m`` per block of 32 and the codes
+  reproduce them exactly (checked when the decoder is built: ``max_error``). The tied
+  embedding / LM head is Q8_0 (``d*q``, q in -127..127): two 4-bit products (high and low
+  nibble of q + 128), exact as well. ~80 MB are read per step instead of 540;
+- that kernel is fast only with bfloat16 activations (float32 ones took 14x as long as a
+  float32 matmul here, float16 ones 34x), so activations, scales and outputs of these
+  products round to bfloat16 (2^-9 relative), and the best 16 logits are re-scored
+  exactly in float32 so greedy picks compare float32 logits;
+- keys and values live in preallocated float32 buffers (no concatenation), and the
+  residual stream, norms, rotary embedding, attention and steering are float32.
+
+What it guarantees: the steering convention is the project's (``h + alpha*s_L*v_L`` after
+block L, per row); a row's result does not depend on the other rows (left padding is
+masked); the agreement with the float32 model is measured by :func:`decoder_agreement`
+(docs/steering.md, "Fast decoding"; tests/llm_steer/test_fast_decode.py): not bit for bit,
+because bfloat16 rounding flips greedy picks where float32's top two are nearly tied.
+Llama-architecture float32 models on CPU only: :func:`build_fast_decoder` says why not
+otherwise, and the engine then decodes with the float32 model as before.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import torch
+
+log = logging.getLogger("steerposer.llm_steer.fast_decode")
+
+GROUP = 32
+#: Logits re-scored exactly in float32 after the 4-bit LM head (greedy picks among them).
+RESCORE_TOP = 16
+
+
+def _int4_groups(weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
+    """Asymmetric 4-bit codes per group of 32 inputs: w ~ q * scale + min.
+
+    Returns (codes int32 [N, K] in 0..15, scale [N, K/32], min [N, K/32], max abs error
+    of the reconstruction in float32). scale = (max - min)/15: on weights that are
+    already a Q4_1 grid (min and max of each block are its levels 0 and 15) the codes are
+    the GGUF's own and the error is float32 rounding.
+    """
+    n, k = weight.shape
+    w = weight.float().reshape(n, k // GROUP, GROUP)
+    lo = w.amin(-1)
+    hi = w.amax(-1)
+    scale = (hi - lo) / 15
+    safe = torch.where(scale > 0, scale, torch.ones_like(scale))
+    q = torch.round((w - lo.unsqueeze(-1)) / safe.unsqueeze(-1)).clamp(0, 15)
+    recon = q * scale.unsqueeze(-1) + lo.unsqueeze(-1)
+    err = float((recon - w).abs().max())
+    return q.reshape(n, k).to(torch.int32), scale, lo, err
+
+
+class Int4Linear:
+    """y = x @ W^T with W as 4-bit group codes (torch's CPU int4 kernel, bf16 activations)."""
+
+    def __init__(self, codes: torch.Tensor, scale: torch.Tensor, lo: torch.Tensor):
+        zero = lo + 8 * scale                  # the kernel's form: (q - 8) * scale + zero
+        self.out_features, self.in_features = codes.shape
+        self.packed = torch.ops.aten._convert_weight_to_int4pack_for_cpu(codes.contiguous(), 1)
+        # [K/32, N, 2]: the kernel's layout of scales and zeros.
+        self.scales_zeros = torch.stack([scale.t(), zero.t()], -1).contiguous().to(torch.bfloat16)
+
+    @classmethod
+    def from_weight(cls, weight: torch.Tensor) -> tuple["Int4Linear", float]:
+        codes, scale, zero, err = _int4_groups(weight)
+        return cls(codes, scale, zero), err
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        shape = x.shape
+        x2 = x.reshape(-1, shape[-1]).to(torch.bfloat16)
+        y = torch.ops.aten._weight_int4pack_mm_for_cpu(x2, self.packed, GROUP, self.scales_zeros)
+        return y.reshape(*shape[:-1], self.out_features)
+
+
+class Int8AsInt4Linear:
+    """An LM head whose rows are d * q (q in -127..127 per group of 32, the Q8_0 grid) as
+    two 4-bit products: q + 128 = 16*hi + lo, so W = 16d*(hi - 8) + d*(lo - 8) + 8d."""
+
+    def __init__(self, weight: torch.Tensor):
+        n, k = weight.shape
+        w = weight.float().reshape(n, k // GROUP, GROUP)
+        d = w.abs().amax(-1) / 127
+        safe = torch.where(d > 0, d, torch.ones_like(d))
+        q = torch.round(w / safe.unsqueeze(-1)).clamp(-128, 127)
+        self.max_error = float((q * d.unsqueeze(-1) - w).abs().max())
+        u = (q + 128).to(torch.int32)
+        hi, lo = (u // 16).reshape(n, k), (u % 16).reshape(n, k)
+        self.hi = Int4Linear(hi, 16 * d, -128 * d)       # 16d*(hi-8) = 16d*hi - 128d
+        self.lo = Int4Linear(lo, d, torch.zeros_like(d))
+        self.out_features = n
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return self.hi(x).float() + self.lo(x).float()
+
+
+def _rotate_half(x: torch.Tensor) -> torch.Tensor:
+    half = x.shape[-1] // 2
+    return torch.cat((-x[..., half:], x[..., :half]), dim=-1)
+
+
+@dataclass
+class _Block:
+    qkv: Int4Linear
+    o: Int4Linear
+    gate_up: Int4Linear
+    down: Int4Linear
+    norm1: torch.Tensor
+    norm2: torch.Tensor
+    eps1: float
+    eps2: float
+
+
+class FastKV:
+    """Preallocated keys/values [B, kv_heads, capacity, head_dim] per layer, float32.
+
+    ``length`` tokens are valid in every row; ``valid`` [B, capacity] marks which of them
+    are real (left padding of a batch is False). Cropping is moving ``length`` back.
+    """
+
+    def __init__(self, num_layers: int, batch: int, kv_heads: int, capacity: int,
+                 head_dim: int):
+        self.keys = [torch.zeros(batch, kv_heads, capacity, head_dim) for _ in range(num_layers)]
+        self.values = [torch.zeros(batch, kv_heads, capacity, head_dim) for _ in range(num_layers)]
+        self.valid = torch.zeros(batch, capacity, dtype=torch.bool)
+        self.length = 0
+        self.capacity = capacity
+
+    @classmethod
+    def from_cache(cls, cache, mask: torch.Tensor, capacity: int) -> "FastKV":
+        """Copy a transformers cache (DynamicCache) and its attention mask [B, L]."""
+        layers = cache.layers
+        k0 = layers[0].keys
+        batch, kv_heads, length, head_dim = k0.shape
+        if mask.shape != (batch, length):
+            raise ValueError(f"mask {tuple(mask.shape)} does not match the cache ({batch}, {length})")
+        kv = cls(len(layers), batch, kv_heads, max(capacity, length), head_dim)
+        for i, layer in enumerate(layers):
+            kv.keys[i][:, :, :length] = layer.keys
+            kv.values[i][:, :, :length] = layer.values
+        kv.valid[:, :length] = mask.bool()
+        kv.length = length
+        return kv
+
+    def crop(self, length: int) -> None:
+        self.length = length
+
+
+class FastDecoder:
+    """The decode-step forward of a Llama-architecture model (see the module docstring)."""
+
+    def __init__(self, model: torch.nn.Module):
+        config = model.config
+        inner = model.model
+        self.num_layers = int(config.num_hidden_layers)
+        self.hidden = int(config.hidden_size)
+        self.heads = int(config.num_attention_heads)
+        self.kv_heads = int(getattr(config, "num_key_value_heads", self.heads))
+        self.head_dim = int(getattr(config, "head_dim", None) or self.hidden // self.heads)
+        self.rotary = inner.rotary_emb
+        self.embed = inner.embed_tokens.weight          # float32 [V, H]
+        self.final_norm = inner.norm.weight
+        self.final_eps = float(inner.norm.variance_epsilon)
+        self.lm_head_weight = model.lm_head.weight       # float32, for the exact re-score
+        self.max_error = 0.0
+        self.blocks: list[_Block] = []
+        for layer in inner.layers:
+            att, mlp = layer.self_attn, layer.mlp
+            qkv_w = torch.cat([att.q_proj.weight, att.k_proj.weight, att.v_proj.weight], 0)
+            gate_up_w = torch.cat([mlp.gate_proj.weight, mlp.up_proj.weight], 0)
+            lins = []
+            for w in (qkv_w, att.o_proj.weight, gate_up_w, mlp.down_proj.weight):
+                codes, scale, lo, err = _int4_groups(w)
+                self.max_error = max(self.max_error, err)
+                lins.append(Int4Linear(codes, scale, lo))
+            self.blocks.append(_Block(*lins, layer.input_layernorm.weight,
+                                      layer.post_attention_layernorm.weight,
+                                      float(layer.input_layernorm.variance_epsilon),
+                                      float(layer.post_attention_layernorm.variance_epsilon)))
+        self.lm_head = Int8AsInt4Linear(self.lm_head_weight)
+        self.lm_head_error = self.lm_head.max_error
+        self.scaling = self.head_dim ** -0.5
+
+    @staticmethod
+    def _norm(x: torch.Tensor, weight: torch.Tensor, eps: float) -> torch.Tensor:
+        return weight * (x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + eps))
+
+    @torch.inference_mode()
+    def forward(self, ids: torch.Tensor, positions: torch.Tensor, kv: FastKV,
+                offsets: dict[int, torch.Tensor] | None = None,
+                last_only: bool = True) -> torch.Tensor:
+        """Logits [B, T or 1, V] (float32) for ``ids`` [B, T] at ``positions`` [B, T];
+        extends ``kv`` by T tokens (all real). ``offsets``: {layer: [B, hidden]}."""
+        b, t = ids.shape
+        start = kv.length
+        end = start + t
+        if end > kv.capacity:
+            raise ValueError(f"fast KV cache full ({kv.capacity} tokens)")
+        kv.valid[:, start:end] = True
+        kv.length = end
+        h = self.embed[ids]                                       # [B, T, H]
+        cos, sin = self.rotary(h, positions)
+        cos, sin = cos.unsqueeze(1), sin.unsqueeze(1)             # [B, 1, T, D]
+        # Causal over the new tokens, padding masked: [B, 1, T, end].
+        if t == 1 and bool(kv.valid[:, :end].all()):
+            mask = None
+        else:
+            key_pos = torch.arange(end)
+            causal = key_pos.view(1, -1) <= (start + torch.arange(t)).view(-1, 1)   # [T, end]
+            mask = (kv.valid[:, None, :end] & causal[None]).unsqueeze(1)
+        nq, nk, hd = self.heads, self.kv_heads, self.head_dim
+        offsets = offsets or {}
+        for i, blk in enumerate(self.blocks):
+            x = self._norm(h, blk.norm1, blk.eps1)
+            qkv = blk.qkv(x).float()
+            q = qkv[..., :nq * hd].view(b, t, nq, hd).transpose(1, 2)
+            k = qkv[..., nq * hd:(nq + nk) * hd].view(b, t, nk, hd).transpose(1, 2)
+            v = qkv[..., (nq + nk) * hd:].view(b, t, nk, hd).transpose(1, 2)
+            q = q * cos + _rotate_half(q) * sin
+            k = k * cos + _rotate_half(k) * sin
+            kv.keys[i][:, :, start:end] = k
+            kv.values[i][:, :, start:end] = v
+            att = torch.nn.functional.scaled_dot_product_attention(
+                q, kv.keys[i][:, :, :end], kv.values[i][:, :, :end], attn_mask=mask,
+                scale=self.scaling, enable_gqa=nq != nk)
+            h = h + blk.o(att.transpose(1, 2).reshape(b, t, nq * hd)).float()
+            x = self._norm(h, blk.norm2, blk.eps2)
+            gu = blk.gate_up(x)
+            inter = gu.shape[-1] // 2
+            g, u = gu[..., :inter].float(), gu[..., inter:].float()
+            h = h + blk.down(torch.nn.functional.silu(g) * u).float()
+            off = offsets.get(i)
+            if off is not None:
+                h = h + off.view(b, 1, -1)
+        if last_only:
+            h = h[:, -1:]
+        h = self._norm(h, self.final_norm, self.final_eps)
+        logits = self.lm_head(h)
+        # Exact float32 logits for the best candidates: greedy picks are float32 argmaxes.
+        top = torch.topk(logits, RESCORE_TOP, dim=-1).indices        # [B, T', k]
+        exact = (self.lm_head_weight[top] * h.unsqueeze(-2)).sum(-1)
+        logits.scatter_(-1, top, exact)
+        return logits
+
+
+def build_fast_decoder(model: torch.nn.Module) -> tuple[FastDecoder | None, str]:
+    """A FastDecoder for this model, or (None, why not)."""
+    config = model.config
+    if getattr(config, "model_type", None) != "llama":
+        return None, f"model type {getattr(config, 'model_type', None)!r} is not llama"
+    if not hasattr(torch.ops.aten, "_weight_int4pack_mm_for_cpu"):
+        return None, "this torch has no _weight_int4pack_mm_for_cpu"
+    if next(model.parameters()).device.type != "cpu":
+        return None, "the model is not on the CPU"
+    if int(config.hidden_size) % GROUP or int(config.intermediate_size) % GROUP:
+        return None, f"hidden/intermediate sizes are not multiples of {GROUP}"
+    if getattr(config, "attention_bias", False) or getattr(config, "mlp_bias", False):
+        return None, "biases in attention or MLP"
+    try:
+        return FastDecoder(model), ""
+    except Exception as e:   # an unexpected layout: decode with the float32 model instead
+        log.warning("fast decoder unavailable: %s", e)
+        return None, str(e)
+
+
+@dataclass
+class RowAgreement:
+    """How one row's fast decoding compares with float32 along the float32 greedy path."""
+
+    #: Positions (of ``new_tokens``) where both decoders pick the same greedy token; the
+    #: greedy continuations are identical iff this is all of them.
+    agreeing: int
+    new_tokens: int
+    #: First position where the picks differ (None: identical continuation).
+    first_difference: int | None
+    #: Total variation between the two next-token distributions, max and mean over positions.
+    max_tv: float
+    mean_tv: float
+    #: At each position where the picks differ: float32's logit of its own pick minus its
+    #: logit of the fast decoder's pick (how near a tie float32 itself was there).
+    gaps: list[float]
+
+
+@torch.inference_mode()
+def decoder_agreement(engine, prompts, steerings, new_tokens: int) -> list[RowAgreement]:
+    """Float32 greedy decoding of each row, and the fast decoder teacher-forced along it.
+
+    The fast decoder's greedy continuation equals float32's exactly when its pick agrees
+    at every position of the float32 path (by induction), so one batched pass of each
+    measures both the identity and the distance of the distributions. Both start from
+    the same float32 prefill (the engine's), as in :meth:`SteerEngine.generate`.
+    """
+    from services.llm_steer.engine import _FastSteps, _FloatSteps   # engine imports us
+    if engine.fast is None:
+        raise ValueError(f"no fast decoder: {engine.fast_reason}")
+    with engine.lock:
+        rows = engine._row_steering(steerings, len(prompts))
+        prefix_ids, row_ids, plan, cache, _, _ = engine._prepare(
+            list(prompts), rows, False, None, [], None, False, new_tokens)
+        logits, cache, mask, next_pos, _ = engine._prefill(prefix_ids, row_ids, plan, cache)
+        fast = _FastSteps(engine, engine.fast, cache, mask, plan, new_tokens)   # copies the KV
+        ref = _FloatSteps(engine, cache, mask, plan)
+        ref_logits, fast_logits = [logits], [logits]       # position 0: the prefill's own
+        pos = next_pos.view(-1, 1)
+        for step in range(new_tokens - 1):
+            token = ref_logits[-1].argmax(-1, keepdim=True)
+            ref_logits.append(ref.step(token, pos)[:, -1])
+            fast_logits.append(fast.step(token, pos)[:, -1])
+            pos = pos + 1
+    out = []
+    for b in range(len(prompts)):
+        picks_ref = [int(x[b].argmax()) for x in ref_logits]
+        picks_fast = [int(x[b].argmax()) for x in fast_logits]
+        tv = [0.5 * float((torch.softmax(r[b], -1) - torch.softmax(f[b], -1)).abs().sum())
+              for r, f in zip(ref_logits, fast_logits)]
+        diff = next((i for i, (a, c) in enumerate(zip(picks_ref, picks_fast)) if a != c), None)
+        gaps = [float(r[b, a] - r[b, c]) for r, a, c in zip(ref_logits, picks_ref, picks_fast)
+                if a != c]
+        out.append(RowAgreement(sum(a == c for a, c in zip(picks_ref, picks_fast)), new_tokens,
+                                diff, max(tv), sum(tv) / len(tv), gaps))
+    return out

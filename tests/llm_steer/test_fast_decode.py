@@ -1,0 +1,129 @@
+"""The fast decoder (4-bit weights, static KV cache) against the float32 model.
+
+Unit tests on synthetic weights first (no model), then the real default model: its Q4_1
+weights are reproduced exactly, its steered greedy decoding agrees with float32 wherever
+float32 itself is not at a near-tie, and choose/project never use it.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from schemas.llm import ProjectItem, Steering
+from services.llm_steer.fast_decode import (
+    GROUP,
+    FastKV,
+    Int4Linear,
+    Int8AsInt4Linear,
+    _int4_groups,
+    decoder_agreement,
+)
+from services.llm_steer.sweep import HELD_OUT, NEUTRAL
+
+H = "healthiness"
+
+
+def _q4_1_grid(n: int, k: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weights as a Q4_1 file holds them: d*q + m per block of 32, d and m float16."""
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randint(0, 16, (n, k // GROUP, GROUP), generator=g)
+    q[..., 0], q[..., 1] = 0, 15                     # the quantizer puts min and max on 0 and 15
+    d = (torch.rand(n, k // GROUP, 1, generator=g) * 0.01 + 1e-3).half().float()
+    m = (-torch.rand(n, k // GROUP, 1, generator=g) * 0.08).half().float()
+    return (d * q + m).reshape(n, k), q.reshape(n, k)
+
+
+def test_int4_codes_reproduce_a_q4_1_grid_exactly():
+    w, q = _q4_1_grid(64, 128)
+    codes, scale, zero, err = _int4_groups(w)
+    assert err == 0.0
+    assert torch.equal(codes, q.to(torch.int32))
+    lin = Int4Linear(codes, scale, zero)
+    x = torch.randn(3, 2, 128)
+    y = lin(x).float()
+    ref = x @ w.t()
+    assert y.shape == (3, 2, 64)
+    # Only bfloat16 rounding of activations, scales and outputs (2^-9 relative).
+    assert (y - ref).abs().max() <= 2e-2 * ref.abs().max()
+
+
+def test_lm_head_codes_reproduce_a_q8_0_grid_exactly():
+    g = torch.Generator().manual_seed(1)
+    q = torch.randint(-127, 128, (96, 64 // GROUP, GROUP), generator=g)
+    q[..., 0] = 127
+    d = (torch.rand(96, 64 // GROUP, 1, generator=g) * 0.01 + 1e-3).half().float()
+    w = (d * q).reshape(96, 64)
+    head = Int8AsInt4Linear(w)
+    assert head.max_error == 0.0
+    x = torch.randn(5, 64)
+    ref = x @ w.t()
+    assert (head(x) - ref).abs().max() <= 2e-2 * ref.abs().max()
+
+
+def test_fast_kv_checks_its_inputs():
+    kv = FastKV(num_layers=2, batch=1, kv_heads=1, capacity=4, head_dim=8)
+
+    class Layer:
+        keys = torch.zeros(1, 1, 3, 8)
+        values = torch.zeros(1, 1, 3, 8)
+
+    class Cache:
+        layers = [Layer(), Layer()]
+    with pytest.raises(ValueError, match="does not match"):
+        FastKV.from_cache(Cache(), torch.ones(2, 3), capacity=8)
+    copied = FastKV.from_cache(Cache(), torch.tensor([[0, 1, 1]]), capacity=8)
+    assert copied.length == 3 and copied.valid[0, :3].tolist() == [False, True, True]
+    assert kv.capacity == 4
+
+
+# ---------------------------------------------------------------- the real default model
+def test_default_model_weights_are_reproduced_exactly(engine):
+    assert engine.fast is not None, engine.fast_reason
+    # Every block Linear is a Q4_1 grid, the tied LM head a Q8_0 grid: the 4-bit codes
+    # give back the float32 weights bit for bit (only the bf16 arithmetic rounds).
+    assert engine.fast.max_error == 0.0
+    assert engine.fast.lm_head_error == 0.0
+
+
+#: The fixed prompt set: the sweep's neutral prompts and three held-out snack prompts.
+PROMPTS = NEUTRAL + [p for p, _, _ in HELD_OUT[:3]]
+
+
+def test_fast_decoding_agrees_with_float32_except_at_near_ties(engine):
+    """Greedy steered decoding at alpha -1.5, 0, +1.5, all rows in one batch (per-row
+    alphas), the fast decoder teacher-forced along float32's greedy path."""
+    rows = [Steering(alpha={H: a}) if a else None for a in (-1.5, 0.0, 1.5) for _ in PROMPTS]
+    prompts = PROMPTS * 3
+    result = decoder_agreement(engine, prompts, rows, new_tokens=16)
+    picks = sum(r.agreeing for r in result) / sum(r.new_tokens for r in result)
+    identical = sum(r.first_difference is None for r in result)
+    gaps = [g for r in result for g in r.gaps]
+    assert picks >= 0.97, picks
+    assert identical >= len(result) * 2 // 3, [r.first_difference for r in result]
+    assert max(gaps, default=0.0) < 0.25, gaps
+    assert max(r.max_tv for r in result) < 0.05
+    assert sum(r.mean_tv for r in result) / len(result) < 0.01
+    # Steering acts in the fast decoder: the steered rows' float32 paths differ from the
+    # unsteered ones, and the fast decoder still agrees with each.
+    texts = engine.generate(prompts, rows, max_new_tokens=16, stop=[], use_prefix_cache=False)
+    assert texts[0].text != texts[len(PROMPTS)].text != texts[2 * len(PROMPTS)].text
+
+
+def test_choose_and_project_never_use_the_fast_decoder(engine, monkeypatch):
+    s = Steering(alpha={H: 1.5})
+    prompt, good, bad = HELD_OUT[0]
+    with_fast = engine.choose(prompt, [good, bad], s, use_prefix_cache=False).options
+    proj_fast = engine.project([ProjectItem(query=prompt, continuation=good)], [H])
+    monkeypatch.setattr(engine, "fast", None)
+    assert engine.choose(prompt, [good, bad], s, use_prefix_cache=False).options == with_fast
+    assert engine.project([ProjectItem(query=prompt, continuation=good)], [H]) == proj_fast
+
+
+def test_fast_decoder_switch_and_reason(engine):
+    from services.llm_steer.fast_decode import build_fast_decoder
+
+    class NotLlama(torch.nn.Module):
+        class config:
+            model_type = "gpt2"
+    fast, why = build_fast_decoder(NotLlama())
+    assert fast is None and "gpt2" in why
