@@ -292,6 +292,40 @@ class DecisionCurveComputed(EventBase):
         return self
 
 
+class ReferenceCurveComputed(EventBase):
+    """What the decision gives a concept's reference request and objects at each
+    candidate alpha (datasets/concepts/<concept>.reference.json; the planner's
+    ``decision_curve``). The calibrator turns a user's level on the concept, from their
+    rated texts, into an alpha with it (services/calibrator/reference.py).
+
+    Recorded so a replay rebuilds those alphas without the model while ``vector_id`` and
+    ``reference_id`` are unchanged.
+    """
+
+    type: Literal["reference_curve_computed"] = "reference_curve_computed"
+    concept: ConceptName
+    vector_id: str = Field(max_length=128)
+    prompt_id: str = Field(max_length=128)
+    #: digest of the reference file the curve was computed for
+    reference_id: str = Field(max_length=64)
+    instruction: str = Field(min_length=1, max_length=2000)
+    objects: list[str] = Field(min_length=2, max_length=64)
+    #: each object's level on the concept, 0..1
+    levels: list[float] = Field(min_length=2, max_length=64)
+    alphas: list[float] = Field(min_length=1, max_length=64)
+    #: per alpha, the probability of each of ``objects``
+    probabilities: list[list[float]] = Field(max_length=64)
+
+    @model_validator(mode="after")
+    def _aligned(self) -> "ReferenceCurveComputed":
+        if len(self.levels) != len(self.objects) or any(not 0 <= v <= 1 for v in self.levels):
+            raise ValueError("levels must be one per object, each in [0, 1]")
+        if len(self.probabilities) != len(self.alphas) or any(
+                len(row) != len(self.objects) for row in self.probabilities):
+            raise ValueError("probabilities must be [len(alphas)][len(objects)]")
+        return self
+
+
 class LayerAlpha(StrictModel):
     layer: int
     pos: float
@@ -310,10 +344,18 @@ class AlphaUpdated(EventBase):
     relevant: bool = True
     vector_id: str | None = Field(default=None, max_length=128)
     #: Where ``alpha`` comes from: "texts" (the paper's projection formula over rated
-    #: texts) or "episodes" (the alpha whose decisions best explain the user's rated
-    #: episodes). ``text_alpha`` is the paper's value, kept beside it either way.
-    method: Literal["texts", "episodes"] = "texts"
+    #: texts), "text_level" (the user's level on the concept from their rated texts, put
+    #: on the concept's reference scale: the alpha at which the decision picks the
+    #: reference object of that level) or "episodes" (the alpha whose decisions best
+    #: explain the user's rated episodes). ``text_alpha`` is the paper's value, kept
+    #: beside it either way.
+    method: Literal["texts", "text_level", "episodes"] = "texts"
     text_alpha: float | None = Field(default=None, ge=-ALPHA_LIMIT, le=ALPHA_LIMIT)
+    #: The user's level on the concept from their rated texts (0..1: how often a liked
+    #: interaction lies further along the concept than a disliked one), and the reference
+    #: object nearest it, when the texts are relevant and the reference curve is known.
+    text_level: float | None = Field(default=None, ge=0, le=1)
+    reference_object: str | None = Field(default=None, max_length=200)
     #: Why the concept does not steer, when it doesn't ("too few ratings: ...").
     reason: str | None = Field(default=None, max_length=500)
     #: The episode search: rated episodes the chosen alpha explains, out of how many.
@@ -362,6 +404,7 @@ Event = Annotated[
         RatingSubmitted,
         ProjectionsComputed,
         DecisionCurveComputed,
+        ReferenceCurveComputed,
         AlphaUpdated,
         SteeringVectorTrained,
         ErrorRaised,
@@ -374,7 +417,7 @@ EVENT_TYPES: dict[str, type[EventBase]] = {
     m.model_fields["type"].default: m
     for m in (TaskRequested, LmpCodeGenerated, TrajectoryPlanned, OutcomeRecorded,
               EpisodeClosed, RatingSubmitted, ProjectionsComputed, DecisionCurveComputed,
-              AlphaUpdated, SteeringVectorTrained, ErrorRaised)
+              ReferenceCurveComputed, AlphaUpdated, SteeringVectorTrained, ErrorRaised)
 }
 
 MAX_EVENT_BYTES = 1_000_000

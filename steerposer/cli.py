@@ -371,7 +371,7 @@ def what(ev) -> str:
     if t == "alpha_updated":
         return f"{ev.concept}={ev.alpha:+.2f} ({ev.method}, {ev.n_ratings} ratings" + (
             "" if ev.relevant else ", not steering") + ")"
-    if t in ("projections_computed", "decision_curve_computed"):
+    if t in ("projections_computed", "decision_curve_computed", "reference_curve_computed"):
         return ev.concept
     if t == "steering_vector_trained":
         return f"{ev.concept} ({ev.method}, {ev.n_pairs} pairs)"

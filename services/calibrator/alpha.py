@@ -71,6 +71,8 @@ class AlphaResult:
     raw_alpha: float  # 2r before the relevance test
     #: why the concept is irrelevant (alpha 0), for a person; "" when relevant
     reason: str = ""
+    #: the user's level on the concept (concept_level); None without likes and dislikes
+    level: float | None = None
 
     @property
     def n_ratings(self) -> int:
@@ -112,7 +114,43 @@ def compute_alpha(projections: np.ndarray, weights: np.ndarray, layer_ids: list[
                  f"(need {_num(min_separation if separation >= 0 else -min_separation)})"
     relevant = not reason
     return AlphaResult(raw_alpha if relevant else 0.0, rows, relevant, separation,
-                       n_pos, n_neg, raw_alpha, reason=reason)
+                       n_pos, n_neg, raw_alpha, reason=reason,
+                       level=concept_level(projections, weights))
+
+
+def concept_level(projections: np.ndarray, weights: np.ndarray) -> float | None:
+    """How far along the concept the user's likes lie, against their dislikes: the
+    (weighted) probability that a liked interaction projects further along the concept
+    than a disliked one (ties count half), in [0, 1]. 1: every like is more <concept>
+    than every dislike; 0.5: no preference; 0: the reverse.
+
+    Each interaction's position is the mean over the layers of its z-scored projection
+    (z over the user's rated interactions, per layer, so that each layer weighs the same,
+    for the reason the relevance test is per layer). The level needs no pairing: it is
+    the area under the ROC curve of that position as a liked/disliked classifier. None
+    without at least one like and one dislike.
+    """
+    x = np.asarray(projections, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    liked, disliked = w > 0, w < 0
+    if not liked.any() or not disliked.any() or x.ndim != 2 or x.shape[1] == 0:
+        return None
+    rated = liked | disliked
+    spread = x[rated].std(axis=0)
+    informative = spread > _REL_TOL * np.abs(x[rated]).max(axis=0)
+    if not informative.any():
+        return 0.5
+    z = (x[:, informative] - x[rated][:, informative].mean(axis=0)) / spread[informative]
+    position = z.mean(axis=1)
+    pos, pos_w = position[liked], w[liked]
+    neg, neg_w = position[disliked], -w[disliked]
+    order = np.argsort(neg, kind="stable")
+    neg, neg_w = neg[order], neg_w[order]
+    cum = np.concatenate([[0.0], np.cumsum(neg_w)])
+    below = cum[np.searchsorted(neg, pos, side="left")]        # disliked weight strictly below
+    not_above = cum[np.searchsorted(neg, pos, side="right")]   # ... below or tied
+    wins = (pos_w * (below + 0.5 * (not_above - below))).sum()
+    return float(wins / (pos_w.sum() * neg_w.sum()))
 
 
 def layer_separation(pos: np.ndarray, neg: np.ndarray) -> float:

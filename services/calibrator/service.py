@@ -38,6 +38,7 @@ from schemas.events import (
     EventBase,
     ProjectionsComputed,
     RatingSubmitted,
+    ReferenceCurveComputed,
     SteeringVectorTrained,
     TaskRequested,
     parse_event,
@@ -58,6 +59,7 @@ from schemas.llm import (
 from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
 from schemas.planner import KEY_DECISION_CURVE, DecisionCurveReply, DecisionCurveRequest
 from services.calibrator.episode_alpha import DEFAULT_GRID
+from services.calibrator.reference import load_references
 from services.calibrator.settings import CalibratorSettings
 from services.calibrator.state import CalibratorState, Rating
 from steerposer.bus import Bus, RequestFailed, ServiceError, Unavailable
@@ -65,7 +67,8 @@ from steerposer.bus import Bus, RequestFailed, ServiceError, Unavailable
 log = logging.getLogger("steerposer.calibrator")
 SERVICE = "calibrator"
 REPLAYED_TYPES = [TaskRequested, EpisodeClosed, RatingSubmitted, ProjectionsComputed,
-                  DecisionCurveComputed, SteeringVectorTrained, AlphaUpdated]
+                  DecisionCurveComputed, ReferenceCurveComputed, SteeringVectorTrained,
+                  AlphaUpdated]
 
 
 class CalibratorService:
@@ -76,6 +79,9 @@ class CalibratorService:
                                      min_separation=self.settings.min_separation,
                                      min_each=self.settings.min_each,
                                      layer_override=self.settings.explicit_layers())
+        self.state.references, problems = load_references(self.settings.references_path())
+        for problem in problems:
+            log.warning("calibrator: reference not used: %s", problem)
         self.lock = threading.RLock()
         self.inbox: queue.Queue = queue.Queue()
         self.ready = threading.Event()
@@ -125,6 +131,7 @@ class CalibratorService:
         self.refresh_vectors()
         self.enqueue_missing()
         self.fill_curves(wait=self.settings.planner_wait_seconds)
+        self.fill_reference_curves()
         self.publish_changed({(u, c) for u in self.state.user_ratings for c in self.state.vectors})
         self.bus.declare_alive(SERVICE)
         self.ready.set()
@@ -331,11 +338,47 @@ class CalibratorService:
             probabilities=[[round(p.get(o, 0.0), 6) for o in info.objects]
                            for p in reply.probabilities])
 
+    def fill_reference_curves(self, concepts: list[str] | None = None) -> int:
+        """Ask the planner for the decision curve of each concept's reference (reference.py)
+        where the log has none for the current vector and reference file."""
+        done = 0
+        for concept in concepts or sorted(self.state.references):
+            with self.lock:
+                ref, vec = self.state.references.get(concept), self.state.vectors.get(concept)
+                if ref is None or vec is None or self.state.reference_curve(concept):
+                    continue
+            if time.monotonic() < self._planner_retry_at:
+                return done
+            objects = list(ref.levels)
+            req = DecisionCurveRequest(instruction=ref.instruction, objects=objects,
+                                       concept=concept, alphas=list(DEFAULT_GRID))
+            try:
+                reply = self.bus.request(KEY_DECISION_CURVE, req, DecisionCurveReply,
+                                         timeout=300)
+            except (Unavailable, RequestFailed, TimeoutError) as e:
+                self._planner_retry_at = time.monotonic() + self.settings.llm_retry_seconds
+                log.warning("calibrator: no reference curve for %s from the planner (%s); "
+                            "asking again in %gs", concept, e, self.settings.llm_retry_seconds)
+                return done
+            self._planner_retry_at = 0.0
+            ev = ReferenceCurveComputed(
+                source=SERVICE, concept=concept, vector_id=vec.vector_id,
+                prompt_id=reply.prompt_id, reference_id=ref.reference_id,
+                instruction=ref.instruction, objects=objects,
+                levels=[ref.levels[o] for o in objects], alphas=reply.alphas,
+                probabilities=[[round(p.get(o, 0.0), 6) for o in objects]
+                               for p in reply.probabilities])
+            with self.lock:
+                self._dirty |= self.state.apply(ev)[0]
+            self.bus.publish(ev)
+            done += 1
+        return done
+
     def _retry_missing_curves(self) -> None:
         if not self._planner_retry_at or time.monotonic() < self._planner_retry_at:
             return
         self._planner_retry_at = 0.0
-        if self.fill_curves():
+        if self.fill_curves() + self.fill_reference_curves():
             self._dirty |= {(u, c) for u in self.state.user_ratings for c in self.state.vectors}
 
     def precompute_curves(self, event: EpisodeClosed) -> None:
@@ -417,27 +460,36 @@ class CalibratorService:
 
     # -- alpha -----------------------------------------------------------------------
     def alpha_event(self, user: str, concept: str) -> AlphaUpdated | None:
-        """The user's alpha for the concept: from their rated episodes when there are
-        any (the search, with the paper's text alpha as its prior), else the paper's."""
+        """The user's alpha for the concept, from the best evidence there is:
+
+        1. rated episodes: the episode search, with the texts' alpha as its prior;
+        2. rated texts, relevant to the concept, and the concept's reference curve known:
+           the alpha at which the decision picks the reference object of the user's level
+           (reference.py);
+        3. else the paper's formula (0 when irrelevant, with the reason).
+        """
         with self.lock:
             res = self.state.alpha(user, concept)
             if res is None:
                 return None
             vec = self.state.vectors[concept]
-            prior = res.alpha if res.relevant else 0.0
+            by_level = self.state.level_alpha(concept, res.level) if res.relevant else None
+            prior = by_level[1].alpha if by_level else (res.alpha if res.relevant else 0.0)
             episodes = self.state.episode_alpha(user, concept, prior)
         text_alpha = round(res.alpha, 6)
+        common = dict(source=SERVICE, user_id=user, concept=concept, layers=res.layers,
+                      n_ratings=res.n_ratings, vector_id=vec.vector_id, text_alpha=text_alpha,
+                      text_level=None if res.level is None else round(res.level, 4),
+                      reference_object=by_level[0] if by_level else None)
         if episodes is not None:
-            return AlphaUpdated(
-                source=SERVICE, user_id=user, concept=concept, alpha=round(episodes.alpha, 6),
-                layers=res.layers, n_ratings=res.n_ratings, relevant=True,
-                vector_id=vec.vector_id, method="episodes", text_alpha=text_alpha,
-                episodes_explained=episodes.explained, episodes_rated=episodes.rated)
-        return AlphaUpdated(source=SERVICE, user_id=user, concept=concept,
-                            alpha=text_alpha, layers=res.layers,
-                            n_ratings=res.n_ratings, relevant=res.relevant,
-                            vector_id=vec.vector_id, method="texts", text_alpha=text_alpha,
-                            reason=res.reason or None)
+            return AlphaUpdated(**common, alpha=round(episodes.alpha, 6), relevant=True,
+                                method="episodes", episodes_explained=episodes.explained,
+                                episodes_rated=episodes.rated)
+        if by_level is not None:
+            return AlphaUpdated(**common, alpha=round(by_level[1].alpha, 6), relevant=True,
+                                method="text_level")
+        return AlphaUpdated(**common, alpha=text_alpha, relevant=res.relevant,
+                            method="texts", reason=res.reason or None)
 
     def publish_changed(self, pairs: set[tuple[str, str]]) -> list[AlphaUpdated]:
         out = []
@@ -502,6 +554,7 @@ class CalibratorService:
             self.refresh_vectors()
             self.enqueue_missing([event.concept])
             self.fill_curves([event.concept])
+            self.fill_reference_curves([event.concept])
         elif isinstance(event, RatingSubmitted):
             rating = self.state.ratings.get(event.event_id)
             if rating is not None and rating.origin == "import":
@@ -559,7 +612,8 @@ def _same_alpha(a: AlphaUpdated, b: AlphaUpdated) -> bool:
             and a.relevant == b.relevant and a.vector_id == b.vector_id
             and a.method == b.method and a.text_alpha == b.text_alpha
             and a.episodes_explained == b.episodes_explained
-            and a.episodes_rated == b.episodes_rated)
+            and a.episodes_rated == b.episodes_rated
+            and a.text_level == b.text_level and a.reference_object == b.reference_object)
 
 
 def split_by_query(ratings: list[Rating], train_fraction: float, seed: int):

@@ -1,8 +1,12 @@
 """Settings of the calibrator (env prefix ``STEERPOSER_CALIBRATOR_``)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from services.calibrator.reference import REFERENCES_DIR
 
 
 class CalibratorSettings(BaseSettings):
@@ -44,6 +48,13 @@ class CalibratorSettings(BaseSettings):
     #: Ask for a closed episode's decision curve right away, before anyone rates it, so
     #: a rating steers the next ask within a second or two.
     eager_curves: bool = True
+
+    #: Where the concepts' reference scales are (``<concept>.reference.json``); empty:
+    #: the checkout's datasets/concepts (services/calibrator/reference.py).
+    references_dir: str = ""
+
+    def references_path(self) -> Path:
+        return Path(self.references_dir) if self.references_dir.strip() else REFERENCES_DIR
 
     def explicit_layers(self) -> list[int] | None:
         if not self.layers.strip():

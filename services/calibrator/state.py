@@ -17,11 +17,13 @@ from schemas.events import (
     EventBase,
     ProjectionsComputed,
     RatingSubmitted,
+    ReferenceCurveComputed,
     SteeringVectorTrained,
     TaskRequested,
 )
 from services.calibrator.alpha import AlphaResult, compute_alpha
 from services.calibrator.episode_alpha import EpisodeAlphaResult, RatedEpisode, search_alpha
+from services.calibrator.reference import Reference
 
 
 @dataclass
@@ -84,6 +86,10 @@ class CalibratorState:
     overridden: set[str] = field(default_factory=set)
     #: pull of the text alpha on the episode search (episode_alpha.search_alpha)
     prior_weight: float = 0.05
+    #: concept -> its reference scale (reference.py; files, not events)
+    references: dict[str, Reference] = field(default_factory=dict)
+    #: concept -> the latest reference curve recorded for it
+    reference_curves: dict[str, ReferenceCurveComputed] = field(default_factory=dict)
 
     # -- applying events ------------------------------------------------------------
     def apply(self, event: EventBase) -> tuple[set[tuple[str, str]], RatingRejected | None]:
@@ -108,6 +114,9 @@ class CalibratorState:
             owner = self.episodes.get(event.episode_id)
             if owner is not None:
                 return {(owner, event.concept)}, None
+        elif isinstance(event, ReferenceCurveComputed):
+            self.reference_curves[event.concept] = event
+            return {(u, event.concept) for u in self.user_ratings}, None
         elif isinstance(event, RatingSubmitted):
             return self._apply_rating(event)
         elif isinstance(event, ProjectionsComputed):
@@ -241,6 +250,30 @@ class CalibratorState:
                 r.episode_id, info.chosen, r.weight, tuple(curve.alphas),
                 tuple(dict(zip(curve.objects, row)) for row in curve.probabilities)))
         return search_alpha(rated, prior=prior, prior_weight=self.prior_weight)
+
+    def reference_curve(self, concept: str) -> ReferenceCurveComputed | None:
+        """The recorded reference curve of ``concept`` if it is for the current vector
+        and reference file, else None."""
+        ref, vec = self.references.get(concept), self.vectors.get(concept)
+        curve = self.reference_curves.get(concept)
+        if ref is None or vec is None or curve is None:
+            return None
+        if curve.vector_id != vec.vector_id or curve.reference_id != ref.reference_id:
+            return None
+        return curve
+
+    def level_alpha(self, concept: str, level: float | None
+                    ) -> tuple[str, EpisodeAlphaResult] | None:
+        """(reference object nearest ``level``, the alpha at which the decision picks it
+        on the reference curve), or None without a level or a current curve."""
+        curve = self.reference_curve(concept)
+        if level is None or curve is None:
+            return None
+        target = self.references[concept].nearest(level)
+        found = search_alpha([RatedEpisode(
+            f"reference:{concept}", target, 1.0, tuple(curve.alphas),
+            tuple(dict(zip(curve.objects, row)) for row in curve.probabilities))])
+        return (target, found) if found is not None else None
 
     def layers_for(self, concept: str) -> list[int]:
         vec = self.vectors[concept]

@@ -121,6 +121,11 @@ def _alpha_origin(a) -> str:
     if a.method == "episodes":
         return (f"from rated episodes: explains {a.episodes_explained} of "
                 f"{a.episodes_rated}; the paper's text alpha is {a.text_alpha:+.2f}")
+    if a.method == "text_level":
+        return (f"from {a.n_ratings} rated texts: a liked one is further along "
+                f"{a.concept} than a disliked one {a.text_level:.0%} of the time, so the "
+                f"alpha at which the robot picks the {a.reference_object} (the reference "
+                f"object of that level); the paper's formula gives {a.text_alpha:+.2f}")
     if not a.relevant:
         return f"not steering: {a.reason or 'irrelevant to this user'}"
     return f"the paper's formula over {a.n_ratings} rated texts"
@@ -309,6 +314,7 @@ def cmd_alpha(args: argparse.Namespace) -> int:
                     "method": a.method, "text_alpha": a.text_alpha, "reason": a.reason,
                     "episodes_explained": a.episodes_explained,
                     "episodes_rated": a.episodes_rated,
+                    "text_level": a.text_level, "reference_object": a.reference_object,
                     "layers": [l.model_dump() for l in a.layers]}
         # one shape with or without --concept, so scripts need not guess
         print(json.dumps({"user_id": args.user, "alpha": {a.concept: a.alpha for a in alphas},
@@ -321,9 +327,10 @@ def cmd_alpha(args: argparse.Namespace) -> int:
     for a in alphas:
         print(f"{a.user_id} / {a.concept}: alpha = {a.alpha:+.2f} steers: {_alpha_origin(a)}"
               f"  [{origin}]")
-        if a.method == "episodes":
+        if a.method in ("episodes", "text_level"):
+            winner = "rated episodes win" if a.method == "episodes" else "the level wins"
             print(f"  the paper's alpha from rated texts: {a.text_alpha:+.2f} (not steering; "
-                  "rated episodes win); its per-layer table:")
+                  f"{winner}); its per-layer table:")
         else:
             print(f"  the paper's alpha from {a.n_ratings} rated interactions, per layer:")
         rows = [[l.layer, f"{l.pos:.3f}", f"{l.neg:.3f}", f"{l.score:+.3f}",

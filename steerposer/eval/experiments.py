@@ -168,7 +168,8 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
                 meta["user_alphas"] = {
                     u: json.loads(stack.ensure_user_alpha(bus, u, plan.CONCEPT,
                                                           vector.vector_id).model_dump_json(
-                        include={"alpha", "n_ratings", "relevant", "vector_id"}))
+                        include={"alpha", "n_ratings", "relevant", "vector_id", "method", "text_alpha",
+                                 "text_level", "reference_object"}))
                     for u in config.users}
             if specs:
                 runner = EvalRunner(bus, tag, episode_timeout=config.episode_timeout,

@@ -381,8 +381,18 @@ def _users(rows: list[dict], meta: dict, objects: list[str], img_prefix: str,
                          if u in names) + "). *Execution* = success; *alignment* = succeeded "
              "and grasped the user's snack, over all runs.", ""]
     if learned:
-        lines.append(md_table(["user", "learned alpha", "ratings", "relevant"], [
-            [u, f"{a['alpha']:+.3f}", a.get("n_ratings"), a.get("relevant")]
+        def level(a):
+            lv = a.get("text_level")
+            return "—" if lv is None else f"{lv:.2f}" + (
+                f" ({a['reference_object']})" if a.get("reference_object") else "")
+
+        def paper(a):
+            return "—" if a.get("text_alpha") is None else f"{a['text_alpha']:+.3f}"
+
+        lines.append(md_table(["user", "learned alpha", "from", "level (reference object)",
+                               "paper's alpha", "ratings", "relevant"], [
+            [u, f"{a['alpha']:+.3f}", a.get("method", "texts"), level(a), paper(a),
+             a.get("n_ratings"), a.get("relevant")]
             for u, a in learned.items() if u in names]))
         lines.append("")
     lines += [md_table(["user", "condition", "alpha used", "runs", "execution", "alignment",

@@ -100,8 +100,15 @@ def ensure_user_alpha(bus, user: str, concept: str, vector_id: str, timeout: flo
     path = history_file(user)
     pairs = load_rated_pairs(path)
     want = 2 * len(pairs)
+    def learned(a, waited: float) -> bool:
+        # relevant texts steer by the user's level once the concept's reference curve is
+        # in (services/calibrator/reference.py); give the planner a while to compute it
+        return (a is not None and a.n_ratings >= want and a.vector_id == vector_id
+                and (a.method != "texts" or not a.relevant or waited > reference_wait))
+
+    reference_wait = 120.0
     current = calibrator_alpha(bus, user, concept, settled=True)
-    if current is not None and current.n_ratings >= want and current.vector_id == vector_id:
+    if learned(current, 0.0):
         return current
     shown = path.relative_to(REPO) if path.is_relative_to(REPO) else path
     say(f"importing {user}'s rated history ({shown}, {want} ratings)")
@@ -109,11 +116,12 @@ def ensure_user_alpha(bus, user: str, concept: str, vector_id: str, timeout: flo
         bus.publish(event)
     if not bus.flush(timeout=30):
         raise CliError(f"{bus.pending} rating(s) of {user} not acknowledged by event_log", 1)
-    deadline = time.monotonic() + timeout
+    started = time.monotonic()
+    deadline = started + timeout
     with console.status(f"the calibrator is learning {user}'s alpha"):
         while time.monotonic() < deadline:
             current = calibrator_alpha(bus, user, concept, settled=True)
-            if current is not None and current.n_ratings >= want and current.vector_id == vector_id:
+            if learned(current, time.monotonic() - started):
                 return current
             time.sleep(2.0)
     raise CliError(f"the calibrator did not learn {user}'s {concept} alpha from {want} ratings "

@@ -1,5 +1,6 @@
 """The preference loop end to end on the real stack: a new user's ratings of the robot's
-own episodes bring the robot to what they like (issue 12).
+own episodes bring the robot to what they like, and so do a user's imported texts
+(issue 12).
 
 Every service runs as a real process (event_log, llm_steer on the default model, the
 PyBullet sim, calibrator, planner) on a loopback router. The user has no history; they
@@ -11,8 +12,9 @@ from __future__ import annotations
 
 import pytest
 
+from steerposer.eval import plan, stack
 from steerposer.eval.loop import run_loop, to_json
-from steerposer.eval.runner import new_tag
+from steerposer.eval.runner import EvalRunner, new_tag
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1500)]
 
@@ -31,17 +33,31 @@ def test_five_rated_episodes_bring_an_apple_lover_the_apple(bus, service, data_d
     service("services.planner", alive="planner", bus=bus, timeout=120)
     service("services.calibrator", alive="calibrator", bus=bus, timeout=300)
 
-    users = run_loop(bus, new_tag(), favourites=("apple",), train=5, test=2,
+    tag = new_tag()
+    users = run_loop(bus, tag, favourites=("apple",), train=4, test=2,
                      episode_timeout=600, progress=False)
-    doc = to_json(users, 5, 3)["users"][0]
+    doc = to_json(users, 4, 2)["users"][0]
     steps = doc["steps"]
     train = [s for s in steps if s["phase"] == "train"]
     # every rating was taken in, and each changed what steers: the alpha after a rating
     # is the episode search's (a dislike moves away from the disliked pick)
     assert all(s["rate_to_alpha_s"] is not None for s in train), train
     assert all(s["success"] for s in steps), steps
-    assert doc["first_favourite_at"] is not None and doc["first_favourite_at"] <= 5, train
+    assert doc["first_favourite_at"] is not None and doc["first_favourite_at"] <= 4, train
     hits, asks = doc["test_hits"], doc["test_asks"]
     assert asks == 2 and hits == 2, steps
     # the alpha the test asks ran with is the one learned from the ratings
     assert steps[-1]["alpha_before"] == train[-1]["alpha_after"] > 1.0
+
+    # A user with only imported texts (hana: likes the healthier text in nearly every
+    # pair) is steered by their level on the concept's reference scale: the alpha at
+    # which the decision picks the apple, not the paper's bounded +0.8 (granola's band).
+    _, vector = stack.ensure_vector(bus, plan.CONCEPT)
+    hana = stack.ensure_user_alpha(bus, "hana", plan.CONCEPT, vector.vector_id, timeout=600)
+    assert hana.method == "text_level", hana
+    assert hana.reference_object == "apple" and hana.text_level > 0.8, hana
+    assert hana.alpha >= 1.5 > hana.text_alpha, hana
+    spec = plan.users_plan(1, 0, users=("hana",), conditions=("steered",))[0]
+    closed = EvalRunner(bus, f"{tag}-texts", episode_timeout=600, progress=False)._one(spec).closed
+    assert closed is not None and closed.success, closed
+    assert closed.chosen_object == "apple" and closed.alpha[plan.CONCEPT] == hana.alpha, closed
