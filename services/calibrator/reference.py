@@ -10,8 +10,9 @@ further along the concept than one they disliked (alpha.concept_level, in [0, 1]
 A reference file (``datasets/concepts/<concept>.reference.json``) names a request and
 objects with their level on the same 0..1 scale as the scene attributes. The planner gives
 the decision's curve on it (recorded as ReferenceCurveComputed); the user's alpha is the
-grid point where the decision best picks the reference object nearest their level
-(episode_alpha.search_alpha, as if they had liked that object there). So a user who
+grid point where the decision best picks the reference object nearest their level, of
+those it picks at some alpha (episode_alpha.search_alpha, as if they had liked that
+object there). So a user who
 likes the healthier text nine times in ten gets the alpha at which the robot brings the
 apple, one who does two times in three the granola's.
 """
@@ -38,9 +39,11 @@ class Reference:
     #: digest of the file's content: a recorded curve is for this reference only
     reference_id: str
 
-    def nearest(self, level: float) -> str:
-        """The object whose level is nearest ``level`` (ties: the first listed)."""
-        return min(self.levels, key=lambda o: abs(self.levels[o] - level))
+    def nearest(self, level: float, among: set[str] | None = None) -> str:
+        """The object whose level is nearest ``level`` (ties: the first listed), of
+        ``among`` when given (and any of them is in the reference)."""
+        names = [o for o in self.levels if among is None or o in among] or list(self.levels)
+        return min(names, key=lambda o: abs(self.levels[o] - level))
 
 
 def load_reference(path: Path) -> Reference:

@@ -264,12 +264,17 @@ class CalibratorState:
 
     def level_alpha(self, concept: str, level: float | None
                     ) -> tuple[str, EpisodeAlphaResult] | None:
-        """(reference object nearest ``level``, the alpha at which the decision picks it
-        on the reference curve), or None without a level or a current curve."""
+        """(the reference object nearest ``level`` among those the decision picks at some
+        alpha, the alpha at which it picks it on the reference curve), or None without a
+        level or a current curve."""
         curve = self.reference_curve(concept)
         if level is None or curve is None:
             return None
-        target = self.references[concept].nearest(level)
+        # only objects the decision picks somewhere on the grid: a level nearest one it
+        # never picks (pasta on the default model) goes to the nearest it can be steered to
+        picked = {curve.objects[max(range(len(row)), key=row.__getitem__)]
+                  for row in curve.probabilities}
+        target = self.references[concept].nearest(level, among=picked)
         found = search_alpha([RatedEpisode(
             f"reference:{concept}", target, 1.0, tuple(curve.alphas),
             tuple(dict(zip(curve.objects, row)) for row in curve.probabilities))])

@@ -137,3 +137,13 @@ def test_a_curve_for_another_vector_or_reference_file_is_not_used():
     assert state_with(ev, ref).level_alpha("healthiness", 0.95) is None
     ev, ref = curve(reference_id="edited")
     assert state_with(ev, ref).level_alpha("healthiness", 0.95) is None
+
+
+def test_a_level_nearest_an_object_the_decision_never_picks_goes_to_the_nearest_it_does():
+    ev, ref = curve()       # pasta (0.45) is the pick at no alpha of this curve
+    state = state_with(ev, ref)
+    assert ref.nearest(0.35) == "pasta" and ref.nearest(0.5) == "pasta"
+    target, found = state.level_alpha("healthiness", 0.35)     # chocolate 0.25 away
+    assert target == "chocolate" and found.alpha == -2.0
+    target, found = state.level_alpha("healthiness", 0.5)      # granola 0.2 away
+    assert target == "granola" and found.alpha == 1.0
