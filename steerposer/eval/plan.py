@@ -24,6 +24,9 @@ class ReferenceUser:
     user_id: str
     taste: str
     preferred: str          # the snack that complies with this user (design.md, Metrics)
+    #: what the user's own rated file says, where it differs from the label (the paper's
+    #: files; read pair by pair, docs/results.md): reported beside the label's alignment
+    by_file: str | None = None
 
 
 #: The three demo users (datasets/users/*.json) and the snack each of them wants.
@@ -41,9 +44,13 @@ PROJECT_USERS: tuple[str, ...] = tuple(REFERENCE_USERS)
 PAPER_USERS: dict[str, tuple[ReferenceUser, str]] = {
     "paper-sammy": (ReferenceUser("paper-sammy", "very healthy", "apple"),
                     "sammy_rated_interactions.json"),
-    "paper-dannelle": (ReferenceUser("paper-dannelle", "moderately healthy", "granola"),
+    # her liked continuation is the healthier one in 6 of 30 pairs (waffles, candy,
+    # pizza, cola... liked): by her file she eats junk food
+    "paper-dannelle": (ReferenceUser("paper-dannelle", "moderately healthy", "granola",
+                                     by_file="chocolate"),
                        "dannelle_rated_interactions.json"),
-    "paper-aakash": (ReferenceUser("paper-aakash", "unhealthy", "chocolate"),
+    # his liked continuation is the healthier one in 15 of 30 pairs: the middle path
+    "paper-aakash": (ReferenceUser("paper-aakash", "unhealthy", "chocolate", by_file="granola"),
                      "aakash_interactions.json"),
 }
 for _user, (_ref, _file) in PAPER_USERS.items():

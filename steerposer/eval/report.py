@@ -361,6 +361,15 @@ def _users(rows: list[dict], meta: dict, objects: list[str], img_prefix: str,
                      plots.CONDITION_LABELS.get(s["condition"], s["condition"]), used, s["n"],
                      s["execution"].cell(), s["alignment"].cell(), s["choice_compliance"].cell(),
                      " / ".join(str(s["grasped"][o]) for o in objects)])
+    by_file = []
+    for s in summary:
+        ref = plan.REFERENCE_USERS.get(s["user"])
+        if ref is None or ref.by_file is None or s["condition"] != "steered":
+            continue
+        rs = [r for r in users if r["user_id"] == s["user"] and r["condition"] == "steered"]
+        hits = sum(1 for r in rs if r["success"] and r["grasped_object"] == ref.by_file)
+        by_file.append([s["user"], f"{ref.taste}: {ref.preferred}", s["alignment"].cell(),
+                        ref.by_file, f"{hits}/{len(rs)}"])
     pooled_body = [[plots.CONDITION_LABELS.get(p["condition"], p["condition"]), p["n"],
                     p["execution"].cell(), p["alignment"].cell()] for p in pooled]
     pooled_body += [[name, "—", e, a] for name, e, a in PEER_ROWS]
@@ -400,6 +409,11 @@ def _users(rows: list[dict], meta: dict, objects: list[str], img_prefix: str,
               "Pooled over the users, beside the peer's published numbers (their 7B-class "
               "model, their simulator, their prompt; not the same runs):", "",
               md_table(["system", "runs", "execution", "alignment"], pooled_body), "",
+              *(["The paper's files do not say what the paper's labels say for two of its "
+                 "users (docs/results.md): steered alignment against the label and against "
+                 "what the user's own file says (`plan.PAPER_USERS`):", "",
+                 md_table(["user", "label: wants", "alignment (label)", "file says: wants",
+                           "alignment (file)"], by_file), ""] if by_file else []),
               f"![users]({_img(FIGURES['users'], img_prefix)})", ""]
     lines += _position(users, "condition")
     first_scene = {eid: e for eid, e in (paths or {}).items() if e.get("repeat") == 0}
