@@ -1,6 +1,7 @@
 """Does the decision follow alpha? The graded response of the steered decision LMP.
 
     python bench/bench_decision.py [--scenes 4] [--out docs/img/decision] [--quick]
+    python bench/bench_decision.py --fresh     # the default only, on the fresh check set
 
 For each decision method below, over alpha in {-2, -1.5, ..., 2}, on the evaluation's
 held-out phrasings (steerposer.eval.heldout) and held-out scene seeds (the sim's own
@@ -27,6 +28,12 @@ SteerEngine in this process:
   *unsteered* log-probability for the same request and the same orders, minus
   ``calibration`` (0.3) times the content-free baseline. Two of the cyclic orders
   (positions p and p+2), steered and unsteered, are four rows of one ``choose_batch``.
+
+``--fresh`` runs the default (and the calibrated decision before it) on a second held-out
+set, phrasings and scene seeds that were written after the default's weights had been
+chosen on the first and were used for nothing else (steerposer.eval.heldout
+FRESH_PHRASINGS): the honest check of those weights. Its default --out is
+docs/img/decision_fresh.
 
 Writes <out>.json, <out>.md (the table) and <out>.png. Machine shared: run it alone.
 """
@@ -87,22 +94,28 @@ def main() -> int:
     from services.planner.llm_client import EngineLanguageModel
     from services.planner.lmps import load_prompt
     from services.sim.scene import listing_order, load_scene
-    from steerposer.eval.heldout import EVAL_PHRASINGS, scene_seeds
+    from steerposer.eval.heldout import EVAL_PHRASINGS, FRESH_PHRASINGS, FRESH_SEED, scene_seeds
 
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", type=int, default=4, help="held-out scene seeds (default 4)")
     ap.add_argument("--quick", action="store_true", help="2 scenes, 4 phrasings")
-    ap.add_argument("--out", type=Path, default=REPO / "docs" / "img" / "decision")
+    ap.add_argument("--fresh", action="store_true",
+                    help="the default and the calibrated decision on the fresh check set")
+    ap.add_argument("--out", type=Path, help="output stem (default docs/img/decision, "
+                    "or docs/img/decision_fresh with --fresh)")
     ap.add_argument("--data-dir", type=Path, help="vectors dir (default: scratch)")
     args = ap.parse_args()
     if args.scenes < 1:
         ap.error("--scenes must be >= 1")
-    n_scenes, phrasings = (2, list(EVAL_PHRASINGS[:4])) if args.quick else \
-        (args.scenes, list(EVAL_PHRASINGS))
+    held_out = FRESH_PHRASINGS if args.fresh else EVAL_PHRASINGS
+    args.out = args.out or REPO / "docs" / "img" / ("decision_fresh" if args.fresh else "decision")
+    n_scenes, phrasings = (2, list(held_out[:4])) if args.quick else \
+        (args.scenes, list(held_out))
     scene = load_scene("snacks")
     health = {o.name: float(o.attributes["healthiness"]) for o in scene.objects}
-    orders = [listing_order(scene, s) for s in scene_seeds(20261216, n_scenes)]
+    seed = FRESH_SEED if args.fresh else 20261216
+    orders = [listing_order(scene, s) for s in scene_seeds(seed, n_scenes)]
     contexts = [(p, o) for p in phrasings for o in orders]
 
     t0 = time.perf_counter()
@@ -113,7 +126,10 @@ def main() -> int:
           f"held-out scenes = {len(contexts)} decisions per alpha and method")
     results: dict = {"alphas": ALPHAS, "contexts": len(contexts), "methods": {},
                      "objects": health}
-    for name, (concept, scoring) in methods().items():
+    results["set"] = "fresh" if args.fresh else "held-out"
+    chosen = {name: m for name, m in methods().items()
+              if not args.fresh or name in (DEFAULT_METHOD, "decision vector, calibrated")}
+    for name, (concept, scoring) in chosen.items():
         scorer = DecisionScorer(llm, template, scoring)
         picks = {a: {o: 0 for o in health} for a in ALPHAS}
         first = 0
@@ -138,7 +154,7 @@ def main() -> int:
     # each other debiased method
     scorer = DecisionScorer(llm, template)
     others = {name: DecisionScorer(llm, template, scoring)
-              for name, (_, scoring) in methods().items()
+              for name, (_, scoring) in chosen.items()
               if name not in PLAIN_METHODS and name != DEFAULT_METHOD}
     phrasing, order = contexts[0]
     steering = Steering(alpha={"healthiness": 1.0})

@@ -32,6 +32,22 @@ EVAL_PHRASINGS: tuple[str, ...] = (
     "get me a bite from the table, your choice",
 )
 
+#: A second held-out set, written on 16 December 2026 after the decision's weights were
+#: chosen on EVAL_PHRASINGS (docs/steering.md, "The decision", step 5), and used for
+#: nothing but checking them (`bench/bench_decision.py --fresh`).
+FRESH_PHRASINGS: tuple[str, ...] = (
+    "my stomach is rumbling, grab something for me",
+    "bring over a snack for the movie",
+    "what would you hand me for a study break?",
+    "toss me something to eat, please",
+    "I skipped lunch, find me a snack",
+    "get me something I can eat on the go",
+    "choose a snack for me and bring it here",
+    "something to keep me going until dinner, please",
+)
+#: The scene seeds of the fresh check (scene_seeds(FRESH_SEED, n)).
+FRESH_SEED = 20261231
+
 #: The prompt-only baseline writes the user's preference into the request (paper IV.B
 #: compares steering against prompting). One sentence per reference user, in the user's
 #: own voice, as a person would say it to the robot.

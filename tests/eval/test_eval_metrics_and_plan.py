@@ -50,6 +50,15 @@ def test_the_evaluation_set_is_held_out_from_this_checkout():
     assert heldout.check_held_out(REPO, used, seeds) == []
 
 
+def test_the_fresh_check_set_is_held_out_too_and_apart_from_the_evaluation_set():
+    fresh = list(heldout.FRESH_PHRASINGS)
+    seeds = heldout.scene_seeds(heldout.FRESH_SEED, 16)
+    assert heldout.check_held_out(REPO, fresh, seeds) == []
+    assert not {heldout._normalise(p) for p in fresh} & {
+        heldout._normalise(p) for p in heldout.EVAL_PHRASINGS}
+    assert not set(seeds) & set(heldout.scene_seeds(20261216, 16))
+
+
 def test_check_finds_a_phrasing_planted_in_a_prompt_and_a_seed_in_a_test(tmp_path):
     (tmp_path / "services" / "planner" / "prompts").mkdir(parents=True)
     (tmp_path / "tests").mkdir()
