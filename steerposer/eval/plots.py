@@ -114,8 +114,12 @@ def users(summary: list[dict], pooled: list[dict], path: Path, title: str) -> Pa
             ax.bar(np.arange(len(users_)) + (i - (len(conditions) - 1) / 2) * width, p, width,
                    yerr=err, capsize=3, label=CONDITION_LABELS[cond])
         targets = {s["user"]: s["target"] for s in summary}
-        ax.set_xticks(np.arange(len(users_)), [f"{u}\n(wants {targets[u]})" for u in users_],
-                      fontsize=8)
+        # short names, the paper's users marked on a line of their own; rotated so six fit
+        ax.set_xticks(np.arange(len(users_)),
+                      [f"{u.removeprefix('paper-')}\n(wants {targets[u]})"
+                       + ("\n(paper)" if u.startswith("paper-") else "") for u in users_],
+                      fontsize=7, rotation=30 if len(users_) > 4 else 0,
+                      ha="right" if len(users_) > 4 else "center")
         ax.set_ylim(0, 1.05)
         ax.set_ylabel(name)
         ax.grid(axis="y", alpha=0.3)

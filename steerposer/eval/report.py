@@ -381,7 +381,7 @@ def _users(rows: list[dict], meta: dict, objects: list[str], img_prefix: str,
                 and r["alpha_used"] is not None
                 and abs(r["alpha_used"] - learned[r["user_id"]]["alpha"]) > 1e-6]
     lines = ["## 3. Users (paper Fig. 1, IV.B, IV.C)", "",
-             "The three reference users asked the same held-out requests on the same scenes: "
+             "The reference users asked the same held-out requests on the same scenes: "
              "*steered* with the alpha the calibrator learned from their rated history "
              "(`datasets/users/*.json`; the planner reads it from the AlphaUpdated events), "
              "*unsteered* (alpha 0: our VoxPoser), and *prompt-only* (alpha 0, the user's "
