@@ -28,8 +28,9 @@ from schemas.calibrator import (KEY_ALPHA, KEY_VALIDATE, AlphaReply, AlphaReques
 from schemas.events import (EVENT_TYPES, AlphaUpdated, DecisionCurveComputed, EpisodeClosed,
                             ErrorRaised, EventError,
                             LmpCodeGenerated, OutcomeRecorded, ProjectionsComputed,
-                            RatingSubmitted, SteeringVectorTrained, TaskRequested,
-                            TrajectoryPlanned, parse_event)
+                            RatingSubmitted, ReferenceCurveComputed,
+                            SteeringVectorTrained, TaskRequested, TrajectoryPlanned,
+                            parse_event)
 from schemas.llm import (ChooseReply, ChooseRequest, GenerateReply, ProjectReply,
                          VectorsReply)
 from schemas.log import (QUERY_KEY, REPLAY_KEY, STATUS_KEY, LogStatus, QueryReply,
@@ -166,6 +167,10 @@ def event_bases() -> dict[str, dict]:
                               concept="healthiness", vector_id="v1", prompt_id="d",
                               alphas=[-1.0, 1.0], objects=["apple", "pasta"],
                               probabilities=[[0.3, 0.7], [0.8, 0.2]]),
+        ReferenceCurveComputed(source="fuzz", concept="healthiness", vector_id="v1",
+                               prompt_id="d", reference_id="r", instruction="bring a snack",
+                               objects=["apple", "pasta"], levels=[0.95, 0.45],
+                               alphas=[-1.0, 1.0], probabilities=[[0.3, 0.7], [0.8, 0.2]]),
         AlphaUpdated(source="fuzz", user_id="fuzz-user", concept="healthiness", alpha=0.5,
                      n_ratings=3),
         SteeringVectorTrained(source="fuzz", concept="healthiness", vector_id="v1", path="p",
