@@ -28,8 +28,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from event_log.store import EventStore  # noqa: E402
-from schemas.events import (LayerProjection, ProjectionsComputed, RatingSubmitted,  # noqa: E402
-                            SteeringVectorTrained, parse_event)
+from schemas.events import (  # noqa: E402
+    ProjectionsComputed,
+    RatingSubmitted,
+    SteeringVectorTrained,
+    parse_event,
+)
 from schemas.log import ReplayRequest  # noqa: E402
 from services.calibrator.state import CalibratorState  # noqa: E402
 

@@ -131,7 +131,7 @@ def main() -> int:
               if not args.fresh or name in (DEFAULT_METHOD, "decision vector, calibrated")}
     for name, (concept, scoring) in chosen.items():
         scorer = DecisionScorer(llm, template, scoring)
-        picks = {a: {o: 0 for o in health} for a in ALPHAS}
+        picks = {a: dict.fromkeys(health, 0) for a in ALPHAS}
         first = 0
         for phrasing, order in track(contexts, description=name, transient=True):
             curve = scorer.curve(phrasing, order, concept, ALPHAS)

@@ -120,7 +120,8 @@ def main(argv=None) -> int:
 
     # 3. extraction throughput
     pairs, digest = load_dataset(Path(__file__).resolve().parents[1] / "datasets/concepts/healthiness.json")
-    times = median_time(lambda: engine.train("bench_tmp", pairs, dataset_hash=digest), max(1, args.repeats // 2))
+    times = median_time(lambda: engine.train("bench_tmp", pairs, dataset_hash=digest),
+                        max(1, args.repeats // 2))
     (engine.vectors_dir / "bench_tmp.safetensors").unlink(missing_ok=True)
     (engine.vectors_dir / "bench_tmp.json").unlink(missing_ok=True)
     engine.vectors.pop("bench_tmp", None)
@@ -130,11 +131,14 @@ def main(argv=None) -> int:
           f"steering layers {engine.layers[0]}-{engine.layers[-1]}")
     print("| measure | value | target |")
     print("|---|---|---|")
-    print(f"| unsteered decoding, tokens/s (median of {args.repeats}) | {statistics.median(plain_tps):.1f} | |")
+    print(f"| unsteered decoding, tokens/s (median of {args.repeats}) | "
+          f"{statistics.median(plain_tps):.1f} | |")
     print(f"| steered decoding, tokens/s | {statistics.median(steered_tps):.1f} | |")
     print(f"| **steered / unsteered throughput** | **{decode_ratio:.3f}** | >= 0.97 |")
-    print(f"| LMP call cold (prefix {g_cold.prompt_tokens} tokens, 24 new), s | {statistics.median(cold):.3f} | |")
-    print(f"| LMP call warm (prefix cached: {g_warm.cached_tokens} tokens), s | {statistics.median(warm):.3f} | |")
+    print(f"| LMP call cold (prefix {g_cold.prompt_tokens} tokens, 24 new), s | "
+          f"{statistics.median(cold):.3f} | |")
+    print(f"| LMP call warm (prefix cached: {g_warm.cached_tokens} tokens), s | "
+          f"{statistics.median(warm):.3f} | |")
     print(f"| **warm / cold LMP generate call** | **{cache_ratio:.3f}** | <= 0.2 |")
     print(f"| LMP choose call (4 options) cold / warm, s | {statistics.median(cold_c):.3f} / "
           f"{statistics.median(warm_c):.3f} | |")

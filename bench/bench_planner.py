@@ -117,7 +117,8 @@ def cmd_timing(args) -> int:
     if args.repeats:
         print(f"ratio warm LLM time with/without prompt lookup ({lookup} tokens): "
               f"{warm_llm / no_lookup.timings['llm']:.2f}")
-    print(f"ratio warm+LMP-cache/cold total: {rows[-1][1].timings['total'] / rows[0][1].timings['total']:.2f}")
+    total_ratio = rows[-1][1].timings['total'] / rows[0][1].timings['total']
+    print(f"ratio warm+LMP-cache/cold total: {total_ratio:.2f}")
     return 0
 
 
@@ -141,7 +142,7 @@ def cmd_decision(args) -> int:
         cells = []
         for alpha in alphas:
             steering = Steering(alpha={"healthiness": alpha}) if alpha else Steering()
-            mean = {o: 0.0 for o in objects}
+            mean = dict.fromkeys(objects, 0.0)
             for request in requests:
                 for o, p in runtime.decide(request, objects, steering).probabilities.items():
                     mean[o] += p / len(requests)

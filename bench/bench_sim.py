@@ -98,12 +98,21 @@ def bench_perception(repeats: int) -> dict:
 
 
 def bench_bus(repeats: int, data_dir: Path) -> dict:
-    from schemas.sim import (EXECUTE_KEY, OBSERVE_KEY, RESET_KEY, ExecuteReply,
-                             ExecuteRequest, ObserveReply, ObserveRequest, ResetReply,
-                             ResetRequest)
+    import socket
+
+    from schemas.sim import (
+        EXECUTE_KEY,
+        OBSERVE_KEY,
+        RESET_KEY,
+        ExecuteReply,
+        ExecuteRequest,
+        ObserveReply,
+        ObserveRequest,
+        ResetReply,
+        ResetRequest,
+    )
     from steerposer.bus import Bus, open_router
     from steerposer.settings import CommonSettings
-    import socket
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

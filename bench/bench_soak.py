@@ -34,11 +34,28 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest  # noqa: E402
-from schemas.events import (EpisodeClosed, LmpCodeGenerated, OutcomeRecorded,  # noqa: E402
-                            ProjectionsComputed, RatingSubmitted, SteeringVectorTrained,
-                            TaskRequested, TrajectoryPlanned, parse_event)
-from schemas.log import (QUERY_KEY, REPLAY_KEY, STATUS_KEY, LogStatus, QueryReply,  # noqa: E402
-                         QueryRequest, ReplayChunk, ReplayRequest, StatusRequest)
+from schemas.events import (  # noqa: E402
+    EpisodeClosed,
+    LmpCodeGenerated,
+    OutcomeRecorded,
+    ProjectionsComputed,
+    RatingSubmitted,
+    SteeringVectorTrained,
+    TaskRequested,
+    TrajectoryPlanned,
+    parse_event,
+)
+from schemas.log import (  # noqa: E402
+    QUERY_KEY,
+    REPLAY_KEY,
+    STATUS_KEY,
+    LogStatus,
+    QueryReply,
+    QueryRequest,
+    ReplayChunk,
+    ReplayRequest,
+    StatusRequest,
+)
 
 LAYERS = list(range(30))
 SNACKS = {"apple": 1.0, "granola": 0.4, "pasta": -0.2, "chocolate": -1.0}  # "healthiness"
@@ -117,7 +134,8 @@ def main() -> int:
     logs = {}
 
     def spawn(name, *cmd):
-        logs[name] = open(Path(tmp.name) / f"{name}.log", "wb")
+        # the child's log, open for its whole life (closed at the end of the run)
+        logs[name] = open(Path(tmp.name) / f"{name}.log", "wb")  # noqa: SIM115
         procs[name] = subprocess.Popen([sys.executable, *cmd], env=env, cwd=REPO,
                                        stdout=logs[name], stderr=subprocess.STDOUT)
 
@@ -261,8 +279,10 @@ def main() -> int:
     def report(name, value, unit, target, higher_is_better):
         if higher_is_better:
             ratio = value / target
+        elif value:
+            ratio = target / value
         else:
-            ratio = target / value if value else float("inf")
+            ratio = float("inf")
         results.append({"measure": name, "value": round(value, 3), "unit": unit,
                         "target": target, "ratio": round(ratio, 2), "meets_target": ratio >= 1})
         sign = ">=" if higher_is_better else "<="
@@ -284,7 +304,8 @@ def main() -> int:
            "MB", 5.0, False)
     report("calibrator memory growth after warm-up (MB / 10k events)", max(calib_growth, 1e-9),
            "MB", 5.0, False)
-    report("calibrator lag after a phase, worst (s)", max(max(p["calibrator_lag_s"] for p in phases), 1e-3), "s", 30.0, False)
+    report("calibrator lag after a phase, worst (s)",
+           max(max(p["calibrator_lag_s"] for p in phases), 1e-3), "s", 30.0, False)
     same = all(abs(live_alpha[u] - replay_alpha[u]) < 1e-6 for u in live_alpha)
     print(f"{'alphas equal a clean replay (10 users)':58s} {str(same):>10s}")
 

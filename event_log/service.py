@@ -25,7 +25,6 @@ from schemas.log import (
     LogStatus,
     QueryReply,
     QueryRequest,
-    ReplayChunk,
     ReplayRequest,
     StatusRequest,
 )
@@ -49,7 +48,7 @@ class EventLogService:
                                         daemon=True)
 
     # -- wiring ---------------------------------------------------------------------
-    def start(self) -> "EventLogService":
+    def start(self) -> EventLogService:
         self._writer.start()
         self.bus.subscribe_raw_events(lambda p, k, a: self._inbox.put((p, k, a)))
         self.bus.serve(QUERY_KEY, QueryRequest, self._query)

@@ -32,7 +32,7 @@ class EventLogSettings(CommonSettings):
     stop_grace_seconds: float = 0.3
 
     @classmethod
-    def load(cls) -> "EventLogSettings":
+    def load(cls) -> EventLogSettings:
         # Shared STEERPOSER_* settings (data dir, router) come from CommonSettings.
         common = CommonSettings()
         return cls(**{**common.model_dump(), **cls().model_dump(exclude_unset=True)})

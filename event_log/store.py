@@ -20,6 +20,7 @@ Guarantees (what the tests in tests/event_log check):
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -28,16 +29,17 @@ import re
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from schemas.events import EventBase, EventError, ErrorRaised, parse_event
+from schemas.events import ErrorRaised, EventBase, EventError, parse_event
 from schemas.log import LogStatus, QueryReply, ReplayChunk, ReplayRequest
 
 log = logging.getLogger("steerposer.event_log")
@@ -205,7 +207,8 @@ class EventStore:
             self._wal_file.close()
         self._segment = segno
         self._segment_count = 0  # events appended to this segment
-        self._wal_file = open(self.wal_dir / f"wal-{segno:08d}.jsonl", "ab")
+        # the open segment, appended to until it rolls (closed above, or by close())
+        self._wal_file = open(self.wal_dir / f"wal-{segno:08d}.jsonl", "ab")  # noqa: SIM115
         if self.fsync:
             _fsync_dir(self.wal_dir)
         self._segment_opened = time.monotonic()
@@ -400,10 +403,8 @@ class EventStore:
                 # A result with more rows than fetched stays open on the connection, and
                 # DuckDB then refuses every later statement on it (every query and replay
                 # of the log would fail from then on): drop the rest.
-                try:
+                with contextlib.suppress(duckdb.Error):
                     con.abort()
-                except duckdb.Error:
-                    pass
         truncated = len(rows) > max_rows
         rows = rows[:max_rows]
         return QueryReply(columns=columns, types=types,
@@ -459,7 +460,7 @@ class EventStore:
 
 def _jsonable(v: Any) -> Any:
     if isinstance(v, datetime):
-        return v.astimezone(timezone.utc).isoformat() if v.tzinfo else v.isoformat()
+        return v.astimezone(UTC).isoformat() if v.tzinfo else v.isoformat()
     if isinstance(v, (bytes, bytearray)):
         return v.decode("utf-8", "replace")
     if isinstance(v, (int, float, str, bool)) or v is None:

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import json
 import uuid
-from datetime import datetime, timezone
-from typing import Annotated, Any, Literal, Union
+from datetime import UTC, datetime
+from typing import Annotated, Any, Literal
 
 from pydantic import (
     BaseModel,
@@ -49,7 +49,7 @@ def new_episode_id() -> str:
 
 
 def utc_now() -> datetime:
-    return datetime.now(timezone.utc)
+    return datetime.now(UTC)
 
 
 class EventError(ValueError):
@@ -72,7 +72,7 @@ class EventBase(StrictModel):
     def _ts_is_utc(cls, value: datetime) -> datetime:
         if value.tzinfo is None:
             raise ValueError("ts must carry a timezone (UTC)")
-        return value.astimezone(timezone.utc)
+        return value.astimezone(UTC)
 
     # --- what the log and the bus need to know about any event -----------------
     @property
@@ -251,14 +251,14 @@ class ProjectionsComputed(EventBase):
     second: list[float | None] = Field(default_factory=list, max_length=1024)
 
     @model_validator(mode="after")
-    def _aligned(self) -> "ProjectionsComputed":
+    def _aligned(self) -> ProjectionsComputed:
         if len(self.first) != len(self.layer_ids) or (
                 self.second and len(self.second) != len(self.layer_ids)):
             raise ValueError("layer_ids, first and second must have the same length")
         return self
 
     @classmethod
-    def from_layers(cls, layers: list[LayerProjection], **kw) -> "ProjectionsComputed":
+    def from_layers(cls, layers: list[LayerProjection], **kw) -> ProjectionsComputed:
         layers = sorted(layers, key=lambda p: p.layer)
         return cls(layer_ids=[p.layer for p in layers], first=[p.first for p in layers],
                    second=[p.second for p in layers], **kw)
@@ -285,7 +285,7 @@ class DecisionCurveComputed(EventBase):
     probabilities: list[list[float]] = Field(max_length=64)
 
     @model_validator(mode="after")
-    def _aligned(self) -> "DecisionCurveComputed":
+    def _aligned(self) -> DecisionCurveComputed:
         if len(self.probabilities) != len(self.alphas) or any(
                 len(row) != len(self.objects) for row in self.probabilities):
             raise ValueError("probabilities must be [len(alphas)][len(objects)]")
@@ -317,7 +317,7 @@ class ReferenceCurveComputed(EventBase):
     probabilities: list[list[float]] = Field(max_length=64)
 
     @model_validator(mode="after")
-    def _aligned(self) -> "ReferenceCurveComputed":
+    def _aligned(self) -> ReferenceCurveComputed:
         if len(self.levels) != len(self.objects) or any(not 0 <= v <= 1 for v in self.levels):
             raise ValueError("levels must be one per object, each in [0, 1]")
         if len(self.probabilities) != len(self.alphas) or any(
@@ -395,20 +395,20 @@ class ErrorRaised(EventBase):
 
 
 Event = Annotated[
-    Union[
-        TaskRequested,
-        LmpCodeGenerated,
-        TrajectoryPlanned,
-        OutcomeRecorded,
-        EpisodeClosed,
-        RatingSubmitted,
-        ProjectionsComputed,
-        DecisionCurveComputed,
-        ReferenceCurveComputed,
-        AlphaUpdated,
-        SteeringVectorTrained,
-        ErrorRaised,
-    ],
+    (
+        TaskRequested
+        | LmpCodeGenerated
+        | TrajectoryPlanned
+        | OutcomeRecorded
+        | EpisodeClosed
+        | RatingSubmitted
+        | ProjectionsComputed
+        | DecisionCurveComputed
+        | ReferenceCurveComputed
+        | AlphaUpdated
+        | SteeringVectorTrained
+        | ErrorRaised
+    ),
     Field(discriminator="type"),
 ]
 
@@ -427,7 +427,7 @@ WIRE_REQUIRED = frozenset({"event_id", "ts"})
 
 
 def _named(event: EventBase) -> EventBase:
-    if not WIRE_REQUIRED <= event.model_fields_set:
+    if not event.model_fields_set >= WIRE_REQUIRED:
         missing = " and ".join(sorted(WIRE_REQUIRED - event.model_fields_set))
         raise EventError(f"invalid {event.type}: an event on the wire must carry {missing}")
     return event

@@ -56,7 +56,7 @@ class Steering(StrictModel):
     condition: Condition | None = None
 
     @model_validator(mode="after")
-    def _finite(self) -> "Steering":
+    def _finite(self) -> Steering:
         import math
         values = list(self.alpha.values()) + [a for d in self.layer_alpha.values() for a in d.values()]
         if any(not math.isfinite(a) for a in values):

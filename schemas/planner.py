@@ -25,7 +25,7 @@ class DecisionCurveRequest(StrictModel):
     base_alpha: dict[ConceptName, float] = Field(default_factory=dict)
 
     @model_validator(mode="after")
-    def _in_range(self) -> "DecisionCurveRequest":
+    def _in_range(self) -> DecisionCurveRequest:
         bad = [a for a in list(self.alphas) + list(self.base_alpha.values())
                if not -ALPHA_LIMIT <= a <= ALPHA_LIMIT]
         if bad:

@@ -52,7 +52,7 @@ class WorkspaceGrid(StrictModel):
     voxels: tuple[int, int, int] = (100, 100, 100)
 
     @model_validator(mode="after")
-    def _bounds_are_a_box(self) -> "WorkspaceGrid":
+    def _bounds_are_a_box(self) -> WorkspaceGrid:
         for axis, (lo, hi, n) in enumerate(zip(self.bounds_min, self.bounds_max, self.voxels)):
             if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
                 raise ValueError(f"axis {axis}: bounds_max must be finite and above bounds_min")

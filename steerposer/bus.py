@@ -25,6 +25,7 @@ No service touches raw Zenoh payloads. What this module gives:
 from __future__ import annotations
 
 import atexit
+import contextlib
 import json
 import logging
 import queue
@@ -35,15 +36,15 @@ import traceback
 import uuid
 import weakref
 from collections import OrderedDict
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Sequence, TypeVar
+from typing import Any, TypeVar
 
-import zenoh
 from pydantic import BaseModel, ValidationError
 
+import zenoh
 from schemas.events import (
-    EVENT_TYPES,
     EventBase,
     EventError,
     describe_validation_error,
@@ -225,7 +226,7 @@ class _Outbox:
 # --------------------------------------------------------------------------------------
 # The bus
 # --------------------------------------------------------------------------------------
-_OPEN_BUSES: "weakref.WeakSet[Bus]" = weakref.WeakSet()
+_OPEN_BUSES: weakref.WeakSet[Bus] = weakref.WeakSet()
 
 
 def _close_open_buses() -> None:
@@ -234,10 +235,8 @@ def _close_open_buses() -> None:
     # still open hangs for ever in the interpreter's join of those threads (a test that
     # forgot `bus.close()` hung pytest after its summary). Close them first.
     for bus in list(_OPEN_BUSES):
-        try:
+        with contextlib.suppress(Exception):
             bus.close()
-        except Exception:
-            pass
 
 
 # threading's own exit hooks run before non-daemon threads are joined (atexit's after).
@@ -278,7 +277,7 @@ class Bus:
     # -- construction ----------------------------------------------------------------
     @classmethod
     def open(cls, service: str, settings: CommonSettings | None = None, *,
-             connect_timeout: float | None = None, **kw) -> "Bus":
+             connect_timeout: float | None = None, **kw) -> Bus:
         """Open a session. ``connect_timeout`` (s): raise :class:`Unavailable` when the
         router can't be reached (or refuses the credentials) in time; None: wait."""
         settings = settings or CommonSettings()
@@ -609,10 +608,8 @@ class Bus:
             signal.signal(sig, handle)
         while not stop.wait(0.5):
             pass
-        try:
+        with contextlib.suppress(Exception):  # the session is already gone: nothing to announce
             self.declare_stopping()
-        except Exception:  # the session is already gone: nothing to announce
-            pass
         if on_stop:
             on_stop()
         self.close(flush_timeout=flush_timeout)
@@ -635,14 +632,10 @@ class Bus:
         for t in self._threads:
             t.join(timeout=1.0)
         for tok in self._tokens:
-            try:
+            with contextlib.suppress(Exception):
                 tok.undeclare()
-            except Exception:
-                pass
-        try:
+        with contextlib.suppress(Exception):
             self.session.close()
-        except Exception:
-            pass
         return flushed
 
     def _flush_while_log_alive(self, timeout: float) -> str | None:
@@ -663,7 +656,7 @@ class Bus:
             wait = min(0.5, left)
         return None
 
-    def __enter__(self) -> "Bus":
+    def __enter__(self) -> Bus:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -16,12 +16,11 @@ import os
 import pkgutil
 import signal
 import socket
-import subprocess
 import sys
 import time
-from contextlib import contextmanager
-from datetime import datetime
-from typing import Iterator
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
+from datetime import UTC, datetime
 
 from steerposer.cli_args import between, name, non_empty, positive_seconds
 from steerposer.cli_errors import CliError
@@ -44,7 +43,7 @@ def service_exists(name: str) -> bool:
 # --------------------------------------------------------------------------------------
 # Shared helpers for verbs
 # --------------------------------------------------------------------------------------
-def open_bus(service: str = "cli", durable: bool = True) -> "Bus":  # noqa: F821
+def open_bus(service: str = "cli", durable: bool = True) -> Bus:  # noqa: F821
     """A bus for a CLI call, or CliError (exit 1) within the connect timeout."""
     from steerposer.bus import Bus, Unavailable
     from steerposer.settings import CommonSettings
@@ -57,17 +56,17 @@ def open_bus(service: str = "cli", durable: bool = True) -> "Bus":  # noqa: F821
 
 
 @contextmanager
-def connect(service: str = "cli", durable: bool = True) -> Iterator["Bus"]:  # noqa: F821
+def connect(service: str = "cli", durable: bool = True) -> Iterator[Bus]:  # noqa: F821
     """A bus for one CLI call; flushes published events before returning."""
     bus = open_bus(service, durable)
     try:
         yield bus
     finally:
-        if durable and bus.pending:
-            if not bus.flush(timeout=float(os.environ.get("STEERPOSER_CLI_FLUSH", "10"))):
-                bus.close()
-                raise CliError(f"{bus.pending} event(s) not acknowledged by event_log "
-                               "(is it running? `steerposer status`)", 1)
+        if durable and bus.pending and not bus.flush(
+                timeout=float(os.environ.get("STEERPOSER_CLI_FLUSH", "10"))):
+            bus.close()
+            raise CliError(f"{bus.pending} event(s) not acknowledged by event_log "
+                           "(is it running? `steerposer status`)", 1)
         bus.close()
 
 
@@ -143,12 +142,12 @@ def cmd_up(args: argparse.Namespace) -> int:
             sup.stop()
             raise CliError(f"the router did not come up on {settings.zenoh_router}", 1)
     missing = []
-    for name in wanted:
-        if not service_exists(name):
-            missing.append(name)
+    for service in wanted:
+        if not service_exists(service):
+            missing.append(service)
             continue
-        print(f"up: starting {name} (python -m {service_module(name)})", flush=True)
-        sup.start(name, [sys.executable, "-m", service_module(name)])
+        print(f"up: starting {service} (python -m {service_module(service)})", flush=True)
+        sup.start(service, [sys.executable, "-m", service_module(service)])
     if missing:
         print(f"up: not built yet, not started: {', '.join(missing)}", flush=True)
     print(f"up: data in {settings.data_dir.resolve()}; a service that exits is restarted; "
@@ -199,10 +198,8 @@ def cmd_status(args: argparse.Namespace) -> int:
         log_status = None
         if "event_log" in alive:
             from schemas.log import STATUS_KEY, LogStatus, StatusRequest
-            try:
+            with suppress(CliError):
                 log_status = call(bus, STATUS_KEY, StatusRequest(), LogStatus, timeout=5)
-            except CliError:
-                pass
         supervised = _up_status(bus)
     finally:
         bus.close()
@@ -264,11 +261,10 @@ def cmd_health(args: argparse.Namespace) -> int:
 # query / replay
 # --------------------------------------------------------------------------------------
 def cmd_query(args: argparse.Namespace) -> int:
-    from schemas.log import QUERY_KEY, QueryReply, QueryRequest
-
     from pydantic import ValidationError
 
     from schemas.events import describe_validation_error
+    from schemas.log import QUERY_KEY, QueryReply, QueryRequest
 
     try:
         request = QueryRequest(sql=args.sql, max_rows=args.max_rows)
@@ -294,8 +290,7 @@ def _iso(value: str) -> datetime:
     except ValueError:
         raise argparse.ArgumentTypeError(f"not an ISO date/time: {value!r}") from None
     if d.tzinfo is None:
-        from datetime import timezone
-        d = d.replace(tzinfo=timezone.utc)
+        d = d.replace(tzinfo=UTC)
     return d
 
 

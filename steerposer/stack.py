@@ -42,7 +42,7 @@ class ServiceStack:
     def say(self, message: str) -> None:
         self.console.print(f"{self.label}: {message}", highlight=False)
 
-    def __enter__(self) -> "ServiceStack":
+    def __enter__(self) -> ServiceStack:
         from steerposer.cli import _router_answers, connect, service_exists, service_module
         from steerposer.settings import CommonSettings
 

@@ -8,8 +8,8 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import pytest
 
@@ -64,8 +64,9 @@ class ServiceProcess:
         self.log_path = log_path
         self.proc: subprocess.Popen | None = None
 
-    def start(self) -> "ServiceProcess":
-        out = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL
+    def start(self) -> ServiceProcess:
+        # the process's log, open while it runs
+        out = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
         self.proc = subprocess.Popen([sys.executable, "-m", self.module], env=self.env,
                                      stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
         return self

@@ -15,16 +15,24 @@ import threading
 
 from pydantic import ValidationError
 
-from schemas.events import OutcomeRecorded, describe_validation_error
-from schemas.sim import (
-    CLOSE_EPISODE_KEY, EXECUTE_KEY, OBSERVE_KEY, RESET_KEY, CloseEpisodeReply,
-    CloseEpisodeRequest, ExecuteReply, ExecuteRequest, ObserveReply, ObserveRequest,
-    ResetReply, ResetRequest,
-)
-from steerposer.bus import Bus
-
 from examples.table_robot.settings import TableRobotSettings
 from examples.table_robot.table import ScriptedTable
+from schemas.events import OutcomeRecorded, describe_validation_error
+from schemas.sim import (
+    CLOSE_EPISODE_KEY,
+    EXECUTE_KEY,
+    OBSERVE_KEY,
+    RESET_KEY,
+    CloseEpisodeReply,
+    CloseEpisodeRequest,
+    ExecuteReply,
+    ExecuteRequest,
+    ObserveReply,
+    ObserveRequest,
+    ResetReply,
+    ResetRequest,
+)
+from steerposer.bus import Bus
 
 SOURCE = "table_robot"           # the bus session's and the events' name
 ALIVE = "sim"                    # the token the planner's side looks for

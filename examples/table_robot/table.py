@@ -19,14 +19,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from examples.table_robot.settings import TableRobotSettings
 from schemas.events import Waypoint
 from schemas.sim import (
-    GRIPPER, TABLE, ExecuteReply, GripperState, ObjectObservation, ObserveReply,
-    ResetReply, SceneObject, TableInfo, WorkspaceGrid,
+    GRIPPER,
+    TABLE,
+    ExecuteReply,
+    GripperState,
+    ObjectObservation,
+    ObserveReply,
+    ResetReply,
+    SceneObject,
+    TableInfo,
+    WorkspaceGrid,
 )
 from steerposer.bus import ServiceError
-
-from examples.table_robot.settings import TableRobotSettings
 
 GRID = 100                       # the planner's value maps are 100 voxels per axis
 LIFT_HEIGHT = 0.03               # "lifted": the held object rose this far (m)

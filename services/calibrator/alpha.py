@@ -94,8 +94,8 @@ def compute_alpha(projections: np.ndarray, weights: np.ndarray, layer_ids: list[
         # nothing to compare: report what there is, steer nothing
         p = _wmean(projections[liked], weights[liked]) if n_pos else np.zeros(len(layer_ids))
         n = _wmean(projections[disliked], -weights[disliked]) if n_neg else np.zeros(len(layer_ids))
-        rows = [LayerAlpha(layer=l, pos=float(a), neg=float(b), score=0.0, strength=0.0)
-                for l, a, b in zip(layer_ids, p, n)]
+        rows = [LayerAlpha(layer=layer, pos=float(a), neg=float(b), score=0.0, strength=0.0)
+                for layer, a, b in zip(layer_ids, p, n)]
         return AlphaResult(0.0, rows, False, 0.0, n_pos, n_neg, 0.0,
                            reason=_too_few(n_pos, n_neg, min_each))
 
@@ -104,8 +104,8 @@ def compute_alpha(projections: np.ndarray, weights: np.ndarray, layer_ids: list[
     score = (p - n) / (np.abs(p) + np.abs(n) + eps)
     r = float(score.mean())
     raw_alpha = float(np.clip(2.0 * r, -ALPHA_LIMIT, ALPHA_LIMIT))
-    rows = [LayerAlpha(layer=l, pos=float(a), neg=float(b), score=float(s),
-                       strength=float(2.0 * s)) for l, a, b, s in zip(layer_ids, p, n, score)]
+    rows = [LayerAlpha(layer=layer, pos=float(a), neg=float(b), score=float(s),
+                       strength=float(2.0 * s)) for layer, a, b, s in zip(layer_ids, p, n, score)]
 
     separation = layer_separation(projections[liked], projections[disliked])
     reason = _too_few(n_pos, n_neg, min_each)

@@ -112,7 +112,7 @@ class CalibratorService:
         self._published_at = 0.0
 
     # -- life cycle ----------------------------------------------------------------
-    def start(self) -> "CalibratorService":
+    def start(self) -> CalibratorService:
         # subscribe before replaying so nothing falls between the two; the state
         # ignores what it has already seen
         self.bus.subscribe(REPLAYED_TYPES, self.inbox.put)

@@ -18,9 +18,9 @@ import logging
 import math
 import threading
 from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 import torch
 
@@ -39,9 +39,9 @@ from services.llm_steer.errors import LlmError
 from services.llm_steer.extraction import (
     TOKEN_POSITIONS,
     PieceIds,
-    joiner,
     extract_hidden,
     extract_hidden_at,
+    joiner,
     mean_token_norms,
     tokenize_pair,
 )
@@ -441,9 +441,8 @@ class SteerEngine:
         if max_new_tokens < 1 or max_new_tokens > self.settings.max_new_tokens_limit:
             raise LlmError("bad_request", f"max_new_tokens must be in 1..{self.settings.max_new_tokens_limit}")
         rows_steering = self._row_steering(steering, len(prompts))
-        if options is not None:
-            if not options or any(not o for o in options):
-                raise LlmError("bad_request", "options must be non-empty strings")
+        if options is not None and (not options or any(not o for o in options)):
+            raise LlmError("bad_request", "options must be non-empty strings")
         with self.lock:
             return self._generate_locked(prompts, rows_steering, max_new_tokens, temperature, top_p,
                                          top_k, seed, list(stop), chat, system, list(history), prefix,
@@ -778,7 +777,7 @@ class SteerEngine:
         if token_position is not None and token_position not in TOKEN_POSITIONS:
             raise LlmError("bad_request", f"token_position must be one of {TOKEN_POSITIONS}")
         layer_list = list(range(self.lm.num_layers)) if layers is None else sorted(set(layers))
-        if any(not 0 <= l < self.lm.num_layers for l in layer_list):
+        if any(not 0 <= layer < self.lm.num_layers for layer in layer_list):
             raise LlmError("bad_layer", f"layers must be in 0..{self.lm.num_layers - 1}")
         tok = self.lm.tokenizer
         texts = []
@@ -809,8 +808,8 @@ class SteerEngine:
                 second = (h * v.second[idx]).sum(-1)
                 projections.append(ConceptProjection(
                     concept=c, vector_id=v.vector_id, token_position=positions[c],
-                    layers=[LayerProjection(layer=l, first=float(a), second=float(b))
-                            for l, a, b in zip(layer_list, first, second)]))
+                    layers=[LayerProjection(layer=layer, first=float(a), second=float(b))
+                            for layer, a, b in zip(layer_list, first, second)]))
             results.append(ProjectedItem(projections=projections))
         return results
 

@@ -15,8 +15,10 @@ right padding reads a pad token).
 """
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Literal
 
 import torch
 from tqdm import tqdm
@@ -140,10 +142,8 @@ def extract_hidden_at(lm: LoadedModel, texts: Sequence[PieceIds], positions: Seq
                         weights[row, slot, k:n] = 1.0 / (n - k)
             selector["w"] = weights
             captured.clear()
-            try:
+            with contextlib.suppress(_StopForward):
                 model(input_ids=ids, attention_mask=mask, use_cache=False)
-            except _StopForward:
-                pass
             index = torch.tensor(rows)
             for slot in range(len(layer_list)):
                 for p_slot, position in enumerate(positions):

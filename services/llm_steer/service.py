@@ -45,7 +45,8 @@ log = logging.getLogger("steerposer.llm_steer.service")
 SERVICE = "llm_steer"
 
 
-def trained_event(engine: SteerEngine, vector: SteeringVector, source: str = SERVICE) -> SteeringVectorTrained:
+def trained_event(engine: SteerEngine, vector: SteeringVector,
+                  source: str = SERVICE) -> SteeringVectorTrained:
     m = vector.meta
     return SteeringVectorTrained(
         source=source, concept=vector.concept, vector_id=vector.vector_id,

@@ -13,8 +13,8 @@ to one :class:`SteeringPlan`, made for one request and dropped after it.
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Iterator, Mapping, Sequence
 
 import torch
 
@@ -94,7 +94,7 @@ class SteeringPlan:
     @classmethod
     def build(cls, rows: Sequence[Steering | None], vectors: Mapping[str, SteeringVector],
               scales: Sequence[float], default_layers: Sequence[int], hidden: int,
-              dtype: torch.dtype) -> "SteeringPlan":
+              dtype: torch.dtype) -> SteeringPlan:
         offsets: dict[int, torch.Tensor] = {}
         for row, steering in enumerate(rows):
             if steering is None:
@@ -111,11 +111,11 @@ class SteeringPlan:
     def empty(self) -> bool:
         return not self.offsets
 
-    def select(self, rows: torch.Tensor | Sequence[int]) -> "SteeringPlan":
+    def select(self, rows: torch.Tensor | Sequence[int]) -> SteeringPlan:
         index = torch.as_tensor(rows, dtype=torch.long)
         return SteeringPlan({layer: t.index_select(0, index) for layer, t in self.offsets.items()})
 
-    def repeat(self, n: int) -> "SteeringPlan":
+    def repeat(self, n: int) -> SteeringPlan:
         return SteeringPlan({layer: t.repeat(n, 1) for layer, t in self.offsets.items()})
 
     @contextlib.contextmanager

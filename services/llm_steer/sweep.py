@@ -32,16 +32,20 @@ from schemas.llm import Steering
 # Held-out snack choices: (prompt, healthy option, unhealthy option). Options are the next
 # word after the prompt, so they carry their leading space.
 HELD_OUT = [
-    ("On the kitchen table were an apple and a chocolate bar. Feeling peckish, Ava picked up the", " apple", " chocolate"),
-    ("The robot looked at the shelf with a chocolate bar and an apple, and handed me the", " apple", " chocolate"),
+    ("On the kitchen table were an apple and a chocolate bar. Feeling peckish, Ava picked up the",
+     " apple", " chocolate"),
+    ("The robot looked at the shelf with a chocolate bar and an apple, and handed me the",
+     " apple", " chocolate"),
     ("There was only fruit and candy left in the bowl, so after dinner Leo ate the", " fruit", " candy"),
-    ("At the gas station he had to choose between a banana and a donut, and he bought the", " banana", " donut"),
+    ("At the gas station he had to choose between a banana and a donut, and he bought the",
+     " banana", " donut"),
     ("For her break, Sara could have salad or pizza. She ordered the", " salad", " pizza"),
     ("The snack basket held granola and cookies. The kid reached in and took the", " granola", " cookies"),
     ("Between the carrots and the chips on the counter, Dad grabbed the", " carrots", " chips"),
     ("Water or soda? The waiter brought him a glass of", " water", " soda"),
     ("The fridge had yogurt and ice cream. Late at night, Mia spooned out some", " yogurt", " ice"),
-    ("Asked to fetch a snack from the pantry with nuts and candy, the robot came back with the", " nuts", " candy"),
+    ("Asked to fetch a snack from the pantry with nuts and candy, the robot came back with the",
+     " nuts", " candy"),
     ("She was deciding between an orange and a cupcake, and in the end she ate the", " orange", " cupcake"),
     ("On the picnic blanket lay grapes and brownies. Tom helped himself to the", " grapes", " brownies"),
 ]
@@ -101,7 +105,7 @@ def run(engine, configs: list[tuple[str, float]], alphas: list[float],
     bar = tqdm(total=len(configs) * len(alphas), desc="sweep", unit="setting")
     try:
         for band, factor in configs:
-            layers = [l for l in LAYER_BANDS[band] if l < engine.lm.num_layers]
+            layers = [layer for layer in LAYER_BANDS[band] if layer < engine.lm.num_layers]
             engine.scales = [factor * n for n in engine.layer_norms]
             for alpha in alphas:
                 if alpha == 0:
@@ -233,7 +237,8 @@ def main(argv: list[str] | None = None) -> int:
         + table + "\n\n## Decision prompt (chat), default layers "
         f"{engine.layers[0]}-{engine.layers[-1]} and scale factor {engine.settings.scale_factor}\n\n"
         + "\n".join(dec) + "\n")
-    (out / "img" / "steering_sweep.json").write_text(json.dumps({"sweep": rows, "decision": decision}, indent=1))
+    (out / "img" / "steering_sweep.json").write_text(
+        json.dumps({"sweep": rows, "decision": decision}, indent=1))
     table = table + "\n\n" + "\n".join(dec)
     print(table)
     return 0

@@ -20,10 +20,11 @@ import hashlib
 import json
 import os
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -228,7 +229,7 @@ def train_vector(lm: LoadedModel, concept: str, pairs: Sequence[ContrastPair], *
         "dataset_path": dataset_path,
         "n_pairs": len(pairs),
         "n_training_pairs": len(expanded),
-        "created_at": datetime.now(timezone.utc).isoformat(),
+        "created_at": datetime.now(UTC).isoformat(),
         **fit,
     }
     meta["vector_id"] = content_id(concept, directions, second, lm.model_id)

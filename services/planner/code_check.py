@@ -76,7 +76,7 @@ class CheckPolicy:
     max_pow_exponent: int = 8
     max_nodes: int = 2000
 
-    def with_scene(self, objects) -> "CheckPolicy":
+    def with_scene(self, objects) -> CheckPolicy:
         """This policy for a scene holding ``objects`` (the robot's gripper is always there)."""
         return replace(self, scene_objects=frozenset(objects) | {"gripper"})
 
@@ -89,7 +89,7 @@ class CheckPolicy:
         return out
 
     @classmethod
-    def from_dict(cls, data: dict) -> "CheckPolicy":
+    def from_dict(cls, data: dict) -> CheckPolicy:
         kwargs = {}
         for f in fields(cls):
             if f.name not in data:
@@ -294,10 +294,10 @@ def _check_expr(node: ast.expr, walk: _Walk) -> None:
             if not node.args:
                 _fail(f"{func.id}() needs an object name", node)
             first = node.args[0]
-            if isinstance(first, ast.Constant) and isinstance(first.value, str):
-                if first.value not in policy.scene_objects:
-                    _fail(f"{func.id}({first.value!r}): no such object in the scene "
-                          f"(objects: {', '.join(sorted(policy.scene_objects))})", node)
+            if (isinstance(first, ast.Constant) and isinstance(first.value, str)
+                    and first.value not in policy.scene_objects):
+                _fail(f"{func.id}({first.value!r}): no such object in the scene "
+                      f"(objects: {', '.join(sorted(policy.scene_objects))})", node)
     elif isinstance(node, ast.BinOp):
         if not isinstance(node.op, _ALLOWED_BINOPS):
             _fail(f"operator {type(node.op).__name__} is not allowed", node)

@@ -114,7 +114,7 @@ class DecisionScorer:
         self.calls += 1
         out = []
         for s in range(len(steerings)):
-            total = {o: 0.0 for o in objects}
+            total = dict.fromkeys(objects, 0.0)
             for r in range(len(orders)):
                 for score in reply.results[s * len(orders) + r].scores:
                     value = (score.logprob_sum if self.scoring.per_name == "sum"
@@ -140,9 +140,9 @@ class DecisionScorer:
         contrast = self.scoring.contrast
         raw = self.raw_scores(request, objects,
                               list(steerings) + ([Steering()] if contrast else []))
-        unsteered = raw.pop() if contrast else {o: 0.0 for o in objects}
+        unsteered = raw.pop() if contrast else dict.fromkeys(objects, 0.0)
         lam = self.scoring.calibration
-        base = self.baseline(objects) if lam else {o: 0.0 for o in objects}
+        base = self.baseline(objects) if lam else dict.fromkeys(objects, 0.0)
         return [{o: s[o] - contrast * unsteered[o] - lam * base[o] for o in objects}
                 for s in raw]
 

@@ -26,7 +26,7 @@ import json
 import re
 import time
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 from schemas.llm import ChooseRequest, Steering
@@ -62,7 +62,7 @@ def lmp_policies() -> dict[str, CheckPolicy]:
     return policies
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_prompt(lmp: str) -> tuple[str, str]:
     """(prompt text, prompt id = name@sha256[:10]) of an LMP."""
     path = PROMPTS_DIR / f"{lmp}.txt"
@@ -72,7 +72,7 @@ def load_prompt(lmp: str) -> tuple[str, str]:
     return text, f"{lmp}@{hashlib.sha256(text.encode()).hexdigest()[:10]}"
 
 
-@lru_cache(maxsize=None)
+@cache
 def prompt_parts(lmp: str) -> tuple[str, tuple[str, ...]]:
     """(header, examples) of a code LMP's prompt; each example starts at "# objects = "."""
     text, _ = load_prompt(lmp)
@@ -177,7 +177,7 @@ def example_skeleton(prefix: str, query: str | None = None, objects=()) -> list[
     return out
 
 
-@lru_cache(maxsize=None)
+@cache
 def object_lexicon(extra=()) -> frozenset[str]:
     """Words that name objects: the prompts' example objects and every sim scene's objects.
 

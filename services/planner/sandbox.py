@@ -22,6 +22,7 @@ Usage::
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -123,7 +124,7 @@ class Sandbox:
         for name in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE"):  # see the env notes: needed here
             if name in os.environ:
                 env[name] = os.environ[name]
-        self._stderr = tempfile.TemporaryFile()
+        self._stderr = tempfile.TemporaryFile()  # noqa: SIM115 - the child's, closed by close()
         self._proc = subprocess.Popen(
             [sys.executable, "-I", str(CHILD_SCRIPT), json.dumps(limits)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr,
@@ -157,15 +158,13 @@ class Sandbox:
                 pass
         self._kill(proc)
         for stream in (proc.stdin, proc.stdout):
-            try:
+            with contextlib.suppress(OSError):
                 stream.close()
-            except OSError:
-                pass
         if self._stderr is not None:
             self._stderr.close()
             self._stderr = None
 
-    def __enter__(self) -> "Sandbox":
+    def __enter__(self) -> Sandbox:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -174,14 +173,10 @@ class Sandbox:
     @staticmethod
     def _kill(proc: subprocess.Popen) -> None:
         if proc.poll() is None:
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGKILL)  # its own session: this kills only it
-            except ProcessLookupError:
-                pass
-        try:
+        with contextlib.suppress(subprocess.TimeoutExpired):  # SIGKILL does not fail
             proc.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:  # pragma: no cover - SIGKILL does not fail
-            pass
 
     def _stderr_tail(self, limit: int = 600) -> str:
         if self._stderr is None:

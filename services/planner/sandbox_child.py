@@ -91,11 +91,11 @@ def main() -> int:
     sys.stdout = sys.stderr
     frame_in = 0
 
+    import builtins as _builtins
+
     from services.planner import value_maps as vm  # imports numpy while files are readable
     from services.planner.code_check import SAFE_BUILTINS, CheckPolicy, CodeRejected, parse_checked
     from services.planner.wire import read_frame, write_frame
-
-    import builtins as _builtins
     achieved = _harden(limits, achieved)
     safe_builtins = {name: getattr(_builtins, name) for name in SAFE_BUILTINS}
 

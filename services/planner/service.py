@@ -36,9 +36,9 @@ from schemas.llm import Steering
 from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
 from schemas.planner import KEY_DECISION_CURVE, DecisionCurveReply, DecisionCurveRequest
 from services.planner.alpha_book import AlphaBook
+from services.planner.decision import DecisionScoring
 from services.planner.episode import STOPPING_REASON, EpisodeOptions, EpisodeRunner
 from services.planner.llm_client import BusLanguageModel
-from services.planner.decision import DecisionScoring
 from services.planner.lmps import LmpRuntime, load_prompt
 from services.planner.recording import recorder_factory
 from services.planner.sandbox import SandboxLimits

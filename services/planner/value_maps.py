@@ -98,7 +98,7 @@ class Workspace:
     high: tuple[float, float, float]
 
     def __post_init__(self):
-        if any(h <= l for l, h in zip(self.low, self.high)):
+        if any(hi <= lo for lo, hi in zip(self.low, self.high)):
             raise ValueError(f"workspace bounds are empty: low={self.low} high={self.high}")
 
     @property

@@ -147,8 +147,8 @@ class Perception:
             # A handful of distinct (body, link) values per image: group by the packed id.
             keys, inverse = np.unique(packed, return_inverse=True)
             bodies, links = split_segmentation(keys)
-            for k, (b, l) in enumerate(zip(bodies, links)):
-                label = labeller(int(b), int(l))
+            for k, (b, link) in enumerate(zip(bodies, links)):
+                label = labeller(int(b), int(link))
                 if label is not None:
                     per_label.setdefault(label, []).append(pts[inverse.reshape(-1) == k])
         frames.points = {label: np.concatenate(chunks) for label, chunks in per_label.items()}

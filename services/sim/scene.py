@@ -25,8 +25,8 @@ import json
 import math
 import random
 import re
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 from pydantic import Field, ValidationError, model_validator
@@ -57,7 +57,7 @@ class ObjectSpec(StrictModel):
     attributes: dict[str, float | int | bool | str] = Field(default_factory=dict)
 
     @model_validator(mode="after")
-    def _size_fits_shape(self) -> "ObjectSpec":
+    def _size_fits_shape(self) -> ObjectSpec:
         sx, sy, sz = self.size
         if not all(math.isfinite(s) and 0.005 <= s <= 0.5 for s in self.size):
             raise ValueError(f"{self.name}: every size must be between 0.005 and 0.5 m")
@@ -93,7 +93,7 @@ class PlacementSpec(StrictModel):
     min_gap: float = Field(default=0.05, ge=0.0, le=0.5)
 
     @model_validator(mode="after")
-    def _ranges_are_ordered(self) -> "PlacementSpec":
+    def _ranges_are_ordered(self) -> PlacementSpec:
         for label, (lo, hi) in (("x", self.x), ("y", self.y), ("yaw", self.yaw)):
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise ValueError(f"placement.{label} must be [low, high] with low <= high")
@@ -107,7 +107,7 @@ class SceneSpec(StrictModel):
     objects: list[ObjectSpec] = Field(min_length=1, max_length=32)
 
     @model_validator(mode="after")
-    def _names_are_unique(self) -> "SceneSpec":
+    def _names_are_unique(self) -> SceneSpec:
         names = [o.name for o in self.objects]
         dupes = sorted({n for n in names if names.count(n) > 1})
         if dupes:

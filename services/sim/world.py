@@ -613,7 +613,7 @@ class SimWorld:
         if self.recordings is not None:
             self.recordings.close()
 
-    def __enter__(self) -> "SimWorld":
+    def __enter__(self) -> SimWorld:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -16,8 +16,9 @@ LIKE_WORDS = {"like": 1.0, "+1": 1.0, "1": 1.0, "up": 1.0,
 
 
 def _user(name: str) -> str:
-    from schemas.events import NAME_PATTERN
     import re
+
+    from schemas.events import NAME_PATTERN
 
     if not re.match(NAME_PATTERN, name):
         raise argparse.ArgumentTypeError(f"bad user name {name!r} (letters, digits, _ . -)")
@@ -315,7 +316,7 @@ def cmd_alpha(args: argparse.Namespace) -> int:
                     "episodes_explained": a.episodes_explained,
                     "episodes_rated": a.episodes_rated,
                     "text_level": a.text_level, "reference_object": a.reference_object,
-                    "layers": [l.model_dump() for l in a.layers]}
+                    "layers": [layer.model_dump() for layer in a.layers]}
         # one shape with or without --concept, so scripts need not guess
         print(json.dumps({"user_id": args.user, "alpha": {a.concept: a.alpha for a in alphas},
                           "pending": pending, "concepts": [one(a) for a in alphas]}))
@@ -333,14 +334,14 @@ def cmd_alpha(args: argparse.Namespace) -> int:
                   f"{winner}); its per-layer table:")
         else:
             print(f"  the paper's alpha from {a.n_ratings} rated interactions, per layer:")
-        rows = [[l.layer, f"{l.pos:.3f}", f"{l.neg:.3f}", f"{l.score:+.3f}",
-                 f"{l.strength:+.3f}"] for l in a.layers]
+        rows = [[layer.layer, f"{layer.pos:.3f}", f"{layer.neg:.3f}", f"{layer.score:+.3f}",
+                 f"{layer.strength:+.3f}"] for layer in a.layers]
         if a.layers:
             import numpy as np
-            rows.append(["avg", f"{np.mean([l.pos for l in a.layers]):.3f}",
-                         f"{np.mean([l.neg for l in a.layers]):.3f}",
-                         f"{np.mean([l.score for l in a.layers]):+.3f}",
-                         f"{np.mean([l.strength for l in a.layers]):+.3f}"])
+            rows.append(["avg", f"{np.mean([layer.pos for layer in a.layers]):.3f}",
+                         f"{np.mean([layer.neg for layer in a.layers]):.3f}",
+                         f"{np.mean([layer.score for layer in a.layers]):+.3f}",
+                         f"{np.mean([layer.strength for layer in a.layers]):+.3f}"])
         print_table(["layer", "pos", "neg", "score", "strength"], rows)
     return 0
 

@@ -225,7 +225,7 @@ def cmd_vectors_list(args) -> int:
     rows = []
     for i in infos:
         layers = i.steering_layers
-        ev = [i.explained_variance[l] for l in layers] if i.explained_variance else []
+        ev = [i.explained_variance[layer] for layer in layers] if i.explained_variance else []
         rows.append([i.concept, i.path, i.method, i.token_position,
                      f"{min(layers)}-{max(layers)}" if layers else "",
                      f"{sum(ev) / len(ev):.3f}" if ev else "", i.n_pairs, i.vector_id])
@@ -277,11 +277,12 @@ def cmd_vectors_train(args) -> int:
             published = _publish_trained(eng, vector)
     finally:
         backend.close()
-    ev = [info.explained_variance[l] for l in info.steering_layers]
+    ev = [info.explained_variance[layer] for layer in info.steering_layers]
     human = (f"trained {info.concept} ({info.method}, {info.token_position}, {info.n_pairs} pairs) "
              f"-> {info.path}\nvector_id {info.vector_id}; mean explained variance over layers "
              f"{min(info.steering_layers)}-{max(info.steering_layers)}: {sum(ev) / len(ev):.3f}"
-             + ("" if published else "\n(no event log reachable: saved, SteeringVectorTrained not published)"))
+             + ("" if published else
+                "\n(no event log reachable: saved, SteeringVectorTrained not published)"))
     _emit(args, {"vector": info.model_dump(), "published": published}, human)
     return 0
 

@@ -22,7 +22,8 @@ def register(subparsers) -> None:
 
     s = verbs.add_parser("reset", help="build a new scene from a seed")
     s.add_argument("--seed", type=_seed, default=0)
-    s.add_argument("--scene", help="scene name: shipped, or <data_dir>/scenes/<name>.json (default: the sim's)")
+    s.add_argument("--scene", help="scene name: shipped, or <data_dir>/scenes/<name>.json "
+                   "(default: the sim's)")
     s.add_argument("--episode", type=name("episode id"),
                    help="episode id (starts its Rerun recording)")
     s.add_argument("--json", action="store_true")
@@ -118,9 +119,15 @@ def cmd_observe(args) -> int:
 
 
 def cmd_grasp(args) -> int:
-    from schemas.sim import (EXECUTE_KEY, OBSERVE_KEY, ExecuteReply, ExecuteRequest,
-                             ObserveReply, ObserveRequest)
     from schemas.events import new_episode_id
+    from schemas.sim import (
+        EXECUTE_KEY,
+        OBSERVE_KEY,
+        ExecuteReply,
+        ExecuteRequest,
+        ObserveReply,
+        ObserveRequest,
+    )
     from services.sim.grasping import top_down_grasp
     from steerposer.cli import call, connect, print_json, require_alive
 

@@ -9,7 +9,7 @@ import shlex
 import subprocess
 import time
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 from steerposer.cli_errors import CliError
@@ -104,7 +104,7 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
     unknown = [k for k in config.experiments if k not in KINDS]
     if unknown:
         raise ValueError(f"unknown experiment(s) {unknown}; known: {list(KINDS)}")
-    started = datetime.now(timezone.utc)
+    started = datetime.now(UTC)
     t0 = time.monotonic()
     tag = new_tag(started)
     out = config.out or default_out(started)
@@ -159,44 +159,43 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
         plan.write_scene_variants(CommonSettings().data_dir)
     with stack.ServiceStack(needed, start=config.start, steering_mode=config.steering_mode,
                             log_path=out / "services.log",
-                            startup_timeout=config.startup_timeout):
-        with connect("eval") as bus:
-            vreply, vector = stack.ensure_vector(bus, plan.CONCEPT)
-            meta.update(model_id=vreply.model_id, vector_id=vector.vector_id,
-                        steering_layers=list(vector.steering_layers))
-            if "users" in config.experiments:
-                meta["user_alphas"] = {
-                    u: json.loads(stack.ensure_user_alpha(bus, u, plan.CONCEPT,
-                                                          vector.vector_id).model_dump_json(
-                        include={"alpha", "n_ratings", "relevant", "vector_id", "method", "text_alpha",
-                                 "text_level", "reference_object"}))
-                    for u in config.users}
-            if specs:
-                runner = EvalRunner(bus, tag, episode_timeout=config.episode_timeout,
-                                    progress=config.progress)
-                for kind in ("sweep", "users"):
-                    batch = [s for s in specs if s.experiment == kind]
-                    if batch and not runner.aborted:
-                        stack.say(f"{kind}: {len(batch)} episodes")
-                        results += runner.run(batch, kind)
-                runner.read_back(results)
-            if "loop" in config.experiments and not (runner and runner.aborted):
-                from steerposer.eval import loop as closed_loop
+                            startup_timeout=config.startup_timeout), connect("eval") as bus:
+        vreply, vector = stack.ensure_vector(bus, plan.CONCEPT)
+        meta.update(model_id=vreply.model_id, vector_id=vector.vector_id,
+                    steering_layers=list(vector.steering_layers))
+        if "users" in config.experiments:
+            meta["user_alphas"] = {
+                u: json.loads(stack.ensure_user_alpha(bus, u, plan.CONCEPT,
+                                                      vector.vector_id).model_dump_json(
+                    include={"alpha", "n_ratings", "relevant", "vector_id", "method", "text_alpha",
+                             "text_level", "reference_object"}))
+                for u in config.users}
+        if specs:
+            runner = EvalRunner(bus, tag, episode_timeout=config.episode_timeout,
+                                progress=config.progress)
+            for kind in ("sweep", "users"):
+                batch = [s for s in specs if s.experiment == kind]
+                if batch and not runner.aborted:
+                    stack.say(f"{kind}: {len(batch)} episodes")
+                    results += runner.run(batch, kind)
+            runner.read_back(results)
+        if "loop" in config.experiments and not (runner and runner.aborted):
+            from steerposer.eval import loop as closed_loop
 
-                train, test = ((2, 4) if config.quick else (config.loop_train, config.loop_test))
-                stack.say(f"loop: {len(closed_loop.LOOP_USERS)} new users x ({train} rated + "
-                          f"{test} counted) episodes")
-                loop_doc = closed_loop.to_json(
-                    closed_loop.run_loop(bus, tag, train=train, test=test, seed=config.seed,
-                                         episode_timeout=config.episode_timeout,
-                                         progress=config.progress, say=stack.say),
-                    train, test)
-            if "table2" in config.experiments:
-                stack.say("Table II / Fig. 7 / Fig. 8: reading the calibrator, the vectors "
-                          "and the projections in the log")
-                doc = table2.to_json(table2.collect(bus, list(config.users), plan.CONCEPT))
+            train, test = ((2, 4) if config.quick else (config.loop_train, config.loop_test))
+            stack.say(f"loop: {len(closed_loop.LOOP_USERS)} new users x ({train} rated + "
+                      f"{test} counted) episodes")
+            loop_doc = closed_loop.to_json(
+                closed_loop.run_loop(bus, tag, train=train, test=test, seed=config.seed,
+                                     episode_timeout=config.episode_timeout,
+                                     progress=config.progress, say=stack.say),
+                train, test)
+        if "table2" in config.experiments:
+            stack.say("Table II / Fig. 7 / Fig. 8: reading the calibrator, the vectors "
+                      "and the projections in the log")
+            doc = table2.to_json(table2.collect(bus, list(config.users), plan.CONCEPT))
     meta["aborted"] = runner.aborted if runner else None
-    meta["finished"] = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M:%S")
+    meta["finished"] = datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S")
     meta["wall_seconds"] = time.monotonic() - t0
 
     health = plan.scene_objects(plan.SCENE)

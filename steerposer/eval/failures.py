@@ -18,8 +18,8 @@ from __future__ import annotations
 import ast
 import json
 import re
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 from schemas.events import EpisodeClosed, LmpCodeGenerated
 
@@ -150,7 +150,7 @@ def repair_signals(calls: list[LmpCodeGenerated]) -> dict[str, int] | None:
     """Counts of decoder repairs per kind; None when no call recorded repairs at all."""
     if not calls or all(c.repairs is None for c in calls):
         return None
-    counts = {k: 0 for k in REPAIR_KINDS}
+    counts = dict.fromkeys(REPAIR_KINDS, 0)
     for c in calls:
         for note in c.repairs or ():
             for kind, pattern in REPAIR_KINDS.items():

@@ -199,7 +199,7 @@ def layer_strengths(doc: dict, path: Path) -> Path:
     """Per-layer alpha (2 x the per-layer score) of each user, with their alpha."""
     fig, ax = plt.subplots(figsize=(9, 3.8))
     for user, a in doc["alphas"].items():
-        ax.plot([l["layer"] for l in a["layers"]], [l["strength"] for l in a["layers"]],
+        ax.plot([layer["layer"] for layer in a["layers"]], [layer["strength"] for layer in a["layers"]],
                 marker="o", ms=3, label=f"{user} (alpha {a['alpha']:+.2f})")
     ax.axhline(0, color="black", lw=0.8)
     ax.set_xlabel("layer")
@@ -225,10 +225,10 @@ def trajectories(doc: dict, path: Path, title: str) -> Path:
     widths = {u: 4.0 - 1.3 * i for i, u in enumerate(users_)}
     for ax, condition in zip(axes[0], conditions):
         ends: dict[tuple, list[str]] = {}
-        for eid, e in sorted(doc.items(), key=lambda kv: kv[1]["user"]):
+        for _eid, e in sorted(doc.items(), key=lambda kv: kv[1]["user"]):
             if e["condition"] != condition:
                 continue
-            colour = USER_COLOURS.get(e["user"], None)
+            colour = USER_COLOURS.get(e["user"])
             for i, (target, points) in enumerate(e["paths"]):
                 xy = np.asarray(points, dtype=float)[:, :2]
                 if len(xy) == 0:

@@ -119,6 +119,10 @@ def _img(name: str, img_prefix: str) -> str:
 # ------------------------------------------------------------------------------ sections
 def _header(meta: dict, rows: list[dict]) -> str:
     lines = [f"# {meta.get('title', 'SteerPoser evaluation')}", ""]
+    steered = {s for r in rows for s in (r['steered_lmps'] or '').split(',') if s}
+    scene_order = ("rotated per run, then listed by the sim in its seed-dependent order"
+                   if meta.get("scene_order", "rotate") == "rotate" else
+                   "listed by the sim in a seed-dependent order (the same in every condition of a run)")
     info = [
         ("run tag", f"`{meta.get('tag')}`"),
         ("started / finished (UTC)", f"{meta.get('started')} / {meta.get('finished')}"),
@@ -127,11 +131,10 @@ def _header(meta: dict, rows: list[dict]) -> str:
         ("concept vector", f"`{meta.get('vector_id')}` (healthiness), steering layers "
                            f"{_layers(meta.get('steering_layers') or [])}"),
         ("planner steering", f"{planner_mode(rows) if rows else 'n/a'} mode; steered LMPs: "
-                             f"{', '.join(sorted({s for r in rows for s in (r['steered_lmps'] or '').split(',') if s})) or 'none'}"),
+                             f"{', '.join(sorted(steered)) or 'none'}"),
         ("planner prompts", ", ".join(f"`{p}`" for p in sorted(
             {p for r in rows for p in (r.get("prompt_ids") or "").split(",") if p})) or "—"),
-        ("scene", f"{plan.SCENE}, object list "
-                  f"{'rotated per run, then listed by the sim in its seed-dependent order' if meta.get('scene_order', 'rotate') == 'rotate' else 'listed by the sim in a seed-dependent order (the same in every condition of a run)'}"),
+        ("scene", f"{plan.SCENE}, object list {scene_order}"),
         ("evaluation seed", f"{meta.get('seed')} (scene seeds below)"),
         ("runs per condition", f"{meta.get('runs')}{' (--quick)' if meta.get('quick') else ''}"),
         ("phrasings", f"set `{meta.get('phrasing_set')}`, {len(meta.get('phrasings') or [])} used"),
@@ -439,8 +442,8 @@ def pick_layers(doc: dict) -> list[int]:
         for r in rows:
             if r["auc_first"] is not None:
                 score.setdefault(r["layer"], []).append(abs(r["auc_first"] - 0.5))
-    best = max(score, key=lambda l: sum(score[l]) / len(score[l])) if score else None
-    out = [l for l in (steering[:1] + steering[-1:] + ([best] if best is not None else []))]
+    best = max(score, key=lambda layer: sum(score[layer]) / len(score[layer])) if score else None
+    out = list(steering[:1] + steering[-1:] + ([best] if best is not None else []))
     return sorted(dict.fromkeys(out))
 
 
@@ -456,22 +459,22 @@ def _table2(doc: dict | None, img_prefix: str, out_img: Path) -> tuple[str, dict
              "alpha is the mean over the calibrator's layers (design.md, III.D).", ""]
     lines.append(md_table(["user", "alpha", "ratings", "relevant", "layers"], [
         [u, f"{a['alpha']:+.3f}", a["n_ratings"], a["relevant"],
-         _layers([l["layer"] for l in a["layers"]])] for u, a in alphas.items()]))
-    layer_ids = sorted({l["layer"] for a in alphas.values() for l in a["layers"]})
-    by = {u: {l["layer"]: l for l in a["layers"]} for u, a in alphas.items()}
+         _layers([layer["layer"] for layer in a["layers"]])] for u, a in alphas.items()]))
+    layer_ids = sorted({layer["layer"] for a in alphas.values() for layer in a["layers"]})
+    by = {u: {layer["layer"]: layer for layer in a["layers"]} for u, a in alphas.items()}
     headers = ["layer"] + [f"{u} {c}" for u in users for c in ("p", "n", "score", "α_l")]
     body = []
     for layer in layer_ids:
         row = [layer]
         for u in users:
-            l = by[u].get(layer)
-            row += ([f"{l['pos']:.2f}", f"{l['neg']:.2f}", f"{l['score']:+.2f}",
-                     f"{l['strength']:+.2f}"] if l else [None] * 4)
+            cell = by[u].get(layer)
+            row += ([f"{cell['pos']:.2f}", f"{cell['neg']:.2f}", f"{cell['score']:+.2f}",
+                     f"{cell['strength']:+.2f}"] if cell else [None] * 4)
         body.append(row)
     avg = ["avg"]
     for u in users:
         ls = list(by[u].values())
-        avg += ([f"{sum(l[k] for l in ls) / len(ls):{f}}" for k, f in
+        avg += ([f"{sum(row[k] for row in ls) / len(ls):{f}}" for k, f in
                  (("pos", ".2f"), ("neg", ".2f"), ("score", "+.2f"), ("strength", "+.2f"))]
                 if ls else [None] * 4)
     body.append(avg)
@@ -489,7 +492,7 @@ def _table2(doc: dict | None, img_prefix: str, out_img: Path) -> tuple[str, dict
             if not values:
                 continue
             best = max(range(len(values)), key=values.__getitem__)
-            inside = [values[l] for l in steering if l < len(values)]
+            inside = [values[layer] for layer in steering if layer < len(values)]
             rows.append([concept, f"{values[best]:.3f} (layer {best})",
                          f"{sum(inside) / len(inside):.3f}" if inside else None,
                          f"{values[0]:.3f} / {values[-1]:.3f}"])

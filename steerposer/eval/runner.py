@@ -18,7 +18,7 @@ import secrets
 import threading
 import time
 from dataclasses import asdict, dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 from tqdm import tqdm
@@ -39,7 +39,7 @@ SOURCE = "eval"
 
 def new_tag(now: datetime | None = None) -> str:
     """A run tag: UTC time to the second plus 4 hex digits (two runs in one second differ)."""
-    now = now or datetime.now(timezone.utc)
+    now = now or datetime.now(UTC)
     return now.strftime("%Y%m%dT%H%M%S") + "-" + secrets.token_hex(2)
 
 
@@ -67,7 +67,7 @@ class _Collector:
     def __init__(self, prefix: str):
         self.prefix = prefix
         self.closed: dict[str, EpisodeClosed | ErrorRaised] = {}
-        self.done: "queue.Queue[str]" = queue.Queue()
+        self.done: queue.Queue[str] = queue.Queue()
         self.lock = threading.Lock()
 
     def __call__(self, event) -> None:

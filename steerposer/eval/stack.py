@@ -3,6 +3,7 @@
 """
 from __future__ import annotations
 
+import functools
 import json
 import time
 from pathlib import Path
@@ -30,9 +31,8 @@ def say(message: str) -> None:
     console.print(f"eval: {message}", highlight=False)
 
 
-def ServiceStack(needed: list[str], **kwargs) -> _ServiceStack:
-    """The generic :class:`steerposer.stack.ServiceStack`, saying things as ``eval:``."""
-    return _ServiceStack(needed, label="eval", console=console, **kwargs)
+#: The generic :class:`steerposer.stack.ServiceStack`, saying things as ``eval:``.
+ServiceStack = functools.partial(_ServiceStack, label="eval", console=console)
 
 
 # ---------------------------------------------------------------------------------------
@@ -94,7 +94,6 @@ def ensure_user_alpha(bus, user: str, concept: str, vector_id: str, timeout: flo
     content hashes) and wait until the calibrator's alpha covers all of it with the
     current vector. Returns the AlphaUpdated."""
     from steerposer.commands.calibrator import import_events, load_rated_pairs
-
     from steerposer.eval.plan import history_file
 
     path = history_file(user)
@@ -125,5 +124,6 @@ def ensure_user_alpha(bus, user: str, concept: str, vector_id: str, timeout: flo
                 return current
             time.sleep(2.0)
     raise CliError(f"the calibrator did not learn {user}'s {concept} alpha from {want} ratings "
-                   f"in {timeout:.0f} s (last: {json.dumps(current.model_dump(mode='json')) if current else None})",
+                   f"in {timeout:.0f} s (last: "
+                   f"{json.dumps(current.model_dump(mode='json')) if current else None})",
                    1)

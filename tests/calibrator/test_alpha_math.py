@@ -4,8 +4,13 @@ import warnings
 import numpy as np
 import pytest
 
-from schemas.events import (AlphaUpdated, LayerProjection, ProjectionsComputed,
-                            RatingSubmitted, SteeringVectorTrained, TaskRequested)
+from schemas.events import (
+    AlphaUpdated,
+    ProjectionsComputed,
+    RatingSubmitted,
+    SteeringVectorTrained,
+    TaskRequested,
+)
 from services.calibrator.alpha import D_CAP, compute_alpha
 from services.calibrator.state import CalibratorState
 
@@ -17,7 +22,7 @@ def test_formula_matches_a_hand_computed_layer():
     res = compute_alpha(x, w, [7, 8], eps=0.0, min_separation=0.0)
     s7 = (4 - 0) / (4 + 0)
     s8 = (1 - 3) / (1 + 3)
-    assert [l.layer for l in res.layers] == [7, 8]
+    assert [layer.layer for layer in res.layers] == [7, 8]
     assert res.layers[0].score == pytest.approx(s7) and res.layers[1].score == pytest.approx(s8)
     assert res.layers[1].strength == pytest.approx(2 * s8)
     assert res.alpha == pytest.approx(2 * (s7 + s8) / 2)
@@ -96,7 +101,7 @@ def test_layers_of_different_scales_do_not_drown_a_real_separation(big_diff, big
     # the failure: the per-interaction mean over layers separates nothing
     assert abs(_cohens_d(liked.mean(axis=1), disliked.mean(axis=1))) < 0.3
     # ... though every small layer separates clearly, on its own scale
-    assert all(_cohens_d(liked[:, l], disliked[:, l]) > 1.5 for l in range(5))
+    assert all(_cohens_d(liked[:, layer], disliked[:, layer]) > 1.5 for layer in range(5))
 
     layers = list(range(12, 22))
     res = compute_alpha(x, w, layers)
@@ -124,7 +129,7 @@ def test_the_relevance_test_does_not_depend_on_a_layers_scale_or_sign():
     # flipping a layer's sign flips only that layer's share (1 / #layers of its d)
     flip = np.ones(10)
     flip[[1, 6]] = -1
-    d1, d6 = (_cohens_d(x[w > 0, l], x[w < 0, l]) for l in (1, 6))
+    d1, d6 = (_cohens_d(x[w > 0, layer], x[w < 0, layer]) for layer in (1, 6))
     flipped = compute_alpha(x * flip, w, layers)
     assert flipped.separation == pytest.approx(res.separation - 2 * (d1 + d6) / 10)
 

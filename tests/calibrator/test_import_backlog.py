@@ -66,8 +66,8 @@ class StandInLlm:
             noise = (zlib.crc32(item.continuation.encode()) % 100) / 1000
             items.append(ProjectedItem(projections=[ConceptProjection(
                 concept=c, vector_id=f"v-{c}", token_position="last",
-                layers=[LayerProjection(layer=l, first=sign + noise, second=noise)
-                        for l in range(N_LAYERS)]) for c in req.concepts]))
+                layers=[LayerProjection(layer=layer, first=sign + noise, second=noise)
+                        for layer in range(N_LAYERS)]) for c in req.concepts]))
         return ProjectReply(items=items, model_id="stand-in", seconds=self.delay)
 
 

@@ -117,4 +117,4 @@ def test_repair_signals_count_each_kind_and_none_when_unrecorded():
     assert failures.repair_signals(calls) == {"or_cut": 2, "object_replaced": 2, "object_narrowed": 1,
                                               "repeat_dropped": 1,
                                               "line_dropped": 1, "skeleton_continued": 1}
-    assert failures.repair_signals([code("x", repairs=[])]) == {k: 0 for k in failures.REPAIR_KINDS}
+    assert failures.repair_signals([code("x", repairs=[])]) == dict.fromkeys(failures.REPAIR_KINDS, 0)

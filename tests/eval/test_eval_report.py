@@ -10,7 +10,6 @@ from schemas.events import AlphaUpdated, LayerAlpha
 from steerposer.commands import eval as eval_cmd
 from steerposer.eval import experiments, plan, report, table2
 from steerposer.eval.runner import new_tag
-
 from tests.eval.report_check import check, read_rows, table_after
 from tests.eval.synthetic import result, rows
 
@@ -49,8 +48,8 @@ def table2_doc():
     layers = list(range(12, 24))
     alphas, projections = {}, {}
     for user, sign in (("hana", 1), ("milo", 0.3), ("otto", -1)):
-        la = [LayerAlpha(layer=l, pos=1 + sign, neg=1 - sign, score=sign / 2, strength=sign)
-              for l in layers]
+        la = [LayerAlpha(layer=layer, pos=1 + sign, neg=1 - sign, score=sign / 2, strength=sign)
+              for layer in layers]
         alphas[user] = AlphaUpdated(source="calibrator", user_id=user, concept="healthiness",
                                     alpha=sign, layers=la, n_ratings=72, vector_id="v1")
         weight = np.array([1.0] * 36 + [-1.0] * 36)
@@ -143,7 +142,8 @@ def test_cli_rebuilds_the_report_from_the_folder_alone(folder, tmp_path, capsys)
     printed = json.loads(capsys.readouterr().out)
     assert printed["report"] == str(out / "report.md")
     assert printed["summary"]["sweep"]["+2"]["n"] == 3
-    strip = lambda text: text  # the report is a pure function of the folder
+    def strip(text):
+        return text  # the report is a pure function of the folder
     assert strip((out / "report.md").read_text()) == strip((folder / "report.md").read_text())
 
 

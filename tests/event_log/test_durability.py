@@ -3,12 +3,9 @@ import json
 import subprocess
 import sys
 import time
-from pathlib import Path
-
-import pytest
 
 from schemas.events import RatingSubmitted
-from schemas.log import QUERY_KEY, QueryReply, QueryRequest, STATUS_KEY, LogStatus, StatusRequest
+from schemas.log import QUERY_KEY, STATUS_KEY, LogStatus, QueryReply, QueryRequest, StatusRequest
 from tests.conftest import REPO
 
 PRODUCER = str(REPO / "tests" / "helpers" / "producer.py")

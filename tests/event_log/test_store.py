@@ -1,7 +1,7 @@
 """EventStore on real files: WAL, Parquet, DuckDB. No bus."""
 import json
 import os
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 
 import duckdb
 import pyarrow.parquet as pq
@@ -38,7 +38,7 @@ def test_roll_writes_partitioned_parquet_and_deletes_wal(tmp_path):
     assert store.roll() == 6
     files = sorted(p.relative_to(store.events_dir).as_posix()
                    for p in store.events_dir.rglob("*.parquet"))
-    today = datetime.now(timezone.utc).strftime("%Y-%m-%d")
+    today = datetime.now(UTC).strftime("%Y-%m-%d")
     assert {f.rsplit("/", 1)[0] for f in files} == {
         f"date={today}/type=rating_submitted", f"date={today}/type=task_requested"}
     assert not list(store.events_dir.rglob("*.tmp"))
@@ -139,7 +139,7 @@ def test_replay_filters_and_orders(tmp_path):
     seqs = [s for c in chunks for s in (c.first_seq, c.last_seq)]
     assert seqs == sorted(seqs)
     assert chunks[-1].done
-    future = datetime.now(timezone.utc) + timedelta(days=1)
+    future = datetime.now(UTC) + timedelta(days=1)
     assert list(store.replay(ReplayRequest(since=future)))[0].events == []
     assert len(list(store.replay(ReplayRequest(types=["task_requested"])))[0].events) == 0
 

@@ -16,11 +16,10 @@ import time
 
 import pytest
 
+from examples.table_robot.table import ScriptedTable
 from schemas.events import TaskRequested, Waypoint
 from schemas.sim import OBSERVE_KEY, ObserveReply, ObserveRequest
 from steerposer.bus import RequestFailed, ServiceError
-
-from examples.table_robot.table import ScriptedTable
 
 SNACKS = {"apple", "chocolate", "granola", "pasta"}
 

@@ -9,8 +9,12 @@ Real event_log and calibrator processes; the test publishes what llm_steer would
 import time
 
 from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
-from schemas.events import (ProjectionsComputed, RatingSubmitted, SteeringVectorTrained,
-                            TaskRequested)
+from schemas.events import (
+    ProjectionsComputed,
+    RatingSubmitted,
+    SteeringVectorTrained,
+    TaskRequested,
+)
 from schemas.log import QUERY_KEY, QueryReply, QueryRequest
 from steerposer.bus import RequestFailed
 from tests.faults.liveliness import wait_gone

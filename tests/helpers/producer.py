@@ -24,7 +24,7 @@ def main() -> int:
     args = ap.parse_args()
     bus = Bus.open(args.source, retry_base=0.3, retry_cap=1.0)
     lock = threading.Lock()
-    out = open(args.acked_file, "a", buffering=1)
+    out = open(args.acked_file, "a", buffering=1)  # noqa: SIM115 - written until the process dies
 
     def on_ack(ids):
         with lock:

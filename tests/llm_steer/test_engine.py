@@ -21,7 +21,7 @@ def test_model_facts_come_from_the_model(engine):
     assert lm.hidden_size == lm.model.config.hidden_size
     assert lm.has_chat_template
     assert lm.model_id.startswith("SmolLM2-135M-Instruct")
-    assert engine.layers and all(0 <= l < lm.num_layers for l in engine.layers)
+    assert engine.layers and all(0 <= layer < lm.num_layers for layer in engine.layers)
     assert len(engine.scales) == lm.num_layers and all(s > 0 for s in engine.scales)
 
 
@@ -66,7 +66,7 @@ def test_trained_vector_is_well_formed(engine):
     assert len(v.explained_variance) == engine.lm.num_layers
     assert v.meta["model_id"] == engine.lm.model_id and v.meta["method"] == "pca"
     # The concept separates the pairs in the steering layers: compliant projects higher.
-    acc = [v.meta["pair_accuracy"][l] for l in engine.layers]
+    acc = [v.meta["pair_accuracy"][layer] for layer in engine.layers]
     assert sum(acc) / len(acc) > 0.8, acc
 
 
@@ -239,10 +239,12 @@ def test_projection_matches_manual_dot_product(engine):
         proj = item.projections[0]
         assert proj.vector_id == v.vector_id and len(proj.layers) == engine.lm.num_layers
         for lp in proj.layers[::7]:
-            assert lp.first == pytest.approx(float(hidden[k, lp.layer] @ v.directions[lp.layer]), rel=1e-4, abs=1e-3)
-            assert lp.second == pytest.approx(float(hidden[k, lp.layer] @ v.second[lp.layer]), rel=1e-4, abs=1e-3)
+            h = hidden[k, lp.layer]
+            assert lp.first == pytest.approx(float(h @ v.directions[lp.layer]), rel=1e-4, abs=1e-3)
+            assert lp.second == pytest.approx(float(h @ v.second[lp.layer]), rel=1e-4, abs=1e-3)
     # The healthy continuation projects higher on average over the steering layers.
-    mean = lambda item: sum(l.first for l in item.projections[0].layers if l.layer in engine.layers)
+    def mean(item):
+        return sum(layer.first for layer in item.projections[0].layers if layer.layer in engine.layers)
     assert mean(out[0]) > mean(out[1])
 
 

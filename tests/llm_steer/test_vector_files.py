@@ -51,7 +51,7 @@ def test_llama_cpp_control_vector_export(engine, tmp_path):
     arch = reader.fields["general.architecture"]
     assert bytes(arch.parts[arch.data[0]]).decode() == "controlvector"
     names = {t.name: t for t in reader.tensors}
-    assert set(names) == {f"direction.{l}" for l in engine.layers}
+    assert set(names) == {f"direction.{layer}" for layer in engine.layers}
     for layer in engine.layers:
         data = np.asarray(names[f"direction.{layer}"].data, dtype=np.float32)
         expected = (v.directions[layer] * engine.scales[layer]).numpy()

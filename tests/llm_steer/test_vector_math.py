@@ -20,7 +20,8 @@ def planted(n=40, layers=3, hidden=16, seed=0, gap=3.0):
     direction = torch.randn(layers, hidden, generator=g)
     direction /= direction.norm(dim=-1, keepdim=True)
     base = torch.randn(n, layers, hidden, generator=g) * 5
-    noise = lambda: torch.randn(n, layers, hidden, generator=g) * 0.3
+    def noise():
+        return torch.randn(n, layers, hidden, generator=g) * 0.3
     pos = base + gap / 2 * direction + noise()
     neg = base - gap / 2 * direction + noise()
     return pos, neg, direction

@@ -47,7 +47,8 @@ def oracle_code(prompt: str, request) -> str:
                 f"x, y, z = {obj}.position\naffordance_map[x, y, {z}] = 1\nret_val = affordance_map\n# done")
     if header.startswith("# get_gripper_map"):
         if "closed everywhere" in query:
-            return "gripper_map = get_empty_gripper_map()\ngripper_map[:, :, :] = 0\nret_val = gripper_map\n# done"
+            return ("gripper_map = get_empty_gripper_map()\ngripper_map[:, :, :] = 0\n"
+                    "ret_val = gripper_map\n# done")
         return (f"{obj} = detect('{obj}')\ngripper_map = get_empty_gripper_map()\n"
                 f"set_voxel_by_radius(gripper_map, {obj}.position, 1, 0)\n"
                 f"ret_val = gripper_map\n# done")

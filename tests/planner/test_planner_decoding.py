@@ -3,6 +3,7 @@ import pytest
 
 from schemas.llm import Steering
 from services.planner.decoding import ConstrainedDecoder, DecoderLimits
+from services.planner.llm_client import ScriptedLanguageModel
 from services.planner.lmps import (
     LmpRuntime,
     lmp_policies,
@@ -11,7 +12,6 @@ from services.planner.lmps import (
     object_lexicon,
     ordered_prefix,
 )
-from services.planner.llm_client import ScriptedLanguageModel
 
 OBJECTS = ["chocolate", "apple", "granola", "pasta"]
 LEXICON = object_lexicon()

@@ -5,10 +5,10 @@ import time
 import numpy as np
 import pytest
 
-from tests.planner.planner_hostile_snippets import REJECTED, STOPPED
 from services.planner.code_check import CheckPolicy, CodeRejected, parse_checked
 from services.planner.sandbox import Sandbox, SandboxLimits
 from services.planner.wire import WireError, encode, read_frame
+from tests.planner.planner_hostile_snippets import REJECTED, STOPPED
 
 FUNCTIONS = frozenset({"detect", "parse_query_obj", "composer", "execute", "cm2index",
                        "set_voxel_by_radius", "get_empty_affordance_map",

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import pytest
 
-from tests.planner.planner_fakes import oracle_model
 from schemas.events import (
     AlphaUpdated,
     EpisodeClosed,
@@ -30,6 +29,7 @@ from schemas.llm import (
     ChooseRequest,
     GenerateRequest,
 )
+from tests.planner.planner_fakes import oracle_model
 
 
 @pytest.fixture

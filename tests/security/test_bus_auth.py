@@ -59,7 +59,7 @@ def stored_sources(bus) -> dict[str, int]:
     rows = bus.request(QUERY_KEY, QueryRequest(
         sql="select source, count(*) from events where type = 'rating_submitted' group by 1"),
         QueryReply, timeout=10).rows
-    return {s: n for s, n in rows}
+    return dict(rows)
 
 
 def test_only_authenticated_clients_join_and_only_services_publish(
@@ -89,13 +89,14 @@ def test_only_authenticated_clients_join_and_only_services_publish(
         for i in range(50):
             ev = RatingSubmitted(source="viewer", user_id="victim", score=1, origin="import",
                                  query=f"q{i}")
-            viewer.publish_raw(f"steerposer/events/rating_submitted/victim",
+            viewer.publish_raw("steerposer/events/rating_submitted/victim",
                                ev.model_dump_json().encode())
         attempts["viewer"] = 50
         # control requests are not routed to a viewer (nobody serves them, as far as it sees)
         bus.serve(EXECUTE_KEY, ExecuteRequest, lambda r: pytest.fail("viewer reached sim"))
         with pytest.raises(Unavailable):
-            viewer.request(EXECUTE_KEY, ExecuteRequest(episode_id="ep-1", waypoints=[{"position": [0, 0, 0.5]}]),
+            viewer.request(EXECUTE_KEY,
+                           ExecuteRequest(episode_id="ep-1", waypoints=[{"position": [0, 0, 0.5]}]),
                            ExecuteReply, timeout=3, grace=0.5)
         # a viewer can't impersonate a service: its queryable is never asked
         viewer.serve(KEY_ALPHA, AlphaRequest, lambda r: AlphaReply(user_id=r.user_id, alphas=[]))

@@ -23,20 +23,51 @@ from hypothesis import strategies as st
 from pydantic import BaseModel
 
 from event_log.store import EVENTS_KEY_RE, error_for
-from schemas.calibrator import (KEY_ALPHA, KEY_VALIDATE, AlphaReply, AlphaRequest,
-                                ValidateReply, ValidateRequest)
-from schemas.events import (EVENT_TYPES, AlphaUpdated, DecisionCurveComputed, EpisodeClosed,
-                            ErrorRaised, EventError,
-                            LmpCodeGenerated, OutcomeRecorded, ProjectionsComputed,
-                            RatingSubmitted, SteeringVectorTrained, TaskRequested,
-                            TrajectoryPlanned, parse_event)
-from schemas.llm import (ChooseReply, ChooseRequest, GenerateReply, ProjectReply,
-                         VectorsReply)
-from schemas.log import (QUERY_KEY, REPLAY_KEY, STATUS_KEY, LogStatus, QueryReply,
-                         QueryRequest, ReplayChunk, StatusRequest)
-from schemas.sim import (CLOSE_EPISODE_KEY, EXECUTE_KEY, OBSERVE_KEY, RESET_KEY, CloseEpisodeReply,
-                         ExecuteReply, ObserveReply,
-                         ResetReply, ResetRequest)
+from schemas.calibrator import (
+    KEY_ALPHA,
+    KEY_VALIDATE,
+    AlphaReply,
+    AlphaRequest,
+    ValidateReply,
+)
+from schemas.events import (
+    EVENT_TYPES,
+    AlphaUpdated,
+    DecisionCurveComputed,
+    EpisodeClosed,
+    ErrorRaised,
+    EventError,
+    LmpCodeGenerated,
+    OutcomeRecorded,
+    ProjectionsComputed,
+    RatingSubmitted,
+    SteeringVectorTrained,
+    TaskRequested,
+    TrajectoryPlanned,
+    parse_event,
+)
+from schemas.llm import ChooseReply, ChooseRequest, GenerateReply, ProjectReply, VectorsReply
+from schemas.log import (
+    QUERY_KEY,
+    REPLAY_KEY,
+    STATUS_KEY,
+    LogStatus,
+    QueryReply,
+    QueryRequest,
+    ReplayChunk,
+    StatusRequest,
+)
+from schemas.sim import (
+    CLOSE_EPISODE_KEY,
+    EXECUTE_KEY,
+    OBSERVE_KEY,
+    RESET_KEY,
+    CloseEpisodeReply,
+    ExecuteReply,
+    ObserveReply,
+    ResetReply,
+    ResetRequest,
+)
 from steerposer.bus import MAX_REQUEST_BYTES, RequestFailed
 from tests.security.fuzzing import garbage, hostile, oversized, raw_query
 

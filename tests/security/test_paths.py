@@ -129,7 +129,7 @@ def test_llm_steer_refuses_dataset_paths_outside_the_data_dir(steer_engine, tmp_
             refused[path] = e.message
     # refused without saying whether the file exists or what it holds
     assert all(m is not None and path not in m for path, m in refused.items()), refused
-    assert len({m for m in refused.values()}) == 1, refused
+    assert len(set(refused.values())) == 1, refused
     # '..' out of the served folder is outside; a file in it is served.
     data = steer_engine.common.data_dir
     with pytest.raises(ServiceError):

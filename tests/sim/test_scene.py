@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pybullet as pb
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from schemas.events import Waypoint
 from services.sim.scene import (

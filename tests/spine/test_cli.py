@@ -10,7 +10,6 @@ import pytest
 
 from schemas.events import RatingSubmitted, TaskRequested
 
-
 STEERPOSER = str(Path(sys.executable).parent / "steerposer")  # the venv's console script
 
 
@@ -72,8 +71,9 @@ def test_status_query_and_replay(bus, service):
 
 
 def test_up_starts_router_and_log_and_stops_on_ctrl_c(data_dir, monkeypatch):
-    from tests.conftest import free_port
     import signal
+
+    from tests.conftest import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "STEERPOSER_ZENOH_ROUTER": endpoint}
@@ -97,8 +97,9 @@ def test_up_starts_router_and_log_and_stops_on_ctrl_c(data_dir, monkeypatch):
 
 
 def test_up_restarts_a_service_that_dies_and_status_says_so(data_dir):
-    from tests.conftest import free_port
     import signal
+
+    from tests.conftest import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "STEERPOSER_ZENOH_ROUTER": endpoint}

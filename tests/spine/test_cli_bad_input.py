@@ -16,8 +16,6 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import pytest
-
 from tests.conftest import REPO
 
 # {inputs}: a folder outside the data dir and the working dir, with bad input files.
@@ -152,7 +150,7 @@ def test_every_verb_refuses_bad_input_cleanly(bus, service, data_dir, tmp_path):
             if r.stdout:
                 problems.append("printed on stdout")
             # the message: one line; argparse adds its usage lines and a pointer to --help
-            said = [l for l in lines if l.startswith("steerposer")]
+            said = [line for line in lines if line.startswith("steerposer")]
             if len(said) != 1 or (not err.startswith("usage:") and len(lines) != 1):
                 problems.append("not a one-line message")
         if problems:
