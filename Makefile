@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.steerposer-installed
 PYTEST_ARGS ?=
 
-.PHONY: install demo test test-fast bench clean-data
+.PHONY: install demo test test-fast lint bench clean-data
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -27,6 +27,11 @@ test: install
 # without the slow end-to-end runs (CI runs everything)
 test-fast: install
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+
+# ruff (style, imports, likely bugs) and mypy (types), configured in pyproject.toml
+lint: install
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy
 
 bench: install
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done

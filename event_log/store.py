@@ -33,7 +33,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import duckdb
 import pyarrow as pa
@@ -138,7 +138,7 @@ class EventStore:
         self._seq = 0
         self._segment = 0
         self._segment_opened = time.monotonic()
-        self._wal_file = None
+        self._wal_file: BinaryIO | None = None
         self._parquet_files = 0
         self.rejected = 0
         self.duplicates = 0  # retries and re-sends that were already stored
@@ -257,10 +257,12 @@ class EventStore:
                 lines.append(f"{self._seq}\t{payload}\n".encode())
                 rows.append(_row(self._seq, event, payload))
             if lines:
-                self._wal_file.write(b"".join(lines))
-                self._wal_file.flush()
+                wal = self._wal_file
+                assert wal is not None, "a segment is open from __init__ on"
+                wal.write(b"".join(lines))
+                wal.flush()
                 if self.fsync:
-                    os.fsync(self._wal_file.fileno())
+                    os.fsync(wal.fileno())
                 self._ids.update(batch_ids)
                 self._tail.extend(rows)
                 self._tail_segments.extend([self._segment] * len(rows))
@@ -412,7 +414,8 @@ class EventStore:
                           truncated=truncated, seconds=time.perf_counter() - start)
 
     def replay(self, req: ReplayRequest) -> Iterator[ReplayChunk]:
-        where, params = [], []
+        where: list[str] = []
+        params: list[Any] = []
         if req.types:
             where.append("type IN (" + ", ".join("?" for _ in req.types) + ")")
             params.extend(req.types)

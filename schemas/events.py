@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import uuid
 from datetime import UTC, datetime
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import (
     BaseModel,
@@ -66,6 +66,10 @@ class EventBase(StrictModel):
     schema_version: int = Field(default=SCHEMA_VERSION, ge=1, le=SCHEMA_VERSION)
     ts: datetime = Field(default_factory=utc_now)
     source: str = Field(min_length=1, max_length=64, pattern=NAME_PATTERN)
+    if TYPE_CHECKING:
+        # every event has one (a Literal discriminator); declared for the type checker
+        # only, so the fields' order on the wire stays each event's own
+        type: str
 
     @field_validator("ts")
     @classmethod

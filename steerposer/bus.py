@@ -39,7 +39,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 from pydantic import BaseModel, ValidationError
 
@@ -449,7 +449,9 @@ class Bus:
                 except ValidationError as e:
                     raise ServiceError("bad_request", describe_validation_error(e)) from None
                 result = handler(request)
-                items = result if stream else [result]
+                # a BaseModel is itself iterable (its fields): say which one this is
+                items = (cast("Iterable[BaseModel]", result) if stream
+                         else [cast(BaseModel, result)])
                 for item in items:
                     query.reply(key, item.model_dump_json().encode())
             except ServiceError as e:
@@ -490,7 +492,8 @@ class Bus:
         q = self._querier(key, self.settings.request_timeout)
         deadline = time.monotonic() + grace
         while True:
-            if q.matching_status.matching:
+            # zenoh 1.10's stub types matching_status as bool; it is a MatchingStatus
+            if q.matching_status.matching:  # type: ignore[attr-defined]
                 return True
             if time.monotonic() >= deadline:
                 return False
@@ -522,6 +525,7 @@ class Bus:
                     except ValidationError as e:
                         raise RequestFailed("bad_reply", describe_validation_error(e)) from None
                 else:
+                    assert reply.err is not None  # a reply is either ok or err
                     err = reply.err.payload.to_bytes()
                     if b"Timeout" in err[:200] and not err.startswith(b"{"):
                         raise TimeoutError(f"{key} did not answer within {timeout}s")

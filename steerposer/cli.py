@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import json
 import logging
 import os
@@ -21,9 +22,13 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from datetime import UTC, datetime
+from typing import TYPE_CHECKING
 
 from steerposer.cli_args import between, name, non_empty, positive_seconds
 from steerposer.cli_errors import CliError
+
+if TYPE_CHECKING:
+    from steerposer.bus import Bus
 
 #: What `steerposer up` starts, in order (the event log first: others publish to it).
 SERVICES = ["event_log", "llm_steer", "sim", "calibrator", "planner"]
@@ -56,7 +61,7 @@ def open_bus(service: str = "cli", durable: bool = True) -> Bus:  # noqa: F821
 
 
 @contextmanager
-def connect(service: str = "cli", durable: bool = True) -> Iterator[Bus]:  # noqa: F821
+def connect(service: str = "cli", durable: bool = True) -> Iterator[Bus]:
     """A bus for one CLI call; flushes published events before returning."""
     bus = open_bus(service, durable)
     try:

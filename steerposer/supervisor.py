@@ -60,10 +60,11 @@ class Supervisor:
         self._spawn(item)
         return item
 
-    def _spawn(self, item: Supervised) -> None:
-        item.proc = subprocess.Popen(item.argv)
+    def _spawn(self, item: Supervised) -> subprocess.Popen:
+        item.proc = proc = subprocess.Popen(item.argv)
         item.started_at = time.monotonic()
         item.restart_at = None
+        return proc
 
     def poll(self) -> None:
         """Notice exits and start what is due. Call it every few tenths of a second."""
@@ -74,8 +75,8 @@ class Supervisor:
             if item.restart_at is not None:
                 if now >= item.restart_at:
                     item.restarts += 1
-                    self._spawn(item)
-                    self.say(f"restarted {item.name} (pid {item.proc.pid}, restart "
+                    proc = self._spawn(item)
+                    self.say(f"restarted {item.name} (pid {proc.pid}, restart "
                              f"{item.restarts})")
                 continue
             code = item.proc.poll() if item.proc else None

@@ -66,9 +66,9 @@ from steerposer.bus import Bus, RequestFailed, ServiceError, Unavailable
 
 log = logging.getLogger("steerposer.calibrator")
 SERVICE = "calibrator"
-REPLAYED_TYPES = [TaskRequested, EpisodeClosed, RatingSubmitted, ProjectionsComputed,
-                  DecisionCurveComputed, ReferenceCurveComputed, SteeringVectorTrained,
-                  AlphaUpdated]
+REPLAYED_TYPES: list[type[EventBase]] = [
+    TaskRequested, EpisodeClosed, RatingSubmitted, ProjectionsComputed, DecisionCurveComputed,
+    ReferenceCurveComputed, SteeringVectorTrained, AlphaUpdated]
 
 
 class CalibratorService:
@@ -97,7 +97,8 @@ class CalibratorService:
         #: ratings fully taken in: applied, and the alpha they changed published
         self._absorbed: set[str] = set()
         #: episode id -> [(deadline, rating)]: live ratings that came before their episode
-        self._parked: dict[str, list[tuple[float, RatingSubmitted]]] = {}
+        # by episode id (a rating that waits for its episode names one)
+        self._parked: dict[str | None, list[tuple[float, RatingSubmitted]]] = {}
         #: rating event ids waiting for projections, oldest first (imports, and what a
         #: new vector or a restart left unprojected)
         self._backlog: OrderedDict[str, None] = OrderedDict()
@@ -235,7 +236,7 @@ class CalibratorService:
         """Project the next ``batch`` ratings of the backlog for every concept that
         lacks them, in one request. Returns how many left the backlog."""
         with self.lock:
-            ratings = []
+            ratings: list[Rating] = []
             while self._backlog and len(ratings) < batch:
                 eid, _ = self._backlog.popitem(last=False)
                 r = self.state.ratings.get(eid)
@@ -548,8 +549,8 @@ class CalibratorService:
             self.precompute_curves(event)
         if isinstance(event, (TaskRequested, EpisodeClosed)):
             # after a TaskRequested a rating may still wait for its EpisodeClosed
-            for _, rating in self._parked.pop(event.episode_id, []):
-                self.handle_live(rating, parked=isinstance(event, EpisodeClosed))
+            for _, waiting in self._parked.pop(event.episode_id, []):
+                self.handle_live(waiting, parked=isinstance(event, EpisodeClosed))
         if isinstance(event, SteeringVectorTrained):
             self.refresh_vectors()
             self.enqueue_missing([event.concept])
@@ -635,6 +636,8 @@ def validate(state: CalibratorState, lock, bus: Bus, req: ValidateRequest,
     train, test_groups = split_by_query(ratings, req.train_fraction, req.seed)
     with lock:
         res = state.alpha(req.user_id, req.concept, ratings=train)
+    if res is None:  # the vector went away since the request was checked
+        raise ServiceError("unknown_concept", f"no vector for {req.concept!r}")
     pairs = [(g[0].query, liked.continuation, disliked.continuation)
              for g in test_groups
              for liked in g if liked.weight > 0

@@ -227,7 +227,8 @@ class CalibratorState:
             among = self.all_active_ratings()
         out, seen = [], set()
         for r in among:
-            if (self.searchable(r, concept) and r.episode_id not in seen
+            if (self.searchable(r, concept) and r.episode_id is not None
+                    and r.episode_id not in seen
                     and (r.episode_id, concept, vec.vector_id) not in self.curves):
                 seen.add(r.episode_id)
                 out.append((r.episode_id, self.closed[r.episode_id]))
@@ -240,12 +241,13 @@ class CalibratorState:
             return None
         rated = []
         for r in self.active_ratings(user):
-            if not self.searchable(r, concept):
+            if not self.searchable(r, concept) or r.episode_id is None:
                 continue
             curve = self.curves.get((r.episode_id, concept, vec.vector_id))
             if curve is None:
                 continue
             info = self.closed[r.episode_id]
+            assert info.chosen is not None  # searchable: the episode chose an object
             rated.append(RatedEpisode(
                 r.episode_id, info.chosen, r.weight, tuple(curve.alphas),
                 tuple(dict(zip(curve.objects, row)) for row in curve.probabilities)))

@@ -23,6 +23,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
@@ -43,7 +44,7 @@ class ModelLoadError(RuntimeError):
 @dataclass
 class LoadedModel:
     model: nn.Module
-    tokenizer: object
+    tokenizer: Any  # a transformers tokenizer (no stubs)
     #: Stable identity recorded in vector files: "<name>@<short hash of source>".
     model_id: str
     name: str

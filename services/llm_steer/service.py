@@ -171,12 +171,13 @@ class LlmSteerService:
             raise ServiceError("bad_request", "train needs a concept name")
         if (req.dataset_path is None) == (req.pairs is None):
             raise ServiceError("bad_request", "train needs exactly one of dataset_path or pairs")
+        path: str | None
         if req.dataset_path is not None:
             dataset = self._served_dataset(req.dataset_path)
             pairs, digest = load_dataset(dataset)
             path = str(dataset)
         else:
-            pairs = parse_pairs([p.model_dump() for p in req.pairs], "pairs")
+            pairs = parse_pairs([p.model_dump() for p in req.pairs or []], "pairs")
             digest, path = pairs_hash(pairs), req.dataset_name
         vector = self.engine.train(req.concept, pairs, method=req.method,
                                    position=req.token_position, pairing=req.pairing,

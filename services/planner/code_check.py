@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import ast
 from dataclasses import dataclass, field, fields, replace
+from typing import Any, NoReturn
 
 #: Builtins generated code may call. All are pure and bounded by their inputs.
 SAFE_BUILTINS = frozenset({"range", "len", "min", "max", "abs", "round", "int", "float", "bool"})
@@ -90,7 +91,7 @@ class CheckPolicy:
 
     @classmethod
     def from_dict(cls, data: dict) -> CheckPolicy:
-        kwargs = {}
+        kwargs: dict[str, Any] = {}
         for f in fields(cls):
             if f.name not in data:
                 continue
@@ -139,7 +140,7 @@ def parse_checked(code: str, policy: CheckPolicy, filename: str = "<lmp>") -> as
     return tree
 
 
-def _fail(reason: str, node: ast.AST | None) -> None:
+def _fail(reason: str, node: ast.AST | None) -> NoReturn:
     raise CodeRejected(reason, getattr(node, "lineno", None))
 
 
@@ -303,7 +304,9 @@ def _check_expr(node: ast.expr, walk: _Walk) -> None:
             _fail(f"operator {type(node.op).__name__} is not allowed", node)
         if isinstance(node.op, ast.Pow):
             exponent = node.right
-            if not (isinstance(exponent, ast.Constant) and type(exponent.value) in (int, float)
+            if not (isinstance(exponent, ast.Constant)
+                    and isinstance(exponent.value, int | float)
+                    and not isinstance(exponent.value, bool)  # True ** is no exponent
                     and abs(exponent.value) <= policy.max_pow_exponent):
                 _fail(f"** needs a constant exponent of at most {policy.max_pow_exponent}", node)
         _check_expr(node.left, walk)
@@ -311,8 +314,8 @@ def _check_expr(node: ast.expr, walk: _Walk) -> None:
     elif isinstance(node, ast.UnaryOp):
         _check_expr(node.operand, walk)
     elif isinstance(node, ast.BoolOp):
-        for value in node.values:
-            _check_expr(value, walk)
+        for operand in node.values:
+            _check_expr(operand, walk)
     elif isinstance(node, ast.Compare):
         _check_expr(node.left, walk)
         for comparator in node.comparators:

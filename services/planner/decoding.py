@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import re
 import time
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 
 from schemas.llm import GenerateRequest, Steering
@@ -158,7 +159,7 @@ class ConstrainedDecoder:
             pending = ""
             finished = reply.finish_reason in ("stop", "eos")
             raw_lines = text.split("\n")
-            action = None
+            action: tuple[str, ...] | None = None
             for i, line in enumerate(raw_lines):
                 line = line.rstrip()
                 is_last = i == len(raw_lines) - 1
@@ -244,7 +245,7 @@ class ConstrainedDecoder:
 
     # ------------------------------------------------------------------ helpers
     def _find_repair(self, line: str, allowed_words: set[str], object_slots: bool,
-                     decided_slots: set[int], scene_words: set[str] = frozenset()):
+                     decided_slots: set[int], scene_words: AbstractSet[str] = frozenset()):
         """The first place in ``line`` the constraints change, or None if it is fine."""
         if object_slots:
             slot = _PLANNER_SLOT.search(line)

@@ -298,8 +298,7 @@ class _SceneState:
         obs = self.world.observe(list(self.objects), max_points=0, include_occupancy=True,
                                  episode_id=self.episode)
         self.observation = obs
-        self.workspace = Workspace(tuple(obs.workspace.bounds_min), tuple(obs.workspace.bounds_max))
-        ws = self.workspace
+        ws = self.workspace = Workspace(obs.workspace.bounds_min, obs.workspace.bounds_max)
         objects = {}
         self.occupancy = {}
         for o in obs.objects:
@@ -347,6 +346,7 @@ class _Host:
     def execute(self, movable: str, maps: dict[str, np.ndarray]) -> dict:
         self.runner.check_stopping()
         state, options = self.state, self.runner.options
+        assert state.observation is not None and state.workspace is not None, "observed first"
         t = time.perf_counter()
         held = state.observation.gripper.holding
         target = _target_object(maps["affordance"], state.scene["objects"])

@@ -317,7 +317,7 @@ class LmpRuntime:
                                 steering=steering)
         reply = self.llm.choose(request)
         probabilities = {o.strip(): p for o, p in reply.options.items()}
-        best = max(probabilities, key=probabilities.get)
+        best = max(probabilities, key=probabilities.__getitem__)
         return LmpCall(lmp=DECISION_LMP, prompt_id=prompt_id, query=instruction, code=best,
                        steering=dict(steering.alpha), layers=list(steering.layers or []),
                        prompt_tokens=0, new_tokens=0, seconds=time.perf_counter() - started,

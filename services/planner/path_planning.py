@@ -230,7 +230,7 @@ def plan(start_voxel, maps: dict[str, np.ndarray], occupancy: np.ndarray | None,
             q = rotation[i, j, k].astype(float)
             norm = float(np.linalg.norm(q))
             q = q / norm if norm > 1e-6 else np.array([1.0, 0.0, 0.0, 0.0])
-            result.rotations.append(tuple(float(v) for v in q))
+            result.rotations.append((float(q[0]), float(q[1]), float(q[2]), float(q[3])))
         else:
             result.rotations.append((1.0, 0.0, 0.0, 0.0))
         result.speeds.append(float(np.clip(velocity[i, j, k] * weights.base_speed, 0.02, 1.0)))

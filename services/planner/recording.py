@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
 
@@ -51,7 +52,7 @@ class EpisodeRecording:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=episode_id)
-        sinks = [rr.FileSink(str(self.path))]
+        sinks: list[Any] = [rr.FileSink(str(self.path))]
         if serve_url:
             sinks.append(rr.GrpcSink(serve_url))
         self.stream.set_sinks(*sinks)

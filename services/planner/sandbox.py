@@ -32,7 +32,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import IO, Any, Protocol
 
 import numpy as np
 
@@ -83,6 +83,12 @@ class SandboxResult:
     executes: int = 0
 
 
+def _pipe_fds(proc: subprocess.Popen) -> tuple[int, int]:
+    """The child's stdout and stdin descriptors (both pipes: it is started with PIPE)."""
+    assert proc.stdout is not None and proc.stdin is not None
+    return proc.stdout.fileno(), proc.stdin.fileno()
+
+
 class SandboxError(RuntimeError):
     """The sandbox could not be started or was used wrongly (not the code's fault)."""
 
@@ -105,7 +111,7 @@ class Sandbox:
         self.limits = limits or SandboxLimits()
         self.hardening: dict[str, Any] = {}
         self._proc: subprocess.Popen | None = None
-        self._stderr = None
+        self._stderr: IO[bytes] | None = None
         self._scene: dict | None = None
         self._budget = _Budget(wall_left=self.limits.wall_seconds)
         self._dead: SandboxResult | None = None
@@ -131,14 +137,14 @@ class Sandbox:
             env=env, cwd="/", close_fds=True, start_new_session=True)
         deadline = time.monotonic() + self.limits.startup_seconds
         try:
-            ready, _ = read_frame(self._proc.stdout.fileno(), deadline)
+            fd_in, fd_out = _pipe_fds(self._proc)
+            ready, _ = read_frame(fd_in, deadline)
             if ready.get("op") != "ready":
                 raise SandboxError(f"sandbox child said {ready!r:.200} instead of ready")
             self.hardening = ready.get("hardening", {})
             policies = {name: p.to_dict() for name, p in self.policies.items()}
-            write_frame(self._proc.stdin.fileno(), {"op": "init", "policies": policies,
-                                                    "scene": scene})
-            done, _ = read_frame(self._proc.stdout.fileno(), deadline)
+            write_frame(fd_out, {"op": "init", "policies": policies, "scene": scene})
+            done, _ = read_frame(fd_in, deadline)
             if done.get("op") != "initialized":
                 raise SandboxError(f"sandbox child said {done!r:.200} instead of initialized")
         except (WireError, SandboxError) as e:
@@ -152,14 +158,15 @@ class Sandbox:
             return
         if proc.poll() is None:
             try:
-                write_frame(proc.stdin.fileno(), {"op": "exit"})
+                write_frame(_pipe_fds(proc)[1], {"op": "exit"})
                 proc.wait(timeout=1.0)
             except (WireError, OSError, subprocess.TimeoutExpired):
                 pass
         self._kill(proc)
         for stream in (proc.stdin, proc.stdout):
-            with contextlib.suppress(OSError):
-                stream.close()
+            if stream is not None:
+                with contextlib.suppress(OSError):
+                    stream.close()
         if self._stderr is not None:
             self._stderr.close()
             self._stderr = None
@@ -208,7 +215,7 @@ class Sandbox:
             self.check(lmp, code)
         except CodeRejected as e:
             return self._result(False, "rejected", str(e))
-        fd_in, fd_out = self._proc.stdout.fileno(), self._proc.stdin.fileno()
+        fd_in, fd_out = _pipe_fds(self._proc)
         write_frame(fd_out, {"op": "run", "lmp": lmp, "code": code})
         budget = self._budget
         while True:

@@ -28,6 +28,7 @@ import os
 import resource
 import sys
 import traceback
+from typing import Any
 
 # Isolated mode leaves the project off sys.path; add exactly its root (three levels up).
 _ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -241,7 +242,7 @@ def main() -> int:
 
     def run_tree(lmp, tree, want_return):
         policy = policies[lmp]
-        namespace = {"__builtins__": safe_builtins}
+        namespace: dict[str, Any] = {"__builtins__": safe_builtins}
         for name in policy.functions:
             if name in all_functions:
                 namespace[name] = all_functions[name]

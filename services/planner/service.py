@@ -112,7 +112,7 @@ class PlannerService:
                 self._close_interrupted(task)
 
     def _drain(self) -> list[TaskRequested]:
-        left = []
+        left: list[TaskRequested] = []
         while True:
             try:
                 task = self._tasks.get_nowait()
@@ -129,7 +129,7 @@ class PlannerService:
             if episode in self._closed:
                 return
             if isinstance(event, EpisodeClosed):
-                self._mark_closed(episode)
+                self._mark_closed(event.episode_id)
         self.bus.publish(event)
 
     def _mark_closed(self, episode: str) -> None:

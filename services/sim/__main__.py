@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from typing import Any
 
 from pydantic import ValidationError
 
@@ -35,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")
 
-    overrides = {}
+    overrides: dict[str, Any] = {}
     if args.gui:
         overrides["gui"] = True
     if args.headless:
@@ -59,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if viewer is not None:
             print(f"sim: Rerun web viewer at {viewer.web_url}", flush=True)
-        recordings = (Recordings(settings.common.data_dir, serve_url=viewer and viewer.url)
+        recordings = (Recordings(settings.common.data_dir, serve_url=viewer.url if viewer else None)
                       if settings.record or viewer else None)
         world = SimWorld(settings, recordings=recordings)
         try:

@@ -79,7 +79,7 @@ class ObjectSpec(StrictModel):
         return 0.5 * math.hypot(self.size[0], self.size[1])
 
     def describe(self) -> SceneObject:
-        return SceneObject(name=self.name, shape=self.shape, size=self.size,  # type: ignore[arg-type]
+        return SceneObject(name=self.name, shape=self.shape, size=self.size,
                            colour=self.colour, mass=self.mass, attributes=dict(self.attributes))
 
 

@@ -224,8 +224,8 @@ class SimWorld:
         self._bump()
         # Let contacts settle (objects were placed exactly on the table, so this is quiet).
         self._step(int(0.25 / self.dt))
-        for obj in self.objects.values():
-            obj.rest_z = self.object_pose(obj.spec.name)[0][2]
+        for placed in self.objects.values():
+            placed.rest_z = self.object_pose(placed.spec.name)[0][2]
         self.sim_time = 0.0  # the clock of an episode starts when its scene is ready
 
         # A reset starts a new episode (or none: execute then names it).
@@ -270,7 +270,7 @@ class SimWorld:
             scene=scene.name, seed=int(self.seed or 0), episode_id=self.episode_id,
             objects=[o.describe() for o in scene.objects], listed=list(self.order),
             workspace=self.workspace,
-            table=self.table_info(), robot_base=self.robot.base_position,
+            table=self.table_info(), robot_base=self._arm.base_position,
             gripper_max_opening=GRIPPER_MAX_OPENING)
 
     def table_info(self) -> TableInfo:
@@ -278,6 +278,13 @@ class SimWorld:
         return TableInfo(top_z=0.0,
                          footprint_min=(cx - TABLE_SIZE[0] / 2, cy - TABLE_SIZE[1] / 2),
                          footprint_max=(cx + TABLE_SIZE[0] / 2, cy + TABLE_SIZE[1] / 2))
+
+    @property
+    def _arm(self) -> Panda:
+        """The robot, there from the first reset on."""
+        if self.robot is None:
+            raise NoScene("the sim has no scene yet: reset it first (steerposer/sim/reset)")
+        return self.robot
 
     def _require_scene(self) -> SceneSpec:
         if self.scene is None or self.robot is None:
@@ -315,7 +322,7 @@ class SimWorld:
             return self.objects[name]
         except KeyError:
             raise UnknownObject(
-                f"no object named {name!r} in scene {self.scene.name!r}; its objects are "
+                f"no object named {name!r} in scene {self._require_scene().name!r}; its objects are "
                 f"{', '.join(sorted(self.objects))} (and {GRIPPER}, {TABLE})") from None
 
     # ------------------------------------------------------------------------------
@@ -324,7 +331,7 @@ class SimWorld:
     def _label(self, body: int, link: int) -> str | None:
         if body == self.table_body:
             return TABLE
-        if self.robot is not None and body == self.robot.body:
+        if self.robot is not None and body == self._arm.body:
             return GRIPPER if link >= HAND_LINK else None
         return self._by_body.get(body)
 
@@ -372,8 +379,8 @@ class SimWorld:
             # The gripper is known from kinematics, seen or not (at home it is out of the
             # cameras' view): its grasp point, and the box of the hand and fingers.
             # Its points and occupancy are what the cameras saw of it, maybe none.
-            position = self.robot.ee_pose()[0]
-            boxes = [pb.getAABB(self.robot.body, link, physicsClientId=self.client)
+            position = self._arm.ee_pose()[0]
+            boxes = [pb.getAABB(self._arm.body, link, physicsClientId=self.client)
                      for link in (HAND_LINK, *FINGER_LINKS)]
             lo = np.min([b[0] for b in boxes], axis=0)
             hi = np.max([b[1] for b in boxes], axis=0)
@@ -393,17 +400,17 @@ class SimWorld:
             occupancy=[tuple(v) for v in voxels.astype(int).tolist()], grasp_yaw=yaw)
 
     def gripper_state(self) -> GripperState:
-        pos, orn = self.robot.ee_pose()
+        pos, orn = self._arm.ee_pose()
         return GripperState(position=tuple(float(v) for v in pos),
                             orientation=tuple(float(v) for v in orn),
-                            opening=self.robot.finger_opening(),
-                            is_open=self.robot.gripper_open, holding=self.held_object())
+                            opening=self._arm.finger_opening(),
+                            is_open=self._arm.gripper_open, holding=self.held_object())
 
     def held_object(self) -> str | None:
         """The object touched by both fingers, if any."""
         touching = []
         for link in FINGER_LINKS:
-            contacts = pb.getContactPoints(bodyA=self.robot.body, linkIndexA=link,
+            contacts = pb.getContactPoints(bodyA=self._arm.body, linkIndexA=link,
                                            physicsClientId=self.client)
             touching.append({self._by_body[c[2]] for c in contacts if c[2] in self._by_body})
         both = touching[0] & touching[1]
@@ -430,15 +437,15 @@ class SimWorld:
         targets = [self._checked_target(i, wp) for i, wp in enumerate(waypoints)]
 
         # Reachability, on the kinematic shadow, chained from the current joints.
-        seed = self.robot.joint_positions()
+        seed = self._arm.joint_positions()
         for i, (pos, orn, _, _) in enumerate(targets):
             if pos[2] < self.table_info().top_z - BELOW_TABLE_MARGIN:
                 return self._refused(episode, wall_start, "unreachable",
                                      f"waypoint {i} at {_fmt(pos)} is below the table top")
-            sol = self.robot.solve_ik(pos, orn, seed_joints=seed)
+            sol = self._arm.solve_ik(pos, orn, seed_joints=seed)
             if (sol.position_error > REACH_POSITION_TOLERANCE
                     or sol.orientation_error > REACH_ORIENTATION_TOLERANCE):
-                dist = float(np.linalg.norm(np.asarray(pos) - np.asarray(self.robot.base_position)))
+                dist = float(np.linalg.norm(np.asarray(pos) - np.asarray(self._arm.base_position)))
                 return self._refused(
                     episode, wall_start, "unreachable",
                     f"waypoint {i} at {_fmt(pos)} is out of reach ({dist:.2f} m from the "
@@ -449,29 +456,29 @@ class SimWorld:
         track = _Tracking(grasped=self.held_object())
         start_time = self.sim_time
         recorder = self._recorder()
-        cmd_pos, cmd_orn = self.robot.ee_pose()
-        joints = self.robot.joint_positions()
+        cmd_pos, cmd_orn = self._arm.ee_pose()
+        joints = self._arm.joint_positions()
         reached = 0
         failure: str | None = None
         reason: str | None = None
         for i, (pos, orn, gripper_open, speed) in enumerate(targets):
             # Stop precisely where the gripper acts and at the end; pass through the rest.
-            precise = i == len(targets) - 1 or gripper_open != self.robot.gripper_open
+            precise = i == len(targets) - 1 or gripper_open != self._arm.gripper_open
             failure, reason, joints = self._move(
                 i, cmd_pos, cmd_orn, pos, orn, speed, joints, track, start_time, recorder,
                 ARRIVAL_TOLERANCE if precise else PASS_TOLERANCE)
             if failure is not None:
                 break
             cmd_pos, cmd_orn = pos, orn
-            if gripper_open != self.robot.gripper_open:
-                self.robot.command_gripper(gripper_open)
+            if gripper_open != self._arm.gripper_open:
+                self._arm.command_gripper(gripper_open)
                 failure, reason = self._actuate_gripper(i, track, start_time, recorder)
                 if failure is not None:
                     break
             reached += 1
         if failure is not None:
             # Hold still where the robot is, so the world stays usable.
-            self.robot.command_arm(self.robot.joint_positions())
+            self._arm.command_arm(self._arm.joint_positions())
             self._step(CONTROL_EVERY * 5)
 
         holding = self.held_object()
@@ -525,16 +532,16 @@ class SimWorld:
             a = min(1.0, t / duration)
             target_pos = from_pos + a * (to_pos - from_pos)
             target_orn = _slerp(from_orn, to_orn, a)
-            joints = self.robot.solve_ik(target_pos, target_orn, seed_joints=joints,
+            joints = self._arm.solve_ik(target_pos, target_orn, seed_joints=joints,
                                          iterations=TRACKING_IK_ITERATIONS).joints
-            self.robot.command_arm(joints)
+            self._arm.command_arm(joints)
             self._step(CONTROL_EVERY)
             collision = self._collision()
             if collision:
                 return "collision", f"moving to waypoint {index}: {collision}", joints
             self._track(track, recorder)
             if a >= 1.0:
-                error = float(np.linalg.norm(self.robot.ee_pose()[0] - to_pos))
+                error = float(np.linalg.norm(self._arm.ee_pose()[0] - to_pos))
                 if error < tolerance:
                     return None, None, joints
                 if t > duration + SETTLE_SECONDS:
@@ -544,15 +551,15 @@ class SimWorld:
 
     def _actuate_gripper(self, index, track, start_time, recorder):
         steps = int(GRIPPER_SECONDS / (CONTROL_EVERY * self.dt))
-        previous = self.robot.finger_opening()
+        previous = self._arm.finger_opening()
         for k in range(steps):
             self._step(CONTROL_EVERY)
             collision = self._collision()
             if collision:
-                return "collision", f"{'opening' if self.robot.gripper_open else 'closing'} the " \
+                return "collision", f"{'opening' if self._arm.gripper_open else 'closing'} the " \
                                     f"gripper at waypoint {index}: {collision}"
             self._track(track, recorder)
-            opening = self.robot.finger_opening()
+            opening = self._arm.finger_opening()
             if k > 5 and abs(opening - previous) < 1e-5:
                 break  # fingers stopped: open, shut, or squeezing an object
             previous = opening
@@ -560,7 +567,7 @@ class SimWorld:
 
     def _collision(self) -> str | None:
         """A contact the robot must not make, described; None when all is well."""
-        robot = self.robot.body
+        robot = self._arm.body
         for c in pb.getContactPoints(bodyA=robot, physicsClientId=self.client):
             other, link, force = c[2], c[3], c[9]
             if other == robot:
@@ -578,9 +585,9 @@ class SimWorld:
         return None
 
     def _track(self, track: _Tracking, recorder) -> None:
-        pos, orn = self.robot.ee_pose()
-        track.path.append(tuple(float(v) for v in pos))
-        if not self.robot.gripper_open:
+        pos, orn = self._arm.ee_pose()
+        track.path.append((float(pos[0]), float(pos[1]), float(pos[2])))
+        if not self._arm.gripper_open:
             held = self.held_object()
             if held is not None:
                 track.grasped = held

@@ -170,7 +170,7 @@ def load_rated_pairs(path: Path) -> list[dict]:
     need = ("input", "compliant_continuation", "non_compliant_continuation")
     for i, item in enumerate(data):
         if not isinstance(item, dict) or any(not isinstance(item.get(k), str) or
-                                             not item.get(k).strip() for k in need):
+                                             not item[k].strip() for k in need):
             raise CliError(f"{path}: item {i} needs non-empty strings {list(need)}", 2)
     return data
 

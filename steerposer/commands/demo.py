@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from steerposer.cli_errors import CliError
 
@@ -53,7 +54,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _run_demo(args, built, settings) -> int:
-    results = {}
+    results: dict[str, Any] = {}
     if "calibrator" in built:
         for user, taste in DEMO_USERS.items():
             r = _cli("ratings", "import", "--user", user,

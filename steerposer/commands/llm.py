@@ -11,8 +11,13 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from steerposer.cli_errors import CliError
+
+if TYPE_CHECKING:  # loaded lazily: a call that llm_steer serves loads no model code
+    from services.llm_steer.engine import SteerEngine
+    from steerposer.bus import Bus
 
 #: Error codes that mean "your arguments are wrong" (exit 2) rather than "it failed" (1).
 USAGE_CODES = {"unknown_concept", "alpha_out_of_range", "empty_prompt", "prompt_too_long",
@@ -65,8 +70,8 @@ class _Backend:
 
     def __init__(self, local: bool, concepts=()):
         """``concepts``: what the call steers; checked before an in-process model loads."""
-        self.bus = None
-        self.engine = None
+        self.bus: Bus | None = None
+        self.engine: SteerEngine | None = None
         if not local:
             try:
                 from steerposer.bus import Bus
@@ -103,8 +108,15 @@ class _Backend:
     def remote(self) -> bool:
         return self.bus is not None
 
+    @property
+    def local_engine(self) -> SteerEngine:
+        """The in-process engine: there whenever the call is not ``remote``."""
+        assert self.engine is not None, "llm_steer serves this call over the bus"
+        return self.engine
+
     def request(self, key, request, reply_model, timeout=300.0):
         from steerposer.bus import RequestFailed, Unavailable
+        assert self.bus is not None, "only a remote call goes over the bus"
         try:
             return self.bus.request(key, request, reply_model, timeout=timeout)
         except RequestFailed as e:
@@ -129,7 +141,7 @@ class _Backend:
 
 def _ensure_builtin(backend: _Backend, concepts) -> None:
     """In-process first use: train the built-in vectors this call names and lacks."""
-    eng = backend.engine
+    eng = backend.local_engine
     missing = [c for c in eng.missing_builtin_concepts() if c in set(concepts)]
     if missing and eng.settings.train_on_start:
         print(f"training built-in vectors {missing} (first use)", file=sys.stderr)
@@ -162,7 +174,7 @@ def cmd_generate(args) -> int:
             gen, model_id = reply.generations[0], reply.model_id
         else:
             _ensure_builtin(backend, steering.alpha)
-            eng = backend.engine
+            eng = backend.local_engine
             gen = backend.local(eng.generate, [args.prompt], steering,
                                 max_new_tokens=args.max_new_tokens, temperature=args.temperature,
                                 seed=args.seed, stop=args.stop or [], chat=args.chat,
@@ -193,7 +205,7 @@ def cmd_choose(args) -> int:
             probs, model_id = reply.options, reply.model_id
         else:
             _ensure_builtin(backend, steering.alpha)
-            eng = backend.engine
+            eng = backend.local_engine
             res = backend.local(eng.choose, args.prompt, options, steering, chat=args.chat,
                                 system=args.system)
             probs, model_id = res.options, eng.lm.model_id
@@ -215,7 +227,7 @@ def cmd_vectors_list(args) -> int:
             reply = backend.request(KEY_VECTORS, VectorsRequest(), VectorsReply, timeout=30)
             infos, errors = reply.vectors, reply.errors
         else:
-            infos, errors = backend.engine.list_vectors(), backend.engine.vector_errors
+            infos, errors = backend.local_engine.list_vectors(), backend.local_engine.vector_errors
     finally:
         backend.close()
     if args.json:
@@ -268,7 +280,7 @@ def cmd_vectors_train(args) -> int:
             info = reply.trained
             published = True
         else:
-            eng = backend.engine
+            eng = backend.local_engine
             vector = backend.local(eng.train, args.concept, pairs, method=args.method,
                                    position=args.position, pairing=args.pairing,
                                    dataset_hash=digest, dataset_path=str(dataset.resolve()),
@@ -325,7 +337,7 @@ def cmd_vectors_export(args) -> int:
         raise CliError(f"--layers: {e}", 2) from None
     from services.llm_steer.vectors import VectorError, export_control_vector
     backend = _Backend(local=True)        # needs the model's layer scales and identity
-    eng = backend.engine
+    eng = backend.local_engine
     if args.concept not in eng.vectors:
         raise CliError(f"no vector {args.concept!r}; have {sorted(eng.vectors)}", 2)
     try:
@@ -356,7 +368,7 @@ def register(subparsers) -> None:
 
     def max_new_tokens(text: str) -> int:  # the limit read only when the option is given
         from services.llm_steer.settings import LlmSteerSettings
-        return between(1, LlmSteerSettings().max_new_tokens_limit, kind=int)(text)
+        return int(between(1, LlmSteerSettings().max_new_tokens_limit, kind=int)(text))
 
     p = subparsers.add_parser("generate", help="steered text from the language model")
     p.add_argument("prompt", type=non_empty)

@@ -248,7 +248,7 @@ def rebuild(src: Path, out: Path | None = None, *, from_log: bool = False,
         health = plan.scene_objects(plan.SCENE)
         lexicon = failures.object_lexicon(REPO)
         rows = [to_row(r, meta["tag"], health, lexicon) for r in results]
-        paths = report.paths_doc(results)
+        paths: dict | None = report.paths_doc(results)
         if write_data:
             report.write_runs(rows, out / "runs.parquet")
             write_episodes(results, out / "episodes.jsonl")

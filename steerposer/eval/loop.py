@@ -110,7 +110,7 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
 
 
 def to_json(users: list[LoopUser], train: int, test: int) -> dict:
-    out = {"train": train, "test": test, "users": []}
+    out: dict = {"train": train, "test": test, "users": []}
     for u in users:
         hits, n = u.test_hits()
         first = next((i + 1 for i, s in enumerate(u.steps) if s.chosen == u.favourite), None)

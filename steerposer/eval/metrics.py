@@ -43,8 +43,10 @@ class Rate:
         """"k/n (p%) [lo–hi]", the form the report's tables use (and tests parse)."""
         if not self.n:
             return "—"
-        lo, hi = self.interval
-        return f"{self.k}/{self.n} ({100 * self.p:.0f}%) [{100 * lo:.0f}–{100 * hi:.0f}]"
+        interval = self.interval
+        assert interval is not None  # there is one whenever n > 0
+        lo, hi = interval
+        return f"{self.k}/{self.n} ({100 * self.k / self.n:.0f}%) [{100 * lo:.0f}–{100 * hi:.0f}]"
 
     def as_dict(self) -> dict:
         lo, hi = self.interval or (None, None)

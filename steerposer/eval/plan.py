@@ -142,7 +142,7 @@ def sweep_target(alpha: float, scene: str = SCENE) -> str | None:
         return None
     health = scene_objects(scene)
     pick = max if alpha > 0 else min
-    return pick(health, key=health.get)
+    return pick(health, key=health.__getitem__)
 
 
 @dataclass(frozen=True)
@@ -198,7 +198,7 @@ def sweep_plan(runs: int, seed: int, alphas=SWEEP_ALPHAS, n_phrasings: int | Non
     if bad:
         raise ValueError(f"alpha must be in [-2, 2]; got {bad}")
     scenes, texts, seeds = _run_inputs(runs, seed, n_phrasings, order)
-    out = []
+    out: list[RunSpec] = []
     for alpha in alphas:
         for r in range(runs):
             p = r % len(texts)
@@ -226,7 +226,7 @@ def users_plan(runs: int, seed: int, users=PROJECT_USERS, conditions=USER_CONDIT
     if bad:
         raise ValueError(f"unknown condition(s) {bad}; known: {list(USER_CONDITIONS)}")
     scenes, texts, seeds = _run_inputs(runs, seed, n_phrasings, order)
-    out = []
+    out: list[RunSpec] = []
     for user in users:
         ref = REFERENCE_USERS[user]
         for condition in conditions:

@@ -22,8 +22,9 @@ PEER = {"VoxPoser (peer)": (0.90, 0.28), "SteerPoser (peer)": (0.80, 0.65)}
 
 def _errors(rates: list[Rate]) -> tuple[np.ndarray, np.ndarray]:
     p = np.array([r.p if r.n else np.nan for r in rates], dtype=float)
-    lo = np.array([r.interval[0] if r.n else np.nan for r in rates], dtype=float)
-    hi = np.array([r.interval[1] if r.n else np.nan for r in rates], dtype=float)
+    # (no interval when n = 0)
+    lo = np.array([iv[0] if (iv := r.interval) else np.nan for r in rates], dtype=float)
+    hi = np.array([iv[1] if (iv := r.interval) else np.nan for r in rates], dtype=float)
     # clip: the Wilson bounds can miss p by a rounding error at k = 0 or k = n
     return p, np.clip(np.vstack([p - lo, hi - p]), 0.0, None)
 

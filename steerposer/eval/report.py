@@ -287,7 +287,7 @@ def _failures(rows: list[dict], img_prefix: str, out_img: Path) -> tuple[str, di
         out[name] = table
         body = [[_alpha(t[key]) if key == "requested_alpha" else t[key], t["n"], t["failed"],
                  *[t["classes"][c] or "" for c in classes]] for t in table]
-        total = Counter()
+        total: Counter[str] = Counter()
         for t in table:
             total.update(t["classes"])
         body.append(["**all**", sum(t["n"] for t in table), sum(t["failed"] for t in table),
@@ -471,7 +471,7 @@ def _table2(doc: dict | None, img_prefix: str, out_img: Path) -> tuple[str, dict
             row += ([f"{cell['pos']:.2f}", f"{cell['neg']:.2f}", f"{cell['score']:+.2f}",
                      f"{cell['strength']:+.2f}"] if cell else [None] * 4)
         body.append(row)
-    avg = ["avg"]
+    avg: list[str | None] = ["avg"]
     for u in users:
         ls = list(by[u].values())
         avg += ([f"{sum(row[k] for row in ls) / len(ls):{f}}" for k, f in

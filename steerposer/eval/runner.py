@@ -20,6 +20,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import cast
 
 from tqdm import tqdm
 
@@ -238,10 +239,12 @@ def read_episodes(path: Path) -> list[EpisodeResult]:
         if not line.strip():
             continue
         d = json.loads(line)
-        closed = parse_event(d["closed"]) if d["closed"] else None
+        # the file holds what EpisodeResult held: its EpisodeClosed and LMP calls
+        closed = cast(EpisodeClosed, parse_event(d["closed"])) if d["closed"] else None
+        calls = [cast(LmpCodeGenerated, parse_event(c)) for c in d["calls"]]
         paths = [(t, pts) for t, pts in d["paths"]]
         out.append(EpisodeResult(spec=RunSpec(**d["spec"]), episode_id=d["episode_id"],
-                                 closed=closed, calls=[parse_event(c) for c in d["calls"]],
+                                 closed=closed, calls=calls,
                                  trajectories=len(paths), paths=paths,
                                  wall_seconds=d["wall_seconds"], in_log=d["in_log"],
                                  error=d["error"]))
