@@ -14,6 +14,7 @@ RUN if [ -n "$TORCH_INDEX_URL" ]; then \
     else pip install --no-cache-dir torch==2.13.0; fi
 COPY pyproject.toml README.md ./
 COPY schemas ./schemas
+COPY spine ./spine
 COPY steerposer ./steerposer
 COPY event_log ./event_log
 COPY services ./services

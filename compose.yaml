@@ -43,7 +43,7 @@ services:
     image: steerposer:latest
     build: .
     restart: "no"
-    command: ["python", "-m", "steerposer.router", "--make-credentials", "/secrets"]
+    command: ["python", "-m", "spine.router", "--make-credentials", "/secrets"]
     volumes:
       - steerposer-secrets:/secrets
 

@@ -120,8 +120,8 @@ def bench_replay_in_process(root: Path, n: int) -> float:
 
 def bench_replay_bus(root: Path, n: int) -> float:
     from schemas.log import REPLAY_KEY, ReplayChunk
-    from steerposer.bus import Bus, open_router
-    from steerposer.settings import CommonSettings
+    from spine.bus import Bus, open_router
+    from spine.settings import CommonSettings
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

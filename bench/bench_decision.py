@@ -59,7 +59,7 @@ def load_engine(data_dir: Path):
     from services.llm_steer.engine import BUILTIN_DATASETS, SteerEngine
     from services.llm_steer.settings import LlmSteerSettings
     from services.llm_steer.vectors import load_dataset
-    from steerposer.settings import CommonSettings
+    from spine.settings import CommonSettings
 
     cache = os.environ.get("STEERPOSER_LLM_MODEL_CACHE_DIR") or str(REPO / "data" / "models")
     engine = SteerEngine(LlmSteerSettings(model_cache_dir=cache), CommonSettings(data_dir=data_dir))

@@ -57,7 +57,7 @@ def wait_absorbed(bus, user: str, n: int, timeout: float, progress: str):
     from rich.progress import Progress
 
     from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
-    from steerposer.bus import RequestFailed
+    from spine.errors import RequestFailed
 
     deadline = time.monotonic() + timeout
     with Progress(transient=True) as bar:
@@ -117,7 +117,8 @@ def main() -> int:
     from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
     from schemas.events import RatingSubmitted
     from schemas.llm import KEY_VECTORS, ProjectItem, VectorsReply, VectorsRequest
-    from steerposer.bus import Bus, RequestFailed
+    from spine.bus import Bus
+    from spine.errors import RequestFailed
     from steerposer.eval import heldout, plan
     from steerposer.eval.runner import EvalRunner, new_tag
 

@@ -45,7 +45,7 @@ INSTRUCTIONS = [
 def load_engine(data_dir: Path):
     from services.llm_steer.engine import SteerEngine
     from services.llm_steer.settings import LlmSteerSettings
-    from steerposer.settings import CommonSettings
+    from spine.settings import CommonSettings
 
     common = CommonSettings(data_dir=data_dir)
     cache = os.environ.get("STEERPOSER_LLM_MODEL_CACHE_DIR") or str(REPO / "data" / "models")

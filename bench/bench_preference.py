@@ -27,7 +27,7 @@ def main() -> int:
     from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
     from schemas.events import RatingSubmitted
     from schemas.log import QUERY_KEY, QueryReply, QueryRequest
-    from steerposer.bus import Bus
+    from spine.bus import Bus
     from steerposer.eval import heldout, plan
     from steerposer.eval.runner import EvalRunner, new_tag
 

@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tqdm import tqdm  # noqa: E402
 
-from services.sim.grasping import top_down_grasp  # noqa: E402
+from schemas.grasping import top_down_grasp  # noqa: E402
 from services.sim.recording import Recordings  # noqa: E402
 from services.sim.settings import SimSettings  # noqa: E402
 from services.sim.world import SimWorld  # noqa: E402
@@ -111,8 +111,8 @@ def bench_bus(repeats: int, data_dir: Path) -> dict:
         ResetReply,
         ResetRequest,
     )
-    from steerposer.bus import Bus, open_router
-    from steerposer.settings import CommonSettings
+    from spine.bus import Bus, open_router
+    from spine.settings import CommonSettings
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

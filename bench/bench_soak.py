@@ -121,8 +121,9 @@ def main() -> int:
     if min(args.minutes, args.users, args.period, args.phases) <= 0:
         ap.error("--minutes, --users, --period and --phases must be positive")
 
-    from steerposer.bus import Bus, RequestFailed
-    from steerposer.settings import CommonSettings
+    from spine.bus import Bus
+    from spine.errors import RequestFailed
+    from spine.settings import CommonSettings
 
     n_episodes = int(args.users * args.minutes * 60 / args.period)
     per_phase = max(1, n_episodes // args.phases)
@@ -139,7 +140,7 @@ def main() -> int:
         procs[name] = subprocess.Popen([sys.executable, *cmd], env=env, cwd=REPO,
                                        stdout=logs[name], stderr=subprocess.STDOUT)
 
-    spawn("router", "-m", "steerposer.router", "--listen", endpoint)
+    spawn("router", "-m", "spine.router", "--listen", endpoint)
     time.sleep(1.0)
     spawn("event_log", "-m", "event_log")
     settings = CommonSettings(zenoh_router=endpoint, data_dir=Path(tmp.name))

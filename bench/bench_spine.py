@@ -29,7 +29,7 @@ from schemas.events import RatingSubmitted, TaskRequested  # noqa: E402
 SERVER = r"""
 import sys, time
 from pydantic import BaseModel
-from steerposer.bus import Bus
+from spine.bus import Bus
 class Ping(BaseModel):
     n: int
 bus = Bus.open("bench_echo", durable=False)
@@ -76,8 +76,8 @@ def bench_store_append(n: int, batch: int) -> float:
 
 def bench_bus_append(n: int) -> float:
     """Producer process -> router -> event_log process -> acks back: events/s."""
-    from steerposer.bus import Bus, open_router
-    from steerposer.settings import CommonSettings
+    from spine.bus import Bus, open_router
+    from spine.settings import CommonSettings
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with tempfile.TemporaryDirectory() as d:
@@ -106,8 +106,8 @@ def bench_bus_append(n: int) -> float:
 def bench_request_reply(n: int) -> tuple[float, float]:
     from pydantic import BaseModel
 
-    from steerposer.bus import Bus, open_router
-    from steerposer.settings import CommonSettings
+    from spine.bus import Bus, open_router
+    from spine.settings import CommonSettings
 
     class Ping(BaseModel):
         n: int

@@ -28,7 +28,8 @@ from schemas.log import (
     ReplayRequest,
     StatusRequest,
 )
-from steerposer.bus import Bus, ServiceError
+from spine.bus import Bus
+from spine.errors import ServiceError
 
 log = logging.getLogger("steerposer.event_log")
 

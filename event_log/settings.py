@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pydantic_settings import SettingsConfigDict
 
-from steerposer.settings import CommonSettings
+from spine.settings import CommonSettings
 
 
 class EventLogSettings(CommonSettings):

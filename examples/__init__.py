@@ -1,2 +1,2 @@
-"""Examples that use SteerPoser from the outside: only ``steerposer.bus``,
-``steerposer.settings`` and ``schemas``, never a service's internals."""
+"""Examples that use SteerPoser from the outside: only the foundation
+(``spine``: bus, errors, settings) and ``schemas``, never a service's internals."""

@@ -10,137 +10,66 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import json
 import logging
 import os
 import pkgutil
 import signal
-import socket
 import sys
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager, suppress
+from contextlib import suppress
 from datetime import UTC, datetime
-from typing import TYPE_CHECKING
 
+from pydantic import ValidationError
+
+import steerposer.commands as commands
+from schemas.events import EVENT_TYPES, describe_validation_error, parse_event
+from schemas.log import (
+    QUERY_KEY,
+    REPLAY_KEY,
+    STATUS_KEY,
+    LogStatus,
+    QueryReply,
+    QueryRequest,
+    ReplayChunk,
+    ReplayRequest,
+    StatusRequest,
+)
+from schemas.supervisor import KEY_UP_STATUS, UpStatusReply, UpStatusRequest
+from spine.errors import BusError, RequestFailed, Unavailable
+from spine.router import router_answers
+from spine.settings import CommonSettings
 from steerposer.cli_args import between, name, non_empty, positive_seconds
+from steerposer.cli_common import (
+    SERVICES,
+    call,
+    connect,
+    open_bus,
+    print_json,
+    print_table,
+    require_alive,
+    service_exists,
+    service_module,
+)
 from steerposer.cli_errors import CliError
-
-if TYPE_CHECKING:
-    from steerposer.bus import Bus
-
-#: What `steerposer up` starts, in order (the event log first: others publish to it).
-SERVICES = ["event_log", "llm_steer", "sim", "calibrator", "planner"]
-
-
-def service_module(name: str) -> str:
-    return "event_log" if name == "event_log" else f"services.{name}"
-
-
-def service_exists(name: str) -> bool:
-    try:
-        return importlib.util.find_spec(f"{service_module(name)}.__main__") is not None
-    except ModuleNotFoundError:
-        return False
-
-
-# --------------------------------------------------------------------------------------
-# Shared helpers for verbs
-# --------------------------------------------------------------------------------------
-def open_bus(service: str = "cli", durable: bool = True) -> Bus:  # noqa: F821
-    """A bus for a CLI call, or CliError (exit 1) within the connect timeout."""
-    from steerposer.bus import Bus, Unavailable
-    from steerposer.settings import CommonSettings
-
-    try:  # a CLI call must not wait for ever for a router that is down or refuses it
-        return Bus.open(service, durable=durable,
-                        connect_timeout=CommonSettings().cli_connect_timeout)
-    except (Unavailable, ValueError) as e:  # ValueError: an unreadable password file
-        raise CliError(str(e), 1) from None
-
-
-@contextmanager
-def connect(service: str = "cli", durable: bool = True) -> Iterator[Bus]:
-    """A bus for one CLI call; flushes published events before returning."""
-    bus = open_bus(service, durable)
-    try:
-        yield bus
-    finally:
-        if durable and bus.pending and not bus.flush(
-                timeout=float(os.environ.get("STEERPOSER_CLI_FLUSH", "10"))):
-            bus.close()
-            raise CliError(f"{bus.pending} event(s) not acknowledged by event_log "
-                           "(is it running? `steerposer status`)", 1)
-        bus.close()
-
-
-def require_alive(bus, service: str, timeout: float = 2.0) -> None:
-    if not bus.wait_alive(service, timeout=timeout):
-        raise CliError(f"{service} is not running (start everything with `steerposer up`, "
-                       f"or `python -m {service_module(service)}`)", 1)
-
-
-def call(bus, key: str, request, reply_model, timeout: float | None = None):
-    """bus.request with CLI-shaped errors."""
-    from steerposer.bus import RequestFailed, Unavailable
-
-    try:
-        return bus.request(key, request, reply_model, timeout=timeout)
-    except Unavailable as e:
-        raise CliError(str(e), 1) from None
-    except RequestFailed as e:
-        raise CliError(f"{e.code}: {e.message}", 1) from None
-    except TimeoutError as e:
-        raise CliError(f"timed out: {e}", 1) from None
-
-
-def print_json(obj) -> None:
-    print(json.dumps(obj, default=str))
-
-
-def print_table(columns: list[str], rows: list[list], title: str | None = None) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    table = Table(title=title)
-    for c in columns:
-        table.add_column(str(c))
-    for r in rows:
-        table.add_row(*["" if v is None else str(v) for v in r])
-    Console(width=max(100, min(250, os.get_terminal_size().columns
-                                  if sys.stdout.isatty() else 200))).print(table)
+from steerposer.supervisor import Supervisor
 
 
 # --------------------------------------------------------------------------------------
 # up / status
 # --------------------------------------------------------------------------------------
-def _router_answers(endpoint: str) -> bool:
-    try:
-        proto, addr = endpoint.split("/", 1)
-        host, port = addr.rsplit(":", 1)
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=0.5):
-            return True
-    except (ValueError, OSError):
-        return False
-
-
 def cmd_up(args: argparse.Namespace) -> int:
-    from steerposer.settings import CommonSettings
-
     settings = CommonSettings()
     wanted = args.only or [s for s in SERVICES if s not in (args.without or [])]
     unknown = [s for s in wanted if s not in SERVICES]
     if unknown:
         raise CliError(f"unknown service(s) {unknown}; known: {SERVICES}", 2)
-    from steerposer.supervisor import Supervisor
-
     sup = Supervisor()
-    if not _router_answers(settings.zenoh_router):
+    if not router_answers(settings.zenoh_router):
         print(f"up: starting a Zenoh router on {settings.zenoh_router}", flush=True)
-        sup.start("router", [sys.executable, "-m", "steerposer.router"])
+        sup.start("router", [sys.executable, "-m", "spine.router"])
         for _ in range(50):
-            if _router_answers(settings.zenoh_router):
+            if router_answers(settings.zenoh_router):
                 break
             time.sleep(0.1)
         else:
@@ -169,7 +98,6 @@ def cmd_up(args: argparse.Namespace) -> int:
     bus = None
     try:
         # `steerposer status` asks this for restarts (optional: up works without it)
-        from schemas.supervisor import KEY_UP_STATUS, UpStatusRequest
         bus = open_bus("up", durable=False)
         bus.serve(KEY_UP_STATUS, UpStatusRequest, lambda _req: sup.status())
     except CliError as e:
@@ -202,7 +130,6 @@ def cmd_status(args: argparse.Namespace) -> int:
         alive = bus.alive_services(timeout=args.timeout)
         log_status = None
         if "event_log" in alive:
-            from schemas.log import STATUS_KEY, LogStatus, StatusRequest
             with suppress(CliError):
                 log_status = call(bus, STATUS_KEY, StatusRequest(), LogStatus, timeout=5)
         supervised = _up_status(bus)
@@ -239,8 +166,6 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 def _up_status(bus):
     """What `steerposer up` supervises (restarts), or None when no `up` runs."""
-    from schemas.supervisor import KEY_UP_STATUS, UpStatusReply, UpStatusRequest
-    from steerposer.bus import BusError
 
     try:
         return bus.request(KEY_UP_STATUS, UpStatusRequest(), UpStatusReply, timeout=2,
@@ -266,10 +191,7 @@ def cmd_health(args: argparse.Namespace) -> int:
 # query / replay
 # --------------------------------------------------------------------------------------
 def cmd_query(args: argparse.Namespace) -> int:
-    from pydantic import ValidationError
 
-    from schemas.events import describe_validation_error
-    from schemas.log import QUERY_KEY, QueryReply, QueryRequest
 
     try:
         request = QueryRequest(sql=args.sql, max_rows=args.max_rows)
@@ -300,11 +222,7 @@ def _iso(value: str) -> datetime:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from pydantic import ValidationError
 
-    from schemas.events import EVENT_TYPES, parse_event
-    from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
-    from steerposer.bus import RequestFailed, Unavailable
 
     bad = [t for t in (args.type or []) if t not in EVENT_TYPES]
     if bad:
@@ -427,8 +345,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--limit", type=between(1, 10_000_000, kind=int))
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_replay)
-
-    import steerposer.commands as commands
 
     for mod in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
         module = importlib.import_module(f"steerposer.commands.{mod.name}")

@@ -16,6 +16,8 @@ from pathlib import Path
 
 from rich.console import Console
 
+from spine.router import router_answers
+from steerposer.cli_common import connect, service_exists, service_module
 from steerposer.cli_errors import CliError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,15 +45,14 @@ class ServiceStack:
         self.console.print(f"{self.label}: {message}", highlight=False)
 
     def __enter__(self) -> ServiceStack:
-        from steerposer.cli import _router_answers, connect, service_exists, service_module
-        from steerposer.settings import CommonSettings
+        from spine.settings import CommonSettings
 
         not_built = [s for s in self.needed if not service_exists(s)]
         if not_built:
             raise CliError(f"not built yet: {', '.join(not_built)} (no "
                            f"{', '.join(service_module(s) for s in not_built)}.__main__)", 1)
         router = CommonSettings().zenoh_router
-        if _router_answers(router):
+        if router_answers(router):
             with connect(durable=False) as bus:
                 alive = set(bus.alive_services())
         else:   # no router: nothing runs yet (`steerposer up` starts the router too)
@@ -86,12 +87,11 @@ class ServiceStack:
         return self
 
     def _wait(self, services: list[str]) -> None:
-        from steerposer.cli import _router_answers, connect
-        from steerposer.settings import CommonSettings
+        from spine.settings import CommonSettings
 
         deadline = time.monotonic() + self.startup_timeout
         router = CommonSettings().zenoh_router
-        while not _router_answers(router):        # `up` starts one when none answers
+        while not router_answers(router):        # `up` starts one when none answers
             self._check_up("the router came up")
             if time.monotonic() > deadline:
                 raise CliError(f"no Zenoh router at {router} after {self.startup_timeout:.0f} s",

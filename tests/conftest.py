@@ -35,8 +35,8 @@ def data_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 @pytest.fixture
 def zenoh_router(monkeypatch: pytest.MonkeyPatch, data_dir: Path) -> Iterator[str]:
     """A Zenoh router (in this process) on a free 127.0.0.1 port; env points at it."""
-    from steerposer.bus import open_router
-    from steerposer.settings import CommonSettings
+    from spine.bus import open_router
+    from spine.settings import CommonSettings
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     monkeypatch.setenv("STEERPOSER_ZENOH_ROUTER", endpoint)
@@ -47,7 +47,7 @@ def zenoh_router(monkeypatch: pytest.MonkeyPatch, data_dir: Path) -> Iterator[st
 
 @pytest.fixture
 def bus(zenoh_router: str):
-    from steerposer.bus import Bus
+    from spine.bus import Bus
 
     b = Bus.open("test")
     yield b
@@ -135,7 +135,7 @@ def steer_engine(tmp_path_factory, model_cache_dir):
     into a session data dir (``steer_engine.vectors_dir``)."""
     from services.llm_steer.engine import SteerEngine
     from services.llm_steer.settings import LlmSteerSettings
-    from steerposer.settings import CommonSettings
+    from spine.settings import CommonSettings
 
     data = tmp_path_factory.mktemp("engine_data")
     settings = LlmSteerSettings(model_cache_dir=str(model_cache_dir))

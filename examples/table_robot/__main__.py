@@ -32,7 +32,7 @@ from schemas.sim import (
     ResetReply,
     ResetRequest,
 )
-from steerposer.bus import Bus
+from spine.bus import Bus
 
 SOURCE = "table_robot"           # the bus session's and the events' name
 ALIVE = "sim"                    # the token the planner's side looks for

@@ -6,7 +6,7 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from steerposer.settings import CommonSettings
+from spine.settings import CommonSettings
 
 #: The project's scene files, read as plain JSON data (no sim code is imported).
 SHIPPED_SCENES = Path(__file__).resolve().parents[2] / "services" / "sim" / "scenes"

@@ -7,7 +7,7 @@ with the grasp point inside an object's box (plus ``grasp_tolerance``) grasps it
 the object fits between the fingers. A held object moves with the gripper; opening
 the gripper puts it down on the table. Nothing collides.
 
-Errors are :class:`~steerposer.bus.ServiceError` (code + message), the bus's error reply.
+Errors are :class:`~spine.errors.ServiceError` (code + message), the bus's error reply.
 """
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ from schemas.sim import (
     TableInfo,
     WorkspaceGrid,
 )
-from steerposer.bus import ServiceError
+from spine.errors import ServiceError
 
 GRID = 100                       # the planner's value maps are 100 voxels per axis
 LIFT_HEIGHT = 0.03               # "lifted": the held object rose this far (m)

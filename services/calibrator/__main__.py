@@ -4,7 +4,7 @@ import sys
 
 from services.calibrator.service import CalibratorService
 from services.calibrator.settings import CalibratorSettings
-from steerposer.bus import Bus
+from spine.bus import Bus
 
 
 def main() -> int:

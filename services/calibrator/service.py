@@ -62,7 +62,8 @@ from services.calibrator.episode_alpha import DEFAULT_GRID
 from services.calibrator.reference import load_references
 from services.calibrator.settings import CalibratorSettings
 from services.calibrator.state import CalibratorState, Rating
-from steerposer.bus import Bus, RequestFailed, ServiceError, Unavailable
+from spine.bus import Bus
+from spine.errors import RequestFailed, ServiceError, Unavailable
 
 log = logging.getLogger("steerposer.calibrator")
 SERVICE = "calibrator"

@@ -17,7 +17,7 @@ def main() -> int:
     from services.llm_steer.errors import LlmError
     from services.llm_steer.model_loading import ModelLoadError
     from services.llm_steer.service import SERVICE, LlmSteerService
-    from steerposer.bus import Bus
+    from spine.bus import Bus
 
     try:
         engine = SteerEngine()

@@ -61,7 +61,7 @@ from services.llm_steer.vectors import (
     train_vector,
     vector_paths,
 )
-from steerposer.settings import CommonSettings
+from spine.settings import CommonSettings
 
 log = logging.getLogger("steerposer.llm_steer.engine")
 

@@ -39,7 +39,8 @@ from services.llm_steer.vectors import (
     parse_pairs,
     vector_paths,
 )
-from steerposer.bus import Bus, ServiceError
+from spine.bus import Bus
+from spine.errors import ServiceError
 
 log = logging.getLogger("steerposer.llm_steer.service")
 SERVICE = "llm_steer"

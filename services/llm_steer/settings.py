@@ -11,7 +11,7 @@ from pathlib import Path
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from steerposer.settings import CommonSettings
+from spine.settings import CommonSettings
 
 
 class LlmSteerSettings(BaseSettings):

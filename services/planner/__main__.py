@@ -22,7 +22,7 @@ os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
 from schemas.events import describe_validation_error  # noqa: E402
 from services.planner.service import SERVICE, PlannerService  # noqa: E402
 from services.planner.settings import PlannerSettings  # noqa: E402
-from steerposer.bus import Bus  # noqa: E402
+from spine.bus import Bus  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.serve:
         # The sim's viewer process: the Rerun CLI bound to 127.0.0.1 (the SDK's own
         # servers bind every interface).
-        from services.sim.recording import WebViewer
+        from spine.recordings import WebViewer
         viewer = WebViewer(settings.web_port)
         print(f"planner: Rerun web viewer at {viewer.web_url}", flush=True)
     try:

@@ -31,13 +31,13 @@ from schemas.events import (
     TrajectoryPlanned,
     Waypoint,
 )
+from schemas.grasping import grasp_point, top_down_orientation  # pure functions
 from schemas.llm import Steering
 from schemas.sim import ExecuteReply, ObserveReply, ResetReply
 from services.planner.lmps import DECISION_LMP, LmpCall, LmpRuntime
 from services.planner.path_planning import PlannerWeights, PlanningError, plan, to_world_waypoints
 from services.planner.sandbox import Sandbox, SandboxLimits, SandboxResult
 from services.planner.value_maps import GRID, Workspace
-from services.sim.grasping import grasp_point, top_down_orientation  # pure functions
 
 SOURCE = "planner"
 log = logging.getLogger("steerposer.planner")

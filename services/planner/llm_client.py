@@ -40,7 +40,7 @@ class LanguageModel(Protocol):
 
 
 class BusLanguageModel:
-    """llm_steer's ``steerposer/llm/{generate,choose}`` through :class:`steerposer.bus.Bus`."""
+    """llm_steer's ``steerposer/llm/{generate,choose}`` through :class:`spine.bus.Bus`."""
 
     def __init__(self, bus, timeout: float = 120.0):
         self.bus = bus

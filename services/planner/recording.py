@@ -26,8 +26,8 @@ import numpy as np  # noqa: E402
 import rerun as rr  # noqa: E402
 
 from services.planner.value_maps import Workspace  # noqa: E402
+from spine.recordings import APPLICATION_ID  # noqa: E402
 
-APPLICATION_ID = "steerposer"
 SERVICE = "planner"
 _MAX_POINTS = 20_000
 _COLOURS = {"affordance": (40, 200, 80), "avoidance": (230, 60, 60),

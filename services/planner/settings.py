@@ -6,7 +6,7 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from steerposer.settings import CommonSettings
+from spine.settings import CommonSettings
 
 
 class PlannerSettings(BaseSettings):

@@ -14,11 +14,12 @@ from typing import Any
 from pydantic import ValidationError
 
 from schemas.events import describe_validation_error
-from services.sim.recording import Recordings, WebViewer
+from services.sim.recording import Recordings
 from services.sim.service import SERVICE, SimService
 from services.sim.settings import SimSettings
 from services.sim.world import SimError, SimWorld
-from steerposer.bus import Bus
+from spine.bus import Bus
+from spine.recordings import WebViewer
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,10 +18,6 @@ With ``serve_url`` every recording is also streamed to a Rerun gRPC proxy (``--s
 from __future__ import annotations
 
 import os
-import shutil
-import socket
-import subprocess
-import sys
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any
@@ -32,7 +28,8 @@ import numpy as np  # noqa: E402
 import pybullet as pb  # noqa: E402
 import rerun as rr  # noqa: E402
 
-APPLICATION_ID = "steerposer"
+from spine.recordings import APPLICATION_ID  # noqa: E402
+
 SERVICE = "sim"
 #: While the robot moves (60 controller ticks per simulated second): object poses every
 #: 3rd tick, the arm's link chain every 15th; the end-effector frame every tick.
@@ -265,46 +262,3 @@ def _shape(obj):
                               fill_mode="solid")
     return rr.Capsules3D(lengths=[sz - sx], radii=[sx / 2], colors=colour, labels=[obj.name],
                          translations=[[0, 0, -(sz - sx) / 2]])
-
-
-class WebViewer:
-    """``rerun --serve-web`` on 127.0.0.1, as a child process; recordings stream to ``url``.
-
-    The Rerun CLI rather than ``rr.serve_grpc``: the SDK's servers bind every interface,
-    the CLI takes ``--bind``. The browser opens ``http://127.0.0.1:<web_port>``.
-    """
-
-    def __init__(self, web_port: int = 9090, grpc_port: int | None = None):
-        if grpc_port is None:
-            with socket.socket() as s:
-                s.bind(("127.0.0.1", 0))
-                grpc_port = s.getsockname()[1]
-        self.url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
-        self.web_url = f"http://127.0.0.1:{web_port}/?url={self.url}"
-        self.proc = subprocess.Popen(
-            [_rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
-             "--web-viewer-port", str(web_port)],
-            env={**os.environ, "RERUN_TELEMETRY_ENABLED": "false"})
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                # It may linger for connected viewers; this is our own child.
-                self.proc.kill()
-                self.proc.wait(5)
-
-
-def _rerun_executable() -> str:
-    """The rerun binary itself: the ``rerun`` script on PATH is a Python wrapper whose
-    child would outlive a terminate() of the wrapper."""
-    try:
-        import rerun_cli
-        binary = Path(rerun_cli.__file__).parent / "rerun"
-        if binary.is_file():
-            return str(binary)
-    except ImportError:
-        pass
-    return shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))

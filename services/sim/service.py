@@ -32,7 +32,8 @@ from schemas.sim import (
 )
 from services.sim.scene import is_scene_name
 from services.sim.world import SimError, SimWorld
-from steerposer.bus import Bus, ServiceError
+from spine.bus import Bus
+from spine.errors import ServiceError
 
 log = logging.getLogger("steerposer.sim")
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from steerposer.settings import CommonSettings
+from spine.settings import CommonSettings
 
 
 class SimSettings(BaseSettings):

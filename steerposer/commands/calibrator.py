@@ -2,14 +2,15 @@
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 from pathlib import Path
 
 from pydantic import ValidationError
 
 from steerposer.cli_args import between, name
+from steerposer.cli_common import call, connect, print_table, require_alive
 from steerposer.cli_errors import CliError
+from steerposer.rated_pairs import import_events, load_rated_pairs
 
 LIKE_WORDS = {"like": 1.0, "+1": 1.0, "1": 1.0, "up": 1.0,
               "dislike": -1.0, "-1": -1.0, "down": -1.0}
@@ -51,7 +52,6 @@ def episode_text(payload: dict) -> tuple[str, str]:
 def cmd_rate(args: argparse.Namespace) -> int:
     from schemas.events import RatingSubmitted
     from schemas.log import QUERY_KEY, QueryReply, QueryRequest
-    from steerposer.cli import call, connect, require_alive
 
     scale, score = _score(args)
     with connect() as bus:
@@ -138,7 +138,7 @@ def _wait_for_alpha(bus, user: str, concepts: list[str], rating_id: str, seconds
     import time
 
     from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
-    from steerposer.bus import RequestFailed, Unavailable
+    from spine.errors import RequestFailed, Unavailable
 
     if seconds <= 0 or not concepts or not bus.is_alive("calibrator", timeout=1.0):
         return []
@@ -157,48 +157,10 @@ def _wait_for_alpha(bus, user: str, concepts: list[str], rating_id: str, seconds
         time.sleep(0.1)
 
 
-def load_rated_pairs(path: Path) -> list[dict]:
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise CliError(f"no such file: {path}", 2) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CliError(f"{path} is not JSON: {e}", 2) from None
-    if not isinstance(data, list) or not data:
-        raise CliError(f"{path}: expected a non-empty JSON list of objects with input, "
-                       "compliant_continuation, non_compliant_continuation", 2)
-    need = ("input", "compliant_continuation", "non_compliant_continuation")
-    for i, item in enumerate(data):
-        if not isinstance(item, dict) or any(not isinstance(item.get(k), str) or
-                                             not item[k].strip() for k in need):
-            raise CliError(f"{path}: item {i} needs non-empty strings {list(need)}", 2)
-    return data
-
-
-def import_events(user: str, pairs: list[dict], source: str = "cli"):
-    """Each pair: the compliant continuation liked (+1), the other disliked (-1).
-
-    Ids are a hash of (user, query, continuation, score): importing a file twice
-    stores it once.
-    """
-    from schemas.events import RatingSubmitted
-
-    out = []
-    for item in pairs:
-        for cont, score in ((item["compliant_continuation"], 1.0),
-                            (item["non_compliant_continuation"], -1.0)):
-            digest = hashlib.sha256(json.dumps([user, item["input"], cont, score])
-                                    .encode()).hexdigest()[:32]
-            out.append(RatingSubmitted(event_id="imp" + digest, source=source, user_id=user,
-                                       score=score, query=item["input"], continuation=cont,
-                                       origin="import"))
-    return out
-
-
 def check_import_limits(path: Path, pairs: list[dict] | None = None) -> None:
     """The import limits (CommonSettings ``import_max_*``): the file before it is read,
     then its pairs. A clear error beats a backlog that takes the calibrator hours."""
-    from steerposer.settings import CommonSettings
+    from spine.settings import CommonSettings
 
     limits = CommonSettings()
     if pairs is None:
@@ -230,7 +192,6 @@ def check_import_limits(path: Path, pairs: list[dict] | None = None) -> None:
 def _already_imported(bus, user: str) -> set[str]:
     """Event ids of the user's imported ratings already in the log."""
     from schemas.log import QUERY_KEY, QueryReply, QueryRequest
-    from steerposer.cli import call
 
     reply = call(bus, QUERY_KEY, QueryRequest(sql=(
         "select event_id from events where type = 'rating_submitted' and user_id = "
@@ -239,7 +200,6 @@ def _already_imported(bus, user: str) -> set[str]:
 
 
 def cmd_ratings_import(args: argparse.Namespace) -> int:
-    from steerposer.cli import connect, require_alive
 
     path = Path(args.file)
     check_import_limits(path)
@@ -276,7 +236,6 @@ def _alpha_from_log(bus, user: str, concept: str | None):
     """The latest AlphaUpdated per concept from the log (when the calibrator is down)."""
     from schemas.events import AlphaUpdated
     from schemas.log import QUERY_KEY, QueryReply, QueryRequest
-    from steerposer.cli import call
 
     where = f" and payload->>'$.concept' = '{concept}'" if concept else ""
     rows = call(bus, QUERY_KEY, QueryRequest(sql=(
@@ -290,7 +249,6 @@ def cmd_alpha(args: argparse.Namespace) -> int:
     if args.action == "validate":
         return cmd_alpha_validate(args)
     from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
-    from steerposer.cli import call, connect, print_table
 
     with connect(durable=False) as bus:
         pending = None
@@ -348,7 +306,6 @@ def cmd_alpha(args: argparse.Namespace) -> int:
 
 def cmd_alpha_validate(args: argparse.Namespace) -> int:
     from schemas.calibrator import KEY_VALIDATE, ValidateReply, ValidateRequest
-    from steerposer.cli import call, connect, require_alive
 
     with connect(durable=False) as bus:
         require_alive(bus, "calibrator")

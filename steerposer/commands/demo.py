@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from steerposer.cli_common import SERVICES, service_exists
 from steerposer.cli_errors import CliError
 
 REPO = Path(__file__).resolve().parents[2]
@@ -35,8 +36,7 @@ def _say(msg: str) -> None:
 def cmd_demo(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from steerposer.cli import SERVICES, service_exists
-    from steerposer.settings import CommonSettings
+    from spine.settings import CommonSettings
     from steerposer.stack import ServiceStack
 
     settings = CommonSettings()

@@ -13,11 +13,13 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from spine.router import router_answers
+from steerposer.cli_common import open_bus, print_table
 from steerposer.cli_errors import CliError
 
 if TYPE_CHECKING:  # loaded lazily: a call that llm_steer serves loads no model code
     from services.llm_steer.engine import SteerEngine
-    from steerposer.bus import Bus
+    from spine.bus import Bus
 
 #: Error codes that mean "your arguments are wrong" (exit 2) rather than "it failed" (1).
 USAGE_CODES = {"unknown_concept", "alpha_out_of_range", "empty_prompt", "prompt_too_long",
@@ -52,7 +54,7 @@ def local_concepts() -> set[str]:
     """Concepts an in-process engine can steer: the built-in ones (trained on first use)
     and the vectors saved under <data_dir>/vectors/."""
     from services.llm_steer.engine import BUILTIN_CONCEPTS
-    from steerposer.settings import CommonSettings
+    from spine.settings import CommonSettings
 
     saved = {p.stem for p in (CommonSettings().data_dir / "vectors").glob("*.safetensors")}
     return set(BUILTIN_CONCEPTS) | saved
@@ -74,16 +76,11 @@ class _Backend:
         self.engine: SteerEngine | None = None
         if not local:
             try:
-                from steerposer.bus import Bus
-                from steerposer.cli import _router_answers
-                from steerposer.settings import CommonSettings
-                settings = CommonSettings()
                 # Probe first: no 5 s connect timeout when nothing listens at all.
-                if not _router_answers(settings.zenoh_router):
+                if not router_answers():
                     raise ConnectionError("no router")
                 # A router that listens but refuses us must not hang the call either.
-                bus = Bus.open("cli-llm", durable=False,
-                               connect_timeout=settings.cli_connect_timeout)
+                bus = open_bus("cli-llm", durable=False)
                 if bus.is_alive("llm_steer", timeout=0.7):
                     self.bus = bus
                 else:
@@ -115,7 +112,7 @@ class _Backend:
         return self.engine
 
     def request(self, key, request, reply_model, timeout=300.0):
-        from steerposer.bus import RequestFailed, Unavailable
+        from spine.errors import RequestFailed, Unavailable
         assert self.bus is not None, "only a remote call goes over the bus"
         try:
             return self.bus.request(key, request, reply_model, timeout=timeout)
@@ -233,7 +230,6 @@ def cmd_vectors_list(args) -> int:
     if args.json:
         print(json.dumps({"vectors": [i.model_dump() for i in infos], "errors": errors}))
         return 0
-    from steerposer.cli import print_table
     rows = []
     for i in infos:
         layers = i.steering_layers
@@ -303,12 +299,9 @@ def _publish_trained(engine, vector) -> bool:
     """Publish SteeringVectorTrained if an event log acknowledges it within a few seconds."""
     try:
         from services.llm_steer.service import trained_event
-        from steerposer.bus import Bus
-        from steerposer.cli import _router_answers
-        from steerposer.settings import CommonSettings
-        if not _router_answers(CommonSettings().zenoh_router):
+        if not router_answers():
             return False
-        bus = Bus.open("cli", connect_timeout=CommonSettings().cli_connect_timeout)
+        bus = open_bus("cli")
         try:
             bus.publish(trained_event(engine, vector, source="cli"))
             return bus.flush(timeout=float(os.environ.get("STEERPOSER_CLI_FLUSH", "3")))
@@ -320,7 +313,7 @@ def _publish_trained(engine, vector) -> bool:
 
 def cmd_vectors_export(args) -> int:
     from services.llm_steer.settings import LlmSteerSettings
-    from steerposer.settings import CommonSettings
+    from spine.settings import CommonSettings
     # Everything that can be checked without the model first: loading it takes a while.
     out = Path(args.out or f"{args.concept}.gguf")
     if out.is_dir() or not out.parent.is_dir():

@@ -15,6 +15,7 @@ import time
 from pydantic import ValidationError
 
 from steerposer.cli_args import positive_seconds, seed
+from steerposer.cli_common import open_bus
 from steerposer.cli_errors import CliError
 
 #: While it waits, `ask` checks the planner's liveliness this often (seconds).
@@ -40,7 +41,6 @@ def register(subparsers) -> None:
 
 def cmd_ask(args: argparse.Namespace) -> int:
     from schemas.events import EpisodeClosed, ErrorRaised, TaskRequested, describe_validation_error
-    from steerposer.cli import open_bus
     from steerposer.commands.llm import parse_alpha
 
     override = parse_alpha(args.alpha) if args.alpha else None
@@ -133,7 +133,7 @@ def check_scene(scene: str) -> None:
     """Refuse a scene the sim would refuse: a path, or a name it has no file for (the CLI
     sees the sim's scene files: shipped ones, and <data_dir>/scenes/ which they share)."""
     from services.sim.scene import is_scene_name, list_scenes, load_scene
-    from steerposer.settings import CommonSettings
+    from spine.settings import CommonSettings
 
     scenes_dir = CommonSettings().data_dir / "scenes"
     if not is_scene_name(scene):
@@ -153,7 +153,7 @@ def check_concepts(bus, alpha: dict[str, float]) -> None:
     """Refuse --alpha concepts without a steering vector: llm_steer's list, or (when it
     does not answer) the built-in concepts and <data_dir>/vectors/."""
     from schemas.llm import KEY_VECTORS, VectorsReply, VectorsRequest
-    from steerposer.bus import RequestFailed, Unavailable
+    from spine.errors import RequestFailed, Unavailable
     from steerposer.commands.llm import local_concepts
 
     try:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 
 from steerposer.cli_args import between, name
+from steerposer.cli_common import call, connect, print_json, print_table, require_alive
 
 
 def register(subparsers) -> None:
@@ -61,7 +62,6 @@ def _object_name(text: str) -> str:
 
 def cmd_scenes(args) -> int:
     from services.sim.scene import list_scenes, load_scene
-    from steerposer.cli import print_json, print_table
 
     scenes = [load_scene(name) for name in list_scenes()]
     if args.json:
@@ -79,7 +79,6 @@ def cmd_scenes(args) -> int:
 
 def cmd_reset(args) -> int:
     from schemas.sim import RESET_KEY, ResetReply, ResetRequest
-    from steerposer.cli import call, connect, print_json, print_table, require_alive
     from steerposer.commands.planner import check_scene
 
     if args.scene is not None:
@@ -99,7 +98,6 @@ def cmd_reset(args) -> int:
 
 def cmd_observe(args) -> int:
     from schemas.sim import OBSERVE_KEY, ObserveReply, ObserveRequest
-    from steerposer.cli import call, connect, print_json, print_table, require_alive
 
     with connect(durable=False) as bus:
         require_alive(bus, "sim")
@@ -120,6 +118,7 @@ def cmd_observe(args) -> int:
 
 def cmd_grasp(args) -> int:
     from schemas.events import new_episode_id
+    from schemas.grasping import top_down_grasp
     from schemas.sim import (
         EXECUTE_KEY,
         OBSERVE_KEY,
@@ -128,8 +127,6 @@ def cmd_grasp(args) -> int:
         ObserveReply,
         ObserveRequest,
     )
-    from services.sim.grasping import top_down_grasp
-    from steerposer.cli import call, connect, print_json, require_alive
 
     episode = args.episode or new_episode_id()
     with connect(durable=False) as bus:

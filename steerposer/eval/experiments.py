@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+from steerposer.cli_common import connect, require_alive
 from steerposer.cli_errors import CliError
 from steerposer.eval import failures, heldout, plan, report, stack, table2
 from steerposer.eval.runner import (
@@ -151,11 +152,10 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
     doc = None
     runner = None
     loop_doc = None
-    from steerposer.cli import connect
 
     if specs and config.scene_order == "rotate":
         # the rotated copies of the scene, where the sim finds user scenes
-        from steerposer.settings import CommonSettings
+        from spine.settings import CommonSettings
         plan.write_scene_variants(CommonSettings().data_dir)
     with stack.ServiceStack(needed, start=config.start, steering_mode=config.steering_mode,
                             log_path=out / "services.log",
@@ -234,7 +234,6 @@ def rebuild(src: Path, out: Path | None = None, *, from_log: bool = False,
     out.mkdir(parents=True, exist_ok=True)
     results = None
     if from_log:
-        from steerposer.cli import connect, require_alive
 
         if not (src / "runs.parquet").is_file():
             raise CliError(f"{src} has no runs.parquet: nothing to look up in the log", 2)

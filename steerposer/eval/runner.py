@@ -1,3 +1,4 @@
+
 """Runs episodes through the real system and reads their outcome back from the event log.
 
 Each :class:`~steerposer.eval.plan.RunSpec` becomes a ``TaskRequested`` on the bus (the
@@ -32,6 +33,7 @@ from schemas.events import (
     TrajectoryPlanned,
     parse_event,
 )
+from steerposer.cli_common import call
 from steerposer.eval import failures, plan
 from steerposer.eval.plan import RunSpec
 
@@ -177,7 +179,6 @@ def read_back(bus, tag: str, results: list[EpisodeResult], wait: float = 60.0) -
     calls, the planned paths); ``in_log`` says which episodes the log has. Waits (up to
     ``wait`` s) for the planner's events of the closed episodes to land."""
     from schemas.log import QUERY_KEY, QueryReply, QueryRequest
-    from steerposer.cli import call
 
     want = {r.episode_id for r in results if r.closed is not None}
     prefix = f"ev-{tag}-"

@@ -10,7 +10,9 @@ from pathlib import Path
 
 from rich.console import Console
 
+from steerposer.cli_common import call
 from steerposer.cli_errors import CliError
+from steerposer.rated_pairs import import_events, load_rated_pairs
 from steerposer.stack import ServiceStack as _ServiceStack
 
 REPO = Path(__file__).resolve().parents[2]
@@ -41,7 +43,6 @@ ServiceStack = functools.partial(_ServiceStack, label="eval", console=console)
 def vectors(bus):
     """llm_steer's VectorsReply (model id, vectors with explained variance)."""
     from schemas.llm import KEY_VECTORS, VectorsReply, VectorsRequest
-    from steerposer.cli import call
 
     return call(bus, KEY_VECTORS, VectorsRequest(action="list"), VectorsReply, timeout=60)
 
@@ -49,7 +50,6 @@ def vectors(bus):
 def ensure_vector(bus, concept: str):
     """The concept's vector info; trains it from the built-in dataset when missing."""
     from schemas.llm import KEY_VECTORS, VectorsReply, VectorsRequest
-    from steerposer.cli import call
 
     reply = vectors(bus)
     for v in reply.vectors:
@@ -73,7 +73,7 @@ def calibrator_alpha(bus, user: str, concept: str, settled: bool = False):
     """The calibrator's current AlphaUpdated for (user, concept), or None. ``settled``:
     None while some of the user's ratings are still pending (an import being taken in)."""
     from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
-    from steerposer.bus import RequestFailed, Unavailable
+    from spine.errors import RequestFailed, Unavailable
 
     try:
         reply = bus.request(KEY_ALPHA, AlphaRequest(user_id=user, concept=concept), AlphaReply,
@@ -93,7 +93,6 @@ def ensure_user_alpha(bus, user: str, concept: str, vector_id: str, timeout: flo
     """Import the reference user's rated history (idempotent: the import's event ids are
     content hashes) and wait until the calibrator's alpha covers all of it with the
     current vector. Returns the AlphaUpdated."""
-    from steerposer.commands.calibrator import import_events, load_rated_pairs
     from steerposer.eval.plan import history_file
 
     path = history_file(user)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from schemas.events import AlphaUpdated, ProjectionsComputed, RatingSubmitted, parse_event
+from steerposer.cli_common import call
 
 
 @dataclass
@@ -42,7 +43,6 @@ def read_projections(bus, users: list[str], concept: str, vector_id: str) -> dic
     """ProjectionsComputed of the users' ratings with the current vector, joined with
     the ratings' scores, from the event log."""
     from schemas.log import QUERY_KEY, QueryReply, QueryRequest
-    from steerposer.cli import call
 
     names = ", ".join(f"'{u}'" for u in users)   # user ids match NAME_PATTERN: no quotes
     reply = call(bus, QUERY_KEY, QueryRequest(sql=(

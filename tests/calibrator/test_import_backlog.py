@@ -29,8 +29,8 @@ from schemas.llm import (
 from schemas.log import QUERY_KEY, QueryReply, QueryRequest
 from services.calibrator.service import CalibratorService
 from services.calibrator.settings import CalibratorSettings
-from steerposer.bus import Bus
-from steerposer.commands.calibrator import import_events
+from spine.bus import Bus
+from steerposer.rated_pairs import import_events
 
 CONCEPTS = ("eco", "healthiness", "safety")
 N_LAYERS = 30

@@ -46,7 +46,7 @@ class ScriptedPlanner:
 
 @pytest.fixture
 def stack(bus, service):
-    from steerposer.bus import Bus
+    from spine.bus import Bus
 
     service("event_log", alive="event_log", bus=bus)
     planner_bus = Bus.open("planner")

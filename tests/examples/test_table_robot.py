@@ -19,7 +19,7 @@ import pytest
 from examples.table_robot.table import ScriptedTable
 from schemas.events import TaskRequested, Waypoint
 from schemas.sim import OBSERVE_KEY, ObserveReply, ObserveRequest
-from steerposer.bus import RequestFailed, ServiceError
+from spine.errors import RequestFailed, ServiceError
 
 SNACKS = {"apple", "chocolate", "granola", "pasta"}
 

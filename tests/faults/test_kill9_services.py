@@ -22,7 +22,8 @@ from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
 from schemas.events import EpisodeClosed, RatingSubmitted, TaskRequested
 from schemas.log import QUERY_KEY, QueryReply, QueryRequest
 from schemas.sim import RESET_KEY, ResetReply, ResetRequest
-from steerposer.bus import Bus, RequestFailed, Unavailable
+from spine.bus import Bus
+from spine.errors import RequestFailed, Unavailable
 from tests.faults.liveliness import wait_gone
 
 pytestmark = pytest.mark.slow

@@ -16,7 +16,7 @@ from schemas.events import (
     TaskRequested,
 )
 from schemas.log import QUERY_KEY, QueryReply, QueryRequest
-from steerposer.bus import RequestFailed
+from spine.errors import RequestFailed
 from tests.faults.liveliness import wait_gone
 
 USERS = ["ann", "bob", "cy", "dee"]

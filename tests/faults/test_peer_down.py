@@ -15,7 +15,7 @@ import pytest
 
 from schemas.calibrator import KEY_VALIDATE, ValidateReply, ValidateRequest
 from schemas.events import ProjectionsComputed, RatingSubmitted, SteeringVectorTrained
-from steerposer.bus import RequestFailed, Unavailable
+from spine.errors import RequestFailed, Unavailable
 from tests.conftest import free_port
 from tests.faults.liveliness import wait_gone
 
@@ -98,7 +98,7 @@ def test_cli_without_a_router_says_so_instead_of_hanging(data_dir):
 def test_a_process_that_forgets_to_close_its_bus_still_exits(zenoh_router):
     """zenoh-python runs Python callbacks on non-daemon threads that live as long as the
     session: a forgotten open Bus used to hang the process at exit for ever."""
-    code = ("from steerposer.bus import Bus\n"
+    code = ("from spine.bus import Bus\n"
             "from schemas.log import StatusRequest\n"
             "bus = Bus.open('forgetful')\n"                      # durable: an ack subscriber
             "bus.subscribe(None, print)\n"

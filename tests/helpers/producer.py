@@ -11,7 +11,7 @@ import sys
 import threading
 
 from schemas.events import RatingSubmitted
-from steerposer.bus import Bus
+from spine.bus import Bus
 
 
 def main() -> int:

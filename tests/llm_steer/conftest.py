@@ -23,7 +23,7 @@ def llm_data_dir(tmp_path_factory) -> Path:
 def engine(llm_data_dir):
     from services.llm_steer.engine import SteerEngine
     from services.llm_steer.settings import LlmSteerSettings
-    from steerposer.settings import CommonSettings
+    from spine.settings import CommonSettings
 
     cache = Path(os.environ.get("STEERPOSER_LLM_MODEL_CACHE_DIR") or REPO / "data" / "models")
     # One torch thread: on a shared 2-core machine it is faster than two (no OpenMP

@@ -73,7 +73,7 @@ def test_bad_arguments_exit_2_with_a_message(llm_data_dir, args, needle, no_rout
 
 def test_cli_uses_the_running_service(engine, zenoh_router, llm_data_dir):
     from services.llm_steer.service import LlmSteerService
-    from steerposer.bus import Bus
+    from spine.bus import Bus
     bus = Bus.open("llm_steer")
     try:
         LlmSteerService(engine, bus).start()

@@ -23,7 +23,8 @@ from schemas.llm import (
     VectorsReply,
     VectorsRequest,
 )
-from steerposer.bus import Bus, RequestFailed
+from spine.bus import Bus
+from spine.errors import RequestFailed
 
 
 @pytest.fixture

@@ -12,7 +12,8 @@ import time
 import pytest
 
 from schemas.llm import KEY_GENERATE, GenerateReply, GenerateRequest
-from steerposer.bus import Bus, RequestFailed, Unavailable
+from spine.bus import Bus
+from spine.errors import RequestFailed, Unavailable
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 

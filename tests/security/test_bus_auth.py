@@ -2,7 +2,7 @@
 the bus and only the `steerposer` user may publish events, acknowledge them or serve.
 
 Everything is real: the router loads the shipped config file itself (with a credentials
-file made by `python -m steerposer.router --make-credentials`), event_log runs as a
+file made by `python -m spine.router --make-credentials`), event_log runs as a
 process, and every client is its own Zenoh session over 127.0.0.1.
 """
 import json
@@ -18,9 +18,10 @@ from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
 from schemas.events import RatingSubmitted
 from schemas.log import QUERY_KEY, STATUS_KEY, LogStatus, QueryReply, QueryRequest, StatusRequest
 from schemas.sim import EXECUTE_KEY, ExecuteReply, ExecuteRequest
-from steerposer.bus import ACK_PREFIX, Bus, Unavailable
-from steerposer.router import make_credentials
-from steerposer.settings import CommonSettings
+from spine.bus import ACK_PREFIX, Bus
+from spine.errors import Unavailable
+from spine.router import make_credentials
+from spine.settings import CommonSettings
 from tests.conftest import REPO, free_port
 
 ROUTER_CONFIG = REPO / "zenoh" / "router.json5"
@@ -38,7 +39,7 @@ def secrets_dir(tmp_path) -> Path:
 def zenoh_router(monkeypatch, data_dir, secrets_dir):
     """Overrides conftest's router: the shipped authenticated config. The environment is
     that of an authorised service, so `service(...)` processes log in as `steerposer`."""
-    from steerposer.bus import open_router
+    from spine.bus import open_router
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     monkeypatch.setenv("STEERPOSER_ZENOH_ROUTER", endpoint)
@@ -174,7 +175,7 @@ def test_cli_logs_in_with_the_password_file_and_says_so_when_refused(
 
 def test_router_refuses_to_start_with_auth_but_no_credentials(tmp_path):
     port = free_port()
-    r = subprocess.run([sys.executable, "-m", "steerposer.router", "--listen",
+    r = subprocess.run([sys.executable, "-m", "spine.router", "--listen",
                         f"tcp/127.0.0.1:{port}", "--config", str(ROUTER_CONFIG),
                         "--credentials", str(tmp_path / "missing.txt")],
                        capture_output=True, text=True, timeout=30, cwd=REPO)

@@ -68,7 +68,8 @@ from schemas.sim import (
     ResetReply,
     ResetRequest,
 )
-from steerposer.bus import MAX_REQUEST_BYTES, RequestFailed
+from spine.bus import MAX_REQUEST_BYTES
+from spine.errors import RequestFailed
 from tests.security.fuzzing import garbage, hostile, oversized, raw_query
 
 QUERY_TIMEOUT = 60.0
@@ -300,7 +301,7 @@ LLM = [
 @pytest.mark.slow
 def test_fuzz_llm_steer_queryables(zenoh_router, steer_engine):
     from services.llm_steer.service import LlmSteerService
-    from steerposer.bus import Bus
+    from spine.bus import Bus
 
     server = Bus.open("llm_steer", durable=False)
     client = Bus.open("fuzz", durable=False)

@@ -17,7 +17,7 @@ from pydantic import TypeAdapter, ValidationError
 
 from schemas.events import NAME_PATTERN, ConceptName, EpisodeId, UserId
 from schemas.sim import RESET_KEY, ResetReply, ResetRequest
-from steerposer.bus import RequestFailed
+from spine.errors import RequestFailed
 from tests.security.fuzzing import JsonRequest
 
 STEERPOSER = str(Path(sys.executable).parent / "steerposer")
@@ -113,7 +113,7 @@ def test_cli_refuses_path_like_ids(args, zenoh_router):
 def test_llm_steer_refuses_dataset_paths_outside_the_data_dir(steer_engine, tmp_path):
     from schemas.llm import VectorsRequest
     from services.llm_steer.service import LlmSteerService
-    from steerposer.bus import ServiceError
+    from spine.errors import ServiceError
 
     outside = tmp_path / "someone_elses.json"
     outside.write_text(json.dumps([{"input": "x", "compliant_continuation": "a",

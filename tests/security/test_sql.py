@@ -16,7 +16,7 @@ import pytest
 from event_log.store import EventStore, SqlRejected
 from schemas.events import RatingSubmitted
 from schemas.log import QUERY_KEY, REPLAY_KEY, QueryReply, QueryRequest, ReplayChunk, ReplayRequest
-from steerposer.bus import RequestFailed
+from spine.errors import RequestFailed
 from tests.security.fuzzing import JsonRequest
 
 STEERPOSER = str(Path(sys.executable).parent / "steerposer")

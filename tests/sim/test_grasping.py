@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from schemas.events import Waypoint
-from services.sim.grasping import grasp_point, top_down_grasp, top_down_orientation
+from schemas.grasping import grasp_point, top_down_grasp, top_down_orientation
 from services.sim.settings import SimSettings
 from services.sim.world import InvalidWaypoint, NoScene, SimWorld, UnknownObject
 from tests.sim.conftest import SNACKS

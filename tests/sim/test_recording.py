@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from services.sim.grasping import top_down_grasp
+from schemas.grasping import top_down_grasp
 from services.sim.recording import Recordings, recording_path
 from services.sim.settings import SimSettings
 from services.sim.world import SimWorld

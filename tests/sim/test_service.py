@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from schemas.events import OutcomeRecorded, Waypoint
+from schemas.grasping import top_down_grasp
 from schemas.sim import (
     CLOSE_EPISODE_KEY,
     EXECUTE_KEY,
@@ -23,10 +24,9 @@ from schemas.sim import (
     ResetReply,
     ResetRequest,
 )
-from services.sim.grasping import top_down_grasp
 from services.sim.recording import recording_path
 from services.sim.scene import listing_order, load_scene
-from steerposer.bus import RequestFailed
+from spine.errors import RequestFailed
 
 pytestmark = pytest.mark.timeout(180)
 

@@ -6,7 +6,8 @@ import pytest
 from pydantic import BaseModel
 
 from schemas.events import AlphaUpdated, RatingSubmitted
-from steerposer.bus import Bus, RequestFailed, ServiceError, Unavailable
+from spine.bus import Bus
+from spine.errors import RequestFailed, ServiceError, Unavailable
 
 
 class Double(BaseModel):

@@ -191,7 +191,7 @@ def test_alpha_json_has_one_shape_with_or_without_concept(bus, service):
 # --------------------------------------------------------------------------------------
 class _RefusingSim:
     def reset(self, seed=0, scene=None, episode_id=None):
-        from steerposer.bus import RequestFailed
+        from spine.errors import RequestFailed
         raise RequestFailed("invalid_scene", f"unknown scene {scene!r}")
 
 

@@ -73,7 +73,7 @@ def test_every_verb_gives_up_when_the_router_does_not_answer(data_dir):
 
 def test_ask_fails_when_the_planner_goes_away_mid_episode(zenoh_router):
     from schemas.events import TaskRequested
-    from steerposer.bus import Bus
+    from spine.bus import Bus
 
     planner = Bus.open("planner", durable=False)   # alive, takes the task, never answers
     tasks: queue.Queue = queue.Queue()

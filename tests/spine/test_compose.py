@@ -40,7 +40,8 @@ def test_compose_file_is_valid_and_wires_every_service_to_the_router():
 def test_services_wait_for_each_other_being_alive_not_just_started():
     """Each service's healthcheck is its liveliness token (`steerposer health NAME`), and
     a service that needs another waits for it to be healthy."""
-    from steerposer.cli import SERVICES, build_parser
+    from steerposer.cli import build_parser
+    from steerposer.cli_common import SERVICES
 
     services = json.loads(config(REPO / "compose.yaml").stdout)["services"]
     for name in SERVICES:

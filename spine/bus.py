@@ -2,7 +2,7 @@
 
 No service touches raw Zenoh payloads. What this module gives:
 
-- :meth:`Bus.open` — a session from :class:`~steerposer.settings.CommonSettings`
+- :meth:`Bus.open` — a session from :class:`~spine.settings.CommonSettings`
   (client of the router at ``STEERPOSER_ZENOH_ROUTER``, multicast and gossip scouting off,
   loopback listen endpoints).
 - :meth:`Bus.publish` — *durable* publication of an event on
@@ -50,7 +50,8 @@ from schemas.events import (
     describe_validation_error,
     parse_event,
 )
-from steerposer.settings import CommonSettings
+from spine.errors import Cancelled, RequestFailed, ServiceError, Unavailable
+from spine.settings import CommonSettings
 
 log = logging.getLogger("steerposer.bus")
 
@@ -62,40 +63,6 @@ STOPPING_PREFIX = "steerposer/stopping"
 MAX_REQUEST_BYTES = 4_000_000
 
 M = TypeVar("M", bound=BaseModel)
-
-
-# --------------------------------------------------------------------------------------
-# Errors
-# --------------------------------------------------------------------------------------
-class BusError(Exception):
-    """Base of the bus's errors."""
-
-
-class Unavailable(BusError):
-    """Nobody serves the key expression (the service is down or not started)."""
-
-
-class RequestFailed(BusError):
-    """The service answered with an error reply."""
-
-    def __init__(self, code: str, message: str):
-        super().__init__(f"{code}: {message}")
-        self.code = code
-        self.message = message
-
-
-class Cancelled(Unavailable):
-    """The request was cancelled by :meth:`Bus.cancel_requests` (this process is stopping).
-    An :class:`Unavailable`: callers that handle a peer being away handle this too."""
-
-
-class ServiceError(Exception):
-    """Raised by a request handler for a clean, user-facing error reply."""
-
-    def __init__(self, code: str, message: str):
-        super().__init__(message)
-        self.code = code
-        self.message = message
 
 
 # --------------------------------------------------------------------------------------
@@ -725,5 +692,5 @@ def router_base_config(settings: CommonSettings) -> zenoh.Config | None:
     dictionary = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file"))
     if dictionary and not Path(dictionary).is_file():
         raise ValueError(f"router config {path} needs the credentials file {dictionary} "
-                         "(make one: python -m steerposer.router --make-credentials DIR)")
+                         "(make one: python -m spine.router --make-credentials DIR)")
     return conf

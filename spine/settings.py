@@ -33,7 +33,7 @@ class CommonSettings(BaseSettings):
     #: The password read from a file instead (compose mounts generated secrets; a
     #: password in an environment variable shows in `docker inspect`).
     zenoh_password_file: Path | None = None
-    #: The router only (`python -m steerposer.router`, `steerposer up`): a Zenoh JSON5
+    #: The router only (`python -m spine.router`, `steerposer up`): a Zenoh JSON5
     #: config file loaded first, for authentication and access control
     #: (`zenoh/router.json5`). Empty: no authentication (the loopback default).
     zenoh_router_config: Path | None = None

@@ -1,4 +1,5 @@
-"""A local Zenoh router: ``python -m steerposer.router [--listen tcp/127.0.0.1:7447]``.
+"""A local Zenoh router: ``python -m spine.router [--listen tcp/127.0.0.1:7447]``, and
+:func:`router_answers`, the one place that probes whether a router is there.
 
 There is no ``zenohd`` on PyPI or Debian; a Python session in router mode does the same
 job on one machine. In compose, the ``eclipse/zenoh`` image plays this part.
@@ -16,15 +17,30 @@ import argparse
 import os
 import secrets
 import signal
+import socket
 import sys
 import threading
 from pathlib import Path
 
-from steerposer.bus import linger_while_stopping, open_router
-from steerposer.settings import CommonSettings
+from spine.bus import linger_while_stopping, open_router
+from spine.settings import CommonSettings
 
 #: The users of zenoh/router.json5: services and the operator's CLI, and read-only viewers.
 ROLES = ("steerposer", "viewer")
+
+
+def router_answers(endpoint: str | None = None, timeout: float = 0.5) -> bool:
+    """Whether something accepts TCP connections at the router endpoint (this process's
+    ``STEERPOSER_ZENOH_ROUTER`` unless one is given): a check in well under a second,
+    where opening a bus to nothing would wait for its connect timeout."""
+    endpoint = endpoint or CommonSettings().zenoh_router
+    try:
+        _proto, addr = endpoint.split("/", 1)
+        host, port = addr.rsplit(":", 1)
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            return True
+    except (ValueError, OSError):
+        return False
 
 
 def make_credentials(directory: Path, users: tuple[str, ...] = ROLES) -> Path:
@@ -53,7 +69,7 @@ def _write_private(path: Path, text: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     settings = CommonSettings()
-    ap = argparse.ArgumentParser(prog="python -m steerposer.router", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m spine.router", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--listen", action="append",
                     help=f"endpoint to listen on (default {settings.zenoh_router})")
