@@ -18,6 +18,7 @@ import random
 import threading
 import time
 from collections import OrderedDict
+from typing import NamedTuple
 
 import numpy as np
 
@@ -58,6 +59,7 @@ from schemas.llm import (
 )
 from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
 from schemas.planner import KEY_DECISION_CURVE, DecisionCurveReply, DecisionCurveRequest
+from services.calibrator.alpha import AlphaResult
 from services.calibrator.episode_alpha import DEFAULT_GRID
 from services.calibrator.reference import load_references
 from services.calibrator.settings import CalibratorSettings
@@ -605,8 +607,12 @@ class CalibratorService:
                 raise ServiceError("unknown_user", f"no ratings for user {req.user_id!r}")
             if req.concept not in self.state.vectors:
                 raise ServiceError("unknown_concept", f"no vector for {req.concept!r}")
-            ratings = self.state.active_ratings(req.user_id)
-        return validate(self.state, self.lock, self.bus, req, ratings)
+            split = split_by_query(self.state.active_ratings(req.user_id), req.train_fraction,
+                                   req.seed)
+            trained = self.state.alpha(req.user_id, req.concept, ratings=split.train)
+        if trained is None:  # the vector went away since the request was checked
+            raise ServiceError("unknown_concept", f"no vector for {req.concept!r}")
+        return validate(self.bus, req, split, trained)
 
 
 def _same_alpha(a: AlphaUpdated, b: AlphaUpdated) -> bool:
@@ -618,7 +624,15 @@ def _same_alpha(a: AlphaUpdated, b: AlphaUpdated) -> bool:
             and a.text_level == b.text_level and a.reference_object == b.reference_object)
 
 
-def split_by_query(ratings: list[Rating], train_fraction: float, seed: int):
+class HeldOutSplit(NamedTuple):
+    """A user's ratings split by query: the training part, and the held-out ratings
+    grouped by their query (a held-out query was never seen in training)."""
+
+    train: list[Rating]
+    test_groups: list[list[Rating]]
+
+
+def split_by_query(ratings: list[Rating], train_fraction: float, seed: int) -> HeldOutSplit:
     """Seeded split of a user's ratings into train and held-out parts, by query, so a
     held-out pair's query was never seen in training."""
     groups: dict[str, list[Rating]] = {}
@@ -629,16 +643,15 @@ def split_by_query(ratings: list[Rating], train_fraction: float, seed: int):
     n_train = max(1, int(round(train_fraction * len(keys))))
     train = [r for k in keys[:n_train] for r in groups[k]]
     test_groups = [groups[k] for k in keys[n_train:]]
-    return train, test_groups
+    return HeldOutSplit(train, test_groups)
 
 
-def validate(state: CalibratorState, lock, bus: Bus, req: ValidateRequest,
-             ratings: list[Rating]) -> ValidateReply:
-    train, test_groups = split_by_query(ratings, req.train_fraction, req.seed)
-    with lock:
-        res = state.alpha(req.user_id, req.concept, ratings=train)
-    if res is None:  # the vector went away since the request was checked
-        raise ServiceError("unknown_concept", f"no vector for {req.concept!r}")
+def validate(bus: Bus, req: ValidateRequest, split: HeldOutSplit,
+             res: AlphaResult) -> ValidateReply:
+    """The held-out check of ``res`` (the alpha of ``split.train``): on every held-out
+    query with a liked and a disliked continuation, does the steered model prefer the
+    liked one more often than the unsteered one? Asks llm_steer over ``bus``."""
+    train, test_groups = split
     pairs = [(g[0].query, liked.continuation, disliked.continuation)
              for g in test_groups
              for liked in g if liked.weight > 0

@@ -45,6 +45,7 @@ from services.llm_steer.extraction import (
     mean_token_norms,
     tokenize_pair,
 )
+from services.llm_steer.generation_job import GenerationJob
 from services.llm_steer.model_loading import LoadedModel, load_model
 from services.llm_steer.settings import LlmSteerSettings
 from services.llm_steer.steering import (
@@ -444,9 +445,11 @@ class SteerEngine:
         if options is not None and (not options or any(not o for o in options)):
             raise LlmError("bad_request", "options must be non-empty strings")
         with self.lock:
-            return self._generate_locked(prompts, rows_steering, max_new_tokens, temperature, top_p,
-                                         top_k, seed, list(stop), chat, system, list(history), prefix,
-                                         options, list(logits_processors), use_prefix_cache)
+            return self._generate_locked(GenerationJob(
+                prompts=prompts, rows_steering=rows_steering, max_new_tokens=max_new_tokens,
+                temperature=temperature, top_p=top_p, top_k=top_k, seed=seed, stop=list(stop),
+                chat=chat, system=system, history=list(history), prefix=prefix, options=options,
+                processors=list(logits_processors), use_prefix_cache=use_prefix_cache))
 
     def _row_steering(self, steering, n: int) -> list[Steering | None]:
         if steering is None or isinstance(steering, Steering):
@@ -498,9 +501,13 @@ class SteerEngine:
         full_ids = torch.cat([torch.tensor([prefix_ids] * n, dtype=torch.long).reshape(n, p), ids], 1)
         return logits[:, -1].float(), cache, mask, next_pos, full_ids
 
-    def _generate_locked(self, prompts, rows_steering, max_new_tokens, temperature, top_p, top_k,
-                         seed, stop, chat, system, history, prefix, options, processors,
-                         use_prefix_cache) -> list[Generation]:
+    def _generate_locked(self, job: GenerationJob) -> list[Generation]:
+        # the decoding below reads the job's fields by these names
+        prompts, rows_steering, max_new_tokens = job.prompts, job.rows_steering, job.max_new_tokens
+        temperature, top_p, top_k, seed = job.temperature, job.top_p, job.top_k, job.seed
+        stop, options, processors = job.stop, job.options, job.processors
+        chat, system, history, prefix = job.chat, job.system, job.history, job.prefix
+        use_prefix_cache = job.use_prefix_cache
         tok = self.lm.tokenizer
         prefix_ids, row_ids, plan, cache, cached, steered = self._prepare(
             prompts, rows_steering, chat, system, history, prefix, use_prefix_cache, max_new_tokens)

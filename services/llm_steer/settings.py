@@ -11,6 +11,7 @@ from pathlib import Path
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from schemas.events import ALPHA_LIMIT
 from spine.settings import CommonSettings
 
 
@@ -35,8 +36,9 @@ class LlmSteerSettings(BaseSettings):
     #: alpha range [-2, 2] monotone on the default model; 0.05 collapses at |alpha| = 2
     #: (docs/steering.md, the sweep).
     scale_factor: float = Field(default=0.02, gt=0.0, le=10.0)
-    #: Requests with |alpha| above this are rejected (the paper's usable range is [-2, 2]).
-    alpha_limit: float = Field(default=2.0, gt=0.0, le=100.0)
+    #: Requests with |alpha| above this are rejected. At most the events' ALPHA_LIMIT (the
+    #: paper's usable range [-2, 2]): a steering no AlphaUpdated could record is refused.
+    alpha_limit: float = Field(default=ALPHA_LIMIT, gt=0.0, le=ALPHA_LIMIT)
     #: Prompt length limit in tokens (also capped by the model's context length).
     max_prompt_tokens: int = Field(default=4096, ge=8)
     #: Upper bound on max_new_tokens of one request.

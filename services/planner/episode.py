@@ -95,6 +95,26 @@ class EpisodeOptions:
 
 
 @dataclass
+class _EpisodeRecord:
+    """What one episode accumulates while it runs, for its events and its report: the
+    runner and the sandbox's host (nested LMP code, execute) both add to it."""
+
+    #: where the Rerun recording goes, or None
+    recorder: Recorder | None = None
+    calls: list[LmpCall] = field(default_factory=list)
+    executions: list[ExecuteReply] = field(default_factory=list)
+    plans: list[TrajectoryPlanned] = field(default_factory=list)
+    timings: dict[str, float] = field(
+        default_factory=lambda: {"llm": 0.0, "planning": 0.0, "sim": 0.0, "sandbox": 0.0})
+
+    def add_call(self, call: LmpCall) -> None:
+        self.calls.append(call)
+        self.timings["llm"] += call.seconds
+        if self.recorder:
+            self.recorder.log_code(call)
+
+
+@dataclass
 class EpisodeReport:
     closed: EpisodeClosed
     calls: list[LmpCall]
@@ -147,11 +167,8 @@ class EpisodeRunner:
             return EpisodeReport(closed=self.interrupted(task, alpha), calls=[])
         started = time.perf_counter()
         episode = task.episode_id
-        recorder = self.recorder_factory(episode) if self.recorder_factory else None
-        timings = {"llm": 0.0, "planning": 0.0, "sim": 0.0, "sandbox": 0.0}
-        calls: list[LmpCall] = []
-        executions: list[ExecuteReply] = []
-        plans: list[TrajectoryPlanned] = []
+        record = _EpisodeRecord(
+            recorder=self.recorder_factory(episode) if self.recorder_factory else None)
         chosen: str | None = None
         failure_mode: str | None = None
         reason: str | None = None
@@ -161,8 +178,8 @@ class EpisodeRunner:
         listed: list[str] = []  # a failed reset still closes the episode
         attributes: list[str] = []
         decision_probs: dict[str, float] = {}
-        if recorder:
-            recorder.log_alpha(alpha)
+        if record.recorder:
+            record.recorder.log_alpha(alpha)
         try:
             seed = task.scene_seed if task.scene_seed is not None else random.randrange(2**31)
             t = time.perf_counter()
@@ -180,7 +197,7 @@ class EpisodeRunner:
                 alpha = {c: a for c, a in alpha.items() if c in attributes}
             state = _SceneState(self.world, episode, objects)
             state.observe()
-            timings["sim"] += time.perf_counter() - t
+            record.timings["sim"] += time.perf_counter() - t
 
             decision = None
             self.check_stopping()
@@ -188,29 +205,23 @@ class EpisodeRunner:
                 call = self.runtime.decide(task.instruction, listed,
                                            self.steering_for(DECISION_LMP, alpha))
                 call.ran = True
-                calls.append(call)
-                timings["llm"] += call.seconds
+                record.add_call(call)
                 decision = chosen = call.code
                 decision_probs = dict(call.probabilities)
-                if recorder:
-                    recorder.log_code(call)
 
-            host = _Host(self, task, alpha, state, calls, executions, plans, timings, recorder)
+            host = _Host(self, task, alpha, state, record)
             self.check_stopping()
             planner_call = self.runtime.code("planner", task.instruction, objects,
                                              self.steering_for("planner", alpha), decision)
-            calls.append(planner_call)
-            timings["llm"] += planner_call.seconds
-            if recorder:
-                recorder.log_code(planner_call)
+            record.add_call(planner_call)
             if chosen is None and planner_call.slot_choices:
                 chosen = planner_call.slot_choices[0]
             self.check_stopping()
             with Sandbox(self.runtime.policies, self.options.sandbox) as box:
                 box.start(state.scene)
                 result = box.run("planner", planner_call.code or "pass", host)
-            timings["sandbox"] = result.child_seconds
-            _mark_calls(calls, result)
+            record.timings["sandbox"] = result.child_seconds
+            _mark_calls(record.calls, result)
             if not result.ok:
                 failure_mode = _failure_mode(result)
                 reason = f"{result.kind}: {result.error}"
@@ -218,6 +229,7 @@ class EpisodeRunner:
             failure_mode = failure_mode or ("bad_request" if _bad_input(task, e) else "error")
             reason = f"{type(e).__name__}: {e}"[:4000]
 
+        executions = record.executions
         last = executions[-1] if executions else None
         grasped = last.holding if last else None
         lifted = bool(last and any(x.lifted and x.grasped_object == grasped for x in executions))
@@ -233,11 +245,11 @@ class EpisodeRunner:
             # whose execute() was refused), the cause is the stop
             failure_mode, reason = INTERRUPTED, STOPPING_REASON
 
-        for call in calls:
+        for call in record.calls:
             self.publish(_code_event(task, call))
-        for event in plans:
+        for event in record.plans:
             self.publish(event)
-        recording = recorder.close() if recorder else None
+        recording = record.recorder.close() if record.recorder else None
         # The sim's file is finished before the episode closes: `ask` prints both.
         sim_recording = self._close_world_episode(episode) if scene_name is not None else None
         closed = EpisodeClosed(
@@ -249,9 +261,9 @@ class EpisodeRunner:
             scene=scene_name, objects=listed, attributes=attributes,
             decision={o: round(p, 6) for o, p in decision_probs.items()})
         self.publish(closed)
-        timings["total"] = closed.seconds
-        return EpisodeReport(closed=closed, calls=calls, executions=executions, sandbox=result,
-                             timings=timings)
+        record.timings["total"] = closed.seconds
+        return EpisodeReport(closed=closed, calls=record.calls, executions=record.executions,
+                             sandbox=result, timings=record.timings)
 
     def _close_world_episode(self, episode: str) -> str | None:
         """The world's finished recording of the episode, or None (no such call, sim down
@@ -325,20 +337,16 @@ class _SceneState:
 class _Host:
     """Answers the sandbox child: nested LMP code, and execute() = plan + sim."""
 
-    def __init__(self, runner: EpisodeRunner, task, alpha, state: _SceneState, calls, executions,
-                 plans, timings, recorder):
-        self.runner, self.task, self.alpha, self.state = runner, task, alpha, state
-        self.calls, self.executions, self.plans = calls, executions, plans
-        self.timings, self.recorder = timings, recorder
+    def __init__(self, runner: EpisodeRunner, task: TaskRequested, alpha: dict[str, float],
+                 state: _SceneState, record: _EpisodeRecord):
+        self.runner, self.task, self.alpha = runner, task, alpha
+        self.state, self.record = state, record
 
     def lmp_code(self, lmp: str, query: str) -> str:
         self.runner.check_stopping()
         call = self.runner.runtime.code(lmp, query, self.state.objects,
                                         self.runner.steering_for(lmp, self.alpha))
-        self.calls.append(call)
-        self.timings["llm"] += call.seconds
-        if self.recorder:
-            self.recorder.log_code(call)
+        self.record.add_call(call)
         if not call.code.strip():
             raise ValueError(f"the model wrote no usable code ({call.end_reason})")
         return call.code
@@ -368,17 +376,19 @@ class _Host:
             waypoints = _approach_from_above(waypoints, options.approach_height,
                                              options.descend_speed)
         planning = time.perf_counter() - t
-        self.timings["planning"] += planning
-        self.plans.append(TrajectoryPlanned(
+        record = self.record
+        record.timings["planning"] += planning
+        record.plans.append(TrajectoryPlanned(
             source=SOURCE, episode_id=self.task.episode_id, user_id=self.task.user_id,
             target_object=target, waypoints=waypoints, planning_seconds=planning))
-        if self.recorder:
-            self.recorder.log_plan(len(self.plans) - 1, maps, result, state.workspace, waypoints)
+        if record.recorder:
+            record.recorder.log_plan(len(record.plans) - 1, maps, result, state.workspace,
+                                     waypoints)
         t = time.perf_counter()
         reply = self.runner.world.execute(waypoints, episode_id=self.task.episode_id)
-        self.executions.append(reply)
+        record.executions.append(reply)
         state.observe()
-        self.timings["sim"] += time.perf_counter() - t
+        record.timings["sim"] += time.perf_counter() - t
         if not reply.completed:
             raise RuntimeError(f"the robot did not complete the trajectory: "
                                f"{reply.failure}: {reply.reason}")

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any, NamedTuple
 
 import numpy as np
 import pybullet as pb
@@ -128,10 +129,23 @@ class _SimObject:
     rest_z: float
 
 
-@dataclass
-class _Tracking:
-    """What happened to objects during one execution."""
+class _Target(NamedTuple):
+    """A checked waypoint: where the grasp point goes (m), its unit quaternion, the
+    gripper, and the speed (m/s, capped)."""
 
+    position: np.ndarray
+    orientation: np.ndarray
+    gripper_open: bool
+    speed: float
+
+
+@dataclass
+class _Execution:
+    """One execute call as it runs: when it started on the sim clock, where it is
+    recorded (None: not recorded), and what happened to objects (for the reply)."""
+
+    start_time: float
+    recorder: Any = None
     grasped: str | None = None
     lifted: bool = False
     path: list[tuple[float, float, float]] = field(default_factory=list)
@@ -453,26 +467,25 @@ class SimWorld:
                     f"{math.degrees(sol.orientation_error):.0f} deg)")
             seed = sol.joints
 
-        track = _Tracking(grasped=self.held_object())
-        start_time = self.sim_time
-        recorder = self._recorder()
-        cmd_pos, cmd_orn = self._arm.ee_pose()
+        run = _Execution(start_time=self.sim_time, recorder=self._recorder(),
+                         grasped=self.held_object())
+        commanded = self._arm.ee_pose()
         joints = self._arm.joint_positions()
         reached = 0
         failure: str | None = None
         reason: str | None = None
-        for i, (pos, orn, gripper_open, speed) in enumerate(targets):
+        for i, target in enumerate(targets):
             # Stop precisely where the gripper acts and at the end; pass through the rest.
-            precise = i == len(targets) - 1 or gripper_open != self._arm.gripper_open
+            precise = i == len(targets) - 1 or target.gripper_open != self._arm.gripper_open
             failure, reason, joints = self._move(
-                i, cmd_pos, cmd_orn, pos, orn, speed, joints, track, start_time, recorder,
+                run, i, commanded, target, joints,
                 ARRIVAL_TOLERANCE if precise else PASS_TOLERANCE)
             if failure is not None:
                 break
-            cmd_pos, cmd_orn = pos, orn
-            if gripper_open != self._arm.gripper_open:
-                self._arm.command_gripper(gripper_open)
-                failure, reason = self._actuate_gripper(i, track, start_time, recorder)
+            commanded = (target.position, target.orientation)
+            if target.gripper_open != self._arm.gripper_open:
+                self._arm.command_gripper(target.gripper_open)
+                failure, reason = self._actuate_gripper(run, i)
                 if failure is not None:
                     break
             reached += 1
@@ -483,16 +496,16 @@ class SimWorld:
 
         holding = self.held_object()
         reply = ExecuteReply(
-            episode_id=episode, completed=failure is None, grasped_object=track.grasped,
-            lifted=track.lifted, holding=holding, failure=failure, reason=reason,
-            waypoints_reached=reached, sim_seconds=round(self.sim_time - start_time, 4),
+            episode_id=episode, completed=failure is None, grasped_object=run.grasped,
+            lifted=run.lifted, holding=holding, failure=failure, reason=reason,
+            waypoints_reached=reached, sim_seconds=round(self.sim_time - run.start_time, 4),
             wall_seconds=round(time.perf_counter() - wall_start, 4),
-            ee_path=_thin(track.path, PATH_POINTS_ON_WIRE))
-        if recorder is not None:
-            recorder.log_execution(self, track.path, reply)
+            ee_path=_thin(run.path, PATH_POINTS_ON_WIRE))
+        if run.recorder is not None:
+            run.recorder.log_execution(self, run.path, reply)
         return reply
 
-    def _checked_target(self, index: int, wp: Waypoint):
+    def _checked_target(self, index: int, wp: Waypoint) -> _Target:
         values = list(wp.position) + list(wp.orientation) + ([wp.speed] if wp.speed else [])
         if not all(math.isfinite(v) for v in values):
             raise InvalidWaypoint(f"waypoint {index} has a non-finite number: "
@@ -504,7 +517,7 @@ class SimWorld:
             raise InvalidWaypoint(f"waypoint {index} has a zero quaternion; "
                                   "(1, 0, 0, 0) is the gripper pointing down")
         speed = min(MAX_SPEED, wp.speed or self.settings.default_speed)
-        return (np.asarray(wp.position, dtype=float), orn / norm, wp.gripper_open, speed)
+        return _Target(np.asarray(wp.position, dtype=float), orn / norm, wp.gripper_open, speed)
 
     def _refused(self, episode: str, wall_start: float, failure: str, reason: str) -> ExecuteReply:
         reply = ExecuteReply(episode_id=episode, completed=False, failure=failure, reason=reason,
@@ -515,16 +528,19 @@ class SimWorld:
             recorder.log_execution(self, [], reply)
         return reply
 
-    def _move(self, index, from_pos, from_orn, to_pos, to_orn, speed, joints, track,
-              start_time, recorder, tolerance):
-        """Interpolate the grasp point to one waypoint, then wait for it to arrive."""
+    def _move(self, run: _Execution, index: int, start: tuple[np.ndarray, np.ndarray],
+              target: _Target, joints, tolerance: float):
+        """Interpolate the grasp point from ``start`` (position, orientation) to the
+        waypoint ``index``, then wait for it to arrive within ``tolerance`` (m)."""
+        from_pos, from_orn = start
+        to_pos, to_orn, speed = target.position, target.orientation, target.speed
         distance = float(np.linalg.norm(to_pos - from_pos))
         turn = quat_angle(from_orn, to_orn)
         tick = CONTROL_EVERY * self.dt
         duration = max(distance / speed, turn / ANGULAR_SPEED, tick)
         t = 0.0
         while True:
-            if self.sim_time - start_time > self.settings.max_trajectory_seconds:
+            if self.sim_time - run.start_time > self.settings.max_trajectory_seconds:
                 return ("timeout", f"the trajectory took over "
                         f"{self.settings.max_trajectory_seconds:.0f} s of simulated time "
                         f"(waypoint {index})", joints)
@@ -539,7 +555,7 @@ class SimWorld:
             collision = self._collision()
             if collision:
                 return "collision", f"moving to waypoint {index}: {collision}", joints
-            self._track(track, recorder)
+            self._track(run)
             if a >= 1.0:
                 error = float(np.linalg.norm(self._arm.ee_pose()[0] - to_pos))
                 if error < tolerance:
@@ -549,7 +565,7 @@ class SimWorld:
                             f"gripper stopped {error * 100:.1f} cm short "
                             f"(blocked, or pressing on something)", joints)
 
-    def _actuate_gripper(self, index, track, start_time, recorder):
+    def _actuate_gripper(self, run: _Execution, index: int):
         steps = int(GRIPPER_SECONDS / (CONTROL_EVERY * self.dt))
         previous = self._arm.finger_opening()
         for k in range(steps):
@@ -558,7 +574,7 @@ class SimWorld:
             if collision:
                 return "collision", f"{'opening' if self._arm.gripper_open else 'closing'} the " \
                                     f"gripper at waypoint {index}: {collision}"
-            self._track(track, recorder)
+            self._track(run)
             opening = self._arm.finger_opening()
             if k > 5 and abs(opening - previous) < 1e-5:
                 break  # fingers stopped: open, shut, or squeezing an object
@@ -584,17 +600,17 @@ class SimWorld:
             return f"{link_name} hit {what} ({force:.0f} N)"
         return None
 
-    def _track(self, track: _Tracking, recorder) -> None:
+    def _track(self, run: _Execution) -> None:
         pos, orn = self._arm.ee_pose()
-        track.path.append((float(pos[0]), float(pos[1]), float(pos[2])))
+        run.path.append((float(pos[0]), float(pos[1]), float(pos[2])))
         if not self._arm.gripper_open:
             held = self.held_object()
             if held is not None:
-                track.grasped = held
+                run.grasped = held
                 if self.object_pose(held)[0][2] > self.objects[held].rest_z + LIFT_HEIGHT:
-                    track.lifted = True
-        if recorder is not None:
-            recorder.log_step(self, pos, orn)
+                    run.lifted = True
+        if run.recorder is not None:
+            run.recorder.log_step(self, pos, orn)
 
     def _step(self, n: int) -> None:
         for _ in range(n):
