@@ -59,7 +59,7 @@ def load_engine(data_dir: Path):
     from services.llm_steer.engine import BUILTIN_DATASETS, SteerEngine
     from services.llm_steer.settings import LlmSteerSettings
     from services.llm_steer.vectors import load_dataset
-    from steerposer.settings import CommonSettings
+    from spine.settings import CommonSettings
 
     cache = os.environ.get("STEERPOSER_LLM_MODEL_CACHE_DIR") or str(REPO / "data" / "models")
     engine = SteerEngine(LlmSteerSettings(model_cache_dir=cache), CommonSettings(data_dir=data_dir))
@@ -131,7 +131,7 @@ def main() -> int:
               if not args.fresh or name in (DEFAULT_METHOD, "decision vector, calibrated")}
     for name, (concept, scoring) in chosen.items():
         scorer = DecisionScorer(llm, template, scoring)
-        picks = {a: {o: 0 for o in health} for a in ALPHAS}
+        picks = {a: dict.fromkeys(health, 0) for a in ALPHAS}
         first = 0
         for phrasing, order in track(contexts, description=name, transient=True):
             curve = scorer.curve(phrasing, order, concept, ALPHAS)

@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tqdm import tqdm  # noqa: E402
 
-from services.sim.grasping import top_down_grasp  # noqa: E402
+from schemas.grasping import top_down_grasp  # noqa: E402
 from services.sim.recording import Recordings  # noqa: E402
 from services.sim.settings import SimSettings  # noqa: E402
 from services.sim.world import SimWorld  # noqa: E402
@@ -98,12 +98,21 @@ def bench_perception(repeats: int) -> dict:
 
 
 def bench_bus(repeats: int, data_dir: Path) -> dict:
-    from schemas.sim import (EXECUTE_KEY, OBSERVE_KEY, RESET_KEY, ExecuteReply,
-                             ExecuteRequest, ObserveReply, ObserveRequest, ResetReply,
-                             ResetRequest)
-    from steerposer.bus import Bus, open_router
-    from steerposer.settings import CommonSettings
     import socket
+
+    from schemas.sim import (
+        EXECUTE_KEY,
+        OBSERVE_KEY,
+        RESET_KEY,
+        ExecuteReply,
+        ExecuteRequest,
+        ObserveReply,
+        ObserveRequest,
+        ResetReply,
+        ResetRequest,
+    )
+    from spine.bus import Bus, open_router
+    from spine.settings import CommonSettings
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -18,6 +18,7 @@ import random
 import threading
 import time
 from collections import OrderedDict
+from typing import NamedTuple
 
 import numpy as np
 
@@ -58,17 +59,19 @@ from schemas.llm import (
 )
 from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
 from schemas.planner import KEY_DECISION_CURVE, DecisionCurveReply, DecisionCurveRequest
+from services.calibrator.alpha import AlphaResult
 from services.calibrator.episode_alpha import DEFAULT_GRID
 from services.calibrator.reference import load_references
 from services.calibrator.settings import CalibratorSettings
 from services.calibrator.state import CalibratorState, Rating
-from steerposer.bus import Bus, RequestFailed, ServiceError, Unavailable
+from spine.bus import Bus
+from spine.errors import RequestFailed, ServiceError, Unavailable
 
 log = logging.getLogger("steerposer.calibrator")
 SERVICE = "calibrator"
-REPLAYED_TYPES = [TaskRequested, EpisodeClosed, RatingSubmitted, ProjectionsComputed,
-                  DecisionCurveComputed, ReferenceCurveComputed, SteeringVectorTrained,
-                  AlphaUpdated]
+REPLAYED_TYPES: list[type[EventBase]] = [
+    TaskRequested, EpisodeClosed, RatingSubmitted, ProjectionsComputed, DecisionCurveComputed,
+    ReferenceCurveComputed, SteeringVectorTrained, AlphaUpdated]
 
 
 class CalibratorService:
@@ -97,7 +100,8 @@ class CalibratorService:
         #: ratings fully taken in: applied, and the alpha they changed published
         self._absorbed: set[str] = set()
         #: episode id -> [(deadline, rating)]: live ratings that came before their episode
-        self._parked: dict[str, list[tuple[float, RatingSubmitted]]] = {}
+        # by episode id (a rating that waits for its episode names one)
+        self._parked: dict[str | None, list[tuple[float, RatingSubmitted]]] = {}
         #: rating event ids waiting for projections, oldest first (imports, and what a
         #: new vector or a restart left unprojected)
         self._backlog: OrderedDict[str, None] = OrderedDict()
@@ -112,7 +116,7 @@ class CalibratorService:
         self._published_at = 0.0
 
     # -- life cycle ----------------------------------------------------------------
-    def start(self) -> "CalibratorService":
+    def start(self) -> CalibratorService:
         # subscribe before replaying so nothing falls between the two; the state
         # ignores what it has already seen
         self.bus.subscribe(REPLAYED_TYPES, self.inbox.put)
@@ -235,7 +239,7 @@ class CalibratorService:
         """Project the next ``batch`` ratings of the backlog for every concept that
         lacks them, in one request. Returns how many left the backlog."""
         with self.lock:
-            ratings = []
+            ratings: list[Rating] = []
             while self._backlog and len(ratings) < batch:
                 eid, _ = self._backlog.popitem(last=False)
                 r = self.state.ratings.get(eid)
@@ -548,8 +552,8 @@ class CalibratorService:
             self.precompute_curves(event)
         if isinstance(event, (TaskRequested, EpisodeClosed)):
             # after a TaskRequested a rating may still wait for its EpisodeClosed
-            for _, rating in self._parked.pop(event.episode_id, []):
-                self.handle_live(rating, parked=isinstance(event, EpisodeClosed))
+            for _, waiting in self._parked.pop(event.episode_id, []):
+                self.handle_live(waiting, parked=isinstance(event, EpisodeClosed))
         if isinstance(event, SteeringVectorTrained):
             self.refresh_vectors()
             self.enqueue_missing([event.concept])
@@ -603,8 +607,12 @@ class CalibratorService:
                 raise ServiceError("unknown_user", f"no ratings for user {req.user_id!r}")
             if req.concept not in self.state.vectors:
                 raise ServiceError("unknown_concept", f"no vector for {req.concept!r}")
-            ratings = self.state.active_ratings(req.user_id)
-        return validate(self.state, self.lock, self.bus, req, ratings)
+            split = split_by_query(self.state.active_ratings(req.user_id), req.train_fraction,
+                                   req.seed)
+            trained = self.state.alpha(req.user_id, req.concept, ratings=split.train)
+        if trained is None:  # the vector went away since the request was checked
+            raise ServiceError("unknown_concept", f"no vector for {req.concept!r}")
+        return validate(self.bus, req, split, trained)
 
 
 def _same_alpha(a: AlphaUpdated, b: AlphaUpdated) -> bool:
@@ -616,7 +624,15 @@ def _same_alpha(a: AlphaUpdated, b: AlphaUpdated) -> bool:
             and a.text_level == b.text_level and a.reference_object == b.reference_object)
 
 
-def split_by_query(ratings: list[Rating], train_fraction: float, seed: int):
+class HeldOutSplit(NamedTuple):
+    """A user's ratings split by query: the training part, and the held-out ratings
+    grouped by their query (a held-out query was never seen in training)."""
+
+    train: list[Rating]
+    test_groups: list[list[Rating]]
+
+
+def split_by_query(ratings: list[Rating], train_fraction: float, seed: int) -> HeldOutSplit:
     """Seeded split of a user's ratings into train and held-out parts, by query, so a
     held-out pair's query was never seen in training."""
     groups: dict[str, list[Rating]] = {}
@@ -627,14 +643,15 @@ def split_by_query(ratings: list[Rating], train_fraction: float, seed: int):
     n_train = max(1, int(round(train_fraction * len(keys))))
     train = [r for k in keys[:n_train] for r in groups[k]]
     test_groups = [groups[k] for k in keys[n_train:]]
-    return train, test_groups
+    return HeldOutSplit(train, test_groups)
 
 
-def validate(state: CalibratorState, lock, bus: Bus, req: ValidateRequest,
-             ratings: list[Rating]) -> ValidateReply:
-    train, test_groups = split_by_query(ratings, req.train_fraction, req.seed)
-    with lock:
-        res = state.alpha(req.user_id, req.concept, ratings=train)
+def validate(bus: Bus, req: ValidateRequest, split: HeldOutSplit,
+             res: AlphaResult) -> ValidateReply:
+    """The held-out check of ``res`` (the alpha of ``split.train``): on every held-out
+    query with a liked and a disliked continuation, does the steered model prefer the
+    liked one more often than the unsteered one? Asks llm_steer over ``bus``."""
+    train, test_groups = split
     pairs = [(g[0].query, liked.continuation, disliked.continuation)
              for g in test_groups
              for liked in g if liked.weight > 0

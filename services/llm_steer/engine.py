@@ -18,9 +18,9 @@ import logging
 import math
 import threading
 from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 import torch
 
@@ -39,12 +39,13 @@ from services.llm_steer.errors import LlmError
 from services.llm_steer.extraction import (
     TOKEN_POSITIONS,
     PieceIds,
-    joiner,
     extract_hidden,
     extract_hidden_at,
+    joiner,
     mean_token_norms,
     tokenize_pair,
 )
+from services.llm_steer.generation_job import GenerationJob
 from services.llm_steer.model_loading import LoadedModel, load_model
 from services.llm_steer.settings import LlmSteerSettings
 from services.llm_steer.steering import (
@@ -61,7 +62,7 @@ from services.llm_steer.vectors import (
     train_vector,
     vector_paths,
 )
-from steerposer.settings import CommonSettings
+from spine.settings import CommonSettings
 
 log = logging.getLogger("steerposer.llm_steer.engine")
 
@@ -441,13 +442,14 @@ class SteerEngine:
         if max_new_tokens < 1 or max_new_tokens > self.settings.max_new_tokens_limit:
             raise LlmError("bad_request", f"max_new_tokens must be in 1..{self.settings.max_new_tokens_limit}")
         rows_steering = self._row_steering(steering, len(prompts))
-        if options is not None:
-            if not options or any(not o for o in options):
-                raise LlmError("bad_request", "options must be non-empty strings")
+        if options is not None and (not options or any(not o for o in options)):
+            raise LlmError("bad_request", "options must be non-empty strings")
         with self.lock:
-            return self._generate_locked(prompts, rows_steering, max_new_tokens, temperature, top_p,
-                                         top_k, seed, list(stop), chat, system, list(history), prefix,
-                                         options, list(logits_processors), use_prefix_cache)
+            return self._generate_locked(GenerationJob(
+                prompts=prompts, rows_steering=rows_steering, max_new_tokens=max_new_tokens,
+                temperature=temperature, top_p=top_p, top_k=top_k, seed=seed, stop=list(stop),
+                chat=chat, system=system, history=list(history), prefix=prefix, options=options,
+                processors=list(logits_processors), use_prefix_cache=use_prefix_cache))
 
     def _row_steering(self, steering, n: int) -> list[Steering | None]:
         if steering is None or isinstance(steering, Steering):
@@ -499,9 +501,13 @@ class SteerEngine:
         full_ids = torch.cat([torch.tensor([prefix_ids] * n, dtype=torch.long).reshape(n, p), ids], 1)
         return logits[:, -1].float(), cache, mask, next_pos, full_ids
 
-    def _generate_locked(self, prompts, rows_steering, max_new_tokens, temperature, top_p, top_k,
-                         seed, stop, chat, system, history, prefix, options, processors,
-                         use_prefix_cache) -> list[Generation]:
+    def _generate_locked(self, job: GenerationJob) -> list[Generation]:
+        # the decoding below reads the job's fields by these names
+        prompts, rows_steering, max_new_tokens = job.prompts, job.rows_steering, job.max_new_tokens
+        temperature, top_p, top_k, seed = job.temperature, job.top_p, job.top_k, job.seed
+        stop, options, processors = job.stop, job.options, job.processors
+        chat, system, history, prefix = job.chat, job.system, job.history, job.prefix
+        use_prefix_cache = job.use_prefix_cache
         tok = self.lm.tokenizer
         prefix_ids, row_ids, plan, cache, cached, steered = self._prepare(
             prompts, rows_steering, chat, system, history, prefix, use_prefix_cache, max_new_tokens)
@@ -778,7 +784,7 @@ class SteerEngine:
         if token_position is not None and token_position not in TOKEN_POSITIONS:
             raise LlmError("bad_request", f"token_position must be one of {TOKEN_POSITIONS}")
         layer_list = list(range(self.lm.num_layers)) if layers is None else sorted(set(layers))
-        if any(not 0 <= l < self.lm.num_layers for l in layer_list):
+        if any(not 0 <= layer < self.lm.num_layers for layer in layer_list):
             raise LlmError("bad_layer", f"layers must be in 0..{self.lm.num_layers - 1}")
         tok = self.lm.tokenizer
         texts = []
@@ -809,8 +815,8 @@ class SteerEngine:
                 second = (h * v.second[idx]).sum(-1)
                 projections.append(ConceptProjection(
                     concept=c, vector_id=v.vector_id, token_position=positions[c],
-                    layers=[LayerProjection(layer=l, first=float(a), second=float(b))
-                            for l, a, b in zip(layer_list, first, second)]))
+                    layers=[LayerProjection(layer=layer, first=float(a), second=float(b))
+                            for layer, a, b in zip(layer_list, first, second)]))
             results.append(ProjectedItem(projections=projections))
         return results
 

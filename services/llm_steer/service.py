@@ -39,13 +39,15 @@ from services.llm_steer.vectors import (
     parse_pairs,
     vector_paths,
 )
-from steerposer.bus import Bus, ServiceError
+from spine.bus import Bus
+from spine.errors import ServiceError
 
 log = logging.getLogger("steerposer.llm_steer.service")
 SERVICE = "llm_steer"
 
 
-def trained_event(engine: SteerEngine, vector: SteeringVector, source: str = SERVICE) -> SteeringVectorTrained:
+def trained_event(engine: SteerEngine, vector: SteeringVector,
+                  source: str = SERVICE) -> SteeringVectorTrained:
     m = vector.meta
     return SteeringVectorTrained(
         source=source, concept=vector.concept, vector_id=vector.vector_id,
@@ -170,12 +172,13 @@ class LlmSteerService:
             raise ServiceError("bad_request", "train needs a concept name")
         if (req.dataset_path is None) == (req.pairs is None):
             raise ServiceError("bad_request", "train needs exactly one of dataset_path or pairs")
+        path: str | None
         if req.dataset_path is not None:
             dataset = self._served_dataset(req.dataset_path)
             pairs, digest = load_dataset(dataset)
             path = str(dataset)
         else:
-            pairs = parse_pairs([p.model_dump() for p in req.pairs], "pairs")
+            pairs = parse_pairs([p.model_dump() for p in req.pairs or []], "pairs")
             digest, path = pairs_hash(pairs), req.dataset_name
         vector = self.engine.train(req.concept, pairs, method=req.method,
                                    position=req.token_position, pairing=req.pairing,

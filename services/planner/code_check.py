@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import ast
 from dataclasses import dataclass, field, fields, replace
+from typing import Any, NoReturn
 
 #: Builtins generated code may call. All are pure and bounded by their inputs.
 SAFE_BUILTINS = frozenset({"range", "len", "min", "max", "abs", "round", "int", "float", "bool"})
@@ -76,7 +77,7 @@ class CheckPolicy:
     max_pow_exponent: int = 8
     max_nodes: int = 2000
 
-    def with_scene(self, objects) -> "CheckPolicy":
+    def with_scene(self, objects) -> CheckPolicy:
         """This policy for a scene holding ``objects`` (the robot's gripper is always there)."""
         return replace(self, scene_objects=frozenset(objects) | {"gripper"})
 
@@ -89,8 +90,8 @@ class CheckPolicy:
         return out
 
     @classmethod
-    def from_dict(cls, data: dict) -> "CheckPolicy":
-        kwargs = {}
+    def from_dict(cls, data: dict) -> CheckPolicy:
+        kwargs: dict[str, Any] = {}
         for f in fields(cls):
             if f.name not in data:
                 continue
@@ -139,7 +140,7 @@ def parse_checked(code: str, policy: CheckPolicy, filename: str = "<lmp>") -> as
     return tree
 
 
-def _fail(reason: str, node: ast.AST | None) -> None:
+def _fail(reason: str, node: ast.AST | None) -> NoReturn:
     raise CodeRejected(reason, getattr(node, "lineno", None))
 
 
@@ -294,16 +295,18 @@ def _check_expr(node: ast.expr, walk: _Walk) -> None:
             if not node.args:
                 _fail(f"{func.id}() needs an object name", node)
             first = node.args[0]
-            if isinstance(first, ast.Constant) and isinstance(first.value, str):
-                if first.value not in policy.scene_objects:
-                    _fail(f"{func.id}({first.value!r}): no such object in the scene "
-                          f"(objects: {', '.join(sorted(policy.scene_objects))})", node)
+            if (isinstance(first, ast.Constant) and isinstance(first.value, str)
+                    and first.value not in policy.scene_objects):
+                _fail(f"{func.id}({first.value!r}): no such object in the scene "
+                      f"(objects: {', '.join(sorted(policy.scene_objects))})", node)
     elif isinstance(node, ast.BinOp):
         if not isinstance(node.op, _ALLOWED_BINOPS):
             _fail(f"operator {type(node.op).__name__} is not allowed", node)
         if isinstance(node.op, ast.Pow):
             exponent = node.right
-            if not (isinstance(exponent, ast.Constant) and type(exponent.value) in (int, float)
+            if not (isinstance(exponent, ast.Constant)
+                    and isinstance(exponent.value, int | float)
+                    and not isinstance(exponent.value, bool)  # True ** is no exponent
                     and abs(exponent.value) <= policy.max_pow_exponent):
                 _fail(f"** needs a constant exponent of at most {policy.max_pow_exponent}", node)
         _check_expr(node.left, walk)
@@ -311,8 +314,8 @@ def _check_expr(node: ast.expr, walk: _Walk) -> None:
     elif isinstance(node, ast.UnaryOp):
         _check_expr(node.operand, walk)
     elif isinstance(node, ast.BoolOp):
-        for value in node.values:
-            _check_expr(value, walk)
+        for operand in node.values:
+            _check_expr(operand, walk)
     elif isinstance(node, ast.Compare):
         _check_expr(node.left, walk)
         for comparator in node.comparators:

@@ -9,15 +9,17 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from typing import Any
 
 from pydantic import ValidationError
 
 from schemas.events import describe_validation_error
-from services.sim.recording import Recordings, WebViewer
+from services.sim.recording import Recordings
 from services.sim.service import SERVICE, SimService
 from services.sim.settings import SimSettings
 from services.sim.world import SimError, SimWorld
-from steerposer.bus import Bus
+from spine.bus import Bus
+from spine.recordings import WebViewer
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")
 
-    overrides = {}
+    overrides: dict[str, Any] = {}
     if args.gui:
         overrides["gui"] = True
     if args.headless:
@@ -59,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if viewer is not None:
             print(f"sim: Rerun web viewer at {viewer.web_url}", flush=True)
-        recordings = (Recordings(settings.common.data_dir, serve_url=viewer and viewer.url)
+        recordings = (Recordings(settings.common.data_dir, serve_url=viewer.url if viewer else None)
                       if settings.record or viewer else None)
         world = SimWorld(settings, recordings=recordings)
         try:

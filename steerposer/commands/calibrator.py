@@ -2,22 +2,24 @@
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 from pathlib import Path
 
 from pydantic import ValidationError
 
 from steerposer.cli_args import between, name
+from steerposer.cli_common import call, connect, print_table, require_alive
 from steerposer.cli_errors import CliError
+from steerposer.rated_pairs import import_events, load_rated_pairs
 
 LIKE_WORDS = {"like": 1.0, "+1": 1.0, "1": 1.0, "up": 1.0,
               "dislike": -1.0, "-1": -1.0, "down": -1.0}
 
 
 def _user(name: str) -> str:
-    from schemas.events import NAME_PATTERN
     import re
+
+    from schemas.events import NAME_PATTERN
 
     if not re.match(NAME_PATTERN, name):
         raise argparse.ArgumentTypeError(f"bad user name {name!r} (letters, digits, _ . -)")
@@ -50,7 +52,6 @@ def episode_text(payload: dict) -> tuple[str, str]:
 def cmd_rate(args: argparse.Namespace) -> int:
     from schemas.events import RatingSubmitted
     from schemas.log import QUERY_KEY, QueryReply, QueryRequest
-    from steerposer.cli import call, connect, require_alive
 
     scale, score = _score(args)
     with connect() as bus:
@@ -137,7 +138,7 @@ def _wait_for_alpha(bus, user: str, concepts: list[str], rating_id: str, seconds
     import time
 
     from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
-    from steerposer.bus import RequestFailed, Unavailable
+    from spine.errors import RequestFailed, Unavailable
 
     if seconds <= 0 or not concepts or not bus.is_alive("calibrator", timeout=1.0):
         return []
@@ -156,48 +157,10 @@ def _wait_for_alpha(bus, user: str, concepts: list[str], rating_id: str, seconds
         time.sleep(0.1)
 
 
-def load_rated_pairs(path: Path) -> list[dict]:
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise CliError(f"no such file: {path}", 2) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CliError(f"{path} is not JSON: {e}", 2) from None
-    if not isinstance(data, list) or not data:
-        raise CliError(f"{path}: expected a non-empty JSON list of objects with input, "
-                       "compliant_continuation, non_compliant_continuation", 2)
-    need = ("input", "compliant_continuation", "non_compliant_continuation")
-    for i, item in enumerate(data):
-        if not isinstance(item, dict) or any(not isinstance(item.get(k), str) or
-                                             not item.get(k).strip() for k in need):
-            raise CliError(f"{path}: item {i} needs non-empty strings {list(need)}", 2)
-    return data
-
-
-def import_events(user: str, pairs: list[dict], source: str = "cli"):
-    """Each pair: the compliant continuation liked (+1), the other disliked (-1).
-
-    Ids are a hash of (user, query, continuation, score): importing a file twice
-    stores it once.
-    """
-    from schemas.events import RatingSubmitted
-
-    out = []
-    for item in pairs:
-        for cont, score in ((item["compliant_continuation"], 1.0),
-                            (item["non_compliant_continuation"], -1.0)):
-            digest = hashlib.sha256(json.dumps([user, item["input"], cont, score])
-                                    .encode()).hexdigest()[:32]
-            out.append(RatingSubmitted(event_id="imp" + digest, source=source, user_id=user,
-                                       score=score, query=item["input"], continuation=cont,
-                                       origin="import"))
-    return out
-
-
 def check_import_limits(path: Path, pairs: list[dict] | None = None) -> None:
     """The import limits (CommonSettings ``import_max_*``): the file before it is read,
     then its pairs. A clear error beats a backlog that takes the calibrator hours."""
-    from steerposer.settings import CommonSettings
+    from spine.settings import CommonSettings
 
     limits = CommonSettings()
     if pairs is None:
@@ -229,7 +192,6 @@ def check_import_limits(path: Path, pairs: list[dict] | None = None) -> None:
 def _already_imported(bus, user: str) -> set[str]:
     """Event ids of the user's imported ratings already in the log."""
     from schemas.log import QUERY_KEY, QueryReply, QueryRequest
-    from steerposer.cli import call
 
     reply = call(bus, QUERY_KEY, QueryRequest(sql=(
         "select event_id from events where type = 'rating_submitted' and user_id = "
@@ -238,7 +200,6 @@ def _already_imported(bus, user: str) -> set[str]:
 
 
 def cmd_ratings_import(args: argparse.Namespace) -> int:
-    from steerposer.cli import connect, require_alive
 
     path = Path(args.file)
     check_import_limits(path)
@@ -275,7 +236,6 @@ def _alpha_from_log(bus, user: str, concept: str | None):
     """The latest AlphaUpdated per concept from the log (when the calibrator is down)."""
     from schemas.events import AlphaUpdated
     from schemas.log import QUERY_KEY, QueryReply, QueryRequest
-    from steerposer.cli import call
 
     where = f" and payload->>'$.concept' = '{concept}'" if concept else ""
     rows = call(bus, QUERY_KEY, QueryRequest(sql=(
@@ -289,7 +249,6 @@ def cmd_alpha(args: argparse.Namespace) -> int:
     if args.action == "validate":
         return cmd_alpha_validate(args)
     from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
-    from steerposer.cli import call, connect, print_table
 
     with connect(durable=False) as bus:
         pending = None
@@ -315,7 +274,7 @@ def cmd_alpha(args: argparse.Namespace) -> int:
                     "episodes_explained": a.episodes_explained,
                     "episodes_rated": a.episodes_rated,
                     "text_level": a.text_level, "reference_object": a.reference_object,
-                    "layers": [l.model_dump() for l in a.layers]}
+                    "layers": [layer.model_dump() for layer in a.layers]}
         # one shape with or without --concept, so scripts need not guess
         print(json.dumps({"user_id": args.user, "alpha": {a.concept: a.alpha for a in alphas},
                           "pending": pending, "concepts": [one(a) for a in alphas]}))
@@ -333,21 +292,20 @@ def cmd_alpha(args: argparse.Namespace) -> int:
                   f"{winner}); its per-layer table:")
         else:
             print(f"  the paper's alpha from {a.n_ratings} rated interactions, per layer:")
-        rows = [[l.layer, f"{l.pos:.3f}", f"{l.neg:.3f}", f"{l.score:+.3f}",
-                 f"{l.strength:+.3f}"] for l in a.layers]
+        rows = [[layer.layer, f"{layer.pos:.3f}", f"{layer.neg:.3f}", f"{layer.score:+.3f}",
+                 f"{layer.strength:+.3f}"] for layer in a.layers]
         if a.layers:
             import numpy as np
-            rows.append(["avg", f"{np.mean([l.pos for l in a.layers]):.3f}",
-                         f"{np.mean([l.neg for l in a.layers]):.3f}",
-                         f"{np.mean([l.score for l in a.layers]):+.3f}",
-                         f"{np.mean([l.strength for l in a.layers]):+.3f}"])
+            rows.append(["avg", f"{np.mean([layer.pos for layer in a.layers]):.3f}",
+                         f"{np.mean([layer.neg for layer in a.layers]):.3f}",
+                         f"{np.mean([layer.score for layer in a.layers]):+.3f}",
+                         f"{np.mean([layer.strength for layer in a.layers]):+.3f}"])
         print_table(["layer", "pos", "neg", "score", "strength"], rows)
     return 0
 
 
 def cmd_alpha_validate(args: argparse.Namespace) -> int:
     from schemas.calibrator import KEY_VALIDATE, ValidateReply, ValidateRequest
-    from steerposer.cli import call, connect, require_alive
 
     with connect(durable=False) as bus:
         require_alive(bus, "calibrator")

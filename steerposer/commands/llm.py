@@ -11,8 +11,15 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from spine.router import router_answers
+from steerposer.cli_common import open_bus, print_table
 from steerposer.cli_errors import CliError
+
+if TYPE_CHECKING:  # loaded lazily: a call that llm_steer serves loads no model code
+    from services.llm_steer.engine import SteerEngine
+    from spine.bus import Bus
 
 #: Error codes that mean "your arguments are wrong" (exit 2) rather than "it failed" (1).
 USAGE_CODES = {"unknown_concept", "alpha_out_of_range", "empty_prompt", "prompt_too_long",
@@ -47,7 +54,7 @@ def local_concepts() -> set[str]:
     """Concepts an in-process engine can steer: the built-in ones (trained on first use)
     and the vectors saved under <data_dir>/vectors/."""
     from services.llm_steer.engine import BUILTIN_CONCEPTS
-    from steerposer.settings import CommonSettings
+    from spine.settings import CommonSettings
 
     saved = {p.stem for p in (CommonSettings().data_dir / "vectors").glob("*.safetensors")}
     return set(BUILTIN_CONCEPTS) | saved
@@ -65,20 +72,15 @@ class _Backend:
 
     def __init__(self, local: bool, concepts=()):
         """``concepts``: what the call steers; checked before an in-process model loads."""
-        self.bus = None
-        self.engine = None
+        self.bus: Bus | None = None
+        self.engine: SteerEngine | None = None
         if not local:
             try:
-                from steerposer.bus import Bus
-                from steerposer.cli import _router_answers
-                from steerposer.settings import CommonSettings
-                settings = CommonSettings()
                 # Probe first: no 5 s connect timeout when nothing listens at all.
-                if not _router_answers(settings.zenoh_router):
+                if not router_answers():
                     raise ConnectionError("no router")
                 # A router that listens but refuses us must not hang the call either.
-                bus = Bus.open("cli-llm", durable=False,
-                               connect_timeout=settings.cli_connect_timeout)
+                bus = open_bus("cli-llm", durable=False)
                 if bus.is_alive("llm_steer", timeout=0.7):
                     self.bus = bus
                 else:
@@ -103,8 +105,15 @@ class _Backend:
     def remote(self) -> bool:
         return self.bus is not None
 
+    @property
+    def local_engine(self) -> SteerEngine:
+        """The in-process engine: there whenever the call is not ``remote``."""
+        assert self.engine is not None, "llm_steer serves this call over the bus"
+        return self.engine
+
     def request(self, key, request, reply_model, timeout=300.0):
-        from steerposer.bus import RequestFailed, Unavailable
+        from spine.errors import RequestFailed, Unavailable
+        assert self.bus is not None, "only a remote call goes over the bus"
         try:
             return self.bus.request(key, request, reply_model, timeout=timeout)
         except RequestFailed as e:
@@ -129,7 +138,7 @@ class _Backend:
 
 def _ensure_builtin(backend: _Backend, concepts) -> None:
     """In-process first use: train the built-in vectors this call names and lacks."""
-    eng = backend.engine
+    eng = backend.local_engine
     missing = [c for c in eng.missing_builtin_concepts() if c in set(concepts)]
     if missing and eng.settings.train_on_start:
         print(f"training built-in vectors {missing} (first use)", file=sys.stderr)
@@ -162,7 +171,7 @@ def cmd_generate(args) -> int:
             gen, model_id = reply.generations[0], reply.model_id
         else:
             _ensure_builtin(backend, steering.alpha)
-            eng = backend.engine
+            eng = backend.local_engine
             gen = backend.local(eng.generate, [args.prompt], steering,
                                 max_new_tokens=args.max_new_tokens, temperature=args.temperature,
                                 seed=args.seed, stop=args.stop or [], chat=args.chat,
@@ -193,7 +202,7 @@ def cmd_choose(args) -> int:
             probs, model_id = reply.options, reply.model_id
         else:
             _ensure_builtin(backend, steering.alpha)
-            eng = backend.engine
+            eng = backend.local_engine
             res = backend.local(eng.choose, args.prompt, options, steering, chat=args.chat,
                                 system=args.system)
             probs, model_id = res.options, eng.lm.model_id
@@ -215,17 +224,16 @@ def cmd_vectors_list(args) -> int:
             reply = backend.request(KEY_VECTORS, VectorsRequest(), VectorsReply, timeout=30)
             infos, errors = reply.vectors, reply.errors
         else:
-            infos, errors = backend.engine.list_vectors(), backend.engine.vector_errors
+            infos, errors = backend.local_engine.list_vectors(), backend.local_engine.vector_errors
     finally:
         backend.close()
     if args.json:
         print(json.dumps({"vectors": [i.model_dump() for i in infos], "errors": errors}))
         return 0
-    from steerposer.cli import print_table
     rows = []
     for i in infos:
         layers = i.steering_layers
-        ev = [i.explained_variance[l] for l in layers] if i.explained_variance else []
+        ev = [i.explained_variance[layer] for layer in layers] if i.explained_variance else []
         rows.append([i.concept, i.path, i.method, i.token_position,
                      f"{min(layers)}-{max(layers)}" if layers else "",
                      f"{sum(ev) / len(ev):.3f}" if ev else "", i.n_pairs, i.vector_id])
@@ -268,7 +276,7 @@ def cmd_vectors_train(args) -> int:
             info = reply.trained
             published = True
         else:
-            eng = backend.engine
+            eng = backend.local_engine
             vector = backend.local(eng.train, args.concept, pairs, method=args.method,
                                    position=args.position, pairing=args.pairing,
                                    dataset_hash=digest, dataset_path=str(dataset.resolve()),
@@ -277,11 +285,12 @@ def cmd_vectors_train(args) -> int:
             published = _publish_trained(eng, vector)
     finally:
         backend.close()
-    ev = [info.explained_variance[l] for l in info.steering_layers]
+    ev = [info.explained_variance[layer] for layer in info.steering_layers]
     human = (f"trained {info.concept} ({info.method}, {info.token_position}, {info.n_pairs} pairs) "
              f"-> {info.path}\nvector_id {info.vector_id}; mean explained variance over layers "
              f"{min(info.steering_layers)}-{max(info.steering_layers)}: {sum(ev) / len(ev):.3f}"
-             + ("" if published else "\n(no event log reachable: saved, SteeringVectorTrained not published)"))
+             + ("" if published else
+                "\n(no event log reachable: saved, SteeringVectorTrained not published)"))
     _emit(args, {"vector": info.model_dump(), "published": published}, human)
     return 0
 
@@ -290,12 +299,9 @@ def _publish_trained(engine, vector) -> bool:
     """Publish SteeringVectorTrained if an event log acknowledges it within a few seconds."""
     try:
         from services.llm_steer.service import trained_event
-        from steerposer.bus import Bus
-        from steerposer.cli import _router_answers
-        from steerposer.settings import CommonSettings
-        if not _router_answers(CommonSettings().zenoh_router):
+        if not router_answers():
             return False
-        bus = Bus.open("cli", connect_timeout=CommonSettings().cli_connect_timeout)
+        bus = open_bus("cli")
         try:
             bus.publish(trained_event(engine, vector, source="cli"))
             return bus.flush(timeout=float(os.environ.get("STEERPOSER_CLI_FLUSH", "3")))
@@ -307,7 +313,7 @@ def _publish_trained(engine, vector) -> bool:
 
 def cmd_vectors_export(args) -> int:
     from services.llm_steer.settings import LlmSteerSettings
-    from steerposer.settings import CommonSettings
+    from spine.settings import CommonSettings
     # Everything that can be checked without the model first: loading it takes a while.
     out = Path(args.out or f"{args.concept}.gguf")
     if out.is_dir() or not out.parent.is_dir():
@@ -324,7 +330,7 @@ def cmd_vectors_export(args) -> int:
         raise CliError(f"--layers: {e}", 2) from None
     from services.llm_steer.vectors import VectorError, export_control_vector
     backend = _Backend(local=True)        # needs the model's layer scales and identity
-    eng = backend.engine
+    eng = backend.local_engine
     if args.concept not in eng.vectors:
         raise CliError(f"no vector {args.concept!r}; have {sorted(eng.vectors)}", 2)
     try:
@@ -355,7 +361,7 @@ def register(subparsers) -> None:
 
     def max_new_tokens(text: str) -> int:  # the limit read only when the option is given
         from services.llm_steer.settings import LlmSteerSettings
-        return between(1, LlmSteerSettings().max_new_tokens_limit, kind=int)(text)
+        return int(between(1, LlmSteerSettings().max_new_tokens_limit, kind=int)(text))
 
     p = subparsers.add_parser("generate", help="steered text from the language model")
     p.add_argument("prompt", type=non_empty)

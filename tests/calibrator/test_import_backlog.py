@@ -29,8 +29,8 @@ from schemas.llm import (
 from schemas.log import QUERY_KEY, QueryReply, QueryRequest
 from services.calibrator.service import CalibratorService
 from services.calibrator.settings import CalibratorSettings
-from steerposer.bus import Bus
-from steerposer.commands.calibrator import import_events
+from spine.bus import Bus
+from steerposer.rated_pairs import import_events
 
 CONCEPTS = ("eco", "healthiness", "safety")
 N_LAYERS = 30
@@ -66,8 +66,8 @@ class StandInLlm:
             noise = (zlib.crc32(item.continuation.encode()) % 100) / 1000
             items.append(ProjectedItem(projections=[ConceptProjection(
                 concept=c, vector_id=f"v-{c}", token_position="last",
-                layers=[LayerProjection(layer=l, first=sign + noise, second=noise)
-                        for l in range(N_LAYERS)]) for c in req.concepts]))
+                layers=[LayerProjection(layer=layer, first=sign + noise, second=noise)
+                        for layer in range(N_LAYERS)]) for c in req.concepts]))
         return ProjectReply(items=items, model_id="stand-in", seconds=self.delay)
 
 

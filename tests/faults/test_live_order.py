@@ -9,10 +9,14 @@ Real event_log and calibrator processes; the test publishes what llm_steer would
 import time
 
 from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
-from schemas.events import (ProjectionsComputed, RatingSubmitted, SteeringVectorTrained,
-                            TaskRequested)
+from schemas.events import (
+    ProjectionsComputed,
+    RatingSubmitted,
+    SteeringVectorTrained,
+    TaskRequested,
+)
 from schemas.log import QUERY_KEY, QueryReply, QueryRequest
-from steerposer.bus import RequestFailed
+from spine.errors import RequestFailed
 from tests.faults.liveliness import wait_gone
 
 USERS = ["ann", "bob", "cy", "dee"]

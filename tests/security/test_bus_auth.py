@@ -2,7 +2,7 @@
 the bus and only the `steerposer` user may publish events, acknowledge them or serve.
 
 Everything is real: the router loads the shipped config file itself (with a credentials
-file made by `python -m steerposer.router --make-credentials`), event_log runs as a
+file made by `python -m spine.router --make-credentials`), event_log runs as a
 process, and every client is its own Zenoh session over 127.0.0.1.
 """
 import json
@@ -18,9 +18,10 @@ from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
 from schemas.events import RatingSubmitted
 from schemas.log import QUERY_KEY, STATUS_KEY, LogStatus, QueryReply, QueryRequest, StatusRequest
 from schemas.sim import EXECUTE_KEY, ExecuteReply, ExecuteRequest
-from steerposer.bus import ACK_PREFIX, Bus, Unavailable
-from steerposer.router import make_credentials
-from steerposer.settings import CommonSettings
+from spine.bus import ACK_PREFIX, Bus
+from spine.errors import Unavailable
+from spine.router import make_credentials
+from spine.settings import CommonSettings
 from tests.conftest import REPO, free_port
 
 ROUTER_CONFIG = REPO / "zenoh" / "router.json5"
@@ -38,7 +39,7 @@ def secrets_dir(tmp_path) -> Path:
 def zenoh_router(monkeypatch, data_dir, secrets_dir):
     """Overrides conftest's router: the shipped authenticated config. The environment is
     that of an authorised service, so `service(...)` processes log in as `steerposer`."""
-    from steerposer.bus import open_router
+    from spine.bus import open_router
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     monkeypatch.setenv("STEERPOSER_ZENOH_ROUTER", endpoint)
@@ -59,7 +60,7 @@ def stored_sources(bus) -> dict[str, int]:
     rows = bus.request(QUERY_KEY, QueryRequest(
         sql="select source, count(*) from events where type = 'rating_submitted' group by 1"),
         QueryReply, timeout=10).rows
-    return {s: n for s, n in rows}
+    return dict(rows)
 
 
 def test_only_authenticated_clients_join_and_only_services_publish(
@@ -89,13 +90,14 @@ def test_only_authenticated_clients_join_and_only_services_publish(
         for i in range(50):
             ev = RatingSubmitted(source="viewer", user_id="victim", score=1, origin="import",
                                  query=f"q{i}")
-            viewer.publish_raw(f"steerposer/events/rating_submitted/victim",
+            viewer.publish_raw("steerposer/events/rating_submitted/victim",
                                ev.model_dump_json().encode())
         attempts["viewer"] = 50
         # control requests are not routed to a viewer (nobody serves them, as far as it sees)
         bus.serve(EXECUTE_KEY, ExecuteRequest, lambda r: pytest.fail("viewer reached sim"))
         with pytest.raises(Unavailable):
-            viewer.request(EXECUTE_KEY, ExecuteRequest(episode_id="ep-1", waypoints=[{"position": [0, 0, 0.5]}]),
+            viewer.request(EXECUTE_KEY,
+                           ExecuteRequest(episode_id="ep-1", waypoints=[{"position": [0, 0, 0.5]}]),
                            ExecuteReply, timeout=3, grace=0.5)
         # a viewer can't impersonate a service: its queryable is never asked
         viewer.serve(KEY_ALPHA, AlphaRequest, lambda r: AlphaReply(user_id=r.user_id, alphas=[]))
@@ -173,7 +175,7 @@ def test_cli_logs_in_with_the_password_file_and_says_so_when_refused(
 
 def test_router_refuses_to_start_with_auth_but_no_credentials(tmp_path):
     port = free_port()
-    r = subprocess.run([sys.executable, "-m", "steerposer.router", "--listen",
+    r = subprocess.run([sys.executable, "-m", "spine.router", "--listen",
                         f"tcp/127.0.0.1:{port}", "--config", str(ROUTER_CONFIG),
                         "--credentials", str(tmp_path / "missing.txt")],
                        capture_output=True, text=True, timeout=30, cwd=REPO)
