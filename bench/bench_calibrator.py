@@ -28,8 +28,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from event_log.store import EventStore  # noqa: E402
-from schemas.events import (LayerProjection, ProjectionsComputed, RatingSubmitted,  # noqa: E402
-                            SteeringVectorTrained, parse_event)
+from schemas.events import (  # noqa: E402
+    ProjectionsComputed,
+    RatingSubmitted,
+    SteeringVectorTrained,
+    parse_event,
+)
 from schemas.log import ReplayRequest  # noqa: E402
 from services.calibrator.state import CalibratorState  # noqa: E402
 
@@ -116,8 +120,8 @@ def bench_replay_in_process(root: Path, n: int) -> float:
 
 def bench_replay_bus(root: Path, n: int) -> float:
     from schemas.log import REPLAY_KEY, ReplayChunk
-    from steerposer.bus import Bus, open_router
-    from steerposer.settings import CommonSettings
+    from spine.bus import Bus, open_router
+    from spine.settings import CommonSettings
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

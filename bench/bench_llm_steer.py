@@ -1,6 +1,7 @@
 """llm_steer benchmarks on the default model; prints ratios and Markdown tables.
 
-    nice -n 10 .venv/bin/python bench/bench_llm_steer.py [--repeats 5] [--sections decode,equivalence,cache,extract]
+    nice -n 10 .venv/bin/python bench/bench_llm_steer.py [--repeats 5]
+        [--sections decode,equivalence,cache,extract]
 
 Sections (all by default):
 
@@ -101,7 +102,7 @@ class LlamaCppSide:
         self.n_embd = self.llm.n_embd()
         self.n_layer = self.llm.model.n_layer() if hasattr(self.llm.model, "n_layer") else None
 
-    def set_control(self, directions: dict[int, "object"] | None, alpha: float) -> None:
+    def set_control(self, directions: dict[int, object] | None, alpha: float) -> None:
         """directions {our layer L: s_L * v_L (numpy)}; None clears the control vector."""
         import ctypes
 
@@ -230,7 +231,8 @@ def bench_decode(engine, args) -> None:
                   f"{'identical' if text == ref32 else f'the first {same} characters agree'}")
     if lcpp is not None:
         theirs = texts[f"llama.cpp, control vector {args.alpha:+g}"]
-        same = next((i for i, (a, b) in enumerate(zip(theirs, ref32)) if a != b), min(len(theirs), len(ref32)))
+        same = next((i for i, (a, b) in enumerate(zip(theirs, ref32)) if a != b),
+                    min(len(theirs), len(ref32)))
         print(f"llama.cpp steered vs project float32 steered: the first {same} characters agree")
 
 
@@ -299,8 +301,10 @@ def bench_cache(engine, args) -> None:
     print(f"| unsteered decoding, tokens/s (64 tokens, lookup off) | {statistics.median(plain_tps):.1f} | |")
     print(f"| steered decoding, tokens/s | {statistics.median(steered_tps):.1f} | |")
     print(f"| **steered / unsteered throughput** | **{decode_ratio:.3f}** | >= 0.97 |")
-    print(f"| LMP call cold (prefix {g_cold.prompt_tokens} tokens, 24 new), s | {statistics.median(cold):.3f} | |")
-    print(f"| LMP call warm (prefix cached: {g_warm.cached_tokens} tokens), s | {statistics.median(warm):.3f} | |")
+    print(f"| LMP call cold (prefix {g_cold.prompt_tokens} tokens, 24 new), s | "
+          f"{statistics.median(cold):.3f} | |")
+    print(f"| LMP call warm (prefix cached: {g_warm.cached_tokens} tokens), s | "
+          f"{statistics.median(warm):.3f} | |")
     print(f"| **warm / cold LMP generate call** | **{cache_ratio:.3f}** | <= 0.2 |")
     print(f"| LMP choose call (4 options) cold / warm, s | {statistics.median(cold_c):.3f} / "
           f"{statistics.median(warm_c):.3f} | |")

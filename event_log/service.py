@@ -25,11 +25,11 @@ from schemas.log import (
     LogStatus,
     QueryReply,
     QueryRequest,
-    ReplayChunk,
     ReplayRequest,
     StatusRequest,
 )
-from steerposer.bus import Bus, ServiceError
+from spine.bus import Bus
+from spine.errors import ServiceError
 
 log = logging.getLogger("steerposer.event_log")
 
@@ -49,7 +49,7 @@ class EventLogService:
                                         daemon=True)
 
     # -- wiring ---------------------------------------------------------------------
-    def start(self) -> "EventLogService":
+    def start(self) -> EventLogService:
         self._writer.start()
         self.bus.subscribe_raw_events(lambda p, k, a: self._inbox.put((p, k, a)))
         self.bus.serve(QUERY_KEY, QueryRequest, self._query)

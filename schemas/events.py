@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import json
 import uuid
-from datetime import datetime, timezone
-from typing import Annotated, Any, Literal, Union
+from datetime import UTC, datetime
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import (
     BaseModel,
@@ -49,7 +49,7 @@ def new_episode_id() -> str:
 
 
 def utc_now() -> datetime:
-    return datetime.now(timezone.utc)
+    return datetime.now(UTC)
 
 
 class EventError(ValueError):
@@ -66,13 +66,17 @@ class EventBase(StrictModel):
     schema_version: int = Field(default=SCHEMA_VERSION, ge=1, le=SCHEMA_VERSION)
     ts: datetime = Field(default_factory=utc_now)
     source: str = Field(min_length=1, max_length=64, pattern=NAME_PATTERN)
+    if TYPE_CHECKING:
+        # every event has one (a Literal discriminator); declared for the type checker
+        # only, so the fields' order on the wire stays each event's own
+        type: str
 
     @field_validator("ts")
     @classmethod
     def _ts_is_utc(cls, value: datetime) -> datetime:
         if value.tzinfo is None:
             raise ValueError("ts must carry a timezone (UTC)")
-        return value.astimezone(timezone.utc)
+        return value.astimezone(UTC)
 
     # --- what the log and the bus need to know about any event -----------------
     @property
@@ -251,14 +255,14 @@ class ProjectionsComputed(EventBase):
     second: list[float | None] = Field(default_factory=list, max_length=1024)
 
     @model_validator(mode="after")
-    def _aligned(self) -> "ProjectionsComputed":
+    def _aligned(self) -> ProjectionsComputed:
         if len(self.first) != len(self.layer_ids) or (
                 self.second and len(self.second) != len(self.layer_ids)):
             raise ValueError("layer_ids, first and second must have the same length")
         return self
 
     @classmethod
-    def from_layers(cls, layers: list[LayerProjection], **kw) -> "ProjectionsComputed":
+    def from_layers(cls, layers: list[LayerProjection], **kw) -> ProjectionsComputed:
         layers = sorted(layers, key=lambda p: p.layer)
         return cls(layer_ids=[p.layer for p in layers], first=[p.first for p in layers],
                    second=[p.second for p in layers], **kw)
@@ -285,7 +289,41 @@ class DecisionCurveComputed(EventBase):
     probabilities: list[list[float]] = Field(max_length=64)
 
     @model_validator(mode="after")
-    def _aligned(self) -> "DecisionCurveComputed":
+    def _aligned(self) -> DecisionCurveComputed:
+        if len(self.probabilities) != len(self.alphas) or any(
+                len(row) != len(self.objects) for row in self.probabilities):
+            raise ValueError("probabilities must be [len(alphas)][len(objects)]")
+        return self
+
+
+class ReferenceCurveComputed(EventBase):
+    """What the decision gives a concept's reference request and objects at each
+    candidate alpha (datasets/concepts/<concept>.reference.json; the planner's
+    ``decision_curve``). The calibrator turns a user's level on the concept, from their
+    rated texts, into an alpha with it (services/calibrator/reference.py).
+
+    Recorded so a replay rebuilds those alphas without the model while ``vector_id`` and
+    ``reference_id`` are unchanged.
+    """
+
+    type: Literal["reference_curve_computed"] = "reference_curve_computed"
+    concept: ConceptName
+    vector_id: str = Field(max_length=128)
+    prompt_id: str = Field(max_length=128)
+    #: digest of the reference file the curve was computed for
+    reference_id: str = Field(max_length=64)
+    instruction: str = Field(min_length=1, max_length=2000)
+    objects: list[str] = Field(min_length=2, max_length=64)
+    #: each object's level on the concept, 0..1
+    levels: list[float] = Field(min_length=2, max_length=64)
+    alphas: list[float] = Field(min_length=1, max_length=64)
+    #: per alpha, the probability of each of ``objects``
+    probabilities: list[list[float]] = Field(max_length=64)
+
+    @model_validator(mode="after")
+    def _aligned(self) -> ReferenceCurveComputed:
+        if len(self.levels) != len(self.objects) or any(not 0 <= v <= 1 for v in self.levels):
+            raise ValueError("levels must be one per object, each in [0, 1]")
         if len(self.probabilities) != len(self.alphas) or any(
                 len(row) != len(self.objects) for row in self.probabilities):
             raise ValueError("probabilities must be [len(alphas)][len(objects)]")
@@ -310,10 +348,18 @@ class AlphaUpdated(EventBase):
     relevant: bool = True
     vector_id: str | None = Field(default=None, max_length=128)
     #: Where ``alpha`` comes from: "texts" (the paper's projection formula over rated
-    #: texts) or "episodes" (the alpha whose decisions best explain the user's rated
-    #: episodes). ``text_alpha`` is the paper's value, kept beside it either way.
-    method: Literal["texts", "episodes"] = "texts"
+    #: texts), "text_level" (the user's level on the concept from their rated texts, put
+    #: on the concept's reference scale: the alpha at which the decision picks the
+    #: reference object of that level) or "episodes" (the alpha whose decisions best
+    #: explain the user's rated episodes). ``text_alpha`` is the paper's value, kept
+    #: beside it either way.
+    method: Literal["texts", "text_level", "episodes"] = "texts"
     text_alpha: float | None = Field(default=None, ge=-ALPHA_LIMIT, le=ALPHA_LIMIT)
+    #: The user's level on the concept from their rated texts (0..1: how often a liked
+    #: interaction lies further along the concept than a disliked one), and the reference
+    #: object nearest it, when the texts are relevant and the reference curve is known.
+    text_level: float | None = Field(default=None, ge=0, le=1)
+    reference_object: str | None = Field(default=None, max_length=200)
     #: Why the concept does not steer, when it doesn't ("too few ratings: ...").
     reason: str | None = Field(default=None, max_length=500)
     #: The episode search: rated episodes the chosen alpha explains, out of how many.
@@ -353,19 +399,20 @@ class ErrorRaised(EventBase):
 
 
 Event = Annotated[
-    Union[
-        TaskRequested,
-        LmpCodeGenerated,
-        TrajectoryPlanned,
-        OutcomeRecorded,
-        EpisodeClosed,
-        RatingSubmitted,
-        ProjectionsComputed,
-        DecisionCurveComputed,
-        AlphaUpdated,
-        SteeringVectorTrained,
-        ErrorRaised,
-    ],
+    (
+        TaskRequested
+        | LmpCodeGenerated
+        | TrajectoryPlanned
+        | OutcomeRecorded
+        | EpisodeClosed
+        | RatingSubmitted
+        | ProjectionsComputed
+        | DecisionCurveComputed
+        | ReferenceCurveComputed
+        | AlphaUpdated
+        | SteeringVectorTrained
+        | ErrorRaised
+    ),
     Field(discriminator="type"),
 ]
 
@@ -374,7 +421,7 @@ EVENT_TYPES: dict[str, type[EventBase]] = {
     m.model_fields["type"].default: m
     for m in (TaskRequested, LmpCodeGenerated, TrajectoryPlanned, OutcomeRecorded,
               EpisodeClosed, RatingSubmitted, ProjectionsComputed, DecisionCurveComputed,
-              AlphaUpdated, SteeringVectorTrained, ErrorRaised)
+              ReferenceCurveComputed, AlphaUpdated, SteeringVectorTrained, ErrorRaised)
 }
 
 MAX_EVENT_BYTES = 1_000_000
@@ -384,7 +431,7 @@ WIRE_REQUIRED = frozenset({"event_id", "ts"})
 
 
 def _named(event: EventBase) -> EventBase:
-    if not WIRE_REQUIRED <= event.model_fields_set:
+    if not event.model_fields_set >= WIRE_REQUIRED:
         missing = " and ".join(sorted(WIRE_REQUIRED - event.model_fields_set))
         raise EventError(f"invalid {event.type}: an event on the wire must carry {missing}")
     return event

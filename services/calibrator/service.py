@@ -18,6 +18,7 @@ import random
 import threading
 import time
 from collections import OrderedDict
+from typing import NamedTuple
 
 import numpy as np
 
@@ -38,6 +39,7 @@ from schemas.events import (
     EventBase,
     ProjectionsComputed,
     RatingSubmitted,
+    ReferenceCurveComputed,
     SteeringVectorTrained,
     TaskRequested,
     parse_event,
@@ -57,15 +59,19 @@ from schemas.llm import (
 )
 from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
 from schemas.planner import KEY_DECISION_CURVE, DecisionCurveReply, DecisionCurveRequest
+from services.calibrator.alpha import AlphaResult
 from services.calibrator.episode_alpha import DEFAULT_GRID
+from services.calibrator.reference import load_references
 from services.calibrator.settings import CalibratorSettings
 from services.calibrator.state import CalibratorState, Rating
-from steerposer.bus import Bus, RequestFailed, ServiceError, Unavailable
+from spine.bus import Bus
+from spine.errors import RequestFailed, ServiceError, Unavailable
 
 log = logging.getLogger("steerposer.calibrator")
 SERVICE = "calibrator"
-REPLAYED_TYPES = [TaskRequested, EpisodeClosed, RatingSubmitted, ProjectionsComputed,
-                  DecisionCurveComputed, SteeringVectorTrained, AlphaUpdated]
+REPLAYED_TYPES: list[type[EventBase]] = [
+    TaskRequested, EpisodeClosed, RatingSubmitted, ProjectionsComputed, DecisionCurveComputed,
+    ReferenceCurveComputed, SteeringVectorTrained, AlphaUpdated]
 
 
 class CalibratorService:
@@ -76,6 +82,9 @@ class CalibratorService:
                                      min_separation=self.settings.min_separation,
                                      min_each=self.settings.min_each,
                                      layer_override=self.settings.explicit_layers())
+        self.state.references, problems = load_references(self.settings.references_path())
+        for problem in problems:
+            log.warning("calibrator: reference not used: %s", problem)
         self.lock = threading.RLock()
         self.inbox: queue.Queue = queue.Queue()
         self.ready = threading.Event()
@@ -91,7 +100,8 @@ class CalibratorService:
         #: ratings fully taken in: applied, and the alpha they changed published
         self._absorbed: set[str] = set()
         #: episode id -> [(deadline, rating)]: live ratings that came before their episode
-        self._parked: dict[str, list[tuple[float, RatingSubmitted]]] = {}
+        # by episode id (a rating that waits for its episode names one)
+        self._parked: dict[str | None, list[tuple[float, RatingSubmitted]]] = {}
         #: rating event ids waiting for projections, oldest first (imports, and what a
         #: new vector or a restart left unprojected)
         self._backlog: OrderedDict[str, None] = OrderedDict()
@@ -106,7 +116,7 @@ class CalibratorService:
         self._published_at = 0.0
 
     # -- life cycle ----------------------------------------------------------------
-    def start(self) -> "CalibratorService":
+    def start(self) -> CalibratorService:
         # subscribe before replaying so nothing falls between the two; the state
         # ignores what it has already seen
         self.bus.subscribe(REPLAYED_TYPES, self.inbox.put)
@@ -125,6 +135,7 @@ class CalibratorService:
         self.refresh_vectors()
         self.enqueue_missing()
         self.fill_curves(wait=self.settings.planner_wait_seconds)
+        self.fill_reference_curves()
         self.publish_changed({(u, c) for u in self.state.user_ratings for c in self.state.vectors})
         self.bus.declare_alive(SERVICE)
         self.ready.set()
@@ -228,7 +239,7 @@ class CalibratorService:
         """Project the next ``batch`` ratings of the backlog for every concept that
         lacks them, in one request. Returns how many left the backlog."""
         with self.lock:
-            ratings = []
+            ratings: list[Rating] = []
             while self._backlog and len(ratings) < batch:
                 eid, _ = self._backlog.popitem(last=False)
                 r = self.state.ratings.get(eid)
@@ -331,11 +342,47 @@ class CalibratorService:
             probabilities=[[round(p.get(o, 0.0), 6) for o in info.objects]
                            for p in reply.probabilities])
 
+    def fill_reference_curves(self, concepts: list[str] | None = None) -> int:
+        """Ask the planner for the decision curve of each concept's reference (reference.py)
+        where the log has none for the current vector and reference file."""
+        done = 0
+        for concept in concepts or sorted(self.state.references):
+            with self.lock:
+                ref, vec = self.state.references.get(concept), self.state.vectors.get(concept)
+                if ref is None or vec is None or self.state.reference_curve(concept):
+                    continue
+            if time.monotonic() < self._planner_retry_at:
+                return done
+            objects = list(ref.levels)
+            req = DecisionCurveRequest(instruction=ref.instruction, objects=objects,
+                                       concept=concept, alphas=list(DEFAULT_GRID))
+            try:
+                reply = self.bus.request(KEY_DECISION_CURVE, req, DecisionCurveReply,
+                                         timeout=300)
+            except (Unavailable, RequestFailed, TimeoutError) as e:
+                self._planner_retry_at = time.monotonic() + self.settings.llm_retry_seconds
+                log.warning("calibrator: no reference curve for %s from the planner (%s); "
+                            "asking again in %gs", concept, e, self.settings.llm_retry_seconds)
+                return done
+            self._planner_retry_at = 0.0
+            ev = ReferenceCurveComputed(
+                source=SERVICE, concept=concept, vector_id=vec.vector_id,
+                prompt_id=reply.prompt_id, reference_id=ref.reference_id,
+                instruction=ref.instruction, objects=objects,
+                levels=[ref.levels[o] for o in objects], alphas=reply.alphas,
+                probabilities=[[round(p.get(o, 0.0), 6) for o in objects]
+                               for p in reply.probabilities])
+            with self.lock:
+                self._dirty |= self.state.apply(ev)[0]
+            self.bus.publish(ev)
+            done += 1
+        return done
+
     def _retry_missing_curves(self) -> None:
         if not self._planner_retry_at or time.monotonic() < self._planner_retry_at:
             return
         self._planner_retry_at = 0.0
-        if self.fill_curves():
+        if self.fill_curves() + self.fill_reference_curves():
             self._dirty |= {(u, c) for u in self.state.user_ratings for c in self.state.vectors}
 
     def precompute_curves(self, event: EpisodeClosed) -> None:
@@ -417,27 +464,36 @@ class CalibratorService:
 
     # -- alpha -----------------------------------------------------------------------
     def alpha_event(self, user: str, concept: str) -> AlphaUpdated | None:
-        """The user's alpha for the concept: from their rated episodes when there are
-        any (the search, with the paper's text alpha as its prior), else the paper's."""
+        """The user's alpha for the concept, from the best evidence there is:
+
+        1. rated episodes: the episode search, with the texts' alpha as its prior;
+        2. rated texts, relevant to the concept, and the concept's reference curve known:
+           the alpha at which the decision picks the reference object of the user's level
+           (reference.py);
+        3. else the paper's formula (0 when irrelevant, with the reason).
+        """
         with self.lock:
             res = self.state.alpha(user, concept)
             if res is None:
                 return None
             vec = self.state.vectors[concept]
-            prior = res.alpha if res.relevant else 0.0
+            by_level = self.state.level_alpha(concept, res.level) if res.relevant else None
+            prior = by_level[1].alpha if by_level else (res.alpha if res.relevant else 0.0)
             episodes = self.state.episode_alpha(user, concept, prior)
         text_alpha = round(res.alpha, 6)
+        common = dict(source=SERVICE, user_id=user, concept=concept, layers=res.layers,
+                      n_ratings=res.n_ratings, vector_id=vec.vector_id, text_alpha=text_alpha,
+                      text_level=None if res.level is None else round(res.level, 4),
+                      reference_object=by_level[0] if by_level else None)
         if episodes is not None:
-            return AlphaUpdated(
-                source=SERVICE, user_id=user, concept=concept, alpha=round(episodes.alpha, 6),
-                layers=res.layers, n_ratings=res.n_ratings, relevant=True,
-                vector_id=vec.vector_id, method="episodes", text_alpha=text_alpha,
-                episodes_explained=episodes.explained, episodes_rated=episodes.rated)
-        return AlphaUpdated(source=SERVICE, user_id=user, concept=concept,
-                            alpha=text_alpha, layers=res.layers,
-                            n_ratings=res.n_ratings, relevant=res.relevant,
-                            vector_id=vec.vector_id, method="texts", text_alpha=text_alpha,
-                            reason=res.reason or None)
+            return AlphaUpdated(**common, alpha=round(episodes.alpha, 6), relevant=True,
+                                method="episodes", episodes_explained=episodes.explained,
+                                episodes_rated=episodes.rated)
+        if by_level is not None:
+            return AlphaUpdated(**common, alpha=round(by_level[1].alpha, 6), relevant=True,
+                                method="text_level")
+        return AlphaUpdated(**common, alpha=text_alpha, relevant=res.relevant,
+                            method="texts", reason=res.reason or None)
 
     def publish_changed(self, pairs: set[tuple[str, str]]) -> list[AlphaUpdated]:
         out = []
@@ -496,12 +552,13 @@ class CalibratorService:
             self.precompute_curves(event)
         if isinstance(event, (TaskRequested, EpisodeClosed)):
             # after a TaskRequested a rating may still wait for its EpisodeClosed
-            for _, rating in self._parked.pop(event.episode_id, []):
-                self.handle_live(rating, parked=isinstance(event, EpisodeClosed))
+            for _, waiting in self._parked.pop(event.episode_id, []):
+                self.handle_live(waiting, parked=isinstance(event, EpisodeClosed))
         if isinstance(event, SteeringVectorTrained):
             self.refresh_vectors()
             self.enqueue_missing([event.concept])
             self.fill_curves([event.concept])
+            self.fill_reference_curves([event.concept])
         elif isinstance(event, RatingSubmitted):
             rating = self.state.ratings.get(event.event_id)
             if rating is not None and rating.origin == "import":
@@ -550,8 +607,12 @@ class CalibratorService:
                 raise ServiceError("unknown_user", f"no ratings for user {req.user_id!r}")
             if req.concept not in self.state.vectors:
                 raise ServiceError("unknown_concept", f"no vector for {req.concept!r}")
-            ratings = self.state.active_ratings(req.user_id)
-        return validate(self.state, self.lock, self.bus, req, ratings)
+            split = split_by_query(self.state.active_ratings(req.user_id), req.train_fraction,
+                                   req.seed)
+            trained = self.state.alpha(req.user_id, req.concept, ratings=split.train)
+        if trained is None:  # the vector went away since the request was checked
+            raise ServiceError("unknown_concept", f"no vector for {req.concept!r}")
+        return validate(self.bus, req, split, trained)
 
 
 def _same_alpha(a: AlphaUpdated, b: AlphaUpdated) -> bool:
@@ -559,10 +620,19 @@ def _same_alpha(a: AlphaUpdated, b: AlphaUpdated) -> bool:
             and a.relevant == b.relevant and a.vector_id == b.vector_id
             and a.method == b.method and a.text_alpha == b.text_alpha
             and a.episodes_explained == b.episodes_explained
-            and a.episodes_rated == b.episodes_rated)
+            and a.episodes_rated == b.episodes_rated
+            and a.text_level == b.text_level and a.reference_object == b.reference_object)
 
 
-def split_by_query(ratings: list[Rating], train_fraction: float, seed: int):
+class HeldOutSplit(NamedTuple):
+    """A user's ratings split by query: the training part, and the held-out ratings
+    grouped by their query (a held-out query was never seen in training)."""
+
+    train: list[Rating]
+    test_groups: list[list[Rating]]
+
+
+def split_by_query(ratings: list[Rating], train_fraction: float, seed: int) -> HeldOutSplit:
     """Seeded split of a user's ratings into train and held-out parts, by query, so a
     held-out pair's query was never seen in training."""
     groups: dict[str, list[Rating]] = {}
@@ -573,14 +643,15 @@ def split_by_query(ratings: list[Rating], train_fraction: float, seed: int):
     n_train = max(1, int(round(train_fraction * len(keys))))
     train = [r for k in keys[:n_train] for r in groups[k]]
     test_groups = [groups[k] for k in keys[n_train:]]
-    return train, test_groups
+    return HeldOutSplit(train, test_groups)
 
 
-def validate(state: CalibratorState, lock, bus: Bus, req: ValidateRequest,
-             ratings: list[Rating]) -> ValidateReply:
-    train, test_groups = split_by_query(ratings, req.train_fraction, req.seed)
-    with lock:
-        res = state.alpha(req.user_id, req.concept, ratings=train)
+def validate(bus: Bus, req: ValidateRequest, split: HeldOutSplit,
+             res: AlphaResult) -> ValidateReply:
+    """The held-out check of ``res`` (the alpha of ``split.train``): on every held-out
+    query with a liked and a disliked continuation, does the steered model prefer the
+    liked one more often than the unsteered one? Asks llm_steer over ``bus``."""
+    train, test_groups = split
     pairs = [(g[0].query, liked.continuation, disliked.continuation)
              for g in test_groups
              for liked in g if liked.weight > 0

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -76,7 +77,7 @@ class Int4Linear:
         self.scales_zeros = torch.stack([scale.t(), zero.t()], -1).contiguous().to(torch.bfloat16)
 
     @classmethod
-    def from_weight(cls, weight: torch.Tensor) -> tuple["Int4Linear", float]:
+    def from_weight(cls, weight: torch.Tensor) -> tuple[Int4Linear, float]:
         codes, scale, zero, err = _int4_groups(weight)
         return cls(codes, scale, zero), err
 
@@ -141,7 +142,7 @@ class FastKV:
         self.capacity = capacity
 
     @classmethod
-    def from_cache(cls, cache, mask: torch.Tensor, capacity: int) -> "FastKV":
+    def from_cache(cls, cache, mask: torch.Tensor, capacity: int) -> FastKV:
         """Copy a transformers cache (DynamicCache) and its attention mask [B, L]."""
         layers = cache.layers
         k0 = layers[0].keys
@@ -163,7 +164,8 @@ class FastKV:
 class FastDecoder:
     """The decode-step forward of a Llama-architecture model (see the module docstring)."""
 
-    def __init__(self, model: torch.nn.Module):
+    def __init__(self, model: Any):
+        # A transformers LlamaForCausalLM; its submodules are reached by attribute.
         config = model.config
         inner = model.model
         self.num_layers = int(config.num_hidden_layers)
@@ -187,7 +189,8 @@ class FastDecoder:
                 codes, scale, lo, err = _int4_groups(w)
                 self.max_error = max(self.max_error, err)
                 lins.append(Int4Linear(codes, scale, lo))
-            self.blocks.append(_Block(*lins, layer.input_layernorm.weight,
+            self.blocks.append(_Block(lins[0], lins[1], lins[2], lins[3],
+                                      layer.input_layernorm.weight,
                                       layer.post_attention_layernorm.weight,
                                       float(layer.input_layernorm.variance_epsilon),
                                       float(layer.post_attention_layernorm.variance_epsilon)))
@@ -257,7 +260,7 @@ class FastDecoder:
         return logits
 
 
-def build_fast_decoder(model: torch.nn.Module) -> tuple[FastDecoder | None, str]:
+def build_fast_decoder(model: Any) -> tuple[FastDecoder | None, str]:
     """A FastDecoder for this model, or (None, why not)."""
     config = model.config
     if getattr(config, "model_type", None) != "llama":
@@ -304,7 +307,7 @@ def decoder_agreement(engine, prompts, steerings, new_tokens: int) -> list[RowAg
     measures both the identity and the distance of the distributions. Both start from
     the same float32 prefill (the engine's), as in :meth:`SteerEngine.generate`.
     """
-    from services.llm_steer.engine import _FastSteps, _FloatSteps   # engine imports us
+    from services.llm_steer.engine import _FastSteps, _FloatSteps  # engine imports us
     if engine.fast is None:
         raise ValueError(f"no fast decoder: {engine.fast_reason}")
     with engine.lock:
@@ -316,7 +319,7 @@ def decoder_agreement(engine, prompts, steerings, new_tokens: int) -> list[RowAg
         ref = _FloatSteps(engine, cache, mask, plan)
         ref_logits, fast_logits = [logits], [logits]       # position 0: the prefill's own
         pos = next_pos.view(-1, 1)
-        for step in range(new_tokens - 1):
+        for _ in range(new_tokens - 1):
             token = ref_logits[-1].argmax(-1, keepdim=True)
             ref_logits.append(ref.step(token, pos)[:, -1])
             fast_logits.append(fast.step(token, pos)[:, -1])

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
 
@@ -25,8 +26,8 @@ import numpy as np  # noqa: E402
 import rerun as rr  # noqa: E402
 
 from services.planner.value_maps import Workspace  # noqa: E402
+from spine.recordings import APPLICATION_ID  # noqa: E402
 
-APPLICATION_ID = "steerposer"
 SERVICE = "planner"
 _MAX_POINTS = 20_000
 _COLOURS = {"affordance": (40, 200, 80), "avoidance": (230, 60, 60),
@@ -51,7 +52,7 @@ class EpisodeRecording:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=episode_id)
-        sinks = [rr.FileSink(str(self.path))]
+        sinks: list[Any] = [rr.FileSink(str(self.path))]
         if serve_url:
             sinks.append(rr.GrpcSink(serve_url))
         self.stream.set_sinks(*sinks)

@@ -28,6 +28,7 @@ import os
 import resource
 import sys
 import traceback
+from typing import Any
 
 # Isolated mode leaves the project off sys.path; add exactly its root (three levels up).
 _ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -91,11 +92,11 @@ def main() -> int:
     sys.stdout = sys.stderr
     frame_in = 0
 
+    import builtins as _builtins
+
     from services.planner import value_maps as vm  # imports numpy while files are readable
     from services.planner.code_check import SAFE_BUILTINS, CheckPolicy, CodeRejected, parse_checked
     from services.planner.wire import read_frame, write_frame
-
-    import builtins as _builtins
     achieved = _harden(limits, achieved)
     safe_builtins = {name: getattr(_builtins, name) for name in SAFE_BUILTINS}
 
@@ -241,7 +242,7 @@ def main() -> int:
 
     def run_tree(lmp, tree, want_return):
         policy = policies[lmp]
-        namespace = {"__builtins__": safe_builtins}
+        namespace: dict[str, Any] = {"__builtins__": safe_builtins}
         for name in policy.functions:
             if name in all_functions:
                 namespace[name] = all_functions[name]

@@ -36,9 +36,9 @@ from schemas.llm import Steering
 from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
 from schemas.planner import KEY_DECISION_CURVE, DecisionCurveReply, DecisionCurveRequest
 from services.planner.alpha_book import AlphaBook
+from services.planner.decision import DecisionScoring
 from services.planner.episode import STOPPING_REASON, EpisodeOptions, EpisodeRunner
 from services.planner.llm_client import BusLanguageModel
-from services.planner.decision import DecisionScoring
 from services.planner.lmps import LmpRuntime, load_prompt
 from services.planner.recording import recorder_factory
 from services.planner.sandbox import SandboxLimits
@@ -112,7 +112,7 @@ class PlannerService:
                 self._close_interrupted(task)
 
     def _drain(self) -> list[TaskRequested]:
-        left = []
+        left: list[TaskRequested] = []
         while True:
             try:
                 task = self._tasks.get_nowait()
@@ -129,7 +129,7 @@ class PlannerService:
             if episode in self._closed:
                 return
             if isinstance(event, EpisodeClosed):
-                self._mark_closed(episode)
+                self._mark_closed(event.episode_id)
         self.bus.publish(event)
 
     def _mark_closed(self, episode: str) -> None:

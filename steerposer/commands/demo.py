@@ -14,7 +14,9 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
+from steerposer.cli_common import SERVICES, service_exists
 from steerposer.cli_errors import CliError
 
 REPO = Path(__file__).resolve().parents[2]
@@ -34,8 +36,7 @@ def _say(msg: str) -> None:
 def cmd_demo(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from steerposer.cli import SERVICES, service_exists
-    from steerposer.settings import CommonSettings
+    from spine.settings import CommonSettings
     from steerposer.stack import ServiceStack
 
     settings = CommonSettings()
@@ -53,7 +54,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _run_demo(args, built, settings) -> int:
-    results = {}
+    results: dict[str, Any] = {}
     if "calibrator" in built:
         for user, taste in DEMO_USERS.items():
             r = _cli("ratings", "import", "--user", user,

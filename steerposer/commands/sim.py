@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 
 from steerposer.cli_args import between, name
+from steerposer.cli_common import call, connect, print_json, print_table, require_alive
 
 
 def register(subparsers) -> None:
@@ -22,7 +23,8 @@ def register(subparsers) -> None:
 
     s = verbs.add_parser("reset", help="build a new scene from a seed")
     s.add_argument("--seed", type=_seed, default=0)
-    s.add_argument("--scene", help="scene name: shipped, or <data_dir>/scenes/<name>.json (default: the sim's)")
+    s.add_argument("--scene", help="scene name: shipped, or <data_dir>/scenes/<name>.json "
+                   "(default: the sim's)")
     s.add_argument("--episode", type=name("episode id"),
                    help="episode id (starts its Rerun recording)")
     s.add_argument("--json", action="store_true")
@@ -60,7 +62,6 @@ def _object_name(text: str) -> str:
 
 def cmd_scenes(args) -> int:
     from services.sim.scene import list_scenes, load_scene
-    from steerposer.cli import print_json, print_table
 
     scenes = [load_scene(name) for name in list_scenes()]
     if args.json:
@@ -78,7 +79,6 @@ def cmd_scenes(args) -> int:
 
 def cmd_reset(args) -> int:
     from schemas.sim import RESET_KEY, ResetReply, ResetRequest
-    from steerposer.cli import call, connect, print_json, print_table, require_alive
     from steerposer.commands.planner import check_scene
 
     if args.scene is not None:
@@ -98,7 +98,6 @@ def cmd_reset(args) -> int:
 
 def cmd_observe(args) -> int:
     from schemas.sim import OBSERVE_KEY, ObserveReply, ObserveRequest
-    from steerposer.cli import call, connect, print_json, print_table, require_alive
 
     with connect(durable=False) as bus:
         require_alive(bus, "sim")
@@ -118,11 +117,16 @@ def cmd_observe(args) -> int:
 
 
 def cmd_grasp(args) -> int:
-    from schemas.sim import (EXECUTE_KEY, OBSERVE_KEY, ExecuteReply, ExecuteRequest,
-                             ObserveReply, ObserveRequest)
     from schemas.events import new_episode_id
-    from services.sim.grasping import top_down_grasp
-    from steerposer.cli import call, connect, print_json, require_alive
+    from schemas.grasping import top_down_grasp
+    from schemas.sim import (
+        EXECUTE_KEY,
+        OBSERVE_KEY,
+        ExecuteReply,
+        ExecuteRequest,
+        ObserveReply,
+        ObserveRequest,
+    )
 
     episode = args.episode or new_episode_id()
     with connect(durable=False) as bus:

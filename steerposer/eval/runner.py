@@ -1,3 +1,4 @@
+
 """Runs episodes through the real system and reads their outcome back from the event log.
 
 Each :class:`~steerposer.eval.plan.RunSpec` becomes a ``TaskRequested`` on the bus (the
@@ -18,8 +19,9 @@ import secrets
 import threading
 import time
 from dataclasses import asdict, dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
+from typing import cast
 
 from tqdm import tqdm
 
@@ -31,6 +33,7 @@ from schemas.events import (
     TrajectoryPlanned,
     parse_event,
 )
+from steerposer.cli_common import call
 from steerposer.eval import failures, plan
 from steerposer.eval.plan import RunSpec
 
@@ -39,7 +42,7 @@ SOURCE = "eval"
 
 def new_tag(now: datetime | None = None) -> str:
     """A run tag: UTC time to the second plus 4 hex digits (two runs in one second differ)."""
-    now = now or datetime.now(timezone.utc)
+    now = now or datetime.now(UTC)
     return now.strftime("%Y%m%dT%H%M%S") + "-" + secrets.token_hex(2)
 
 
@@ -67,7 +70,7 @@ class _Collector:
     def __init__(self, prefix: str):
         self.prefix = prefix
         self.closed: dict[str, EpisodeClosed | ErrorRaised] = {}
-        self.done: "queue.Queue[str]" = queue.Queue()
+        self.done: queue.Queue[str] = queue.Queue()
         self.lock = threading.Lock()
 
     def __call__(self, event) -> None:
@@ -176,7 +179,6 @@ def read_back(bus, tag: str, results: list[EpisodeResult], wait: float = 60.0) -
     calls, the planned paths); ``in_log`` says which episodes the log has. Waits (up to
     ``wait`` s) for the planner's events of the closed episodes to land."""
     from schemas.log import QUERY_KEY, QueryReply, QueryRequest
-    from steerposer.cli import call
 
     want = {r.episode_id for r in results if r.closed is not None}
     prefix = f"ev-{tag}-"
@@ -238,10 +240,12 @@ def read_episodes(path: Path) -> list[EpisodeResult]:
         if not line.strip():
             continue
         d = json.loads(line)
-        closed = parse_event(d["closed"]) if d["closed"] else None
+        # the file holds what EpisodeResult held: its EpisodeClosed and LMP calls
+        closed = cast(EpisodeClosed, parse_event(d["closed"])) if d["closed"] else None
+        calls = [cast(LmpCodeGenerated, parse_event(c)) for c in d["calls"]]
         paths = [(t, pts) for t, pts in d["paths"]]
         out.append(EpisodeResult(spec=RunSpec(**d["spec"]), episode_id=d["episode_id"],
-                                 closed=closed, calls=[parse_event(c) for c in d["calls"]],
+                                 closed=closed, calls=calls,
                                  trajectories=len(paths), paths=paths,
                                  wall_seconds=d["wall_seconds"], in_log=d["in_log"],
                                  error=d["error"]))

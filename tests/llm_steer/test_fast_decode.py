@@ -123,7 +123,8 @@ def test_fast_decoder_switch_and_reason(engine):
     from services.llm_steer.fast_decode import build_fast_decoder
 
     class NotLlama(torch.nn.Module):
-        class config:
-            model_type = "gpt2"
+        def __init__(self):
+            super().__init__()
+            self.config = type("Config", (), {"model_type": "gpt2"})()
     fast, why = build_fast_decoder(NotLlama())
     assert fast is None and "gpt2" in why

@@ -23,21 +23,54 @@ from hypothesis import strategies as st
 from pydantic import BaseModel
 
 from event_log.store import EVENTS_KEY_RE, error_for
-from schemas.calibrator import (KEY_ALPHA, KEY_VALIDATE, AlphaReply, AlphaRequest,
-                                ValidateReply, ValidateRequest)
-from schemas.events import (EVENT_TYPES, AlphaUpdated, DecisionCurveComputed, EpisodeClosed,
-                            ErrorRaised, EventError,
-                            LmpCodeGenerated, OutcomeRecorded, ProjectionsComputed,
-                            RatingSubmitted, SteeringVectorTrained, TaskRequested,
-                            TrajectoryPlanned, parse_event)
-from schemas.llm import (ChooseReply, ChooseRequest, GenerateReply, ProjectReply,
-                         VectorsReply)
-from schemas.log import (QUERY_KEY, REPLAY_KEY, STATUS_KEY, LogStatus, QueryReply,
-                         QueryRequest, ReplayChunk, StatusRequest)
-from schemas.sim import (CLOSE_EPISODE_KEY, EXECUTE_KEY, OBSERVE_KEY, RESET_KEY, CloseEpisodeReply,
-                         ExecuteReply, ObserveReply,
-                         ResetReply, ResetRequest)
-from steerposer.bus import MAX_REQUEST_BYTES, RequestFailed
+from schemas.calibrator import (
+    KEY_ALPHA,
+    KEY_VALIDATE,
+    AlphaReply,
+    AlphaRequest,
+    ValidateReply,
+)
+from schemas.events import (
+    EVENT_TYPES,
+    AlphaUpdated,
+    DecisionCurveComputed,
+    EpisodeClosed,
+    ErrorRaised,
+    EventError,
+    LmpCodeGenerated,
+    OutcomeRecorded,
+    ProjectionsComputed,
+    RatingSubmitted,
+    ReferenceCurveComputed,
+    SteeringVectorTrained,
+    TaskRequested,
+    TrajectoryPlanned,
+    parse_event,
+)
+from schemas.llm import ChooseReply, ChooseRequest, GenerateReply, ProjectReply, VectorsReply
+from schemas.log import (
+    QUERY_KEY,
+    REPLAY_KEY,
+    STATUS_KEY,
+    LogStatus,
+    QueryReply,
+    QueryRequest,
+    ReplayChunk,
+    StatusRequest,
+)
+from schemas.sim import (
+    CLOSE_EPISODE_KEY,
+    EXECUTE_KEY,
+    OBSERVE_KEY,
+    RESET_KEY,
+    CloseEpisodeReply,
+    ExecuteReply,
+    ObserveReply,
+    ResetReply,
+    ResetRequest,
+)
+from spine.bus import MAX_REQUEST_BYTES
+from spine.errors import RequestFailed
 from tests.security.fuzzing import garbage, hostile, oversized, raw_query
 
 QUERY_TIMEOUT = 60.0
@@ -166,6 +199,10 @@ def event_bases() -> dict[str, dict]:
                               concept="healthiness", vector_id="v1", prompt_id="d",
                               alphas=[-1.0, 1.0], objects=["apple", "pasta"],
                               probabilities=[[0.3, 0.7], [0.8, 0.2]]),
+        ReferenceCurveComputed(source="fuzz", concept="healthiness", vector_id="v1",
+                               prompt_id="d", reference_id="r", instruction="bring a snack",
+                               objects=["apple", "pasta"], levels=[0.95, 0.45],
+                               alphas=[-1.0, 1.0], probabilities=[[0.3, 0.7], [0.8, 0.2]]),
         AlphaUpdated(source="fuzz", user_id="fuzz-user", concept="healthiness", alpha=0.5,
                      n_ratings=3),
         SteeringVectorTrained(source="fuzz", concept="healthiness", vector_id="v1", path="p",
@@ -269,7 +306,7 @@ LLM = [
 @pytest.mark.slow
 def test_fuzz_llm_steer_queryables(zenoh_router, steer_engine):
     from services.llm_steer.service import LlmSteerService
-    from steerposer.bus import Bus
+    from spine.bus import Bus
 
     server = Bus.open("llm_steer", durable=False)
     client = Bus.open("fuzz", durable=False)

@@ -2,7 +2,7 @@
 
 No service touches raw Zenoh payloads. What this module gives:
 
-- :meth:`Bus.open` — a session from :class:`~steerposer.settings.CommonSettings`
+- :meth:`Bus.open` — a session from :class:`~spine.settings.CommonSettings`
   (client of the router at ``STEERPOSER_ZENOH_ROUTER``, multicast and gossip scouting off,
   loopback listen endpoints).
 - :meth:`Bus.publish` — *durable* publication of an event on
@@ -25,6 +25,7 @@ No service touches raw Zenoh payloads. What this module gives:
 from __future__ import annotations
 
 import atexit
+import contextlib
 import json
 import logging
 import queue
@@ -35,21 +36,22 @@ import traceback
 import uuid
 import weakref
 from collections import OrderedDict
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Sequence, TypeVar
+from typing import Any, TypeVar, cast
 
-import zenoh
 from pydantic import BaseModel, ValidationError
 
+import zenoh
 from schemas.events import (
-    EVENT_TYPES,
     EventBase,
     EventError,
     describe_validation_error,
     parse_event,
 )
-from steerposer.settings import CommonSettings
+from spine.errors import Cancelled, RequestFailed, ServiceError, Unavailable
+from spine.settings import CommonSettings
 
 log = logging.getLogger("steerposer.bus")
 
@@ -61,40 +63,6 @@ STOPPING_PREFIX = "steerposer/stopping"
 MAX_REQUEST_BYTES = 4_000_000
 
 M = TypeVar("M", bound=BaseModel)
-
-
-# --------------------------------------------------------------------------------------
-# Errors
-# --------------------------------------------------------------------------------------
-class BusError(Exception):
-    """Base of the bus's errors."""
-
-
-class Unavailable(BusError):
-    """Nobody serves the key expression (the service is down or not started)."""
-
-
-class RequestFailed(BusError):
-    """The service answered with an error reply."""
-
-    def __init__(self, code: str, message: str):
-        super().__init__(f"{code}: {message}")
-        self.code = code
-        self.message = message
-
-
-class Cancelled(Unavailable):
-    """The request was cancelled by :meth:`Bus.cancel_requests` (this process is stopping).
-    An :class:`Unavailable`: callers that handle a peer being away handle this too."""
-
-
-class ServiceError(Exception):
-    """Raised by a request handler for a clean, user-facing error reply."""
-
-    def __init__(self, code: str, message: str):
-        super().__init__(message)
-        self.code = code
-        self.message = message
 
 
 # --------------------------------------------------------------------------------------
@@ -225,7 +193,7 @@ class _Outbox:
 # --------------------------------------------------------------------------------------
 # The bus
 # --------------------------------------------------------------------------------------
-_OPEN_BUSES: "weakref.WeakSet[Bus]" = weakref.WeakSet()
+_OPEN_BUSES: weakref.WeakSet[Bus] = weakref.WeakSet()
 
 
 def _close_open_buses() -> None:
@@ -234,10 +202,8 @@ def _close_open_buses() -> None:
     # still open hangs for ever in the interpreter's join of those threads (a test that
     # forgot `bus.close()` hung pytest after its summary). Close them first.
     for bus in list(_OPEN_BUSES):
-        try:
+        with contextlib.suppress(Exception):
             bus.close()
-        except Exception:
-            pass
 
 
 # threading's own exit hooks run before non-daemon threads are joined (atexit's after).
@@ -278,7 +244,7 @@ class Bus:
     # -- construction ----------------------------------------------------------------
     @classmethod
     def open(cls, service: str, settings: CommonSettings | None = None, *,
-             connect_timeout: float | None = None, **kw) -> "Bus":
+             connect_timeout: float | None = None, **kw) -> Bus:
         """Open a session. ``connect_timeout`` (s): raise :class:`Unavailable` when the
         router can't be reached (or refuses the credentials) in time; None: wait."""
         settings = settings or CommonSettings()
@@ -450,7 +416,9 @@ class Bus:
                 except ValidationError as e:
                     raise ServiceError("bad_request", describe_validation_error(e)) from None
                 result = handler(request)
-                items = result if stream else [result]
+                # a BaseModel is itself iterable (its fields): say which one this is
+                items = (cast("Iterable[BaseModel]", result) if stream
+                         else [cast(BaseModel, result)])
                 for item in items:
                     query.reply(key, item.model_dump_json().encode())
             except ServiceError as e:
@@ -491,7 +459,8 @@ class Bus:
         q = self._querier(key, self.settings.request_timeout)
         deadline = time.monotonic() + grace
         while True:
-            if q.matching_status.matching:
+            # zenoh 1.10's stub types matching_status as bool; it is a MatchingStatus
+            if q.matching_status.matching:  # type: ignore[attr-defined]
                 return True
             if time.monotonic() >= deadline:
                 return False
@@ -523,6 +492,7 @@ class Bus:
                     except ValidationError as e:
                         raise RequestFailed("bad_reply", describe_validation_error(e)) from None
                 else:
+                    assert reply.err is not None  # a reply is either ok or err
                     err = reply.err.payload.to_bytes()
                     if b"Timeout" in err[:200] and not err.startswith(b"{"):
                         raise TimeoutError(f"{key} did not answer within {timeout}s")
@@ -609,10 +579,8 @@ class Bus:
             signal.signal(sig, handle)
         while not stop.wait(0.5):
             pass
-        try:
+        with contextlib.suppress(Exception):  # the session is already gone: nothing to announce
             self.declare_stopping()
-        except Exception:  # the session is already gone: nothing to announce
-            pass
         if on_stop:
             on_stop()
         self.close(flush_timeout=flush_timeout)
@@ -635,14 +603,10 @@ class Bus:
         for t in self._threads:
             t.join(timeout=1.0)
         for tok in self._tokens:
-            try:
+            with contextlib.suppress(Exception):
                 tok.undeclare()
-            except Exception:
-                pass
-        try:
+        with contextlib.suppress(Exception):
             self.session.close()
-        except Exception:
-            pass
         return flushed
 
     def _flush_while_log_alive(self, timeout: float) -> str | None:
@@ -663,7 +627,7 @@ class Bus:
             wait = min(0.5, left)
         return None
 
-    def __enter__(self) -> "Bus":
+    def __enter__(self) -> Bus:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -728,5 +692,5 @@ def router_base_config(settings: CommonSettings) -> zenoh.Config | None:
     dictionary = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file"))
     if dictionary and not Path(dictionary).is_file():
         raise ValueError(f"router config {path} needs the credentials file {dictionary} "
-                         "(make one: python -m steerposer.router --make-credentials DIR)")
+                         "(make one: python -m spine.router --make-credentials DIR)")
     return conf
