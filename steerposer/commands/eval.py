@@ -51,6 +51,17 @@ def _users(text: str) -> tuple[str, ...]:
     return users
 
 
+def _favourites(text: str) -> tuple[str, ...]:
+    from steerposer.eval.loop import LOOP_USERS
+
+    favourites = tuple(dict.fromkeys(f.strip() for f in text.split(",") if f.strip()))
+    unknown = [f for f in favourites if f not in LOOP_USERS]
+    if not favourites or unknown:
+        raise argparse.ArgumentTypeError(f"loop favourites are {', '.join(LOOP_USERS)}; "
+                                         f"got {text!r}")
+    return favourites
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -103,6 +114,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         users=args.users or plan.default_users(), n_phrasings=args.phrasings,
         out=args.out, start=not args.no_start, steering_mode=args.steering_mode,
         scene_order=args.scene_order, loop_train=args.loop_train, loop_test=args.loop_test,
+        loop_favourites=args.loop_favourites or experiments.LOOP_FAVOURITES,
         episode_timeout=args.episode_timeout, startup_timeout=args.startup_timeout,
         progress=not args.no_progress)
     out, summary = experiments.run(config)
@@ -214,6 +226,9 @@ def register(subparsers) -> None:
                    help="loop: rated episodes per new user (default 5; --quick: 2)")
     p.add_argument("--loop-test", type=_positive_int, default=10,
                    help="loop: asks counted after the ratings (default 10; --quick: 4)")
+    p.add_argument("--loop-favourites", type=_favourites, default=None,
+                   help="loop: the new users' favourites, comma-separated (default "
+                        "apple,granola,chocolate)")
     p.add_argument("--no-start", action="store_true",
                    help="do not start missing services; fail instead")
     p.add_argument("--episode-timeout", type=positive_seconds, default=900.0,

@@ -15,6 +15,7 @@ from pathlib import Path
 from steerposer.cli_common import connect, require_alive
 from steerposer.cli_errors import CliError
 from steerposer.eval import failures, heldout, plan, report, stack, table2
+from steerposer.eval.loop import LOOP_USERS
 from steerposer.eval.runner import (
     EvalRunner,
     new_tag,
@@ -29,6 +30,10 @@ REPO = Path(__file__).resolve().parents[2]
 KINDS = ("sweep", "users", "loop", "table2")
 
 
+#: the closed loop's new users, by favourite (the three reference tastes)
+LOOP_FAVOURITES: tuple[str, ...] = tuple(LOOP_USERS)
+
+
 @dataclass
 class EvalConfig:
     experiments: tuple[str, ...]             # of KINDS
@@ -41,6 +46,7 @@ class EvalConfig:
     #: the closed loop: rated episodes per new user, then asks counted
     loop_train: int = 5
     loop_test: int = 10
+    loop_favourites: tuple[str, ...] = ()
     n_phrasings: int | None = None
     out: Path | None = None
     start: bool = True
@@ -68,6 +74,8 @@ class EvalConfig:
             parts += ["--steering-mode", self.steering_mode]
         if "loop" in self.experiments and not self.quick and (self.loop_train, self.loop_test) != (5, 10):
             parts += ["--loop-train", str(self.loop_train), "--loop-test", str(self.loop_test)]
+        if "loop" in self.experiments and self.loop_favourites not in ((), LOOP_FAVOURITES):
+            parts += ["--loop-favourites", ",".join(self.loop_favourites)]
         if self.scene_order != "fixed":
             parts += ["--scene-order", self.scene_order]
         return " ".join(shlex.quote(p) for p in parts)
@@ -183,10 +191,12 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
             from steerposer.eval import loop as closed_loop
 
             train, test = ((2, 4) if config.quick else (config.loop_train, config.loop_test))
-            stack.say(f"loop: {len(closed_loop.LOOP_USERS)} new users x ({train} rated + "
+            favourites = config.loop_favourites or LOOP_FAVOURITES
+            stack.say(f"loop: {len(favourites)} new users x ({train} rated + "
                       f"{test} counted) episodes")
             loop_doc = closed_loop.to_json(
-                closed_loop.run_loop(bus, tag, train=train, test=test, seed=config.seed,
+                closed_loop.run_loop(bus, tag, favourites=favourites, train=train, test=test,
+                                     seed=config.seed,
                                      episode_timeout=config.episode_timeout,
                                      progress=config.progress, say=stack.say),
                 train, test)

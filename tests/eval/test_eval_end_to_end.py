@@ -36,6 +36,7 @@ def test_tiny_evaluation_end_to_end_report_matches_runs(system_env, tmp_path, ca
     out = tmp_path / "results"
     code = main(["eval", "all", "--runs", "1", "--alphas=-2,0,2", "--users", "hana",
                  "--phrasings", "1", "--loop-train", "1", "--loop-test", "1",
+                 "--loop-favourites", "chocolate",
                  "--out", str(out), "--json", "--no-progress",
                  "--episode-timeout", "600"])
     printed = capsys.readouterr()
@@ -70,7 +71,9 @@ def test_tiny_evaluation_end_to_end_report_matches_runs(system_env, tmp_path, ca
         assert (out / "img" / name).stat().st_size > 10_000
 
     loop = json.loads((out / "loop.json").read_text())
-    assert [u["favourite"] for u in loop["users"]] == ["apple", "granola", "chocolate"]
+    # one loop user (the three-user loop is tests/calibrator/test_preference_loop.py's
+    # and `steerposer eval loop`'s)
+    assert [u["favourite"] for u in loop["users"]] == ["chocolate"]
     assert all(len(u["steps"]) == 2 and u["steps"][0]["rating"] in ("like", "dislike")
                for u in loop["users"])
     assert "## The closed preference loop" in md
