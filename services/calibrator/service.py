@@ -320,27 +320,37 @@ class CalibratorService:
                 done += 1
         return done
 
-    def _curve(self, episode_id: str, info, concept: str) -> DecisionCurveComputed | None:
+    def _ask_curve(self, instruction: str, objects: list[str], concept: str, what: str
+                   ) -> tuple[str, list[float], list[list[float]]] | None:
+        """The planner's decision curve of ``instruction`` over ``objects``: (prompt id,
+        alphas, per alpha each object's probability), or None while the planner does not
+        answer (asked again after ``llm_retry_seconds``)."""
         if time.monotonic() < self._planner_retry_at:
             return None
-        with self.lock:
-            vec = self.state.vectors[concept]
-        req = DecisionCurveRequest(instruction=info.instruction, objects=info.objects,
+        req = DecisionCurveRequest(instruction=instruction, objects=objects,
                                    concept=concept, alphas=list(DEFAULT_GRID))
         try:
             reply = self.bus.request(KEY_DECISION_CURVE, req, DecisionCurveReply, timeout=300)
         except (Unavailable, RequestFailed, TimeoutError) as e:
             self._planner_retry_at = time.monotonic() + self.settings.llm_retry_seconds
-            log.warning("calibrator: no decision curve from the planner (%s); asking again "
-                        "in %gs", e, self.settings.llm_retry_seconds)
+            log.warning("calibrator: no %s from the planner (%s); asking again in %gs",
+                        what, e, self.settings.llm_retry_seconds)
             return None
         self._planner_retry_at = 0.0
+        return reply.prompt_id, reply.alphas, [[round(p.get(o, 0.0), 6) for o in objects]
+                                               for p in reply.probabilities]
+
+    def _curve(self, episode_id: str, info, concept: str) -> DecisionCurveComputed | None:
+        with self.lock:
+            vec = self.state.vectors[concept]
+        got = self._ask_curve(info.instruction, list(info.objects), concept, "decision curve")
+        if got is None:
+            return None
+        prompt_id, alphas, probabilities = got
         return DecisionCurveComputed(
             source=SERVICE, episode_id=episode_id, user_id=info.user_id, concept=concept,
-            vector_id=vec.vector_id, prompt_id=reply.prompt_id, alphas=reply.alphas,
-            objects=list(info.objects),
-            probabilities=[[round(p.get(o, 0.0), 6) for o in info.objects]
-                           for p in reply.probabilities])
+            vector_id=vec.vector_id, prompt_id=prompt_id, alphas=alphas,
+            objects=list(info.objects), probabilities=probabilities)
 
     def fill_reference_curves(self, concepts: list[str] | None = None) -> int:
         """Ask the planner for the decision curve of each concept's reference (reference.py)
@@ -351,27 +361,17 @@ class CalibratorService:
                 ref, vec = self.state.references.get(concept), self.state.vectors.get(concept)
                 if ref is None or vec is None or self.state.reference_curve(concept):
                     continue
-            if time.monotonic() < self._planner_retry_at:
-                return done
             objects = list(ref.levels)
-            req = DecisionCurveRequest(instruction=ref.instruction, objects=objects,
-                                       concept=concept, alphas=list(DEFAULT_GRID))
-            try:
-                reply = self.bus.request(KEY_DECISION_CURVE, req, DecisionCurveReply,
-                                         timeout=300)
-            except (Unavailable, RequestFailed, TimeoutError) as e:
-                self._planner_retry_at = time.monotonic() + self.settings.llm_retry_seconds
-                log.warning("calibrator: no reference curve for %s from the planner (%s); "
-                            "asking again in %gs", concept, e, self.settings.llm_retry_seconds)
+            got = self._ask_curve(ref.instruction, objects, concept,
+                                  f"reference curve for {concept}")
+            if got is None:
                 return done
-            self._planner_retry_at = 0.0
+            prompt_id, alphas, probabilities = got
             ev = ReferenceCurveComputed(
-                source=SERVICE, concept=concept, vector_id=vec.vector_id,
-                prompt_id=reply.prompt_id, reference_id=ref.reference_id,
-                instruction=ref.instruction, objects=objects,
-                levels=[ref.levels[o] for o in objects], alphas=reply.alphas,
-                probabilities=[[round(p.get(o, 0.0), 6) for o in objects]
-                               for p in reply.probabilities])
+                source=SERVICE, concept=concept, vector_id=vec.vector_id, prompt_id=prompt_id,
+                reference_id=ref.reference_id, instruction=ref.instruction, objects=objects,
+                levels=[ref.levels[o] for o in objects], alphas=alphas,
+                probabilities=probabilities)
             with self.lock:
                 self._dirty |= self.state.apply(ev)[0]
             self.bus.publish(ev)
