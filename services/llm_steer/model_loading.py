@@ -14,6 +14,7 @@ the model saves like any other.
 """
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import importlib.util
 import json
@@ -179,7 +180,13 @@ def load_model(model_setting: str, models_dir: Path, dtype: str = "float32") -> 
         fingerprint = _file_fingerprint(gguf)
         load_path = models_dir / name
         if not _cache_valid(load_path, gguf):
-            build_default_cache(load_path, gguf)
+            # One process de-quantizes; others started at the same time (`steerposer up`
+            # beside a `--local` CLI call, parallel test workers) wait and then reuse it.
+            models_dir.mkdir(parents=True, exist_ok=True)
+            with (models_dir / f".{name}.lock").open("w") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX)
+                if not _cache_valid(load_path, gguf):
+                    build_default_cache(load_path, gguf)
     try:
         model, tokenizer = _from_pretrained(load_path, torch_dtype)
     except Exception as e:  # transformers raises many kinds; say which model failed

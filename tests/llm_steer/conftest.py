@@ -7,6 +7,7 @@ every other file a test writes go to a per-session temporary data dir.
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -20,7 +21,7 @@ def llm_data_dir(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def engine(llm_data_dir):
+def engine(llm_data_dir, steer_engine):
     from services.llm_steer.engine import SteerEngine
     from services.llm_steer.settings import LlmSteerSettings
     from spine.settings import CommonSettings
@@ -29,7 +30,11 @@ def engine(llm_data_dir):
     # One torch thread: on a shared 2-core machine it is faster than two (no OpenMP
     # spin-waiting against other processes), and the suite runs other services alongside.
     settings = LlmSteerSettings(model_cache_dir=str(cache), max_prompt_tokens=512, threads=1)
-    eng = SteerEngine(settings=settings, common=CommonSettings(data_dir=llm_data_dir))
-    # Healthiness only: the tests that need a vector use it; the others train their own.
-    eng.train_builtin(["healthiness"], progress=False)
+    # Healthiness only (the tests that need a vector use it; the others train their own),
+    # the session's copy: training it again here cost ~20 s of the suite.
+    shutil.copytree(steer_engine.vectors_dir, llm_data_dir / "vectors")
+    # and the session's loaded model (steering hooks are per call, so sharing is safe)
+    eng = SteerEngine(settings=settings, common=CommonSettings(data_dir=llm_data_dir),
+                      lm=steer_engine.lm)
+    assert "healthiness" in eng.vectors, "the session's healthiness vector did not load"
     return eng
