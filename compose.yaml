@@ -114,6 +114,67 @@ services:
       <<: *health
       test: ["CMD", "steerposer", "health", "planner"]
 
+  # --- A second machine: its own router, joined to `router` as a mesh, and a robot
+  # (planner + sim) that connects to it (`docker compose --profile mesh up`). On two
+  # real machines, router2 and the robot run on the robot's machine and
+  # STEERPOSER_ZENOH_ROUTER_PEERS names the main router's address there; the event log,
+  # llm_steer and the calibrator stay behind `router`. docs/architecture.md, "Zenoh".
+  router2:
+    image: steerposer:latest
+    build: .
+    restart: unless-stopped
+    profiles: [mesh]
+    depends_on:
+      credentials:
+        condition: service_completed_successfully
+      router:
+        condition: service_started
+    # A Python Zenoh session in router mode: it logs in to `router` as the services'
+    # user (a password file; eclipse/zenoh takes passwords only inline in its config)
+    # and admits only that user itself (zenoh/router-edge.json5).
+    command: ["python", "-m", "spine.router", "--listen", "tcp/0.0.0.0:7447"]
+    environment:
+      STEERPOSER_ZENOH_ROUTER_PEERS: tcp/router:7447
+      STEERPOSER_ZENOH_USER: steerposer
+      STEERPOSER_ZENOH_PASSWORD_FILE: /secrets/steerposer.password
+      STEERPOSER_ZENOH_ROUTER_CONFIG: /zenoh/router-edge.json5
+      STEERPOSER_ZENOH_CREDENTIALS_FILE: /secrets/credentials-steerposer.txt
+    volumes:
+      - ./zenoh/router-edge.json5:/zenoh/router-edge.json5:ro
+      - steerposer-secrets:/secrets:ro
+
+  sim2:
+    <<: *service
+    profiles: [mesh]
+    depends_on:
+      router2: {condition: service_started}
+      event_log: {condition: service_healthy}
+    environment:
+      <<: *env
+      STEERPOSER_ZENOH_ROUTER: tcp/router2:7447
+      STEERPOSER_ROBOT_ID: r2
+    command: ["python", "-m", "services.sim"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "steerposer", "health", "sim"]
+
+  planner2:
+    <<: *service
+    profiles: [mesh]
+    depends_on:
+      router2: {condition: service_started}
+      event_log: {condition: service_healthy}
+      llm_steer: {condition: service_healthy}
+      sim2: {condition: service_healthy}
+    environment:
+      <<: *env
+      STEERPOSER_ZENOH_ROUTER: tcp/router2:7447
+      STEERPOSER_ROBOT_ID: r2
+    command: ["python", "-m", "services.planner"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "steerposer", "health", "planner"]
+
   # The CLI, for `docker compose run --rm cli <verb> ...`
   cli:
     <<: *service

@@ -663,12 +663,24 @@ def linger_while_stopping(session: zenoh.Session, *, grace: float = 0.3, limit: 
 
 
 def open_router(settings: CommonSettings | None = None,
-                listen: Sequence[str] | None = None) -> zenoh.Session:
-    """A Zenoh session in router mode: the local stand-in for the eclipse/zenoh router."""
+                listen: Sequence[str] | None = None,
+                peers: Sequence[str] | None = None) -> zenoh.Session:
+    """A Zenoh session in router mode: the local stand-in for the eclipse/zenoh router.
+
+    ``peers`` (default ``settings.zenoh_router_peers``): other routers to join as a mesh.
+    The router opens even while they are unreachable and keeps trying (Zenoh retries a
+    router's connect endpoints, and re-connects a link that drops, every 1-4 s)."""
     settings = settings or CommonSettings()
     endpoints = list(listen) if listen else [settings.zenoh_router]
-    return zenoh.open(zenoh_config(settings, mode="router", listen=endpoints, connect=[],
-                                   base=router_base_config(settings)))
+    connect = list(peers) if peers is not None else list(settings.zenoh_router_peers)
+    conf = zenoh_config(settings, mode="router", listen=endpoints, connect=connect,
+                        base=router_base_config(settings))
+    if connect:
+        # Never give up on a peer router, and never refuse to start without it: the
+        # other machine may come up later, or the network between them may be down.
+        conf.insert_json5("connect/timeout_ms", "-1")
+        conf.insert_json5("connect/exit_on_failure", "false")
+    return zenoh.open(conf)
 
 
 def router_base_config(settings: CommonSettings) -> zenoh.Config | None:

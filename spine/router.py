@@ -1,5 +1,11 @@
-"""A local Zenoh router: ``python -m spine.router [--listen tcp/127.0.0.1:7447]``, and
-:func:`router_answers`, the one place that probes whether a router is there.
+"""A local Zenoh router: ``python -m spine.router [--listen tcp/127.0.0.1:7447]
+[--connect tcp/OTHER:7447]``, and :func:`router_answers`, the one place that probes
+whether a router is there.
+
+Routers on several machines join as a mesh: each one connects to the others
+(``--connect``, or ``STEERPOSER_ZENOH_ROUTER_PEERS``), and every process stays a client
+of its nearest router. A link between routers that drops is re-established by Zenoh
+itself; events published meanwhile are re-sent by their producers' outboxes.
 
 There is no ``zenohd`` on PyPI or Debian; a Python session in router mode does the same
 job on one machine. In compose, the ``eclipse/zenoh`` image plays this part.
@@ -45,17 +51,25 @@ def router_answers(endpoint: str | None = None, timeout: float = 0.5) -> bool:
 
 def make_credentials(directory: Path, users: tuple[str, ...] = ROLES) -> Path:
     """Write ``credentials.txt`` and one ``<user>.password`` per user, readable by the
-    owner only. Existing files are kept (a restart must not change the passwords)."""
+    owner only. Existing files are kept (a restart must not change the passwords).
+
+    Also ``credentials-<user>.txt``, a dictionary of that user alone: a router that
+    admits only services (the edge router of a robot's machine, ``zenoh/router-edge.json5``)
+    uses the ``steerposer`` one."""
     directory.mkdir(parents=True, exist_ok=True)
     dictionary = directory / "credentials.txt"
-    if dictionary.exists():
-        return dictionary
-    lines = []
-    for user in users:
-        password = secrets.token_urlsafe(24)  # no ':' so the dictionary line stays one pair
-        _write_private(directory / f"{user}.password", password + "\n")
-        lines.append(f"{user}:{password}\n")
-    _write_private(dictionary, "".join(lines))
+    if not dictionary.exists():
+        lines = []
+        for user in users:
+            password = secrets.token_urlsafe(24)  # no ':': the dictionary line stays one pair
+            _write_private(directory / f"{user}.password", password + "\n")
+            lines.append(f"{user}:{password}\n")
+        _write_private(dictionary, "".join(lines))
+    for user in users:  # also for a volume written before these files existed
+        single = directory / f"credentials-{user}.txt"
+        password_file = directory / f"{user}.password"
+        if not single.exists() and password_file.exists():
+            _write_private(single, f"{user}:{password_file.read_text().strip()}\n")
     return dictionary
 
 
@@ -73,6 +87,10 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--listen", action="append",
                     help=f"endpoint to listen on (default {settings.zenoh_router})")
+    ap.add_argument("--connect", action="append", metavar="ENDPOINT",
+                    help="another router to join as a mesh (repeatable; default "
+                    "STEERPOSER_ZENOH_ROUTER_PEERS: "
+                    f"{','.join(settings.zenoh_router_peers) or 'none'})")
     ap.add_argument("--config", type=Path, help="Zenoh JSON5 config with authentication "
                     "and access control, e.g. zenoh/router.json5")
     ap.add_argument("--credentials", type=Path, help="user:password dictionary for --config")
@@ -88,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.credentials:
         settings.zenoh_credentials_file = args.credentials
     try:
-        session = open_router(settings, listen=args.listen)
+        session = open_router(settings, listen=args.listen, peers=args.connect)
     except Exception as e:  # port taken, bad endpoint, bad or incomplete auth config
         print(f"router: cannot listen on {args.listen or settings.zenoh_router}: {e}",
               file=sys.stderr)
@@ -98,7 +116,10 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     auth = (f"; authentication and access control from {settings.zenoh_router_config}"
             if settings.zenoh_router_config else "")
-    print(f"router: listening on {args.listen or [settings.zenoh_router]}{auth}", flush=True)
+    peers = args.connect if args.connect is not None else settings.zenoh_router_peers
+    mesh = f"; joining routers {peers}" if peers else ""
+    print(f"router: listening on {args.listen or [settings.zenoh_router]}{mesh}{auth}",
+          flush=True)
     while not stop.wait(0.5):
         pass
     # Ctrl-C reaches every process of `steerposer up` at once: keep routing while the

@@ -5,10 +5,12 @@ All settings come from environment variables with defaults (pydantic-settings), 
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
+from typing import Annotated
 
-from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 
 class CommonSettings(BaseSettings):
@@ -19,6 +21,12 @@ class CommonSettings(BaseSettings):
     #: The Zenoh endpoint every process connects to (a router; `steerposer up` starts
     #: one here when none answers, as the eclipse/zenoh container does in compose).
     zenoh_router: str = "tcp/127.0.0.1:7447"
+    #: The router only (`python -m spine.router`, the router `steerposer up` starts):
+    #: other routers to connect to, forming a mesh (JSON list or comma-separated
+    #: endpoints, e.g. ``tcp/10.0.0.2:7447``). Each process stays a client of its nearest
+    #: router; the routers forward between their clients, and a router re-connects by
+    #: itself when the link between them comes back (docs/architecture.md, "Zenoh").
+    zenoh_router_peers: Annotated[list[str], NoDecode] = Field(default_factory=list)
     #: Endpoints this process listens on. Loopback only by default: a peer with no
     #: listen setting would listen on every interface.
     zenoh_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"])
@@ -50,6 +58,17 @@ class CommonSettings(BaseSettings):
     import_max_bytes: int = Field(default=20_000_000, ge=1)
     import_max_pairs: int = Field(default=10_000, ge=1)
     import_max_text_chars: int = Field(default=4_000, ge=1, le=8_000)
+
+    @field_validator("zenoh_router_peers", mode="before")
+    @classmethod
+    def _endpoint_list(cls, v: object) -> object:
+        # An environment variable: a JSON list, or endpoints separated by commas.
+        if isinstance(v, str):
+            v = v.strip()
+            if v.startswith("["):
+                return json.loads(v)
+            return [e.strip() for e in v.split(",") if e.strip()]
+        return v
 
     def zenoh_secret(self) -> str | None:
         """The bus password: ``zenoh_password``, else the first line of the password file."""

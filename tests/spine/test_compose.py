@@ -15,9 +15,10 @@ def compose_binary() -> Path:
     return Path(compose.__file__).parent / "docker-compose"
 
 
-def config(path: Path):
-    return subprocess.run([str(compose_binary()), "-f", str(path), "config", "--format",
-                           "json"], capture_output=True, text=True, timeout=60)
+def config(path: Path, *profiles: str):
+    flags = [f for p in profiles for f in ("--profile", p)]
+    return subprocess.run([str(compose_binary()), "-f", str(path), *flags, "config",
+                           "--format", "json"], capture_output=True, text=True, timeout=60)
 
 
 def test_compose_file_is_valid_and_wires_every_service_to_the_router():
@@ -52,6 +53,31 @@ def test_services_wait_for_each_other_being_alive_not_just_started():
             want = "service_started" if dep == "router" else "service_healthy"
             assert how["condition"] == want, (name, dep, how)
     assert set(services["planner"]["depends_on"]) == {"router", "event_log", "llm_steer", "sim"}
+
+
+def test_the_mesh_profile_puts_a_robot_behind_a_second_router_joined_to_the_first():
+    """`--profile mesh`: router2 (spine.router) connects to `router`, logged in as the
+    services' user and admitting only that user; a second robot (planner + sim) is a
+    client of router2, not of `router`. Without the profile none of it starts."""
+    assert "router2" not in json.loads(config(REPO / "compose.yaml").stdout)["services"]
+    r = config(REPO / "compose.yaml", "mesh")
+    assert r.returncode == 0, r.stderr
+    services = json.loads(r.stdout)["services"]
+    r2 = services["router2"]
+    assert r2["command"][:3] == ["python", "-m", "spine.router"]
+    env = r2["environment"]
+    assert env["STEERPOSER_ZENOH_ROUTER_PEERS"] == "tcp/router:7447"
+    assert env["STEERPOSER_ZENOH_USER"] == "steerposer"
+    assert env["STEERPOSER_ZENOH_CREDENTIALS_FILE"] == "/secrets/credentials-steerposer.txt"
+    config_file = env["STEERPOSER_ZENOH_ROUTER_CONFIG"]
+    mounted = {v["target"]: v.get("source", "") for v in r2["volumes"]}
+    assert mounted[config_file].endswith("zenoh/router-edge.json5")
+    for name, module in [("sim2", "services.sim"), ("planner2", "services.planner")]:
+        svc = services[name]
+        assert svc["command"] == ["python", "-m", module]
+        assert svc["environment"]["STEERPOSER_ZENOH_ROUTER"] == "tcp/router2:7447"
+        assert svc["environment"]["STEERPOSER_ROBOT_ID"] == "r2"
+        assert "router2" in svc["depends_on"]
 
 
 def test_the_validator_does_reject_a_broken_file(tmp_path):
