@@ -31,7 +31,7 @@ import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
-from datetime import UTC, datetime
+from datetime import UTC, date, datetime
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -56,7 +56,28 @@ ARROW_SCHEMA = pa.schema([
     ("payload", pa.string()),
 ])
 COLUMNS = [f.name for f in ARROW_SCHEMA]
+#: The columns of the view ``events``: the stored ones, then ``date``, the UTC day of
+#: ``ts``, which is the file's partition (``date=YYYY-MM-DD``): a filter on it (or on
+#: ``type``) reads only the matching files, where a filter on ``ts`` opens every file.
+VIEW_COLUMNS = [*COLUMNS, "date"]
+#: How DuckDB reads the partitions: hive partitioning with typed columns, so
+#: ``date = '2026-12-13'`` and ``type = 'rating_submitted'`` prune files before any is
+#: opened (docs/benchmarks.md, "Event log queries"). ``type`` is also in the files; the
+#: path's value is the same one (the writer puts each event under its own type).
+HIVE_OPTIONS = "hive_partitioning=true, hive_types={'date': DATE, 'type': VARCHAR}"
+
+
+def parquet_source(glob: str, *, pruned: bool = True) -> str:
+    """The SELECT of the view's Parquet part over ``glob``. ``pruned=False`` reads the
+    same files without partitioning (what the log did before; the benchmark's baseline),
+    deriving ``date`` from ``ts``."""
+    stored = ", ".join(COLUMNS)
+    if pruned:
+        return f"SELECT {stored}, date FROM read_parquet('{glob}', {HIVE_OPTIONS})"
+    return (f"SELECT {stored}, CAST(timezone('UTC', ts) AS DATE) AS date "
+            f"FROM read_parquet('{glob}', hive_partitioning=false)")
 EVENTS_KEY_RE = re.compile(r"^steerposer/events/([a-z_]+)/[^/]+$")
+FILES_READ_RE = re.compile(r"Total Files Read: (\d+)")
 
 
 class SqlRejected(ValueError):
@@ -303,11 +324,11 @@ class EventStore:
             return 0
         groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
         for r in rows:
-            groups.setdefault((r["ts"].strftime("%Y-%m-%d"), r["type"]), []).append(r)
+            groups.setdefault((_partition_day(r["ts"]).isoformat(), r["type"]), []).append(r)
         suffix = uuid.uuid4().hex[:8]
         touched = set()
-        for (date, etype), grp in groups.items():
-            part_dir = self.events_dir / f"date={date}" / f"type={etype}"
+        for (day, etype), grp in groups.items():
+            part_dir = self.events_dir / f"date={day}" / f"type={etype}"
             part_dir.mkdir(parents=True, exist_ok=True)
             final = part_dir / f"part-{segno:08d}-{suffix}.parquet"
             tmp = final.with_suffix(".parquet.tmp")
@@ -342,9 +363,8 @@ class EventStore:
             has_files = self._parquet_files > 0
             parts = []
             if has_files:
-                parts.append(f"SELECT {', '.join(COLUMNS)} FROM read_parquet("
-                             f"'{self._parquet_glob()}', hive_partitioning=false)")
-            parts.append(f"SELECT {', '.join(COLUMNS)} FROM events_tail")
+                parts.append(parquet_source(self._parquet_glob()))
+            parts.append(f"SELECT {', '.join(VIEW_COLUMNS)} FROM events_tail")
             self._query_con.register("events_tail", self._tail_arrow())
             self._query_con.execute("CREATE OR REPLACE TEMP VIEW events AS " +
                                     " UNION ALL ".join(parts))
@@ -357,15 +377,18 @@ class EventStore:
             return
         try:
             con = duckdb.connect(str(self.duckdb_path))
-            con.execute(f"CREATE OR REPLACE VIEW events AS SELECT {', '.join(COLUMNS)} "
-                        f"FROM read_parquet('{self._parquet_glob()}', hive_partitioning=false)")
+            con.execute("CREATE OR REPLACE VIEW events AS " +
+                        parquet_source(self._parquet_glob()))
             con.close()
         except duckdb.Error as e:  # someone holds it open: the live view still works
             log.warning("could not update %s: %s", self.duckdb_path, e)
 
     def _tail_arrow(self) -> pa.Table:
         if self._tail_table is None:
-            self._tail_table = pa.Table.from_pylist(self._tail, schema=ARROW_SCHEMA)
+            table = pa.Table.from_pylist(self._tail, schema=ARROW_SCHEMA)
+            # the day each row's Parquet file will be under (_write_parquet's partition)
+            days = pa.array([_partition_day(r["ts"]) for r in self._tail], pa.date32())
+            self._tail_table = table.append_column("date", days)
         return self._tail_table
 
     @staticmethod
@@ -413,6 +436,16 @@ class EventStore:
                           rows=[[_jsonable(v) for v in r] for r in rows],
                           truncated=truncated, seconds=time.perf_counter() - start)
 
+    def files_read(self, sql: str) -> int:
+        """How many Parquet files DuckDB opens to answer ``sql`` (EXPLAIN ANALYZE runs
+        it): what partition pruning saves, for tests and the benchmark."""
+        self.check_read_only(sql)
+        with self._lock:
+            self._query_con.register("events_tail", self._tail_arrow())
+            plan = "\n".join(r[1] for r in self._query_con.execute("EXPLAIN ANALYZE " + sql)
+                             .fetchall())
+        return sum(int(n) for n in FILES_READ_RE.findall(plan))
+
     def replay(self, req: ReplayRequest) -> Iterator[ReplayChunk]:
         where: list[str] = []
         params: list[Any] = []
@@ -423,12 +456,14 @@ class EventStore:
             if val is not None:
                 where.append(f"{col} = ?")
                 params.append(val)
+        # A time window also filters on the day partition, so a replay of the last hour
+        # opens only today's files (a filter on ts alone opens every file).
         if req.since is not None:
-            where.append("ts >= ?")
-            params.append(req.since)
+            where.append("ts >= ? AND date >= ?")
+            params.extend([req.since, _partition_day(req.since)])
         if req.until is not None:
-            where.append("ts < ?")
-            params.append(req.until)
+            where.append("ts < ? AND date <= ?")
+            params.extend([req.until, _partition_day(req.until)])
         if req.after_seq is not None:
             where.append("seq > ?")
             params.append(req.after_seq)
@@ -461,9 +496,16 @@ class EventStore:
             return event_id in self._ids
 
 
+def _partition_day(ts: datetime) -> date:
+    """The UTC day of a timestamp: its event's partition (``date=YYYY-MM-DD``)."""
+    return (ts.astimezone(UTC) if ts.tzinfo else ts).date()
+
+
 def _jsonable(v: Any) -> Any:
     if isinstance(v, datetime):
         return v.astimezone(UTC).isoformat() if v.tzinfo else v.isoformat()
+    if isinstance(v, date):  # the view's `date` column
+        return v.isoformat()
     if isinstance(v, (bytes, bytearray)):
         return v.decode("utf-8", "replace")
     if isinstance(v, (int, float, str, bool)) or v is None:

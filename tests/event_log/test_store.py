@@ -151,3 +151,80 @@ def test_duckdb_file_has_an_events_view(tmp_path):
     store.close()
     con = duckdb.connect(str(store.duckdb_path), read_only=True)
     assert con.execute("select count(*) from events").fetchone() == (3,)
+
+
+def _three_days_two_types(store):
+    """Events on 2026-12-01..03, ratings (users u0-u2) and tasks, rolled in two goes:
+    12 Parquet files, two of them for (12-02, rating_submitted)."""
+    for roll in range(2):
+        batch = []
+        for day in (1, 2, 3):
+            ts = datetime(2026, 12, day, 12, roll, tzinfo=UTC)
+            for i in range(3):
+                batch.append(raw(RatingSubmitted(source="t", user_id=f"u{i}", score=1,
+                                                 query=f"q{roll}", ts=ts)))
+            batch.append(raw(TaskRequested(source="t", user_id="u0", instruction="snack",
+                                           ts=ts)))
+        store.append(batch)
+        store.roll()
+
+
+def test_a_date_and_type_filter_reads_only_the_matching_files(tmp_path):
+    """The view prunes by partition: a filter on `date` and `type` opens only the files
+    under those directories (counted by DuckDB's own EXPLAIN ANALYZE), and answers as
+    reading everything would."""
+    store = EventStore(tmp_path)
+    _three_days_two_types(store)
+    files = [p.relative_to(store.events_dir).as_posix()
+             for p in store.events_dir.rglob("*.parquet")]
+    assert len(files) == 12
+
+    def under(date=None, etype=None):
+        return sum(1 for f in files if (date is None or f"date={date}/" in f)
+                   and (etype is None or f"/type={etype}/" in f))
+
+    day, one_type = "date = '2026-12-02'", "type = 'rating_submitted'"
+    cases = {
+        f"select count(*) from events where {day} and {one_type}":
+            under("2026-12-02", "rating_submitted"),
+        f"select count(*) from events where {one_type}": under(etype="rating_submitted"),
+        f"select count(*) from events where {day}": under("2026-12-02"),
+        "select count(*) from events where date >= '2026-12-02' and user_id = 'u1'":
+            under("2026-12-02") + under("2026-12-03"),
+        "select count(*) from events": len(files),
+    }
+    for sql, expected in cases.items():
+        assert store.files_read(sql) == expected, sql
+    assert cases[f"select count(*) from events where {day} and {one_type}"] == 2
+    # the same answers as the rows themselves say (ts of each row, not its directory)
+    assert store.query(f"select count(*) from events where {day} and {one_type}").rows == [[6]]
+    assert store.query("select count(*) from events where cast(timezone('UTC', ts) as date)"
+                       " = '2026-12-02' and type = 'rating_submitted'").rows == [[6]]
+    # and the tail (not rolled yet) is in the view with its date too
+    store.append([raw(RatingSubmitted(source="t", user_id="u1", score=1, query="tail",
+                                      ts=datetime(2026, 12, 2, 23, 59, tzinfo=UTC)))])
+    assert store.query(f"select count(*) from events where {day} and {one_type}").rows == [[7]]
+    assert store.query("select max(date) from events").rows == [["2026-12-03"]]
+
+
+def test_a_replay_of_a_time_window_opens_only_that_window_s_days(tmp_path):
+    store = EventStore(tmp_path)
+    _three_days_two_types(store)
+    since = datetime(2026, 12, 3, tzinfo=UTC)
+    events = [json.loads(e) for c in store.replay(ReplayRequest(since=since)) for e in c.events]
+    assert len(events) == 8 and all(e["ts"].startswith("2026-12-03") for e in events)
+    assert store.files_read("select seq from events where ts >= '2026-12-03' and "
+                            "date >= '2026-12-03'") == 4
+    assert store.files_read("select seq from events where ts >= '2026-12-03'") == 12
+
+
+def test_the_duckdb_file_prunes_too(tmp_path):
+    store = EventStore(tmp_path)
+    _three_days_two_types(store)
+    store.close()
+    con = duckdb.connect(str(store.duckdb_path), read_only=True)
+    assert con.execute("select count(*) from events where date = '2026-12-01' "
+                       "and type = 'task_requested'").fetchone() == (2,)
+    plan = con.execute("explain analyze select count(*) from events where "
+                       "date = '2026-12-01' and type = 'task_requested'").fetchall()[0][1]
+    assert "Total Files Read: 2" in plan

@@ -119,3 +119,94 @@ def test_cutting_the_link_between_routers_loses_no_acknowledged_event(
     assert set(ids) <= set(stored), "an acknowledged event is missing"
     assert all(c == 1 for c in stored.values()), "an event stored twice"
     assert len(stored) == n
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1500)
+def test_an_episode_across_two_routers_survives_a_cut_link(
+        bus, service, router_a, tmp_path, data_dir, steer_engine, model_cache_dir):
+    """The robot (planner + sim) behind router A; llm_steer, the calibrator and the event
+    log behind router B. The link is cut while an episode runs and restored: the episode
+    closes (failed, with its reason, if a model call was cut off), every event the
+    producers had acknowledged is in the log exactly once, and the next episode across
+    the restored link succeeds."""
+    import os
+    import shutil
+
+    from schemas.events import EpisodeClosed, TaskRequested
+
+    endpoint_a, proxy = router_a
+    at_a = {"STEERPOSER_ZENOH_ROUTER": endpoint_a}
+    shutil.copytree(steer_engine.vectors_dir, data_dir / "vectors")
+    service("event_log", alive="event_log", bus=bus)
+    service("services.llm_steer", alive="llm_steer", bus=bus, timeout=900,
+            env={"STEERPOSER_LLM_MODEL_CACHE_DIR": str(model_cache_dir),
+                 "STEERPOSER_LLM_TRAIN_ON_START": "false"})
+    service("services.calibrator", alive="calibrator", bus=bus, timeout=300)
+    # the bus of the test is B's: these come alive there only through the mesh
+    service("services.sim", alive="sim", bus=bus, timeout=120,
+            env={**at_a, "STEERPOSER_SIM_RECORD": "false"})
+    service("services.planner", alive="planner", bus=bus, timeout=120,
+            env={**at_a, "STEERPOSER_PLANNER_RECORD": "false"})
+
+    acked_file = tmp_path / "acked.txt"
+    producer = subprocess.Popen(   # a stream behind A that nobody acts on
+        [sys.executable, PRODUCER, "stream", "400", str(acked_file), "--kind", "error",
+         "--every", "0.2"], cwd=REPO, env={**os.environ, **at_a})
+    driver = Bus.open("driver", CommonSettings(zenoh_router=endpoint_a),
+                      retry_base=0.3, retry_cap=1.0)
+    driver_acked: list[str] = []
+    driver.on_ack = driver_acked.extend
+
+    def closed(episode_id, timeout):
+        def get():
+            try:
+                rows = sql(bus, "select payload from events where type = 'episode_closed' "
+                                f"and episode_id = '{episode_id}'")
+            except Exception:
+                return None
+            return EpisodeClosed.model_validate_json(rows[0][0]) if rows else None
+        deadline = time.monotonic() + timeout
+        while (c := get()) is None and time.monotonic() < deadline:
+            time.sleep(0.5)
+        return c
+
+    try:
+        first = TaskRequested(source="driver", user_id="mesh-user",
+                              instruction="grab me a snack", scene_seed=0)
+        driver.publish(first)
+        assert wait_for(lambda: sql(bus, "select count(*) from events where episode_id = "
+                                         f"'{first.episode_id}' and type = "
+                                         "'lmp_code_generated'")[0][0] > 0, timeout=900), \
+            "the planner never got an LMP call across the mesh"
+        proxy.cut()   # mid-episode: the planner is waiting on llm_steer, over there
+        time.sleep(3.0)
+        proxy.restore()
+        one = closed(first.episode_id, timeout=900)
+        assert one is not None, "the episode running at the cut never closed"
+
+        second = TaskRequested(source="driver", user_id="mesh-user",
+                               instruction="grab me a snack", scene_seed=0)
+        driver.publish(second)
+        two = closed(second.episode_id, timeout=900)
+        assert two is not None and two.success, two
+        assert producer.wait(300) == 0, "the stream's outbox never drained"
+        assert driver.flush(60)
+    finally:
+        driver.close()
+        if producer.poll() is None:
+            producer.kill()
+
+    assert proxy.connections >= 2, "router A never re-connected"
+    acked = set(acked_file.read_text().split()) | set(driver_acked)
+    stored = dict(sql(bus, "select event_id, count(*) from events group by 1"))
+    assert acked <= set(stored), "an acknowledged event is missing"
+    assert all(c == 1 for c in stored.values()), "an event stored twice"
+    assert {first.event_id, second.event_id} <= acked
+    per_episode = dict(sql(bus, "select episode_id, count(*) filter (where type = "
+                                "'episode_closed') from events where episode_id in "
+                                f"('{first.episode_id}', '{second.episode_id}') group by 1"))
+    assert per_episode == {first.episode_id: 1, second.episode_id: 1}
+    print(f"\nMESH first episode: success={one.success} failure_mode={one.failure_mode} "
+          f"reason={one.reason!r}; second: {two.chosen_object}, "
+          f"{len(acked)} acknowledged events, {proxy.connections} connections")
