@@ -47,10 +47,14 @@ class EventLogService:
         self._stop = threading.Event()
         self._writer = threading.Thread(target=self._write_loop, name="event_log-writer",
                                         daemon=True)
+        self._compactor = threading.Thread(target=self._compact_loop,
+                                           name="event_log-compactor", daemon=True)
 
     # -- wiring ---------------------------------------------------------------------
     def start(self) -> EventLogService:
         self._writer.start()
+        if self.settings.compact_min_files:
+            self._compactor.start()
         self.bus.subscribe_raw_events(lambda p, k, a: self._inbox.put((p, k, a)))
         self.bus.serve(QUERY_KEY, QueryRequest, self._query)
         self.bus.serve(REPLAY_KEY, ReplayRequest, self._replay, stream=True)
@@ -62,6 +66,8 @@ class EventLogService:
     def stop(self) -> None:
         self._stop.set()
         self._writer.join(timeout=10)
+        if self._compactor.is_alive():
+            self._compactor.join(timeout=30)
         self.bus.close()
         self.store.close()
 
@@ -96,6 +102,22 @@ class EventLogService:
                     self.store.roll()
             except Exception:
                 log.exception("event_log: roll failed (events stay in the WAL)")
+
+    def _compact_loop(self) -> None:
+        # Its own thread: a merge reads and writes a partition outside the store's lock,
+        # so appends (and acknowledgements) go on meanwhile.
+        while not self._stop.wait(self.settings.compact_interval):
+            try:
+                for part, n in self.store.partitions_to_compact(self.settings.compact_min_files):
+                    if self._stop.is_set():
+                        break
+                    started = time.monotonic()
+                    self.store.compact(part)
+                    log.info("event_log: merged %d files of %s in %.2fs", n,
+                             part.relative_to(self.store.events_dir),
+                             time.monotonic() - started)
+            except Exception:  # disk full, ...: the small files stay, and still answer
+                log.exception("event_log: compaction failed")
 
     def _write(self, batch: list[tuple[bytes, str, str | None]]) -> None:
         results = self.store.append([(p, k) for p, k, _ in batch])

@@ -1,6 +1,7 @@
 """Settings of the event log (env prefix STEERPOSER_LOG_)."""
 from __future__ import annotations
 
+from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 from spine.settings import CommonSettings
@@ -13,6 +14,11 @@ class EventLogSettings(CommonSettings):
     roll_events: int = 50_000
     #: ...or when the segment is this old (seconds), whichever comes first.
     roll_seconds: float = 5.0
+    #: Merge a (day, type) partition's Parquet files into one once it holds this many
+    #: (every roll adds a small file to each partition it touched); 0: never.
+    compact_min_files: int = Field(default=32, ge=0)
+    #: How often (s) the log looks for partitions to merge.
+    compact_interval: float = Field(default=30.0, gt=0)
     #: Group commit: at most this many events per fsync.
     batch_max: int = 5000
     #: How long a batch waits for more events before its fsync (ms). Small: latency.

@@ -78,6 +78,8 @@ def parquet_source(glob: str, *, pruned: bool = True) -> str:
             f"FROM read_parquet('{glob}', hive_partitioning=false)")
 EVENTS_KEY_RE = re.compile(r"^steerposer/events/([a-z_]+)/[^/]+$")
 FILES_READ_RE = re.compile(r"Total Files Read: (\d+)")
+#: Parquet metadata of a merged file: the names of the files it replaced (JSON list).
+COMPACTED_META_KEY = b"steerposer.compacted_from"
 
 
 class SqlRejected(ValueError):
@@ -183,9 +185,10 @@ class EventStore:
 
     # -- recovery ------------------------------------------------------------------
     def _recover(self) -> None:
-        files = sorted(self.events_dir.rglob("*.parquet"))
         for stale in self.events_dir.rglob("*.tmp"):
-            stale.unlink()  # half-written by a crash; its events are still in the WAL
+            stale.unlink()  # half-written by a crash; its events are in the WAL or parts
+        self._finish_compactions()
+        files = sorted(self.events_dir.rglob("*.parquet"))
         for f in files:
             t = pq.read_table(f, columns=["seq", "event_id"])
             self._ids.update(t.column("event_id").to_pylist())
@@ -345,6 +348,66 @@ class EventStore:
             for d in touched:
                 _fsync_dir(d)
         return len(rows)
+
+    # -- compaction: many small part files -> one per partition ------------------------
+    def partitions_to_compact(self, min_files: int) -> list[tuple[Path, int]]:
+        """Partition directories holding at least ``min_files`` Parquet files, the most
+        files first. Every roll adds one small file to each (day, type) it touched, so a
+        busy day ends with thousands per type (docs/benchmarks.md, "Event log queries")."""
+        counts = [(d, sum(1 for _ in d.glob("*.parquet")))
+                  for d in self.events_dir.glob("date=*/type=*") if d.is_dir()]
+        return sorted(((d, n) for d, n in counts if n >= max(2, min_files)),
+                      key=lambda x: -x[1])
+
+    def compact(self, part_dir: Path) -> int:
+        """Merge the Parquet files of one partition into one file (rows in ``seq``
+        order). Returns how many files it replaced.
+
+        The merge reads and writes outside the lock (files are never modified once
+        written; rolls only add new ones, which this leaves alone), then, under it, the
+        merged file is renamed into place and its sources deleted: a query sees either
+        the sources or the merged file, never both. The merged file names its sources in
+        its metadata, so a crash between rename and deletion is finished on recovery
+        (:meth:`_finish_compactions`) instead of leaving every event twice.
+        """
+        sources = sorted(part_dir.glob("*.parquet"))
+        if len(sources) < 2:
+            return 0
+        # ParquetFile: the file's own columns (read_table would add the path's as well)
+        table = pa.concat_tables([pq.ParquetFile(f).read() for f in sources])
+        table = table.sort_by("seq")
+        meta = {COMPACTED_META_KEY: json.dumps([f.name for f in sources]).encode()}
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}), **meta})
+        final = part_dir / f"compacted-{uuid.uuid4().hex[:12]}.parquet"
+        tmp = final.with_suffix(".parquet.tmp")
+        with open(tmp, "wb") as fh:
+            pq.write_table(table, fh, compression="zstd")
+            fh.flush()
+            if self.fsync:
+                os.fsync(fh.fileno())
+        with self._lock:
+            os.replace(tmp, final)
+            if self.fsync:
+                _fsync_dir(part_dir)
+            for f in sources:
+                f.unlink()
+            if self.fsync:
+                _fsync_dir(part_dir)
+            self._parquet_files -= len(sources) - 1
+            self._refresh_views()
+        return len(sources)
+
+    def _finish_compactions(self) -> None:
+        """Delete the sources of merged files that a crash left behind them."""
+        for merged in list(self.events_dir.rglob("compacted-*.parquet")):
+            if not merged.exists():  # an older merge, itself replaced by a newer one
+                continue
+            meta = pq.read_schema(merged).metadata or {}
+            for name in json.loads(meta.get(COMPACTED_META_KEY, b"[]")):
+                leftover = merged.parent / name
+                if leftover.exists() and leftover != merged:
+                    log.warning("removing %s: already merged into %s", leftover, merged.name)
+                    leftover.unlink()
 
     def close(self) -> None:
         with self._lock:

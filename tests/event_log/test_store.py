@@ -2,6 +2,7 @@
 import json
 import os
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 
 import duckdb
 import pyarrow.parquet as pq
@@ -228,3 +229,50 @@ def test_the_duckdb_file_prunes_too(tmp_path):
     plan = con.execute("explain analyze select count(*) from events where "
                        "date = '2026-12-01' and type = 'task_requested'").fetchall()[0][1]
     assert "Total Files Read: 2" in plan
+
+
+def test_compaction_merges_a_partition_into_one_file_and_keeps_every_event_once(tmp_path):
+    store = EventStore(tmp_path)
+    published = []
+    for i in range(6):  # six rolls: six small files in today's rating partition
+        published += ratings(5, user=f"u{i}")
+        store.append([raw(e) for e in published[-5:]])
+        store.roll()
+    store.append([raw(e) for e in ratings(2, user="tail")])  # and a tail, not rolled
+    before = store.query("select seq, event_id, user_id from events order by seq").rows
+    [(part, n)] = store.partitions_to_compact(min_files=4)
+    assert n == 6 and store.partitions_to_compact(min_files=7) == []
+    assert store.compact(part) == 6
+    files = list(part.glob("*.parquet"))
+    assert len(files) == 1 and files[0].name.startswith("compacted-")
+    assert store.status().parquet_files == 1
+    assert store.query("select seq, event_id, user_id from events order by seq").rows == before
+    # later rolls add files beside it, and the next merge takes the merged file in too
+    store.roll()
+    assert len(list(part.glob("*.parquet"))) == 2 and store.compact(part) == 2
+    store.close()
+    again = EventStore(tmp_path)   # a restart reads the merged file's ids: no duplicates
+    assert again.query("select seq, event_id, user_id from events order by seq").rows == before
+    assert [r.status for r in again.append([raw(published[0])])] == ["dup"]
+
+
+def test_a_crash_between_merge_and_deleting_its_sources_is_finished_on_recovery(
+        tmp_path, monkeypatch):
+    store = EventStore(tmp_path)
+    for i in range(3):
+        store.append([raw(e) for e in ratings(4, user=f"u{i}")])
+        store.roll()
+    [(part, _)] = store.partitions_to_compact(min_files=2)
+    sources = sorted(part.glob("*.parquet"))
+    monkeypatch.setattr(Path, "unlink", lambda self, *a, **k: (_ for _ in ()).throw(
+        OSError("crash before the sources are gone")))
+    with pytest.raises(OSError):
+        store.compact(part)
+    monkeypatch.undo()
+    assert all(f.exists() for f in sources) and len(list(part.glob("compacted-*"))) == 1
+    # as if killed here: every event is in two files on disk
+    recovered = EventStore(tmp_path)
+    assert [f.name for f in part.glob("*.parquet")] == [
+        f.name for f in part.glob("compacted-*.parquet")]
+    assert recovered.query("select count(*), count(distinct event_id) from events").rows == [
+        [12, 12]]
