@@ -127,3 +127,24 @@ def test_malformed_payloads_are_recorded_and_the_log_keeps_running(bus, service)
     # and it still stores good events
     bus.publish(RatingSubmitted(source="good", user_id="x", score=1), wait=10)
     assert counts(bus, "good") == [1, 1]
+
+
+def test_the_log_merges_small_files_while_events_keep_arriving(bus, service, tmp_path, data_dir):
+    """event_log as a process, rolling every 0.2 s (a small file per roll) and merging
+    partitions of 3+ files every 0.5 s, while a producer publishes: every event once, and
+    the partition ends in few files."""
+    service("event_log", alive="event_log", bus=bus,
+            env={"STEERPOSER_LOG_ROLL_SECONDS": "0.2", "STEERPOSER_LOG_COMPACT_MIN_FILES": "3",
+                 "STEERPOSER_LOG_COMPACT_INTERVAL": "0.5"})
+    producer = subprocess.Popen([sys.executable, PRODUCER, "merge", "1500",
+                                 str(tmp_path / "acked.txt"), "--every", "0.002"], cwd=REPO)
+    assert producer.wait(120) == 0
+    part = data_dir / "log" / "events"
+    assert wait_for(lambda: bus.request(STATUS_KEY, StatusRequest(), LogStatus).wal_events == 0,
+                    timeout=20)
+    assert wait_for(lambda: len(list(part.rglob("*.parquet"))) < 3, timeout=20), \
+        sorted(p.name for p in part.rglob("*.parquet"))
+    assert any(p.name.startswith("compacted-") for p in part.rglob("*.parquet"))
+    assert counts(bus, "merge") == [1500, 1500]
+    status = bus.request(STATUS_KEY, StatusRequest(), LogStatus)
+    assert status.parquet_files == len(list(part.rglob("*.parquet")))
