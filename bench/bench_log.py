@@ -191,6 +191,24 @@ def bench_small_files(root: Path, args, rng: np.random.Generator) -> dict:
                          "ratio_rolled_merged": rolled[k] / merged[k]} for k in sqls]}
 
 
+def _rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def bench_startup(root: Path) -> dict:
+    """What a restart of the log costs over this history: recovery reads the ids."""
+    before = _rss_mb()
+    started = time.perf_counter()
+    store = EventStore(root, fsync=False)
+    seconds = time.perf_counter() - started
+    out = {"seconds": seconds, "rss_mb": _rss_mb() - before, "events": store.status().events}
+    store.close()
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -229,6 +247,9 @@ def main() -> int:
             print(f"{r['query']:40s} {r['rows']:7d} {r['seconds_off']:8.3f} "
                   f"{r['seconds_on']:8.3f} {r['ratio_off_on']:6.1f}x {r['files_off']:9d} "
                   f"{r['files_on']:8d}")
+        startup = bench_startup(root)
+        print(f"\nEventStore start over them (loads every event id, for dedup): "
+              f"{startup['seconds']:.1f} s, +{startup['rss_mb']:.0f} MB resident")
         small = bench_small_files(root, args, rng)
         print(f"\none day, {small['events']:,} events: {small['files_rolled']} files as rolled "
               f"({args.rolls} per type) vs {small['files_merged']} merged "
@@ -241,7 +262,7 @@ def main() -> int:
             args.json.write_text(json.dumps({
                 "events": per_day * args.days, "days": args.days, "files": files,
                 "bytes": size, "generate_seconds": gen_s, "pruning": pruning,
-                "small_files": small}, indent=2))
+                "startup": startup, "small_files": small}, indent=2))
     finally:
         if not args.keep:
             shutil.rmtree(root, ignore_errors=True)
