@@ -9,6 +9,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
+from datetime import UTC, datetime
 
 import pytest
 
@@ -45,6 +46,12 @@ def wait_for(pred, timeout=30.0, step=0.05):
             return True
         time.sleep(step)
     return False
+
+
+def published_between(bus, source, start, end):
+    """Stored events of ``source`` created (ts) in [start, end): published meanwhile."""
+    return sql(bus, f"select count(*) from events where source = '{source}' and "
+                    f"ts >= '{start.isoformat()}' and ts < '{end.isoformat()}'")[0][0]
 
 
 def acked_ids(path):
@@ -103,9 +110,11 @@ def test_cutting_the_link_between_routers_loses_no_acknowledged_event(
         assert wait_for(lambda: len(acked_ids(acked)) >= 300, timeout=60), \
             "nothing crossed the mesh before the cut"
         proxy.cut()
+        cut_at = datetime.now(UTC)
         at_cut = len(acked_ids(acked))
         time.sleep(2.0)   # down for longer than a retry: the producer must re-send
         assert len(acked_ids(acked)) == at_cut, "acknowledgements crossed a cut link"
+        restored_at = datetime.now(UTC)
         proxy.restore()
         assert producer.wait(120) == 0, "the producer's outbox never drained"
     finally:
@@ -119,6 +128,8 @@ def test_cutting_the_link_between_routers_loses_no_acknowledged_event(
     assert set(ids) <= set(stored), "an acknowledged event is missing"
     assert all(c == 1 for c in stored.values()), "an event stored twice"
     assert len(stored) == n
+    assert published_between(bus, "far", cut_at, restored_at) > 0, \
+        "no event was published while the link was down"
 
 
 @pytest.mark.slow
@@ -150,9 +161,9 @@ def test_an_episode_across_two_routers_survives_a_cut_link(
             env={**at_a, "STEERPOSER_PLANNER_RECORD": "false"})
 
     acked_file = tmp_path / "acked.txt"
-    producer = subprocess.Popen(   # a stream behind A that nobody acts on
-        [sys.executable, PRODUCER, "stream", "400", str(acked_file), "--kind", "error",
-         "--every", "0.2"], cwd=REPO, env={**os.environ, **at_a})
+    producer = subprocess.Popen(   # a stream behind A that nobody acts on, 20 a second
+        [sys.executable, PRODUCER, "stream", "100000", str(acked_file), "--kind", "error",
+         "--every", "0.05"], cwd=REPO, env={**os.environ, **at_a})
     driver = Bus.open("driver", CommonSettings(zenoh_router=endpoint_a),
                       retry_base=0.3, retry_cap=1.0)
     driver_acked: list[str] = []
@@ -180,7 +191,9 @@ def test_an_episode_across_two_routers_survives_a_cut_link(
                                          "'lmp_code_generated'")[0][0] > 0, timeout=900), \
             "the planner never got an LMP call across the mesh"
         proxy.cut()   # mid-episode: the planner is waiting on llm_steer, over there
+        cut_at = datetime.now(UTC)
         time.sleep(3.0)
+        restored_at = datetime.now(UTC)
         proxy.restore()
         one = closed(first.episode_id, timeout=900)
         assert one is not None, "the episode running at the cut never closed"
@@ -190,8 +203,9 @@ def test_an_episode_across_two_routers_survives_a_cut_link(
         driver.publish(second)
         two = closed(second.episode_id, timeout=900)
         assert two is not None and two.success, two
-        assert producer.wait(300) == 0, "the stream's outbox never drained"
         assert driver.flush(60)
+        producer.terminate()   # what it had acknowledged is in its file
+        producer.wait(30)
     finally:
         driver.close()
         if producer.poll() is None:
@@ -203,6 +217,8 @@ def test_an_episode_across_two_routers_survives_a_cut_link(
     assert acked <= set(stored), "an acknowledged event is missing"
     assert all(c == 1 for c in stored.values()), "an event stored twice"
     assert {first.event_id, second.event_id} <= acked
+    assert published_between(bus, "stream", cut_at, restored_at) > 0, \
+        "no event published while the link was down reached the log"
     per_episode = dict(sql(bus, "select episode_id, count(*) filter (where type = "
                                 "'episode_closed') from events where episode_id in "
                                 f"('{first.episode_id}', '{second.episode_id}') group by 1"))
