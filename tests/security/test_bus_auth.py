@@ -221,3 +221,52 @@ def test_loopback_default_has_no_authentication():
     s = CommonSettings(_env_file=None)
     assert s.zenoh_router.startswith("tcp/127.0.0.1") and s.zenoh_router_config is None
     assert s.zenoh_user is None and s.zenoh_secret() is None
+
+
+def test_an_edge_router_admits_only_services_and_joins_them_to_the_main_router(
+        zenoh_router, secrets_dir):
+    """A second router with zenoh/router-edge.json5, joined to the main (authenticated)
+    router as the services' user: services on either side see each other (liveliness
+    both ways) and an event put at the edge reaches a subscriber at the main router
+    (whose access control lets the `steerposer` user publish); a viewer cannot log in
+    at the edge."""
+    from spine.bus import open_router
+
+    edge_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    edge = open_router(CommonSettings(
+        zenoh_router=edge_endpoint, zenoh_router_peers=[zenoh_router],
+        zenoh_router_config=REPO / "zenoh" / "router-edge.json5",
+        zenoh_credentials_file=secrets_dir / "credentials-steerposer.txt",
+        zenoh_user="steerposer", zenoh_password_file=secrets_dir / "steerposer.password"))
+    service_pw = secrets_dir / "steerposer.password"
+    main = Bus.open("main", as_user(zenoh_router, "steerposer", password_file=service_pw),
+                    durable=False, connect_timeout=5)
+    far = Bus.open("far", as_user(edge_endpoint, "steerposer", password_file=service_pw),
+                   durable=False, connect_timeout=5)
+    try:
+        main.declare_alive("main-side")
+        far.declare_alive("far-side")
+        assert far.wait_alive("main-side", timeout=10) and main.wait_alive("far-side", timeout=10)
+        got: list[bytes] = []
+        main.session.declare_subscriber("steerposer/events/**",
+                                        lambda s: got.append(s.payload.to_bytes()))
+        time.sleep(0.5)
+        far.session.put("steerposer/events/x/y", b"from the edge")
+        assert wait_until(lambda: got == [b"from the edge"])
+        with pytest.raises(Unavailable):
+            Bus.open("viewer", as_user(edge_endpoint, "viewer",
+                                       password_file=secrets_dir / "viewer.password"),
+                     durable=False, connect_timeout=1)
+    finally:
+        far.close()
+        main.close()
+        edge.close()
+
+
+def wait_until(pred, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
