@@ -125,6 +125,10 @@ def _decode_error(payload: bytes) -> RequestFailed:
         return RequestFailed("error", payload.decode("utf-8", "replace")[:4000])
 
 
+class _RouteLost(Unavailable):
+    """A server was there when the request went out, and no reply came back."""
+
+
 # --------------------------------------------------------------------------------------
 # The outbox: what makes publish durable
 # --------------------------------------------------------------------------------------
@@ -467,8 +471,33 @@ class Bus:
             time.sleep(0.02)
 
     def request_stream(self, key: str, request: BaseModel, reply_model: type[M], *,
-                       timeout: float | None = None, grace: float = 1.0) -> Iterator[M]:
-        """Send ``request`` and yield every reply, parsed as ``reply_model``."""
+                       timeout: float | None = None, grace: float = 1.0,
+                       retry_lost: float = 0.0) -> Iterator[M]:
+        """Send ``request`` and yield every reply, parsed as ``reply_model``.
+
+        ``retry_lost`` (s): a request that found a server but got no reply at all, and
+        not for lack of time (the route to the server was lost: the link between two
+        routers cut, or the server gone), is sent again once a server is reachable, for
+        up to this long. Only for requests that may run twice with no harm (a model's
+        generate or choose: the same answer); never for ``sim/execute``. 0 (default):
+        :class:`Unavailable` at once.
+        """
+        give_up = time.monotonic() + retry_lost
+        while True:
+            try:
+                yield from self._request_once(key, request, reply_model, timeout, grace)
+                return
+            except _RouteLost:
+                remaining = give_up - time.monotonic()
+                if remaining <= 0 or self._closing.is_set():
+                    raise
+                log.warning("%s: no reply, the route was lost; sending again when a "
+                            "server is reachable (%.0f s left)", key, remaining)
+                time.sleep(min(0.2, remaining))  # routes take a moment to update
+                grace = max(0.0, give_up - time.monotonic())
+
+    def _request_once(self, key: str, request: BaseModel, reply_model: type[M],
+                      timeout: float | None, grace: float) -> Iterator[M]:
         timeout = timeout or self.settings.request_timeout
         if not self._matching(key, grace):
             raise Unavailable(f"nobody serves {key} (is the service running? "
@@ -505,13 +534,14 @@ class Bus:
         if got == 0:
             if time.monotonic() - start >= timeout * 0.9:
                 raise TimeoutError(f"{key} did not answer within {timeout}s")
-            raise Unavailable(f"nobody answered on {key}")
+            raise _RouteLost(f"nobody answered on {key}")
 
     def request(self, key: str, request: BaseModel, reply_model: type[M], *,
-                timeout: float | None = None, grace: float = 1.0) -> M:
+                timeout: float | None = None, grace: float = 1.0,
+                retry_lost: float = 0.0) -> M:
         """Send ``request`` and return the first reply (see :meth:`request_stream`)."""
         for item in self.request_stream(key, request, reply_model, timeout=timeout,
-                                        grace=grace):
+                                        grace=grace, retry_lost=retry_lost):
             return item
         raise Unavailable(f"nobody answered on {key}")  # pragma: no cover
 

@@ -226,3 +226,54 @@ def test_an_episode_across_two_routers_survives_a_cut_link(
     print(f"\nMESH first episode: success={one.success} failure_mode={one.failure_mode} "
           f"reason={one.reason!r}; second: {two.chosen_object}, "
           f"{len(acked)} acknowledged events, {proxy.connections} connections")
+
+
+def test_a_request_cut_off_by_the_link_is_sent_again_when_asked_to(zenoh_router, router_a):
+    """A request in flight when the link between the routers dies gets no reply: without
+    ``retry_lost`` it raises Unavailable at once; with it, it is sent again once the
+    server is reachable and returns the answer (the server ran it twice)."""
+    from pydantic import BaseModel
+
+    from spine.errors import Unavailable
+
+    class Ping(BaseModel):
+        n: int
+
+    endpoint_a, proxy = router_a
+    calls: list[int] = []
+
+    def slow(p: Ping) -> Ping:
+        calls.append(p.n)
+        time.sleep(1.0)
+        return p
+
+    server = Bus.open("far-server", CommonSettings(zenoh_router=zenoh_router), durable=False)
+    client = Bus.open("near-client", CommonSettings(zenoh_router=endpoint_a), durable=False)
+    try:
+        server.serve("test/slow", Ping, slow, workers=4)
+        assert client._matching("test/slow", grace=10), "the route never came up"
+
+        def cut_while_in_flight():
+            time.sleep(0.3)
+            proxy.cut()
+            time.sleep(0.7)
+            proxy.restore()
+
+        import threading
+        cutter = threading.Thread(target=cut_while_in_flight)
+        cutter.start()
+        started = time.monotonic()
+        with pytest.raises(Unavailable):
+            client.request("test/slow", Ping(n=1), Ping, timeout=10)
+        assert time.monotonic() - started < 0.9, "should fail at the cut, not wait for it"
+        cutter.join()
+        assert client._matching("test/slow", grace=15), "the route never came back"
+
+        cutter = threading.Thread(target=cut_while_in_flight)
+        cutter.start()
+        assert client.request("test/slow", Ping(n=2), Ping, timeout=10, retry_lost=30).n == 2
+        cutter.join()
+        assert calls.count(2) == 2, calls
+    finally:
+        client.close()
+        server.close()
