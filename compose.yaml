@@ -119,6 +119,8 @@ services:
   # real machines, router2 and the robot run on the robot's machine and
   # STEERPOSER_ZENOH_ROUTER_PEERS names the main router's address there; the event log,
   # llm_steer and the calibrator stay behind `router`. docs/architecture.md, "Zenoh".
+  # STEERPOSER_ROBOT_ID gives the second robot its own sim and planner keys (issue 17,
+  # robots as a dimension): without it both robots would answer the same requests.
   router2:
     image: steerposer:latest
     build: .
