@@ -105,18 +105,19 @@ def main(argv: list[str] | None = None) -> int:
         settings.zenoh_router_config = args.config
     if args.credentials:
         settings.zenoh_credentials_file = args.credentials
+    peers = args.connect if args.connect is not None else settings.zenoh_router_peers
     try:
         session = open_router(settings, listen=args.listen, peers=args.connect)
     except Exception as e:  # port taken, bad endpoint, bad or incomplete auth config
-        print(f"router: cannot listen on {args.listen or settings.zenoh_router}: {e}",
-              file=sys.stderr)
+        joining = f" (joining {peers})" if peers else ""
+        print(f"router: cannot listen on {args.listen or settings.zenoh_router}{joining}: "
+              f"{e}", file=sys.stderr)
         return 1
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     auth = (f"; authentication and access control from {settings.zenoh_router_config}"
             if settings.zenoh_router_config else "")
-    peers = args.connect if args.connect is not None else settings.zenoh_router_peers
     mesh = f"; joining routers {peers}" if peers else ""
     print(f"router: listening on {args.listen or [settings.zenoh_router]}{mesh}{auth}",
           flush=True)
