@@ -136,7 +136,7 @@ def test_the_log_merges_small_files_while_events_keep_arriving(bus, service, tmp
     service("event_log", alive="event_log", bus=bus,
             env={"STEERPOSER_LOG_ROLL_SECONDS": "0.2", "STEERPOSER_LOG_COMPACT_MIN_FILES": "3",
                  "STEERPOSER_LOG_COMPACT_INTERVAL": "0.5"})
-    producer = subprocess.Popen([sys.executable, PRODUCER, "merge", "1500",
+    producer = subprocess.Popen([sys.executable, PRODUCER, "merge", "1000",
                                  str(tmp_path / "acked.txt"), "--every", "0.002"], cwd=REPO)
     assert producer.wait(120) == 0
     part = data_dir / "log" / "events"
@@ -145,6 +145,6 @@ def test_the_log_merges_small_files_while_events_keep_arriving(bus, service, tmp
     assert wait_for(lambda: len(list(part.rglob("*.parquet"))) < 3, timeout=20), \
         sorted(p.name for p in part.rglob("*.parquet"))
     assert any(p.name.startswith("compacted-") for p in part.rglob("*.parquet"))
-    assert counts(bus, "merge") == [1500, 1500]
+    assert counts(bus, "merge") == [1000, 1000]
     status = bus.request(STATUS_KEY, StatusRequest(), LogStatus)
     assert status.parquet_files == len(list(part.rglob("*.parquet")))

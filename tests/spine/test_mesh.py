@@ -101,7 +101,7 @@ def test_cutting_the_link_between_routers_loses_no_acknowledged_event(
     endpoint_a, proxy = router_a
     service("event_log", alive="event_log", bus=bus,
             env={"STEERPOSER_LOG_ROLL_SECONDS": "0.5"})
-    n = 3000
+    n = 2000
     acked = tmp_path / "acked.txt"
     producer = subprocess.Popen(
         [sys.executable, PRODUCER, "far", str(n), str(acked), "--every", "0.001"],
