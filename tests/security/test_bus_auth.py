@@ -250,9 +250,13 @@ def test_an_edge_router_admits_only_services_and_joins_them_to_the_main_router(
         got: list[bytes] = []
         main.session.declare_subscriber("steerposer/events/**",
                                         lambda s: got.append(s.payload.to_bytes()))
-        time.sleep(0.5)
-        far.session.put("steerposer/events/x/y", b"from the edge")
-        assert wait_until(lambda: got == [b"from the edge"])
+
+        def put_and_look():  # until the subscription has reached the edge router
+            far.session.put("steerposer/events/x/y", b"from the edge")
+            return wait_until(lambda: bool(got), timeout=0.3)
+
+        assert wait_until(put_and_look, timeout=15), "nothing from the edge arrived"
+        assert set(got) == {b"from the edge"}
         with pytest.raises(Unavailable):
             Bus.open("viewer", as_user(edge_endpoint, "viewer",
                                        password_file=secrets_dir / "viewer.password"),

@@ -111,6 +111,7 @@ def test_cutting_the_link_between_routers_loses_no_acknowledged_event(
             "nothing crossed the mesh before the cut"
         proxy.cut()
         cut_at = datetime.now(UTC)
+        time.sleep(0.3)   # acks already past the proxy may still be written
         at_cut = len(acked_ids(acked))
         time.sleep(2.0)   # down for longer than a retry: the producer must re-send
         assert len(acked_ids(acked)) == at_cut, "acknowledgements crossed a cut link"
@@ -242,9 +243,12 @@ def test_a_request_cut_off_by_the_link_is_sent_again_when_asked_to(zenoh_router,
     endpoint_a, proxy = router_a
     calls: list[int] = []
 
+    finished: dict[int, float] = {}
+
     def slow(p: Ping) -> Ping:
         calls.append(p.n)
         time.sleep(1.0)
+        finished.setdefault(p.n, time.monotonic())
         return p
 
     server = Bus.open("far-server", CommonSettings(zenoh_router=zenoh_router), durable=False)
@@ -262,11 +266,12 @@ def test_a_request_cut_off_by_the_link_is_sent_again_when_asked_to(zenoh_router,
         import threading
         cutter = threading.Thread(target=cut_while_in_flight)
         cutter.start()
-        started = time.monotonic()
         with pytest.raises(Unavailable):
             client.request("test/slow", Ping(n=1), Ping, timeout=10)
-        assert time.monotonic() - started < 0.9, "should fail at the cut, not wait for it"
+        failed_at = time.monotonic()
         cutter.join()
+        assert wait_for(lambda: 1 in finished, timeout=10)
+        assert failed_at < finished[1], "should fail at the cut, not wait for the answer"
         assert client._matching("test/slow", grace=15), "the route never came back"
 
         cutter = threading.Thread(target=cut_while_in_flight)
