@@ -31,7 +31,7 @@ import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
-from datetime import UTC, datetime
+from datetime import UTC, date, datetime
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -56,7 +56,30 @@ ARROW_SCHEMA = pa.schema([
     ("payload", pa.string()),
 ])
 COLUMNS = [f.name for f in ARROW_SCHEMA]
+#: The columns of the view ``events``: the stored ones, then ``date``, the UTC day of
+#: ``ts``, which is the file's partition (``date=YYYY-MM-DD``): a filter on it (or on
+#: ``type``) reads only the matching files, where a filter on ``ts`` opens every file.
+VIEW_COLUMNS = [*COLUMNS, "date"]
+#: How DuckDB reads the partitions: hive partitioning with typed columns, so
+#: ``date = '2026-12-13'`` and ``type = 'rating_submitted'`` prune files before any is
+#: opened (docs/benchmarks.md, "Event log queries"). ``type`` is also in the files; the
+#: path's value is the same one (the writer puts each event under its own type).
+HIVE_OPTIONS = "hive_partitioning=true, hive_types={'date': DATE, 'type': VARCHAR}"
+
+
+def parquet_source(glob: str, *, pruned: bool = True) -> str:
+    """The SELECT of the view's Parquet part over ``glob``. ``pruned=False`` reads the
+    same files without partitioning (what the log did before; the benchmark's baseline),
+    deriving ``date`` from ``ts``."""
+    stored = ", ".join(COLUMNS)
+    if pruned:
+        return f"SELECT {stored}, date FROM read_parquet('{glob}', {HIVE_OPTIONS})"
+    return (f"SELECT {stored}, CAST(timezone('UTC', ts) AS DATE) AS date "
+            f"FROM read_parquet('{glob}', hive_partitioning=false)")
 EVENTS_KEY_RE = re.compile(r"^steerposer/events/([a-z_]+)/[^/]+$")
+FILES_READ_RE = re.compile(r"Total Files Read: (\d+)")
+#: Parquet metadata of a merged file: the names of the files it replaced (JSON list).
+COMPACTED_META_KEY = b"steerposer.compacted_from"
 
 
 class SqlRejected(ValueError):
@@ -162,9 +185,10 @@ class EventStore:
 
     # -- recovery ------------------------------------------------------------------
     def _recover(self) -> None:
-        files = sorted(self.events_dir.rglob("*.parquet"))
         for stale in self.events_dir.rglob("*.tmp"):
-            stale.unlink()  # half-written by a crash; its events are still in the WAL
+            stale.unlink()  # half-written by a crash; its events are in the WAL or parts
+        self._finish_compactions()
+        files = sorted(self.events_dir.rglob("*.parquet"))
         for f in files:
             t = pq.read_table(f, columns=["seq", "event_id"])
             self._ids.update(t.column("event_id").to_pylist())
@@ -303,11 +327,11 @@ class EventStore:
             return 0
         groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
         for r in rows:
-            groups.setdefault((r["ts"].strftime("%Y-%m-%d"), r["type"]), []).append(r)
+            groups.setdefault((_partition_day(r["ts"]).isoformat(), r["type"]), []).append(r)
         suffix = uuid.uuid4().hex[:8]
         touched = set()
-        for (date, etype), grp in groups.items():
-            part_dir = self.events_dir / f"date={date}" / f"type={etype}"
+        for (day, etype), grp in groups.items():
+            part_dir = self.events_dir / f"date={day}" / f"type={etype}"
             part_dir.mkdir(parents=True, exist_ok=True)
             final = part_dir / f"part-{segno:08d}-{suffix}.parquet"
             tmp = final.with_suffix(".parquet.tmp")
@@ -324,6 +348,66 @@ class EventStore:
             for d in touched:
                 _fsync_dir(d)
         return len(rows)
+
+    # -- compaction: many small part files -> one per partition ------------------------
+    def partitions_to_compact(self, min_files: int) -> list[tuple[Path, int]]:
+        """Partition directories holding at least ``min_files`` Parquet files, the most
+        files first. Every roll adds one small file to each (day, type) it touched, so a
+        busy day ends with thousands per type (docs/benchmarks.md, "Event log queries")."""
+        counts = [(d, sum(1 for _ in d.glob("*.parquet")))
+                  for d in self.events_dir.glob("date=*/type=*") if d.is_dir()]
+        return sorted(((d, n) for d, n in counts if n >= max(2, min_files)),
+                      key=lambda x: -x[1])
+
+    def compact(self, part_dir: Path) -> int:
+        """Merge the Parquet files of one partition into one file (rows in ``seq``
+        order). Returns how many files it replaced.
+
+        The merge reads and writes outside the lock (files are never modified once
+        written; rolls only add new ones, which this leaves alone), then, under it, the
+        merged file is renamed into place and its sources deleted: a query sees either
+        the sources or the merged file, never both. The merged file names its sources in
+        its metadata, so a crash between rename and deletion is finished on recovery
+        (:meth:`_finish_compactions`) instead of leaving every event twice.
+        """
+        sources = sorted(part_dir.glob("*.parquet"))
+        if len(sources) < 2:
+            return 0
+        # ParquetFile: the file's own columns (read_table would add the path's as well)
+        table = pa.concat_tables([pq.ParquetFile(f).read() for f in sources])
+        table = table.sort_by("seq")
+        meta = {COMPACTED_META_KEY: json.dumps([f.name for f in sources]).encode()}
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}), **meta})
+        final = part_dir / f"compacted-{uuid.uuid4().hex[:12]}.parquet"
+        tmp = final.with_suffix(".parquet.tmp")
+        with open(tmp, "wb") as fh:
+            pq.write_table(table, fh, compression="zstd")
+            fh.flush()
+            if self.fsync:
+                os.fsync(fh.fileno())
+        with self._lock:
+            os.replace(tmp, final)
+            if self.fsync:
+                _fsync_dir(part_dir)
+            for f in sources:
+                f.unlink()
+            if self.fsync:
+                _fsync_dir(part_dir)
+            self._parquet_files -= len(sources) - 1
+            self._refresh_views()
+        return len(sources)
+
+    def _finish_compactions(self) -> None:
+        """Delete the sources of merged files that a crash left behind them."""
+        for merged in list(self.events_dir.rglob("compacted-*.parquet")):
+            if not merged.exists():  # an older merge, itself replaced by a newer one
+                continue
+            meta = pq.read_schema(merged).metadata or {}
+            for name in json.loads(meta.get(COMPACTED_META_KEY, b"[]")):
+                leftover = merged.parent / name
+                if leftover.exists() and leftover != merged:
+                    log.warning("removing %s: already merged into %s", leftover, merged.name)
+                    leftover.unlink()
 
     def close(self) -> None:
         with self._lock:
@@ -342,9 +426,8 @@ class EventStore:
             has_files = self._parquet_files > 0
             parts = []
             if has_files:
-                parts.append(f"SELECT {', '.join(COLUMNS)} FROM read_parquet("
-                             f"'{self._parquet_glob()}', hive_partitioning=false)")
-            parts.append(f"SELECT {', '.join(COLUMNS)} FROM events_tail")
+                parts.append(parquet_source(self._parquet_glob()))
+            parts.append(f"SELECT {', '.join(VIEW_COLUMNS)} FROM events_tail")
             self._query_con.register("events_tail", self._tail_arrow())
             self._query_con.execute("CREATE OR REPLACE TEMP VIEW events AS " +
                                     " UNION ALL ".join(parts))
@@ -357,15 +440,18 @@ class EventStore:
             return
         try:
             con = duckdb.connect(str(self.duckdb_path))
-            con.execute(f"CREATE OR REPLACE VIEW events AS SELECT {', '.join(COLUMNS)} "
-                        f"FROM read_parquet('{self._parquet_glob()}', hive_partitioning=false)")
+            con.execute("CREATE OR REPLACE VIEW events AS " +
+                        parquet_source(self._parquet_glob()))
             con.close()
         except duckdb.Error as e:  # someone holds it open: the live view still works
             log.warning("could not update %s: %s", self.duckdb_path, e)
 
     def _tail_arrow(self) -> pa.Table:
         if self._tail_table is None:
-            self._tail_table = pa.Table.from_pylist(self._tail, schema=ARROW_SCHEMA)
+            table = pa.Table.from_pylist(self._tail, schema=ARROW_SCHEMA)
+            # the day each row's Parquet file will be under (_write_parquet's partition)
+            days = pa.array([_partition_day(r["ts"]) for r in self._tail], pa.date32())
+            self._tail_table = table.append_column("date", days)
         return self._tail_table
 
     @staticmethod
@@ -413,6 +499,16 @@ class EventStore:
                           rows=[[_jsonable(v) for v in r] for r in rows],
                           truncated=truncated, seconds=time.perf_counter() - start)
 
+    def files_read(self, sql: str) -> int:
+        """How many Parquet files DuckDB opens to answer ``sql`` (EXPLAIN ANALYZE runs
+        it): what partition pruning saves, for tests and the benchmark."""
+        self.check_read_only(sql)
+        with self._lock:
+            self._query_con.register("events_tail", self._tail_arrow())
+            plan = "\n".join(r[1] for r in self._query_con.execute("EXPLAIN ANALYZE " + sql)
+                             .fetchall())
+        return sum(int(n) for n in FILES_READ_RE.findall(plan))
+
     def replay(self, req: ReplayRequest) -> Iterator[ReplayChunk]:
         where: list[str] = []
         params: list[Any] = []
@@ -423,12 +519,14 @@ class EventStore:
             if val is not None:
                 where.append(f"{col} = ?")
                 params.append(val)
+        # A time window also filters on the day partition, so a replay of the last hour
+        # opens only today's files (a filter on ts alone opens every file).
         if req.since is not None:
-            where.append("ts >= ?")
-            params.append(req.since)
+            where.append("ts >= ? AND date >= ?")
+            params.extend([req.since, _partition_day(req.since)])
         if req.until is not None:
-            where.append("ts < ?")
-            params.append(req.until)
+            where.append("ts < ? AND date <= ?")
+            params.extend([req.until, _partition_day(req.until)])
         if req.after_seq is not None:
             where.append("seq > ?")
             params.append(req.after_seq)
@@ -461,9 +559,16 @@ class EventStore:
             return event_id in self._ids
 
 
+def _partition_day(ts: datetime) -> date:
+    """The UTC day of a timestamp: its event's partition (``date=YYYY-MM-DD``)."""
+    return (ts.astimezone(UTC) if ts.tzinfo else ts).date()
+
+
 def _jsonable(v: Any) -> Any:
     if isinstance(v, datetime):
         return v.astimezone(UTC).isoformat() if v.tzinfo else v.isoformat()
+    if isinstance(v, date):  # the view's `date` column
+        return v.isoformat()
     if isinstance(v, (bytes, bytearray)):
         return v.decode("utf-8", "replace")
     if isinstance(v, (int, float, str, bool)) or v is None:
