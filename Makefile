@@ -4,6 +4,10 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.steerposer-installed
 PYTEST_ARGS ?=
+# Two pytest workers (pytest-xdist): most of the suite waits on processes starting and on
+# the bus, so two files at a time fit this 2-core machine (20:56 -> 11:26 on one busy run,
+# docs/benchmarks.md "the suite"). Files stay whole on one worker (their fixtures).
+TEST_WORKERS ?= 2
 
 .PHONY: install demo test test-fast lint bench clean-data
 
@@ -22,11 +26,11 @@ demo: install
 	$(VENV)/bin/steerposer demo
 
 test: install
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 
 # without the slow end-to-end runs (CI runs everything)
 test-fast: install
-	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not slow" $(PYTEST_ARGS)
 
 # ruff (style, imports, likely bugs) and mypy (types), configured in pyproject.toml
 lint: install
