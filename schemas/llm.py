@@ -82,7 +82,7 @@ class GenerateRequest(StrictModel):
     message is the cacheable prefix. Without ``chat``, ``prefix`` is raw text before each
     prompt and is the cacheable prefix (split it at a newline or space: the two pieces are
     tokenized separately). ``options`` constrains the output to exactly one of the given
-    strings (a token trie). Greedy when temperature is 0.
+    strings (a token trie). Greedy when temperature is 0 (or below 1e-3, sampling's limit).
     """
 
     prompt: str | None = Field(default=None, max_length=200_000)

@@ -76,6 +76,9 @@ log = logging.getLogger("steerposer.llm_steer.engine")
 #: The project's concept datasets (trained on first start; also the scale calibration text).
 BUILTIN_DATASETS = Path(__file__).resolve().parents[2] / "datasets" / "concepts"
 BUILTIN_CONCEPTS = ("healthiness", "eco", "safety")
+#: Temperatures below this decode greedily: that is sampling's limit as the temperature
+#: goes to 0, and logits divided by 1e-308 overflow to inf (softmax gives NaN).
+GREEDY_BELOW_TEMPERATURE = 1e-3
 
 def builtin_dataset(concept: str) -> tuple[list[ContrastPair], str, list[Path]]:
     """A built-in concept's pairs: ``<concept>.json`` (narrative sentences) plus, where it
@@ -572,6 +575,8 @@ class SteerEngine:
         # the decoding below reads the job's fields by these names
         prompts, rows_steering, max_new_tokens = job.prompts, job.rows_steering, job.max_new_tokens
         temperature, top_p, top_k, seed = job.temperature, job.top_p, job.top_k, job.seed
+        if temperature < GREEDY_BELOW_TEMPERATURE:
+            temperature = 0.0
         stop, options, processors = job.stop, job.options, job.processors
         chat, system, history, prefix = job.chat, job.system, job.history, job.prefix
         use_prefix_cache = job.use_prefix_cache
@@ -717,7 +722,7 @@ class SteerEngine:
     @staticmethod
     def _pick(scores: torch.Tensor, temperature: float, top_p: float, top_k: int,
               generator: torch.Generator | None) -> torch.Tensor:
-        if temperature <= 0:
+        if temperature < GREEDY_BELOW_TEMPERATURE:
             return scores.argmax(-1)
         scores = scores / temperature
         if top_k > 0:

@@ -160,6 +160,14 @@ def test_sampling_is_seeded_and_differs_from_greedy(engine):
     assert len(texts) > 1
 
 
+def test_a_vanishing_temperature_decodes_greedily(engine):
+    # 1e-308 once overflowed the logits to inf and sampling raised (found by test_fuzz)
+    greedy = engine.generate(["Once upon a time"], None, max_new_tokens=6)[0].text
+    for t in (1e-308, 1e-6):
+        assert engine.generate(["Once upon a time"], None, max_new_tokens=6, temperature=t,
+                               seed=3)[0].text == greedy
+
+
 def test_stop_sequences_and_logits_processor(engine):
     g = engine.generate(["Count: one, two, three,"], None, max_new_tokens=20, stop=[","])[0]
     assert g.finish_reason == "stop" and "," not in g.text
