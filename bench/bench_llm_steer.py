@@ -1,7 +1,7 @@
 """llm_steer benchmarks on the default model; prints ratios and Markdown tables.
 
     nice -n 10 .venv/bin/python bench/bench_llm_steer.py [--repeats 5]
-        [--sections decode,equivalence,cache,extract]
+        [--sections decode,equivalence,cache,extract,ibm] [--ibm-path DIR]
 
 Sections (all by default):
 
@@ -19,6 +19,15 @@ Sections (all by default):
   with the prefix cache (a ~2.7k-token few-shot prefix; generate 24 tokens, choose over 4
   options; target warm/cold <= 0.2).
 - ``extract``: contrastive pairs per second when training a vector.
+- ``ibm``: vector extraction against IBM's activation-steering library (optional: import
+  it from the environment or from ``--ibm-path``, a folder holding its
+  ``activation_steering`` package, e.g. an unpacked checkout; it needs scikit-learn; the
+  section is skipped with a message when it is absent) on identical text and model: the
+  paper's N x N pairing of ``--extract-dataset`` (the paper's junk-healthy set), its first
+  ``--extract-inputs`` inputs (0: all), hidden states at the last token of every layer.
+  Sides, once each per repeat in turn: IBM's ``SteeringVector.train`` (``pca_pairwise``,
+  its default batch 32), the project's extraction running every text whole (the path
+  before issue 15) and with each input's prefix computed once (the default).
 """
 from __future__ import annotations
 
@@ -52,7 +61,9 @@ ITEMS = ["apple", "mug", "sponge", "bowl", "granola", "pasta", "block", "lid", "
          "tray", "towel"]
 #: The decoding prompt (free text, where steering shows).
 DECODE_PROMPT = "For a snack after the gym, I usually grab"
-SECTIONS = ("decode", "equivalence", "cache", "extract")
+SECTIONS = ("decode", "equivalence", "cache", "extract", "ibm")
+#: The paper's junk-healthy contrastive set (not part of the project; see --extract-dataset).
+PAPER_DATASET = Path("/work/shared/datasets/steerposer/junk-healthy.json")
 
 
 def lmp_prefix(n_examples: int = 36) -> str:
@@ -323,6 +334,96 @@ def bench_extract(engine, args) -> None:
           f"{len(pairs) / statistics.median(times):.1f} | |")
 
 
+def import_ibm(path: str | None):
+    """IBM's activation_steering package, from the environment or ``path``; None if absent."""
+    try:
+        import activation_steering
+        return activation_steering
+    except ImportError:
+        pass
+    if path:
+        sys.path.insert(0, str(Path(path).resolve()))
+        try:
+            import activation_steering
+            return activation_steering
+        except ImportError as e:
+            print(f"\n(ibm: cannot import activation_steering from {path}: {e})")
+            return None
+    return None
+
+
+def bench_ibm(engine, args) -> None:
+    import copy
+    import json
+
+    from services.llm_steer.extraction import joiner, tokenize_pair
+    from services.llm_steer.vectors import expand_pairs, parse_pairs, train_vector
+
+    ibm = import_ibm(args.ibm_path)
+    if ibm is None:
+        print("\n(ibm: skipped: IBM's activation_steering is not importable; pass --ibm-path "
+              "with a folder that holds its activation_steering package, and install "
+              "scikit-learn)")
+        return
+    from activation_steering.config import GlobalConfig
+    GlobalConfig.set_verbose(False)     # its console logging, on by default
+
+    path = Path(args.extract_dataset)
+    if not path.is_file():
+        print(f"\n(ibm: skipped: no dataset at {path}; pass --extract-dataset)")
+        return
+    pairs = parse_pairs(json.loads(path.read_text()), str(path))
+    if args.extract_inputs:
+        pairs = pairs[:args.extract_inputs]
+    expanded = expand_pairs(pairs, "all")
+    lm = engine.lm
+    # IBM's dataset gets the very strings our texts are made of: input, the joiner's
+    # space, continuation; no chat template, no suffixes.
+    examples = [(p.input + joiner(p.input, p.compliant), p.input + joiner(p.input, p.non_compliant))
+                for p in expanded]
+    ibm_tokenizer = copy.deepcopy(lm.tokenizer)   # IBM sets pad_token_id = 0 on it
+    texts = [tokenize_pair(lm.tokenizer, p.input, c) for p in expanded
+             for c in (p.compliant, p.non_compliant)]
+    whole_tokens = sum(len(t.ids) for t in texts)
+    shared_tokens = (sum(len(t.continuation_ids) for t in texts)
+                     + sum(len(i) for i in {t.input_ids for t in texts}))
+    ibm_tokens = sum(len(ibm_tokenizer(s)["input_ids"]) for e in examples for s in e)
+
+    def run_ibm():
+        dataset = ibm.SteeringDataset(ibm_tokenizer, examples, disable_suffixes=True,
+                                      use_chat_template=False)
+        ibm.SteeringVector.train(lm.model, ibm_tokenizer, dataset, method="pca_pairwise",
+                                 accumulate_last_x_tokens=1, batch_size=args.ibm_batch)
+
+    def run_ours(share: bool):
+        def fn():
+            train_vector(lm, "bench_ibm", pairs, pairing="all", position="last",
+                         batch_size=engine.settings.extraction_batch_size, share_prefix=share)
+        return fn
+
+    sides = {"ibm": run_ibm, "whole": run_ours(False), "shared": run_ours(True)}
+    times: dict[str, list[float]] = {k: [] for k in sides}
+    for _ in range(args.extract_repeats):
+        for name, fn in sides.items():
+            times[name] += median_time(fn, 1)
+    n = len(expanded)
+    rate = {k: n / statistics.median(v) for k, v in times.items()}
+    print(f"\nN x N pairing of {path.name}: {len(pairs)} inputs, {n} pairs = {2 * n} texts; "
+          f"median of {args.extract_repeats} alternating repeats; last token, all "
+          f"{lm.num_layers} layers")
+    print("\n| extraction side | tokens run | pairs/s | ratio to IBM |")
+    print("|---|---|---|---|")
+    print(f"| IBM activation-steering (batch {args.ibm_batch}) | {ibm_tokens} | "
+          f"{rate['ibm']:.1f} | 1 |")
+    print(f"| project, every text whole (batch {engine.settings.extraction_batch_size}) | "
+          f"{whole_tokens} | {rate['whole']:.1f} | {rate['whole'] / rate['ibm']:.2f} |")
+    print(f"| **project, each prefix once (the default)** | {shared_tokens} | "
+          f"{rate['shared']:.1f} | **{rate['shared'] / rate['ibm']:.2f}** |")
+    print(f"\nshared prefix / whole texts: {rate['shared'] / rate['whole']:.2f}x; "
+          f"seconds per side: " + ", ".join(
+              f"{k} {' '.join(f'{t:.1f}' for t in v)}" for k, v in times.items()))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=5)
@@ -331,6 +432,13 @@ def main(argv=None) -> int:
     ap.add_argument("--alpha", type=float, default=1.5)
     ap.add_argument("--equiv-tokens", type=int, default=48)
     ap.add_argument("--sections", default=",".join(SECTIONS))
+    ap.add_argument("--ibm-path", default=os.environ.get("STEERPOSER_BENCH_IBM_PATH"),
+                    help="folder holding IBM's activation_steering package (ibm section)")
+    ap.add_argument("--ibm-batch", type=int, default=32, help="IBM's batch size (its default)")
+    ap.add_argument("--extract-dataset", default=str(PAPER_DATASET))
+    ap.add_argument("--extract-inputs", type=int, default=0,
+                    help="first K inputs of the dataset, K x K pairs (0: all)")
+    ap.add_argument("--extract-repeats", type=int, default=3)
     ap.add_argument("--quick-float", action="store_true",
                     help="skip the float32 decoder with lookup on (the slowest rows)")
     args = ap.parse_args(argv)
@@ -350,7 +458,7 @@ def main(argv=None) -> int:
     for name in sections:
         t0 = time.perf_counter()
         {"decode": bench_decode, "equivalence": bench_equivalence, "cache": bench_cache,
-         "extract": bench_extract}[name](engine, args)
+         "extract": bench_extract, "ibm": bench_ibm}[name](engine, args)
         print(f"\n({name}: {time.perf_counter() - t0:.0f} s)")
     return 0
 

@@ -65,25 +65,33 @@ def base_model(model: torch.nn.Module) -> torch.nn.Module:
 
 def extract_hidden(lm: LoadedModel, texts: Sequence[PieceIds], position: str = "last",
                    batch_size: int = 16, layers: Sequence[int] | None = None,
-                   progress: bool | str = False) -> torch.Tensor:
+                   progress: bool | str = False,
+                   share_prefix: bool | None = False) -> torch.Tensor:
     """Hidden states [len(texts), len(layers), hidden] (float32) at ``position``.
 
     ``last``: the last real token of each text. ``mean_continuation``: the mean over the
-    continuation's tokens (every text must have one).
+    continuation's tokens (every text must have one). ``share_prefix``: as in
+    :func:`extract_hidden_at`.
     """
     return extract_hidden_at(lm, texts, (position,), batch_size=batch_size, layers=layers,
-                             progress=progress)[position]
+                             progress=progress, share_prefix=share_prefix)[position]
 
 
 @torch.inference_mode()
 def extract_hidden_at(lm: LoadedModel, texts: Sequence[PieceIds], positions: Sequence[str],
                       batch_size: int = 16, layers: Sequence[int] | None = None,
                       progress: bool | str = False,
-                      by_length: bool = False) -> dict[str, torch.Tensor]:
+                      by_length: bool = False,
+                      share_prefix: bool | None = False) -> dict[str, torch.Tensor]:
     """:func:`extract_hidden` at several token positions from one forward pass per batch.
 
     ``by_length``: batch texts of similar length together (less padding; the rows come
     back in the order given). Padding is masked, so the values do not depend on it.
+
+    ``share_prefix``: run each distinct input once, keep its KV cache, and run only the
+    continuations against it (:func:`_extract_shared_prefix`); the values are the same
+    up to float rounding. ``None`` does so when some input is shared and every text has
+    a continuation (training pairs: 2 texts per input, N x N pairing: 2N).
     """
     positions = tuple(dict.fromkeys(positions))
     bad = [p for p in positions if p not in TOKEN_POSITIONS]
@@ -96,17 +104,25 @@ def extract_hidden_at(lm: LoadedModel, texts: Sequence[PieceIds], positions: Seq
         return out
     if "mean_continuation" in positions and any(not t.continuation_ids for t in texts):
         raise ValueError("mean_continuation needs a non-empty continuation in every text")
+    every_continued = all(t.continuation_ids for t in texts)
+    if share_prefix is None:
+        share_prefix = every_continued and len({t.input_ids for t in texts}) < len(texts)
+    if share_prefix and not every_continued:
+        raise ValueError("share_prefix needs a non-empty continuation in every text")
     order = (sorted(range(len(texts)), key=lambda i: len(texts[i].ids)) if by_length
              else list(range(len(texts))))
     pad_id = lm.tokenizer.pad_token_id
     captured: dict[int, torch.Tensor] = {}
-    selector: dict[str, torch.Tensor] = {}
+    selector: dict[str, torch.Tensor | None] = {}
 
     def make_hook(slot: int):
         def hook(_module, _args, output):
+            w = selector["w"]
+            if w is None:          # a prefix pass: only its KV cache is wanted
+                return
             hidden = output[0] if isinstance(output, tuple) else output
             # weights [B, P, T] select and average positions; one bmm does every row.
-            captured[slot] = torch.bmm(selector["w"], hidden.float())   # [B, P, H]
+            captured[slot] = torch.bmm(w, hidden.float())   # [B, P, H]
         return hook
 
     handles = [lm.layers[layer].register_forward_hook(make_hook(slot))
@@ -123,6 +139,10 @@ def extract_hidden_at(lm: LoadedModel, texts: Sequence[PieceIds], positions: Seq
     bar = tqdm(total=len(texts), desc=progress if isinstance(progress, str) else "extracting",
                unit="text", disable=not progress, leave=False)
     try:
+        if share_prefix:
+            _extract_shared_prefix(model, texts, positions, len(layer_list), deepest, pad_id,
+                                   batch_size, selector, captured, out, bar)
+            return out
         for start in range(0, len(texts), batch_size):
             rows = order[start:start + batch_size]
             chunk = [texts[i] for i in rows]
@@ -158,6 +178,93 @@ def extract_hidden_at(lm: LoadedModel, texts: Sequence[PieceIds], positions: Seq
 
 class _StopForward(Exception):
     """Raised by a hook to end a forward pass early (everything needed is captured)."""
+
+
+# Bounds of the shared-prefix path: prefix tokens whose KV is held at once (~46 KB per
+# token on the default model: 30 layers x keys and values x 3 KV heads x 64), and rows per
+# continuation pass as a multiple of ``batch_size`` (continuations are short, and a
+# forward pass has a fixed Python cost per layer that more rows amortise).
+PREFIX_BLOCK_TOKENS = 2048
+CONTINUATION_ROWS_PER_BATCH = 4
+
+
+def _extract_shared_prefix(model: torch.nn.Module, texts: Sequence[PieceIds],
+                           positions: Sequence[str], n_slots: int, deepest: int, pad_id: int,
+                           batch_size: int, selector: dict, captured: dict[int, torch.Tensor],
+                           out: dict[str, torch.Tensor], bar) -> None:
+    """Each distinct input once, its KV cache kept; then only the continuations.
+
+    Attention is causal, so an input's keys and values do not depend on what follows it:
+    running "input + continuation" for every continuation recomputes the same prefix
+    (the N x N pairing of the paper's junk-healthy set: 24.2k tokens, of which 11.6k are
+    the continuations and the 27 inputs). A continuation row gets its own input's cached
+    keys/values (gathered per row, so rows of different inputs share a batch), the
+    attention mask of that input (right padding inside the prefix block stays masked),
+    and the positions that follow its input's real length: the same arithmetic as the
+    full pass, up to float rounding of the batched matmuls.
+    """
+    from transformers.cache_utils import DynamicCache
+
+    groups: dict[tuple[int, ...], list[int]] = {}
+    for i, text in enumerate(texts):
+        groups.setdefault(text.input_ids, []).append(i)
+    blocks: list[list[tuple[int, ...]]] = [[]]
+    for prefix in sorted(groups, key=len):
+        if blocks[-1] and (len(blocks[-1]) + 1) * len(prefix) > PREFIX_BLOCK_TOKENS:
+            blocks.append([])
+        blocks[-1].append(prefix)
+    rows_per_batch = max(1, batch_size * CONTINUATION_ROWS_PER_BATCH)
+    for block in blocks:
+        # 1. The block's inputs, right-padded, in one pass that fills a fresh cache.
+        p_width = max(len(p) for p in block)
+        p_ids = torch.full((len(block), p_width), pad_id, dtype=torch.long)
+        p_mask = torch.zeros((len(block), p_width), dtype=torch.long)
+        for row, prefix in enumerate(block):
+            p_ids[row, :len(prefix)] = torch.tensor(prefix)
+            p_mask[row, :len(prefix)] = 1
+        prefix_cache = DynamicCache()
+        selector["w"] = None
+        with contextlib.suppress(_StopForward):
+            model(input_ids=p_ids, attention_mask=p_mask, past_key_values=prefix_cache,
+                  use_cache=True)
+        keys = [prefix_cache.layers[layer].keys for layer in range(deepest + 1)]
+        values = [prefix_cache.layers[layer].values for layer in range(deepest + 1)]
+        p_len = p_mask.sum(-1)
+        # 2. Every continuation of those inputs, shortest first (little padding).
+        rows = sorted(((g, i) for g, prefix in enumerate(block) for i in groups[prefix]),
+                      key=lambda r: len(texts[r[1]].continuation_ids))
+        for start in range(0, len(rows), rows_per_batch):
+            chunk = rows[start:start + rows_per_batch]
+            g_index = torch.tensor([g for g, _ in chunk])
+            width = max(len(texts[i].continuation_ids) for _, i in chunk)
+            ids = torch.full((len(chunk), width), pad_id, dtype=torch.long)
+            c_mask = torch.zeros((len(chunk), width), dtype=torch.long)
+            weights = torch.zeros((len(chunk), len(positions), width), dtype=torch.float32)
+            for row, (_, i) in enumerate(chunk):
+                n = len(texts[i].continuation_ids)
+                ids[row, :n] = torch.tensor(texts[i].continuation_ids)
+                c_mask[row, :n] = 1
+                for slot, position in enumerate(positions):
+                    if position == "last":
+                        weights[row, slot, n - 1] = 1.0
+                    else:
+                        weights[row, slot, :n] = 1.0 / n
+            cache = DynamicCache()
+            for layer in range(deepest + 1):
+                cache.update(keys[layer].index_select(0, g_index),
+                             values[layer].index_select(0, g_index), layer)
+            mask = torch.cat([p_mask.index_select(0, g_index), c_mask], dim=1)
+            pos = p_len.index_select(0, g_index)[:, None] + torch.arange(width)[None, :]
+            selector["w"] = weights
+            captured.clear()
+            with contextlib.suppress(_StopForward):
+                model(input_ids=ids, attention_mask=mask, position_ids=pos,
+                      past_key_values=cache, use_cache=True)
+            index = torch.tensor([i for _, i in chunk])
+            for slot in range(n_slots):
+                for p_slot, position in enumerate(positions):
+                    out[position][index, slot] = captured[slot][:, p_slot]
+            bar.update(len(chunk))
 
 
 @torch.inference_mode()

@@ -197,7 +197,14 @@ def fit_directions(pos: torch.Tensor, neg: torch.Tensor, method: str) -> dict[st
 def train_vector(lm: LoadedModel, concept: str, pairs: Sequence[ContrastPair], *,
                  method: str = "pca", position: str = "last", pairing: str = "matched",
                  batch_size: int = 16, dataset_hash: str | None = None,
-                 dataset_path: str | None = None, progress: bool = False) -> SteeringVector:
+                 dataset_path: str | None = None, progress: bool = False,
+                 share_prefix: bool | None = None) -> SteeringVector:
+    """Fit ``concept``'s vector on ``pairs`` (see the module doc).
+
+    ``share_prefix``: compute each input's prefix once and only the continuations after it
+    (``None``: whenever inputs repeat, which they always do in training: each has two
+    continuations, and 2N under the N x N pairing); ``False`` runs every text whole.
+    """
     if not CONCEPT_RE.match(concept):
         raise DatasetError(f"concept name {concept!r}: letters, digits, '_', '-', '.', at most 64")
     if method not in METHODS:
@@ -212,7 +219,8 @@ def train_vector(lm: LoadedModel, concept: str, pairs: Sequence[ContrastPair], *
         texts.append(tokenize_pair(lm.tokenizer, pair.input, pair.compliant))
         texts.append(tokenize_pair(lm.tokenizer, pair.input, pair.non_compliant))
     hidden = extract_hidden(lm, texts, position=position, batch_size=batch_size,
-                            progress=f"training {concept}" if progress else False)
+                            progress=f"training {concept}" if progress else False,
+                            share_prefix=share_prefix)
     fit = fit_directions(hidden[0::2], hidden[1::2], method)
     directions, second = fit.pop("directions"), fit.pop("second")
     meta = {

@@ -10,7 +10,7 @@ from schemas.llm import Condition, ProjectItem, Steering
 from services.llm_steer.errors import LlmError
 from services.llm_steer.extraction import extract_hidden, extract_hidden_at, tokenize_pair
 from services.llm_steer.sweep import HELD_OUT
-from services.llm_steer.vectors import load_dataset
+from services.llm_steer.vectors import load_dataset, train_vector
 
 H = "healthiness"
 
@@ -57,6 +57,40 @@ def test_both_positions_from_one_pass_match_one_position_each(engine):
         alone = extract_hidden(engine.lm, texts, position=position, batch_size=1)
         cos = torch.nn.functional.cosine_similarity(alone, both[position], dim=-1)
         assert cos.min() >= 0.9999, (position, float(cos.min()))
+
+
+def test_shared_prefix_extraction_equals_whole_texts(engine):
+    # Training runs each input once and its continuations against the cached prefix; the
+    # hidden states, and so the vectors, must be those of running every text whole.
+    pairs, _ = load_dataset("datasets/concepts/healthiness.json")
+    pairs = pairs[:4]
+    inputs = {len(tokenize_pair(engine.lm.tokenizer, p.input).input_ids) for p in pairs}
+    assert len(inputs) > 1, "the inputs must differ in length for the prefix padding to matter"
+    for pairing in ("matched", "all"):
+        for position in ("last", "mean_continuation"):
+            kw = {"pairing": pairing, "position": position, "batch_size": 3}
+            whole = train_vector(engine.lm, "t", pairs, share_prefix=False, **kw)
+            shared = train_vector(engine.lm, "t", pairs, share_prefix=True, **kw)
+            cos = torch.nn.functional.cosine_similarity(whole.directions, shared.directions, dim=-1)
+            assert cos.min() > 0.999, (pairing, position, float(cos.min()))
+    # The default takes the shared path for training pairs (every input repeats): one
+    # pass for the inputs, one for the continuations, where the whole texts take one.
+    texts = [tokenize_pair(engine.lm.tokenizer, p.input, c) for p in pairs
+             for c in (p.compliant, p.non_compliant)]
+    passes = []
+    handle = engine.lm.layers[0].register_forward_hook(lambda *_: passes.append(1))
+    try:
+        auto = extract_hidden(engine.lm, texts, share_prefix=None)
+        n_auto = len(passes)
+        whole_h = extract_hidden(engine.lm, texts, share_prefix=False)
+    finally:
+        handle.remove()
+    assert (n_auto, len(passes) - n_auto) == (2, 1)
+    cos = torch.nn.functional.cosine_similarity(auto, whole_h, dim=-1)
+    assert cos.min() > 0.9999, float(cos.min())
+    with pytest.raises(ValueError, match="continuation"):
+        extract_hidden(engine.lm, [tokenize_pair(engine.lm.tokenizer, "no continuation")],
+                       share_prefix=True)
 
 
 def test_trained_vector_is_well_formed(engine):
