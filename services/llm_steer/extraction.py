@@ -18,7 +18,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from tqdm import tqdm
@@ -196,8 +196,9 @@ def _extract_shared_prefix(model: torch.nn.Module, texts: Sequence[PieceIds],
 
     Attention is causal, so an input's keys and values do not depend on what follows it:
     running "input + continuation" for every continuation recomputes the same prefix
-    (the N x N pairing of the paper's junk-healthy set: 24.2k tokens, of which 11.6k are
-    the continuations and the 27 inputs). A continuation row gets its own input's cached
+    (the N x N pairing of the paper's junk-healthy set is 24.2k tokens run whole, 11.6k
+    this way: 27 inputs once, then 1,458 continuations). A continuation row gets its own
+    input's cached
     keys/values (gathered per row, so rows of different inputs share a batch), the
     attention mask of that input (right padding inside the prefix block stays masked),
     and the positions that follow its input's real length: the same arithmetic as the
@@ -227,8 +228,10 @@ def _extract_shared_prefix(model: torch.nn.Module, texts: Sequence[PieceIds],
         with contextlib.suppress(_StopForward):
             model(input_ids=p_ids, attention_mask=p_mask, past_key_values=prefix_cache,
                   use_cache=True)
-        keys = [prefix_cache.layers[layer].keys for layer in range(deepest + 1)]
-        values = [prefix_cache.layers[layer].values for layer in range(deepest + 1)]
+        # DynamicLayer tensors [rows, kv heads, width, head dim], blocks 0..deepest
+        layers: list[Any] = list(prefix_cache.layers[:deepest + 1])
+        keys: list[torch.Tensor] = [layer.keys for layer in layers]
+        values: list[torch.Tensor] = [layer.values for layer in layers]
         p_len = p_mask.sum(-1)
         # 2. Every continuation of those inputs, shortest first (little padding).
         rows = sorted(((g, i) for g, prefix in enumerate(block) for i in groups[prefix]),
