@@ -16,6 +16,7 @@ right padding reads a pad token).
 from __future__ import annotations
 
 import contextlib
+import inspect
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -206,6 +207,9 @@ def _extract_shared_prefix(model: torch.nn.Module, texts: Sequence[PieceIds],
     """
     from transformers.cache_utils import DynamicCache
 
+    # transformers 5 renamed past_key_values to cache (the old name warns); as the engine.
+    cache_kw = ("cache" if "cache" in inspect.signature(model.forward).parameters
+                else "past_key_values")
     groups: dict[tuple[int, ...], list[int]] = {}
     for i, text in enumerate(texts):
         groups.setdefault(text.input_ids, []).append(i)
@@ -226,8 +230,8 @@ def _extract_shared_prefix(model: torch.nn.Module, texts: Sequence[PieceIds],
         prefix_cache = DynamicCache()
         selector["w"] = None
         with contextlib.suppress(_StopForward):
-            model(input_ids=p_ids, attention_mask=p_mask, past_key_values=prefix_cache,
-                  use_cache=True)
+            model(input_ids=p_ids, attention_mask=p_mask, use_cache=True,
+                  **{cache_kw: prefix_cache})
         # DynamicLayer tensors [rows, kv heads, width, head dim], blocks 0..deepest
         layers: list[Any] = list(prefix_cache.layers[:deepest + 1])
         keys: list[torch.Tensor] = [layer.keys for layer in layers]
@@ -261,8 +265,8 @@ def _extract_shared_prefix(model: torch.nn.Module, texts: Sequence[PieceIds],
             selector["w"] = weights
             captured.clear()
             with contextlib.suppress(_StopForward):
-                model(input_ids=ids, attention_mask=mask, position_ids=pos,
-                      past_key_values=cache, use_cache=True)
+                model(input_ids=ids, attention_mask=mask, position_ids=pos, use_cache=True,
+                      **{cache_kw: cache})
             index = torch.tensor([i for _, i in chunk])
             for slot in range(n_slots):
                 for p_slot, position in enumerate(positions):
