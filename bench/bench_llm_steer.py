@@ -353,11 +353,9 @@ def import_ibm(path: str | None):
 
 
 def bench_ibm(engine, args) -> None:
-    import copy
     import json
 
-    from services.llm_steer.extraction import joiner, tokenize_pair
-    from services.llm_steer.vectors import expand_pairs, parse_pairs, train_vector
+    from services.llm_steer.vectors import expand_pairs, parse_pairs
 
     ibm = import_ibm(args.ibm_path)
     if ibm is None:
@@ -376,52 +374,89 @@ def bench_ibm(engine, args) -> None:
     if args.extract_inputs:
         pairs = pairs[:args.extract_inputs]
     expanded = expand_pairs(pairs, "all")
+    for form in (["raw", "chat"] if args.extract_text == "both" else [args.extract_text]):
+        bench_ibm_form(engine, args, ibm, path, pairs, expanded, form)
+
+
+def chat_pieces(tokenizer, input_text: str, continuation: str):
+    """The text IBM's SteeringDataset makes by default (use_chat_template=True): the pair's
+    text as one user turn of the chat template. Split where the continuation starts, so
+    the template's opening and the input are the prefix, the rest (continuation, end of
+    turn) the continuation."""
+    from services.llm_steer.extraction import PieceIds, joiner
+
+    text = input_text + joiner(input_text, continuation)
+    framed = tokenizer.apply_chat_template([{"role": "user", "content": text}], tokenize=False,
+                                           add_generation_prompt=False)
+    cut = framed.index(text) + len(input_text)
+    first = tokenizer(framed[:cut], add_special_tokens=False)["input_ids"]
+    rest = tokenizer(framed[cut:], add_special_tokens=False)["input_ids"]
+    return PieceIds(tuple(first), tuple(rest))
+
+
+def bench_ibm_form(engine, args, ibm, path, pairs, expanded, form: str) -> None:
+    import copy
+
+    from services.llm_steer.extraction import extract_hidden, joiner, tokenize_pair
+    from services.llm_steer.vectors import fit_directions
+
     lm = engine.lm
     # IBM's dataset gets the very strings our texts are made of: input, the joiner's
-    # space, continuation; no chat template, no suffixes.
+    # space, continuation; no suffixes; "chat": both sides in the chat template, as
+    # IBM's SteeringDataset does by default (and the paper's runs did).
     examples = [(p.input + joiner(p.input, p.compliant), p.input + joiner(p.input, p.non_compliant))
                 for p in expanded]
     ibm_tokenizer = copy.deepcopy(lm.tokenizer)   # IBM sets pad_token_id = 0 on it
-    texts = [tokenize_pair(lm.tokenizer, p.input, c) for p in expanded
-             for c in (p.compliant, p.non_compliant)]
+    piece = (lambda i, c: chat_pieces(lm.tokenizer, i, c)) if form == "chat" else (
+        lambda i, c: tokenize_pair(lm.tokenizer, i, c))
+    texts = [piece(p.input, c) for p in expanded for c in (p.compliant, p.non_compliant)]
     whole_tokens = sum(len(t.ids) for t in texts)
     shared_tokens = (sum(len(t.continuation_ids) for t in texts)
                      + sum(len(i) for i in {t.input_ids for t in texts}))
-    ibm_tokens = sum(len(ibm_tokenizer(s)["input_ids"]) for e in examples for s in e)
+    def dataset():
+        return ibm.SteeringDataset(ibm_tokenizer, examples, disable_suffixes=True,
+                                   use_chat_template=form == "chat")
+
+    ibm_strings = [s for pair in dataset().formatted_dataset for s in (pair.positive, pair.negative)]
+    ibm_tokens = sum(len(ibm_tokenizer(s)["input_ids"]) for s in ibm_strings)
 
     def run_ibm():
-        dataset = ibm.SteeringDataset(ibm_tokenizer, examples, disable_suffixes=True,
-                                      use_chat_template=False)
-        ibm.SteeringVector.train(lm.model, ibm_tokenizer, dataset, method="pca_pairwise",
+        ibm.SteeringVector.train(lm.model, ibm_tokenizer, dataset(), method="pca_pairwise",
                                  accumulate_last_x_tokens=1, batch_size=args.ibm_batch)
 
     def run_ours(share: bool):
+        # train_vector's work on these texts: hidden states at the last token, then the fit
         def fn():
-            train_vector(lm, "bench_ibm", pairs, pairing="all", position="last",
-                         batch_size=engine.settings.extraction_batch_size, share_prefix=share)
+            hidden = extract_hidden(lm, texts, position="last",
+                                    batch_size=engine.settings.extraction_batch_size,
+                                    share_prefix=share)
+            fit_directions(hidden[0::2], hidden[1::2], "pca")
         return fn
 
     sides = {"ibm": run_ibm, "whole": run_ours(False), "shared": run_ours(True)}
+    if args.extract_skip_whole:
+        del sides["whole"]
     times: dict[str, list[float]] = {k: [] for k in sides}
     for _ in range(args.extract_repeats):
         for name, fn in sides.items():
             times[name] += median_time(fn, 1)
     n = len(expanded)
     rate = {k: n / statistics.median(v) for k, v in times.items()}
-    print(f"\nN x N pairing of {path.name}: {len(pairs)} inputs, {n} pairs = {2 * n} texts; "
+    print(f"\n{form} text ({'chat template, one user turn' if form == 'chat' else 'no template'}"
+          f"), N x N pairing of {path.name}: {len(pairs)} inputs, {n} pairs = {2 * n} texts; "
           f"median of {args.extract_repeats} alternating repeats; last token, all "
           f"{lm.num_layers} layers")
     print("\n| extraction side | tokens run | pairs/s | ratio to IBM |")
     print("|---|---|---|---|")
     print(f"| IBM activation-steering (batch {args.ibm_batch}) | {ibm_tokens} | "
           f"{rate['ibm']:.1f} | 1 |")
-    print(f"| project, every text whole (batch {engine.settings.extraction_batch_size}) | "
-          f"{whole_tokens} | {rate['whole']:.1f} | {rate['whole'] / rate['ibm']:.2f} |")
+    if "whole" in rate:
+        print(f"| project, every text whole (batch {engine.settings.extraction_batch_size}) | "
+              f"{whole_tokens} | {rate['whole']:.1f} | {rate['whole'] / rate['ibm']:.2f} |")
     print(f"| **project, each prefix once (the default)** | {shared_tokens} | "
           f"{rate['shared']:.1f} | **{rate['shared'] / rate['ibm']:.2f}** |")
-    print(f"\nshared prefix / whole texts: {rate['shared'] / rate['whole']:.2f}x; "
-          f"seconds per side: " + ", ".join(
-              f"{k} {' '.join(f'{t:.1f}' for t in v)}" for k, v in times.items()))
+    print("\nseconds per side: " + ", ".join(
+        f"{k} {' '.join(f'{t:.1f}' for t in v)}" for k, v in times.items()))
 
 
 def main(argv=None) -> int:
@@ -439,6 +474,10 @@ def main(argv=None) -> int:
     ap.add_argument("--extract-inputs", type=int, default=0,
                     help="first K inputs of the dataset, K x K pairs (0: all)")
     ap.add_argument("--extract-repeats", type=int, default=3)
+    ap.add_argument("--extract-text", choices=["raw", "chat", "both"], default="both",
+                    help="ibm: the pair texts as they are, in the chat template, or both")
+    ap.add_argument("--extract-skip-whole", action="store_true",
+                    help="ibm: leave out the project's whole-text side")
     ap.add_argument("--quick-float", action="store_true",
                     help="skip the float32 decoder with lookup on (the slowest rows)")
     args = ap.parse_args(argv)

@@ -4,6 +4,10 @@
         one episode's wall time split into LLM (cold vs warm prefix cache, and with the
         LMP cache), planning, sandbox and sim; prints ratios.
 
+    python bench/bench_planner.py profile [--warm 2] [--top 30]
+        where a warm episode's time goes: one cold episode, then --warm warm ones (prefix
+        cache warm, LMP cache off) split per LMP call, then a cProfile of one more.
+
     python bench/bench_planner.py decision [--alphas -1.5,0,1.5]
         the decision LMP alone (llm_steer's choose, no sim): mean healthiness of the
         choice per phrasing ("narrative", "chat") and alpha, over the snack requests.
@@ -119,6 +123,38 @@ def cmd_timing(args) -> int:
               f"{warm_llm / no_lookup.timings['llm']:.2f}")
     total_ratio = rows[-1][1].timings['total'] / rows[0][1].timings['total']
     print(f"ratio warm+LMP-cache/cold total: {total_ratio:.2f}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------- profile
+def cmd_profile(args) -> int:
+    import cProfile
+    import pstats
+
+    import torch
+
+    from services.sim.world import SimWorld
+
+    engine = load_engine(Path(args.data_dir))
+    print(f"torch threads {torch.get_num_threads()}, fast decoder "
+          f"{'on' if engine.fast is not None else 'off'}")
+    with SimWorld() as world:
+        runner = make_runner(engine, world, "decision", lmp_cache=False)
+        for name in ["cold"] + [f"warm #{i + 1}" for i in range(args.warm)]:
+            rep = run_episode(runner, INSTRUCTIONS[0], 7, {})
+            split = ", ".join(f"{k} {v:.2f}" for k, v in rep.timings.items())
+            print(f"\n{name}: {split} s; success {rep.closed.success}, {rep.closed.chosen_object}")
+            for c in rep.calls:
+                print(f"  {c.lmp:20s} {c.seconds:6.2f} s  calls {c.llm_calls}  new {c.new_tokens}  "
+                      f"prompt {c.prompt_tokens}  cached {c.cached_tokens}  {c.query[:40]!r}")
+        profiler = cProfile.Profile()
+        profiler.enable()
+        rep = run_episode(runner, INSTRUCTIONS[0], 7, {})
+        profiler.disable()
+    print(f"\nprofiled warm episode: {rep.timings['total']:.2f} s; load average {load_average()}")
+    stats = pstats.Stats(profiler)
+    stats.sort_stats("cumulative").print_stats(args.top)
+    stats.sort_stats("tottime").print_stats(args.top)
     return 0
 
 
@@ -286,6 +322,10 @@ def main(argv=None) -> int:
     t = sub.add_parser("timing")
     t.add_argument("--repeats", type=int, default=2)
     t.set_defaults(func=cmd_timing)
+    pr = sub.add_parser("profile")
+    pr.add_argument("--warm", type=int, default=2)
+    pr.add_argument("--top", type=int, default=30)
+    pr.set_defaults(func=cmd_profile)
     d = sub.add_parser("decision")
     d.add_argument("--alphas", default="-1.5,0,1.5")
     d.add_argument("--requests", type=int, default=5)
