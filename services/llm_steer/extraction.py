@@ -199,11 +199,10 @@ def _extract_shared_prefix(model: torch.nn.Module, texts: Sequence[PieceIds],
     running "input + continuation" for every continuation recomputes the same prefix
     (the N x N pairing of the paper's junk-healthy set is 24.2k tokens run whole, 11.6k
     this way: 27 inputs once, then 1,458 continuations). A continuation row gets its own
-    input's cached
-    keys/values (gathered per row, so rows of different inputs share a batch), the
-    attention mask of that input (right padding inside the prefix block stays masked),
-    and the positions that follow its input's real length: the same arithmetic as the
-    full pass, up to float rounding of the batched matmuls.
+    input's cached keys/values (gathered per row, so rows of different inputs share a
+    batch), the attention mask of that input (right padding inside the prefix block
+    stays masked), and the positions that follow its input's real length: the same
+    arithmetic as the full pass, up to float rounding of the batched matmuls.
     """
     from transformers.cache_utils import DynamicCache
 
