@@ -28,6 +28,8 @@ Sections (all by default):
   Sides, once each per repeat in turn: IBM's ``SteeringVector.train`` (``pca_pairwise``,
   its default batch 32), the project's extraction running every text whole (the path
   before issue 15) and with each input's prefix computed once (the default).
+  ``--extract-text``: the texts as they are (``raw``, how the project trains), as one
+  user turn of the chat template (``chat``, IBM's ``SteeringDataset`` default), or both.
 """
 from __future__ import annotations
 
