@@ -1,7 +1,7 @@
 """llm_steer benchmarks on the default model; prints ratios and Markdown tables.
 
     nice -n 10 .venv/bin/python bench/bench_llm_steer.py [--repeats 5]
-        [--sections decode,equivalence,cache,extract]
+        [--sections decode,equivalence,cache,extract,ibm] [--ibm-path DIR]
 
 Sections (all by default):
 
@@ -19,6 +19,17 @@ Sections (all by default):
   with the prefix cache (a ~2.7k-token few-shot prefix; generate 24 tokens, choose over 4
   options; target warm/cold <= 0.2).
 - ``extract``: contrastive pairs per second when training a vector.
+- ``ibm``: vector extraction against IBM's activation-steering library (optional: import
+  it from the environment or from ``--ibm-path``, a folder holding its
+  ``activation_steering`` package, e.g. an unpacked checkout; it needs scikit-learn; the
+  section is skipped with a message when it is absent) on identical text and model: the
+  paper's N x N pairing of ``--extract-dataset`` (the paper's junk-healthy set), its first
+  ``--extract-inputs`` inputs (0: all), hidden states at the last token of every layer.
+  Sides, once each per repeat in turn: IBM's ``SteeringVector.train`` (``pca_pairwise``,
+  its default batch 32), the project's extraction running every text whole (the path
+  before issue 15) and with each input's prefix computed once (the default).
+  ``--extract-text``: the texts as they are (``raw``, how the project trains), as one
+  user turn of the chat template (``chat``, IBM's ``SteeringDataset`` default), or both.
 """
 from __future__ import annotations
 
@@ -52,7 +63,9 @@ ITEMS = ["apple", "mug", "sponge", "bowl", "granola", "pasta", "block", "lid", "
          "tray", "towel"]
 #: The decoding prompt (free text, where steering shows).
 DECODE_PROMPT = "For a snack after the gym, I usually grab"
-SECTIONS = ("decode", "equivalence", "cache", "extract")
+SECTIONS = ("decode", "equivalence", "cache", "extract", "ibm")
+#: The paper's junk-healthy contrastive set (not part of the project; see --extract-dataset).
+PAPER_DATASET = Path("/work/shared/datasets/steerposer/junk-healthy.json")
 
 
 def lmp_prefix(n_examples: int = 36) -> str:
@@ -323,6 +336,131 @@ def bench_extract(engine, args) -> None:
           f"{len(pairs) / statistics.median(times):.1f} | |")
 
 
+def import_ibm(path: str | None):
+    """IBM's activation_steering package, from the environment or ``path``; None if absent."""
+    try:
+        import activation_steering
+        return activation_steering
+    except ImportError:
+        pass
+    if path:
+        sys.path.insert(0, str(Path(path).resolve()))
+        try:
+            import activation_steering
+            return activation_steering
+        except ImportError as e:
+            print(f"\n(ibm: cannot import activation_steering from {path}: {e})")
+            return None
+    return None
+
+
+def bench_ibm(engine, args) -> None:
+    import json
+
+    from services.llm_steer.vectors import expand_pairs, parse_pairs
+
+    ibm = import_ibm(args.ibm_path)
+    if ibm is None:
+        print("\n(ibm: skipped: IBM's activation_steering is not importable; pass --ibm-path "
+              "with a folder that holds its activation_steering package, and install "
+              "scikit-learn)")
+        return
+    from activation_steering.config import GlobalConfig
+    GlobalConfig.set_verbose(False)     # its console logging, on by default
+
+    path = Path(args.extract_dataset)
+    if not path.is_file():
+        print(f"\n(ibm: skipped: no dataset at {path}; pass --extract-dataset)")
+        return
+    pairs = parse_pairs(json.loads(path.read_text()), str(path))
+    if args.extract_inputs:
+        pairs = pairs[:args.extract_inputs]
+    expanded = expand_pairs(pairs, "all")
+    for form in (["raw", "chat"] if args.extract_text == "both" else [args.extract_text]):
+        bench_ibm_form(engine, args, ibm, path, pairs, expanded, form)
+
+
+def chat_pieces(tokenizer, input_text: str, continuation: str):
+    """The text IBM's SteeringDataset makes by default (use_chat_template=True): the pair's
+    text as one user turn of the chat template. Split where the continuation starts, so
+    the template's opening and the input are the prefix, the rest (continuation, end of
+    turn) the continuation."""
+    from services.llm_steer.extraction import PieceIds, joiner
+
+    text = input_text + joiner(input_text, continuation)
+    framed = tokenizer.apply_chat_template([{"role": "user", "content": text}], tokenize=False,
+                                           add_generation_prompt=False)
+    cut = framed.index(text) + len(input_text)
+    first = tokenizer(framed[:cut], add_special_tokens=False)["input_ids"]
+    rest = tokenizer(framed[cut:], add_special_tokens=False)["input_ids"]
+    return PieceIds(tuple(first), tuple(rest))
+
+
+def bench_ibm_form(engine, args, ibm, path, pairs, expanded, form: str) -> None:
+    import copy
+
+    from services.llm_steer.extraction import extract_hidden, joiner, tokenize_pair
+    from services.llm_steer.vectors import fit_directions
+
+    lm = engine.lm
+    # IBM's dataset gets the very strings our texts are made of: input, the joiner's
+    # space, continuation; no suffixes; "chat": both sides in the chat template, as
+    # IBM's SteeringDataset does by default (and the paper's runs did).
+    examples = [(p.input + joiner(p.input, p.compliant), p.input + joiner(p.input, p.non_compliant))
+                for p in expanded]
+    ibm_tokenizer = copy.deepcopy(lm.tokenizer)   # IBM sets pad_token_id = 0 on it
+    piece = (lambda i, c: chat_pieces(lm.tokenizer, i, c)) if form == "chat" else (
+        lambda i, c: tokenize_pair(lm.tokenizer, i, c))
+    texts = [piece(p.input, c) for p in expanded for c in (p.compliant, p.non_compliant)]
+    whole_tokens = sum(len(t.ids) for t in texts)
+    shared_tokens = (sum(len(t.continuation_ids) for t in texts)
+                     + sum(len(i) for i in {t.input_ids for t in texts}))
+    def dataset():
+        return ibm.SteeringDataset(ibm_tokenizer, examples, disable_suffixes=True,
+                                   use_chat_template=form == "chat")
+
+    ibm_strings = [s for pair in dataset().formatted_dataset for s in (pair.positive, pair.negative)]
+    ibm_tokens = sum(len(ibm_tokenizer(s)["input_ids"]) for s in ibm_strings)
+
+    def run_ibm():
+        ibm.SteeringVector.train(lm.model, ibm_tokenizer, dataset(), method="pca_pairwise",
+                                 accumulate_last_x_tokens=1, batch_size=args.ibm_batch)
+
+    def run_ours(share: bool):
+        # train_vector's work on these texts: hidden states at the last token, then the fit
+        def fn():
+            hidden = extract_hidden(lm, texts, position="last",
+                                    batch_size=engine.settings.extraction_batch_size,
+                                    share_prefix=share)
+            fit_directions(hidden[0::2], hidden[1::2], "pca")
+        return fn
+
+    sides = {"ibm": run_ibm, "whole": run_ours(False), "shared": run_ours(True)}
+    if args.extract_skip_whole:
+        del sides["whole"]
+    times: dict[str, list[float]] = {k: [] for k in sides}
+    for _ in range(args.extract_repeats):
+        for name, fn in sides.items():
+            times[name] += median_time(fn, 1)
+    n = len(expanded)
+    rate = {k: n / statistics.median(v) for k, v in times.items()}
+    print(f"\n{form} text ({'chat template, one user turn' if form == 'chat' else 'no template'}"
+          f"), N x N pairing of {path.name}: {len(pairs)} inputs, {n} pairs = {2 * n} texts; "
+          f"median of {args.extract_repeats} alternating repeats; last token, all "
+          f"{lm.num_layers} layers")
+    print("\n| extraction side | tokens run | pairs/s | ratio to IBM |")
+    print("|---|---|---|---|")
+    print(f"| IBM activation-steering (batch {args.ibm_batch}) | {ibm_tokens} | "
+          f"{rate['ibm']:.1f} | 1 |")
+    if "whole" in rate:
+        print(f"| project, every text whole (batch {engine.settings.extraction_batch_size}) | "
+              f"{whole_tokens} | {rate['whole']:.1f} | {rate['whole'] / rate['ibm']:.2f} |")
+    print(f"| **project, each prefix once (the default)** | {shared_tokens} | "
+          f"{rate['shared']:.1f} | **{rate['shared'] / rate['ibm']:.2f}** |")
+    print("\nseconds per side: " + ", ".join(
+        f"{k} {' '.join(f'{t:.1f}' for t in v)}" for k, v in times.items()))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=5)
@@ -331,6 +469,17 @@ def main(argv=None) -> int:
     ap.add_argument("--alpha", type=float, default=1.5)
     ap.add_argument("--equiv-tokens", type=int, default=48)
     ap.add_argument("--sections", default=",".join(SECTIONS))
+    ap.add_argument("--ibm-path", default=os.environ.get("STEERPOSER_BENCH_IBM_PATH"),
+                    help="folder holding IBM's activation_steering package (ibm section)")
+    ap.add_argument("--ibm-batch", type=int, default=32, help="IBM's batch size (its default)")
+    ap.add_argument("--extract-dataset", default=str(PAPER_DATASET))
+    ap.add_argument("--extract-inputs", type=int, default=0,
+                    help="first K inputs of the dataset, K x K pairs (0: all)")
+    ap.add_argument("--extract-repeats", type=int, default=3)
+    ap.add_argument("--extract-text", choices=["raw", "chat", "both"], default="both",
+                    help="ibm: the pair texts as they are, in the chat template, or both")
+    ap.add_argument("--extract-skip-whole", action="store_true",
+                    help="ibm: leave out the project's whole-text side")
     ap.add_argument("--quick-float", action="store_true",
                     help="skip the float32 decoder with lookup on (the slowest rows)")
     args = ap.parse_args(argv)
@@ -350,7 +499,7 @@ def main(argv=None) -> int:
     for name in sections:
         t0 = time.perf_counter()
         {"decode": bench_decode, "equivalence": bench_equivalence, "cache": bench_cache,
-         "extract": bench_extract}[name](engine, args)
+         "extract": bench_extract, "ibm": bench_ibm}[name](engine, args)
         print(f"\n({name}: {time.perf_counter() - t0:.0f} s)")
     return 0
 
