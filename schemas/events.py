@@ -159,6 +159,10 @@ class OutcomeRecorded(EventBase):
     sim_seconds: float = Field(default=0.0, ge=0)
     #: Why the trajectory was not completed: "unreachable", "collision" or "timeout".
     failure: str | None = Field(default=None, max_length=64)
+    #: The object the gripper let go of during the trajectory, and the receptacle it came
+    #: to rest in (None: none, or nothing was let go). Events before put-into tasks: None.
+    released_object: str | None = Field(default=None, max_length=128)
+    placed_in: str | None = Field(default=None, max_length=128)
 
 
 class EpisodeClosed(EventBase):
@@ -190,6 +194,12 @@ class EpisodeClosed(EventBase):
     attributes: list[str] = Field(default_factory=list, max_length=64)
     #: The decision's probability per object, as it was steered.
     decision: dict[str, float] = Field(default_factory=dict)
+    #: What the request asked: "grasp" (bring an object; ``chosen_object`` is it) or
+    #: "put_into" (put ``grasped_object`` into a receptacle; ``chosen_object`` is the
+    #: receptacle the decision chose, ``objects`` the receptacles). None in older events.
+    task_kind: Literal["grasp", "put_into"] | None = None
+    #: The receptacle the object came to rest in at the end (put_into), or None.
+    placed_in: str | None = Field(default=None, max_length=128)
 
 
 # --------------------------------------------------------------------------------

@@ -54,3 +54,33 @@ def top_down_grasp(obs: ObjectObservation, *, table_top: float = 0.0,
         Waypoint(position=(x, y, z + lift), orientation=orientation, gripper_open=False,
                  speed=descend_speed),
     ]
+
+
+#: How far above a receptacle's rim the bottom of a carried object is let go (m).
+DROP_CLEARANCE = 0.04
+
+
+def release_height(receptacle: ObjectObservation, held: ObjectObservation,
+                   table_top: float = 0.0, clearance: float = DROP_CLEARANCE) -> float:
+    """The grasp point's height at which an object held by :func:`top_down_grasp` hangs
+    ``clearance`` above the receptacle's rim: the rim, plus how far the object reached
+    below its grasp point when it stood on the table, plus the clearance."""
+    below = grasp_point(held, table_top)[2] - table_top
+    return receptacle.aabb_max[2] + below + clearance
+
+
+def place_into(receptacle: ObjectObservation, held: ObjectObservation, *,
+               table_top: float = 0.0, clearance: float = DROP_CLEARANCE,
+               speed: float | None = None, yaw: float | None = None) -> list[Waypoint]:
+    """Waypoints after :func:`top_down_grasp` of ``held``: carry it above the middle of
+    ``receptacle`` (``held`` as detected before the grasp), let go, and rise clear."""
+    x = 0.5 * (receptacle.aabb_min[0] + receptacle.aabb_max[0])
+    y = 0.5 * (receptacle.aabb_min[1] + receptacle.aabb_max[1])
+    z = release_height(receptacle, held, table_top, clearance)
+    orientation = top_down_orientation((held.grasp_yaw or 0.0) if yaw is None else yaw)
+    return [
+        Waypoint(position=(x, y, z), orientation=orientation, gripper_open=False, speed=speed),
+        Waypoint(position=(x, y, z), orientation=orientation, gripper_open=True),
+        Waypoint(position=(x, y, z + 0.08), orientation=orientation, gripper_open=True,
+                 speed=speed),
+    ]

@@ -8,6 +8,8 @@ that explains a user's rated episodes (docs/architecture.md, "Learning alpha").
 """
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field, model_validator
 
 from schemas.events import ALPHA_LIMIT, ConceptName, StrictModel
@@ -23,6 +25,11 @@ class DecisionCurveRequest(StrictModel):
     alphas: list[float] = Field(min_length=1, max_length=64)
     #: other concepts' alphas, held fixed along the curve
     base_alpha: dict[ConceptName, float] = Field(default_factory=dict)
+    #: the episode's task (EpisodeClosed.task_kind): "put_into" asks which receptacle
+    #: ``movable`` goes into. None: the planner uses what it knows of the episode
+    #: (it ran it), else "grasp".
+    task_kind: Literal["grasp", "put_into"] | None = None
+    movable: str | None = Field(default=None, max_length=128)
 
     @model_validator(mode="after")
     def _in_range(self) -> DecisionCurveRequest:

@@ -88,6 +88,49 @@ class SceneObject(StrictModel):
     mass: float
     #: Free-form attributes from the scene file (healthiness, sharpness, material ...).
     attributes: dict[str, float | int | bool | str] = Field(default_factory=dict)
+    #: An open box things can be dropped into (fixed to the table, not graspable).
+    receptacle: bool = False
+    #: Fixed to the table (mass 0 in the physics): receptacles, furniture.
+    fixed: bool = False
+
+
+TaskKind = Literal["grasp", "put_into"]
+
+
+class SceneTask(StrictModel):
+    """What a request in a scene is about, from its scene file (``"task"``).
+
+    - ``grasp``: bring the user one object; the decision chooses among the graspable
+      objects whose ``requires`` attribute (a boolean, e.g. ``can_open``) is true.
+    - ``put_into``: put ``movable`` into one of the scene's receptacles; the decision
+      chooses the receptacle.
+
+    ``concept`` is the attribute (0..1) every option carries: the concept the choice is
+    about, and the only one a user's alpha steers here.
+    """
+
+    kind: TaskKind = "grasp"
+    concept: str = Field(pattern=r"^[a-z][a-z0-9_]{0,63}$")
+    requires: str | None = Field(default=None, pattern=r"^[a-z][a-z0-9_]{0,63}$")
+    movable: str | None = Field(default=None, pattern=OBJECT_NAME_PATTERN)
+    #: A request that fits the scene (``steerposer sim scenes`` shows it).
+    example: str = Field(default="", max_length=200)
+
+
+def task_options(task: SceneTask | None, objects: list[SceneObject]) -> list[str]:
+    """The names the decision chooses among, in ``objects``' order.
+
+    No task: every object (the snacks scene). ``grasp``: the objects that can be picked
+    up (not fixed, not receptacles) and, with ``requires``, only those whose attribute of
+    that name is true: a spoon that cannot open the parcel is not an option, however safe.
+    ``put_into``: the receptacles.
+    """
+    if task is None:
+        return [o.name for o in objects]
+    if task.kind == "put_into":
+        return [o.name for o in objects if o.receptacle]
+    return [o.name for o in objects if not (o.receptacle or o.fixed)
+            and (task.requires is None or o.attributes.get(task.requires) is True)]
 
 
 class TableInfo(StrictModel):
@@ -120,6 +163,8 @@ class ResetReply(StrictModel):
     table: TableInfo
     robot_base: Vec3
     gripper_max_opening: float
+    #: The scene file's task (what a request here is about), or None: grasp any object.
+    task: SceneTask | None = None
 
 
 class ObserveRequest(StrictModel):
@@ -206,6 +251,10 @@ class ExecuteReply(StrictModel):
     ee_path: list[Vec3] = Field(default_factory=list)
     #: The OutcomeRecorded event the service published for this execution.
     outcome_event_id: str | None = None
+    #: The object the gripper let go of during this trajectory (after the objects came to
+    #: rest), and the receptacle it lies in: None when it lies elsewhere.
+    released_object: str | None = None
+    placed_in: str | None = None
 
 
 class CloseEpisodeRequest(StrictModel):

@@ -101,17 +101,20 @@ class DecisionScorer:
     calls: int = 0
 
     def raw_scores(self, request: str, objects: list[str], steerings: list[Steering],
-                   all_orders: bool = False) -> list[dict[str, float]]:
+                   all_orders: bool = False, template: str | None = None
+                   ) -> list[dict[str, float]]:
         """Per steering: each object's whole-name log-probability, averaged over orders
-        (the scoring's rotations, or every rotation with ``all_orders``)."""
-        head, tail = split_template(self.template, request)
+        (the scoring's rotations, or every rotation with ``all_orders``). Names are
+        scored as spoken ("recycling bin", not "recycling_bin")."""
+        head, tail = split_template(template or self.template, request)
         orders = rotations(objects, self.scoring.debias_order,
                            None if all_orders else self.scoring.rotations)
-        rows = [ChooseRow(prompt=tail.format(objects=", ".join(order)),
-                          options=[" " + o for o in order], steering=steering)
+        rows = [ChooseRow(prompt=tail.format(objects=", ".join(map(spoken, order))),
+                          options=[" " + spoken(o) for o in order], steering=steering)
                 for steering in steerings for order in orders]
         reply = self.llm.choose_batch(ChooseBatchRequest(rows=rows, prefix=head))
         self.calls += 1
+        by_spoken = {" " + spoken(o): o for o in objects}
         out = []
         for s in range(len(steerings)):
             total = dict.fromkeys(objects, 0.0)
@@ -119,42 +122,45 @@ class DecisionScorer:
                 for score in reply.results[s * len(orders) + r].scores:
                     value = (score.logprob_sum if self.scoring.per_name == "sum"
                              else score.mean_logprob)
-                    total[score.option.strip()] += value / len(orders)
+                    total[by_spoken[score.option]] += value / len(orders)
             out.append(total)
         return out
 
-    def baseline(self, objects: list[str]) -> dict[str, float]:
+    def baseline(self, objects: list[str], template: str | None = None) -> dict[str, float]:
         """Each object's mean unsteered score after the content-free requests. A prior of
-        the names, not of their order: computed once per set of objects (over the
-        rotations of its sorted order) and kept."""
-        key = tuple(sorted(objects))
+        the names, not of their order: computed once per prompt and set of objects (over
+        the rotations of its sorted order) and kept."""
+        key = (template or "", *sorted(objects))
         if key not in self._baselines:
-            per_request = [self.raw_scores(q, list(key), [Steering()], all_orders=True)[0]
+            per_request = [self.raw_scores(q, sorted(objects), [Steering()], all_orders=True,
+                                           template=template)[0]
                            for q in self.scoring.content_free]
             self._baselines[key] = {o: sum(b[o] for b in per_request) / len(per_request)
                                     for o in objects}
         return self._baselines[key]
 
-    def scores(self, request: str, objects: list[str],
-               steerings: list[Steering]) -> list[dict[str, float]]:
+    def scores(self, request: str, objects: list[str], steerings: list[Steering],
+               template: str | None = None) -> list[dict[str, float]]:
         contrast = self.scoring.contrast
         raw = self.raw_scores(request, objects,
-                              list(steerings) + ([Steering()] if contrast else []))
+                              list(steerings) + ([Steering()] if contrast else []),
+                              template=template)
         unsteered = raw.pop() if contrast else dict.fromkeys(objects, 0.0)
         lam = self.scoring.calibration
-        base = self.baseline(objects) if lam else dict.fromkeys(objects, 0.0)
+        base = self.baseline(objects, template) if lam else dict.fromkeys(objects, 0.0)
         return [{o: s[o] - contrast * unsteered[o] - lam * base[o] for o in objects}
                 for s in raw]
 
-    def decide(self, request: str, objects: list[str], steering: Steering
-               ) -> tuple[str, dict[str, float]]:
+    def decide(self, request: str, objects: list[str], steering: Steering,
+               template: str | None = None) -> tuple[str, dict[str, float]]:
         """(chosen object, probability per object)."""
-        scores = self.scores(request, objects, [steering])[0]
+        scores = self.scores(request, objects, [steering], template)[0]
         # ties go to the first object in the scene's (seed-dependent) order
         return max(objects, key=lambda o: scores[o]), softmax(scores)
 
     def curve(self, request: str, objects: list[str], concept: str, alphas: list[float],
-              base: Steering | None = None) -> list[dict[str, float]]:
+              base: Steering | None = None, template: str | None = None
+              ) -> list[dict[str, float]]:
         """Probability per object at each alpha of ``concept`` (other concepts as in
         ``base``): what the decision would give this request in this scene."""
         base = base or Steering()
@@ -164,4 +170,10 @@ class DecisionScorer:
             if a:
                 alpha[concept] = a
             steerings.append(Steering(alpha=alpha, layers=base.layers))
-        return [softmax(s) for s in self.scores(request, objects, steerings)]
+        return [softmax(s) for s in self.scores(request, objects, steerings, template)]
+
+
+def spoken(name: str) -> str:
+    """A name as the prompt says it: ``recycling_bin`` -> "recycling bin" (a language
+    model knows the words, not the identifier)."""
+    return name.replace("_", " ")

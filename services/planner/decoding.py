@@ -99,7 +99,8 @@ class ConstrainedDecoder:
     def decode(self, *, prefix: str, prompt: str, policy: CheckPolicy, objects: list[str],
                steering: Steering, object_slots: bool = False, skeleton: list[str] | None = None,
                decision_lines: bool = False, slot_objects: list[str] | None = None,
-               literal_objects: list[str] | None = None) -> Decoded:
+               literal_objects: list[str] | None = None,
+               slot_sequence: list[str] | None = None) -> Decoded:
         """Generate a program after ``prefix + prompt``; return only lines that pass.
 
         ``skeleton`` holds how each line of the most similar example begins: when the
@@ -112,7 +113,9 @@ class ConstrainedDecoder:
         the program's own decision line once it has one): given a decision, the planner
         acts on it. ``literal_objects`` narrows the objects a string literal may name
         (default: all of ``objects``): a value-map helper asked about "the chocolate" may
-        detect the chocolate, not the pasta beside it.
+        detect the chocolate, not the pasta beside it. ``slot_sequence`` fixes the object
+        of the first, second, ... object slot (a put-into: the movable, then the
+        receptacle); slots after it fall back to ``slot_objects``.
         """
         limits = self.limits
         out = Decoded(code="")
@@ -228,6 +231,10 @@ class ConstrainedDecoder:
                 continue
             choices = (slot_objects if kind in ("slot", "task") and slot_objects
                        else literal_objects)
+            if kind in ("slot", "task") and slot_sequence:
+                filled = sum(1 for x in lines if _COMPOSER_TASK.search(x))
+                if filled < len(slot_sequence):
+                    choices = [slot_sequence[filled]]
             choice = self._choose_object(out, prefix, prompt + program() + head, choices, steering)
             out.slot_choices.append(choice)
             if kind in ("repair", "task"):

@@ -37,6 +37,13 @@ from schemas.sim import ExecuteReply, ObserveReply, ResetReply
 from services.planner.lmps import DECISION_LMP, LmpCall, LmpRuntime
 from services.planner.path_planning import PlannerWeights, PlanningError, plan, to_world_waypoints
 from services.planner.sandbox import Sandbox, SandboxLimits, SandboxResult
+from services.planner.tasks import (
+    PUT_INTO,
+    DecisionContexts,
+    TaskPlan,
+    judge_put_into,
+    resolve_task,
+)
 from services.planner.value_maps import GRID, Workspace
 
 SOURCE = "planner"
@@ -135,6 +142,8 @@ class EpisodeRunner:
         #: Set when the planner stops: the running episode ends at its next step (model
         #: call, execute) as ``interrupted``; episodes run afterwards close at once.
         self.stopping = threading.Event()
+        #: what each recent episode's decision was about, for its decision curve
+        self.decision_contexts = DecisionContexts()
 
     def check_stopping(self) -> None:
         if self.stopping.is_set():
@@ -177,6 +186,9 @@ class EpisodeRunner:
         objects: list[str] = []
         listed: list[str] = []  # a failed reset still closes the episode
         attributes: list[str] = []
+        plan_of_task: TaskPlan | None = None
+        task_kind: str | None = None
+        options: list[str] | None = None
         decision_probs: dict[str, float] = {}
         if record.recorder:
             record.recorder.log_alpha(alpha)
@@ -190,7 +202,12 @@ class EpisodeRunner:
             objects = [o.name for o in reset.objects]
             listed = list(reset.listed) if sorted(reset.listed) == sorted(objects) else objects
             scene_name = reset.scene
-            attributes = scene_attributes(reset)
+            # what the request asks in this scene, checked before anything moves
+            plan_of_task = resolve_task(task.instruction, reset, listed)
+            task_kind = plan_of_task.kind
+            options = plan_of_task.options
+            attributes = ([plan_of_task.concept] if plan_of_task.concept
+                          else scene_attributes(reset))
             if task.alpha_override is None and attributes:
                 # A learned alpha steers where its concept decides something: a user's
                 # safety alpha has no say over which snack is healthy.
@@ -201,18 +218,26 @@ class EpisodeRunner:
 
             decision = None
             self.check_stopping()
-            if self.options.steering_mode == "decision":
-                call = self.runtime.decide(task.instruction, listed,
-                                           self.steering_for(DECISION_LMP, alpha))
+            if plan_of_task.receptacle is not None:   # the request named it: nothing to decide
+                decision = chosen = plan_of_task.receptacle
+                options = [chosen]
+            elif self.options.steering_mode == "decision" or task_kind == PUT_INTO:
+                call = self.runtime.decide(task.instruction, options,
+                                           self.steering_for(DECISION_LMP, alpha),
+                                           movable=plan_of_task.movable)
                 call.ran = True
                 record.add_call(call)
                 decision = chosen = call.code
                 decision_probs = dict(call.probabilities)
+                self.decision_contexts.remember(task.instruction, options, task_kind,
+                                                plan_of_task.movable)
 
             host = _Host(self, task, alpha, state, record)
             self.check_stopping()
-            planner_call = self.runtime.code("planner", task.instruction, objects,
-                                             self.steering_for("planner", alpha), decision)
+            planner_call = self.runtime.code(
+                "planner", task.instruction, objects, self.steering_for("planner", alpha),
+                decision, slot_sequence=([plan_of_task.movable, decision]
+                                         if task_kind == PUT_INTO and decision else None))
             record.add_call(planner_call)
             if chosen is None and planner_call.slot_choices:
                 chosen = planner_call.slot_choices[0]
@@ -231,15 +256,23 @@ class EpisodeRunner:
 
         executions = record.executions
         last = executions[-1] if executions else None
-        grasped = last.holding if last else None
-        lifted = bool(last and any(x.lifted and x.grasped_object == grasped for x in executions))
-        success = bool(result and result.ok and grasped is not None and lifted)
+        placed_in = None
+        if task_kind == PUT_INTO and plan_of_task is not None:
+            grasped, placed_in, success, verdict = judge_put_into(plan_of_task, chosen,
+                                                                  executions)
+        else:
+            grasped = last.holding if last else None
+            lifted = bool(last and any(x.lifted and x.grasped_object == grasped
+                                       for x in executions))
+            success = bool(grasped is not None and lifted)
+            verdict = (None if success else ("no_grasp" if grasped is None else "not_lifted",
+                                             "the code ran but nothing was grasped and lifted"))
+        success = bool(result and result.ok and success)
         if result and result.ok and not executions:
             failure_mode, reason = "no_execution", "the code never called execute()"
-        elif result and result.ok and not success:
-            failure_mode = "no_grasp" if grasped is None else "not_lifted"
-            reason = reason or (last.reason if last and last.reason else
-                                "the code ran but nothing was grasped and lifted")
+        elif result and result.ok and not success and verdict is not None:
+            failure_mode = verdict[0]
+            reason = reason or (last.reason if last and last.reason else verdict[1])
         if self.stopping.is_set() and not success:
             # whatever the step that was cut short said (a cancelled model call, code
             # whose execute() was refused), the cause is the stop
@@ -258,8 +291,9 @@ class EpisodeRunner:
             success=success, alpha=dict(alpha), failure_mode=failure_mode,
             reason=(reason or None) and reason[:4000], seconds=time.perf_counter() - started,
             recording=recording, recordings=[r for r in (recording, sim_recording) if r],
-            scene=scene_name, objects=listed, attributes=attributes,
-            decision={o: round(p, 6) for o, p in decision_probs.items()})
+            scene=scene_name, objects=options if options is not None else listed,
+            attributes=attributes, decision={o: round(p, 6) for o, p in decision_probs.items()},
+            task_kind=task_kind, placed_in=placed_in)
         self.publish(closed)
         record.timings["total"] = closed.seconds
         return EpisodeReport(closed=closed, calls=record.calls, executions=record.executions,
@@ -283,7 +317,7 @@ def _bad_input(task: TaskRequested, error: Exception) -> bool:
     """The task's own scene or alpha override was refused (by the sim or llm_steer), not
     a failure of the robot: `steerposer ask` exits 2 for it."""
     code = getattr(error, "code", None)
-    return bool((code == "invalid_scene" and task.scene)
+    return bool(code == "bad_task" or (code == "invalid_scene" and task.scene)
                 or (code in ("unknown_concept", "alpha_out_of_range")
                     and task.alpha_override is not None))
 

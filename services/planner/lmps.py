@@ -31,7 +31,7 @@ from pathlib import Path
 
 from schemas.llm import ChooseRequest, Steering
 from services.planner.code_check import CheckPolicy
-from services.planner.decision import DEFAULT_SCORING, DecisionScorer, DecisionScoring
+from services.planner.decision import DEFAULT_SCORING, DecisionScorer, DecisionScoring, spoken
 from services.planner.decoding import ConstrainedDecoder, Decoded, DecoderLimits
 from services.planner.llm_client import LanguageModel
 from services.planner.value_maps import MAP_KINDS
@@ -254,7 +254,10 @@ class LmpRuntime:
         self._cache: dict[tuple, LmpCall] = {}
 
     def code(self, lmp: str, query: str, objects: list[str], steering: Steering,
-             decision: str | None = None) -> LmpCall:
+             decision: str | None = None, slot_sequence: list[str] | None = None) -> LmpCall:
+        """One code LMP's program. ``slot_sequence`` (the planner of a put-into task: the
+        movable, then the receptacle) fixes the object of each ``composer("... the
+        <object>")`` slot in turn, as a decision fixes the one object of a grasp."""
         if lmp not in CODE_LMPS:
             raise ValueError(f"unknown code LMP {lmp!r}; expected one of {CODE_LMPS}")
         _, prompt_id = load_prompt(lmp)
@@ -264,7 +267,8 @@ class LmpRuntime:
         prefix = ordered_prefix(lmp, query) if ordered else load_prompt(lmp)[0]
         # Greedy decoding is a function of (prompt, steering): the same call gives the same
         # code, so a repeat is answered from the cache (VoxPoser caches LMP calls too).
-        key = (lmp, prefix, query, tuple(objects), decision, steering.model_dump_json())
+        key = (lmp, prefix, query, tuple(objects), decision, tuple(slot_sequence or ()),
+               steering.model_dump_json())
         cacheable = self.lmp_cache
         if cacheable and key in self._cache:
             hit = self._cache[key]
@@ -279,6 +283,7 @@ class LmpRuntime:
             skeleton=example_skeleton(prefix, query, objects),
             decision_lines=(lmp == "planner" and decision is None),
             slot_objects=[decision] if decision in objects else None,
+            slot_sequence=[o for o in slot_sequence or () if o in objects] or None,
             literal_objects=(_named_objects(query, objects) if lmp in MAP_LMPS else None))
         call = LmpCall(lmp=lmp, prompt_id=prompt_id, query=query, code=decoded.code,
                        steering=dict(steering.alpha), layers=list(steering.layers or []),
@@ -290,7 +295,16 @@ class LmpRuntime:
             self._cache[key] = call
         return call
 
-    def decide(self, instruction: str, objects: list[str], steering: Steering) -> LmpCall:
+    def decision_template(self, movable: str | None = None) -> tuple[str, str]:
+        """(template, prompt id) of the narrative decision: "brought the user the ..."
+        for a grasp, "dropped it into the ..." when ``movable`` goes into a receptacle."""
+        if movable is None:
+            return self.decision_scorer.template, load_prompt("decision")[1]
+        text, prompt_id = load_prompt("decision_put")
+        return text.rstrip("\n").replace("{movable}", spoken(movable)), prompt_id
+
+    def decide(self, instruction: str, objects: list[str], steering: Steering,
+               movable: str | None = None) -> LmpCall:
         """The decision LMP: which scene object serves this request (steered ``choose``).
 
         Two phrasings (``decision_style``): "narrative" (default) completes a sentence
@@ -299,13 +313,18 @@ class LmpRuntime:
         vector (docs/planner.md): the narrative phrasing moved with alpha in the right
         direction, the chat phrasing hardly moved — the vector was trained on narrative
         food sentences, and steering works best in the context it was trained in.
+
+        ``movable`` given: which receptacle it goes into (``prompts/decision_put.txt``,
+        narrative only).
         """
         lmp = "decision" if self.decision_style == "narrative" else "decision_chat"
         template, prompt_id = load_prompt(lmp)
         started = time.perf_counter()
-        if self.decision_style == "narrative":
-            best, probabilities = self.decision_scorer.decide(instruction.strip(),
-                                                              list(objects), steering)
+        if self.decision_style == "narrative" or movable is not None:
+            template, prompt_id = self.decision_template(movable)
+            best, probabilities = self.decision_scorer.decide(
+                instruction.strip(), list(objects), steering,
+                template if movable is not None else None)
             return LmpCall(lmp=DECISION_LMP, prompt_id=prompt_id, query=instruction, code=best,
                            steering=dict(steering.alpha), layers=list(steering.layers or []),
                            prompt_tokens=0, new_tokens=0,

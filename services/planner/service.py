@@ -39,7 +39,7 @@ from services.planner.alpha_book import AlphaBook
 from services.planner.decision import DecisionScoring
 from services.planner.episode import STOPPING_REASON, EpisodeOptions, EpisodeRunner
 from services.planner.llm_client import BusLanguageModel
-from services.planner.lmps import LmpRuntime, load_prompt
+from services.planner.lmps import LmpRuntime
 from services.planner.recording import recorder_factory
 from services.planner.sandbox import SandboxLimits
 from services.planner.settings import PlannerSettings
@@ -164,11 +164,15 @@ class PlannerService:
         """What the decision LMP gives this request in this scene at each alpha."""
         started = time.perf_counter()
         layers = list(self.settings.layers) or None
+        # a put-into episode's decision chose a receptacle, with its own prompt
+        movable = self.runner.decision_contexts.movable_for(
+            req.instruction, list(req.objects), req.task_kind, req.movable)
+        template, prompt_id = self.runtime.decision_template(movable)
         curve = self.runtime.decision_scorer.curve(
             req.instruction.strip(), list(req.objects), req.concept, list(req.alphas),
-            Steering(alpha=dict(req.base_alpha), layers=layers))
+            Steering(alpha=dict(req.base_alpha), layers=layers), template)
         return DecisionCurveReply(alphas=list(req.alphas), probabilities=curve,
-                                  prompt_id=load_prompt("decision")[1],
+                                  prompt_id=prompt_id,
                                   seconds=time.perf_counter() - started)
 
     # ------------------------------------------------------------------ episodes

@@ -32,7 +32,7 @@ import numpy as np
 from pydantic import Field, ValidationError, model_validator
 
 from schemas.events import StrictModel, describe_validation_error
-from schemas.sim import OBJECT_NAME_PATTERN, RESERVED_NAMES, SceneObject
+from schemas.sim import OBJECT_NAME_PATTERN, RESERVED_NAMES, SceneObject, SceneTask, task_options
 
 SCENES_DIR = Path(__file__).resolve().parent / "scenes"
 DEFAULT_SCENE = "snacks"
@@ -40,6 +40,8 @@ DEFAULT_SCENE = "snacks"
 #: The Panda's fingers open to 2 x 4 cm; a top-down grasp needs one horizontal extent
 #: below this (with a few millimetres to spare).
 GRIPPER_MAX_OPENING = 0.08
+#: Wall and floor thickness of a receptacle (an open box built of five slabs).
+RECEPTACLE_WALL = 0.008
 
 
 class SceneError(ValueError):
@@ -55,6 +57,14 @@ class ObjectSpec(StrictModel):
     #: Sliding friction of the object's surface (PyBullet ``lateralFriction``).
     friction: float = Field(default=1.0, gt=0, le=5.0)
     attributes: dict[str, float | int | bool | str] = Field(default_factory=dict)
+    #: An open box (``shape`` "box", ``size`` its outside) that objects can be dropped
+    #: into; always fixed to the table.
+    receptacle: bool = False
+    #: Fixed to the table: the physics gives it no mass, the robot cannot move it.
+    fixed: bool = False
+    #: A pinned pose (x, y, yaw) instead of one sampled from the seed: receptacles stand
+    #: where the scene puts them; the other objects are placed around them.
+    at: tuple[float, float, float] | None = None
 
     @model_validator(mode="after")
     def _size_fits_shape(self) -> ObjectSpec:
@@ -71,8 +81,18 @@ class ObjectSpec(StrictModel):
             raise ValueError(f"{self.name}: colour components are RGBA in [0, 1]")
         if self.name in RESERVED_NAMES:
             raise ValueError(f"{self.name!r} is reserved for the sim itself")
+        if self.receptacle:
+            if self.shape != "box":
+                raise ValueError(f"{self.name}: a receptacle is an open box (shape 'box')")
+            if min(sx, sy) < 4 * RECEPTACLE_WALL or sz < 2 * RECEPTACLE_WALL:
+                raise ValueError(f"{self.name}: a receptacle needs room inside its walls")
+        if self.at is not None and not all(math.isfinite(v) for v in self.at):
+            raise ValueError(f"{self.name}: 'at' is a finite (x, y, yaw)")
         return self
 
+    @property
+    def is_fixed(self) -> bool:
+        return self.fixed or self.receptacle
     @property
     def footprint_radius(self) -> float:
         """Radius of the circle holding the object's footprint at any yaw."""
@@ -80,7 +100,8 @@ class ObjectSpec(StrictModel):
 
     def describe(self) -> SceneObject:
         return SceneObject(name=self.name, shape=self.shape, size=self.size,
-                           colour=self.colour, mass=self.mass, attributes=dict(self.attributes))
+                           colour=self.colour, mass=self.mass, attributes=dict(self.attributes),
+                           receptacle=self.receptacle, fixed=self.is_fixed)
 
 
 class PlacementSpec(StrictModel):
@@ -105,6 +126,9 @@ class SceneSpec(StrictModel):
     description: str = ""
     placement: PlacementSpec = Field(default_factory=PlacementSpec)
     objects: list[ObjectSpec] = Field(min_length=1, max_length=32)
+    #: What a request here is about (schemas.sim.SceneTask); None: grasp any object, the
+    #: concepts being whatever numeric attributes the objects carry.
+    task: SceneTask | None = None
 
     @model_validator(mode="after")
     def _names_are_unique(self) -> SceneSpec:
@@ -112,6 +136,8 @@ class SceneSpec(StrictModel):
         dupes = sorted({n for n in names if names.count(n) > 1})
         if dupes:
             raise ValueError(f"object names must be unique; repeated: {dupes}")
+        if self.task is not None:
+            check_task(self.task, self.objects)
         return self
 
     def object(self, name: str) -> ObjectSpec:
@@ -119,6 +145,45 @@ class SceneSpec(StrictModel):
             if spec.name == name:
                 return spec
         raise KeyError(name)
+
+
+def check_task(task: SceneTask, objects: list[ObjectSpec]) -> None:
+    """Raise ValueError unless every option of ``task``'s decision carries its concept as
+    a number in 0..1 (and a put-into task has its movable and receptacles)."""
+    by_name = {o.name: o for o in objects}
+    if task.kind == "put_into":
+        if task.movable is None:
+            raise ValueError("task: a put_into task names its 'movable' (the object to put)")
+        movable = by_name.get(task.movable)
+        if movable is None:
+            raise ValueError(f"task.movable {task.movable!r} is not an object of the scene "
+                             f"(objects: {', '.join(by_name)})")
+        if movable.is_fixed:
+            raise ValueError(f"task.movable {task.movable!r} is fixed: it cannot be moved")
+    elif task.movable is not None:
+        raise ValueError("task.movable belongs to put_into tasks only")
+    if task.requires is not None:
+        if task.kind != "grasp":
+            raise ValueError("task.requires belongs to grasp tasks only")
+        missing = [o.name for o in objects if not o.is_fixed
+                   and not isinstance(o.attributes.get(task.requires), bool)]
+        if missing:
+            raise ValueError(f"task.requires {task.requires!r}: objects {missing} do not say "
+                             f"whether they can do the job (attribute {task.requires!r}: "
+                             "true or false on every graspable object)")
+    options = task_options(task, [o.describe() for o in objects])
+    if not options:
+        what = ("receptacles" if task.kind == "put_into" else
+                f"graspable objects with {task.requires} true" if task.requires
+                else "graspable objects")
+        raise ValueError(f"task: the scene has no {what} to choose among")
+    for name in options:
+        value = by_name[name].attributes.get(task.concept)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"object {name!r} has no {task.concept!r} attribute; every option "
+                             f"of the task's decision needs one (a number 0..1)")
+        if not 0.0 <= float(value) <= 1.0:
+            raise ValueError(f"object {name!r}: {task.concept} is {value}, outside 0..1")
 
 
 SCENE_NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_\-]{0,63}$")
@@ -181,8 +246,12 @@ def sample_placements(scene: SceneSpec, seed: int, max_tries: int = 2000) -> lis
     """
     rng = np.random.default_rng(seed)
     region = scene.placement
-    order = sorted(range(len(scene.objects)), key=lambda i: -scene.objects[i].footprint_radius)
     placed: dict[int, Placement] = {}
+    for index, spec in enumerate(scene.objects):
+        if spec.at is not None:   # pinned (receptacles): the others go around them
+            placed[index] = Placement(name=spec.name, x=spec.at[0], y=spec.at[1], yaw=spec.at[2])
+    order = sorted((i for i in range(len(scene.objects)) if i not in placed),
+                   key=lambda i: -scene.objects[i].footprint_radius)
     for index in order:
         spec = scene.objects[index]
         for _ in range(max_tries):

@@ -103,7 +103,8 @@ class SimService:
             source=SERVICE, episode_id=request.episode_id, user_id=request.user_id,
             completed=reply.completed, grasped_object=reply.grasped_object,
             lifted=reply.lifted, reason=reply.reason, failure=reply.failure,
-            sim_seconds=reply.sim_seconds)
+            sim_seconds=reply.sim_seconds, released_object=reply.released_object,
+            placed_in=reply.placed_in)
         self.bus.publish(event)
         reply.outcome_event_id = event.event_id
         log.info("episode %s: completed=%s grasped=%s lifted=%s %s", request.episode_id,

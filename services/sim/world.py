@@ -46,6 +46,7 @@ from services.sim.robot import (
 )
 from services.sim.scene import (
     GRIPPER_MAX_OPENING,
+    RECEPTACLE_WALL,
     ObjectSpec,
     SceneSpec,
     listing_order,
@@ -86,6 +87,10 @@ LIFT_HEIGHT = 0.03
 HAND_FORCE_LIMIT = 20.0
 FINGER_TABLE_FORCE_LIMIT = 40.0
 PATH_POINTS_ON_WIRE = 200
+#: After the gripper lets go of an object, the world runs on until it is at rest (slower
+#: than this, m/s) or this much simulated time has passed, before saying where it lies.
+REST_SPEED = 0.01
+REST_SECONDS = 2.0
 
 
 class SimError(Exception):
@@ -148,6 +153,8 @@ class _Execution:
     recorder: Any = None
     grasped: str | None = None
     lifted: bool = False
+    #: the object the gripper let go of (it was held when an opening began)
+    released: str | None = None
     path: list[tuple[float, float, float]] = field(default_factory=list)
 
 
@@ -251,6 +258,8 @@ class SimWorld:
     def _create_object(self, spec: ObjectSpec, x: float, y: float, yaw: float) -> int:
         c = self.client
         sx, sy, sz = spec.size
+        if spec.receptacle:
+            return self._create_receptacle(spec, x, y, yaw)
         if spec.shape == "box":
             col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[sx / 2, sy / 2, sz / 2],
                                           physicsClientId=c)
@@ -271,12 +280,57 @@ class SimWorld:
             vis = pb.createVisualShape(pb.GEOM_CAPSULE, radius=sx / 2, length=sz - sx,
                                        rgbaColor=spec.colour, physicsClientId=c)
         orn = pb.getQuaternionFromEuler([0, 0, yaw])
-        body = pb.createMultiBody(spec.mass, col, vis, [x, y, sz / 2], orn, physicsClientId=c)
+        mass = 0.0 if spec.is_fixed else spec.mass   # mass 0: PyBullet keeps it in place
+        body = pb.createMultiBody(mass, col, vis, [x, y, sz / 2], orn, physicsClientId=c)
         # Round things roll away on the slightest touch without some rolling resistance.
         rolling = 0.002 if spec.shape in ("sphere", "cylinder", "capsule") else 0.0
         pb.changeDynamics(body, -1, lateralFriction=spec.friction, spinningFriction=0.002,
                           rollingFriction=rolling, physicsClientId=c)
         return body
+
+    def _create_receptacle(self, spec: ObjectSpec, x: float, y: float, yaw: float) -> int:
+        """An open box fixed to the table: a floor and four walls, one body (so the
+        cameras' segmentation names it as one object), its origin at the box's centre."""
+        c = self.client
+        slabs = receptacle_slabs(spec)
+        kw = {"shapeTypes": [pb.GEOM_BOX] * len(slabs),
+              "halfExtents": [list(h) for _, h in slabs],
+              "physicsClientId": c}
+        positions = [list(p) for p, _ in slabs]
+        col = pb.createCollisionShapeArray(collisionFramePositions=positions, **kw)
+        vis = pb.createVisualShapeArray(visualFramePositions=positions,
+                                        rgbaColors=[list(spec.colour)] * len(slabs), **kw)
+        orn = pb.getQuaternionFromEuler([0, 0, yaw])
+        body = pb.createMultiBody(0.0, col, vis, [x, y, spec.size[2] / 2], orn, physicsClientId=c)
+        pb.changeDynamics(body, -1, lateralFriction=spec.friction, physicsClientId=c)
+        return body
+
+    def receptacle_holding(self, name: str) -> str | None:
+        """The receptacle whose inside holds ``name``'s centre (below its rim), or None."""
+        pos = self.object_pose(name)[0]
+        for other, placed in self.objects.items():
+            spec = placed.spec
+            if not spec.receptacle or other == name:
+                continue
+            centre, orn = self.object_pose(other)
+            rot = np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
+            local = rot.T @ (pos - centre)   # in the receptacle's frame (origin: its centre)
+            inner = np.array(spec.size) / 2 - RECEPTACLE_WALL
+            if abs(local[0]) <= inner[0] and abs(local[1]) <= inner[1] \
+                    and -spec.size[2] / 2 <= local[2] <= spec.size[2] / 2:
+                return other
+        return None
+
+    def _settle(self, name: str) -> None:
+        """Run the world until ``name`` is at rest (or ``REST_SECONDS`` passed)."""
+        body = self._object(name).body
+        still = 0
+        for _ in range(int(REST_SECONDS / (CONTROL_EVERY * self.dt))):
+            self._step(CONTROL_EVERY)
+            speed = float(np.linalg.norm(pb.getBaseVelocity(body, physicsClientId=self.client)[0]))
+            still = still + 1 if speed < REST_SPEED else 0
+            if still >= 6:   # 0.1 s at rest
+                return
 
     def describe(self) -> ResetReply:
         scene = self._require_scene()
@@ -285,7 +339,7 @@ class SimWorld:
             objects=[o.describe() for o in scene.objects], listed=list(self.order),
             workspace=self.workspace,
             table=self.table_info(), robot_base=self._arm.base_position,
-            gripper_max_opening=GRIPPER_MAX_OPENING)
+            gripper_max_opening=GRIPPER_MAX_OPENING, task=scene.task)
 
     def table_info(self) -> TableInfo:
         cx, cy = TABLE_CENTRE_XY
@@ -484,8 +538,11 @@ class SimWorld:
                 break
             commanded = (target.position, target.orientation)
             if target.gripper_open != self._arm.gripper_open:
+                letting_go = self.held_object() if target.gripper_open else None
                 self._arm.command_gripper(target.gripper_open)
                 failure, reason = self._actuate_gripper(run, i)
+                if letting_go is not None and self.held_object() is None:
+                    run.released = letting_go
                 if failure is not None:
                     break
             reached += 1
@@ -494,13 +551,19 @@ class SimWorld:
             self._arm.command_arm(self._arm.joint_positions())
             self._step(CONTROL_EVERY * 5)
 
+        placed_in = None
+        if run.released is not None:
+            # where a dropped object ends up is known once it has stopped falling
+            self._settle(run.released)
+            placed_in = self.receptacle_holding(run.released)
         holding = self.held_object()
         reply = ExecuteReply(
             episode_id=episode, completed=failure is None, grasped_object=run.grasped,
             lifted=run.lifted, holding=holding, failure=failure, reason=reason,
             waypoints_reached=reached, sim_seconds=round(self.sim_time - run.start_time, 4),
             wall_seconds=round(time.perf_counter() - wall_start, 4),
-            ee_path=_thin(run.path, PATH_POINTS_ON_WIRE))
+            ee_path=_thin(run.path, PATH_POINTS_ON_WIRE), released_object=run.released,
+            placed_in=placed_in)
         if run.recorder is not None:
             run.recorder.log_execution(self, run.path, reply)
         return reply
@@ -641,6 +704,17 @@ class SimWorld:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def receptacle_slabs(spec: ObjectSpec) -> list[tuple[tuple[float, float, float],
+                                                     tuple[float, float, float]]]:
+    """(centre, half extents) of a receptacle's floor and four walls, in its own frame
+    (origin at the box's centre): what the physics, the cameras and the recording show."""
+    hx, hy, hz = (v / 2 for v in spec.size)
+    w = RECEPTACLE_WALL / 2
+    return [((0.0, 0.0, -hz + w), (hx, hy, w)),
+            ((hx - w, 0.0, 0.0), (w, hy, hz)), ((-hx + w, 0.0, 0.0), (w, hy, hz)),
+            ((0.0, hy - w, 0.0), (hx - 2 * w, w, hz)), ((0.0, -hy + w, 0.0), (hx - 2 * w, w, hz))]
 
 
 def _vec(values) -> tuple[float, float, float]:

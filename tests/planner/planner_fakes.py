@@ -30,7 +30,18 @@ def oracle_code(prompt: str, request) -> str:
         obj = decision[0] if decision else _target(query, prompt)
         if "composer(" not in tail:
             return f'composer("pick up the {obj}")\n# done'
+        if re.search(r"\b(into|away)\b", query) and "drop it" not in tail:
+            # a put-into: after the pick-up slot, the drop (its slot the decoder fills)
+            return f'")\ncomposer("drop it into the {obj}")\n# done'
         return '")\n# done'      # after the decoder chose the object slot
+    if header.startswith("# Composer") and query.startswith("drop it into"):
+        obj = _target(query, prompt)
+        return (f"movable = parse_query_obj('gripper')\n"
+                f"affordance_map = get_affordance_map('a point 20cm above the {obj}')\n"
+                f"gripper_map = get_gripper_map('closed everywhere')\n"
+                f"execute(movable, affordance_map=affordance_map, gripper_map=gripper_map)\n"
+                f"gripper_map = get_gripper_map('open everywhere')\n"
+                f"execute(movable, affordance_map=affordance_map, gripper_map=gripper_map)\n# done")
     if header.startswith("# Composer"):
         obj = _target(query, prompt)
         return (f"movable = parse_query_obj('gripper')\n"
@@ -42,13 +53,16 @@ def oracle_code(prompt: str, request) -> str:
                 f"execute(movable, affordance_map=affordance_map, gripper_map=gripper_map)\n# done")
     obj = _target(query, prompt)
     if header.startswith("# get_affordance_map"):
-        z = "min(z + cm2index(15, 'z'), 99)" if "above" in query else "z"
+        height = re.search(r"(\d+)cm above", query)
+        z = f"min(z + cm2index({height.group(1)}, 'z'), 99)" if height else "z"
         return (f"{obj} = detect('{obj}')\naffordance_map = get_empty_affordance_map()\n"
                 f"x, y, z = {obj}.position\naffordance_map[x, y, {z}] = 1\nret_val = affordance_map\n# done")
     if header.startswith("# get_gripper_map"):
         if "closed everywhere" in query:
             return ("gripper_map = get_empty_gripper_map()\ngripper_map[:, :, :] = 0\n"
                     "ret_val = gripper_map\n# done")
+        if query == "open everywhere":
+            return "gripper_map = get_empty_gripper_map()\nret_val = gripper_map\n# done"
         return (f"{obj} = detect('{obj}')\ngripper_map = get_empty_gripper_map()\n"
                 f"set_voxel_by_radius(gripper_map, {obj}.position, 1, 0)\n"
                 f"ret_val = gripper_map\n# done")

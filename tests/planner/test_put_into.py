@@ -1,0 +1,129 @@
+"""Tasks beyond "grab one object": which task a request asks for in a scene (safety,
+eco), put-into episodes through the sandbox on the real sim, and bad requests refused
+before anything moves.
+
+The episodes use the oracle coder (tests/planner/planner_fakes.py: the code a good model
+writes) and the real PyBullet world in process; the real model's put-into code is
+measured in docs/steering.md, not here (it takes minutes).
+"""
+from __future__ import annotations
+
+import pytest
+
+from schemas.events import TaskRequested
+from schemas.sim import ResetReply, TableInfo, WorkspaceGrid
+from services.planner.episode import EpisodeRunner
+from services.planner.lmps import LmpRuntime
+from services.planner.tasks import GRASP, PUT_INTO, TaskError, resolve_task
+from services.sim.scene import load_scene
+from tests.planner.planner_fakes import oracle_model
+
+BINS = ["recycling_bin", "trash_bin", "compost_bin"]
+
+
+def reset_of(scene_name: str, listed: list[str] | None = None) -> ResetReply:
+    """A ResetReply as the sim gives it, built from the scene file (no physics)."""
+    scene = load_scene(scene_name)
+    names = [o.name for o in scene.objects]
+    return ResetReply(scene=scene.name, seed=0, objects=[o.describe() for o in scene.objects],
+                      listed=listed or names,
+                      workspace=WorkspaceGrid(bounds_min=(0.1, -0.5, 0.0), bounds_max=(0.9, 0.5, 0.6)),
+                      table=TableInfo(top_z=0.0, footprint_min=(0, 0), footprint_max=(1, 1)),
+                      robot_base=(0, 0, 0), gripper_max_opening=0.08, task=scene.task)
+
+
+def test_eco_request_is_a_put_into_choosing_among_the_bins_in_listed_order():
+    listed = ["compost_bin", "bottle", "trash_bin", "recycling_bin"]
+    plan = resolve_task("throw this bottle away", reset_of("eco", listed), listed)
+    assert (plan.kind, plan.movable, plan.concept) == (PUT_INTO, "bottle", "eco")
+    assert plan.options == ["compost_bin", "trash_bin", "recycling_bin"]
+    assert plan.receptacle is None
+
+
+def test_a_request_that_names_the_receptacle_needs_no_decision():
+    plan = resolve_task("Put the bottle into the trash bin.", reset_of("eco"), [])
+    assert (plan.kind, plan.movable, plan.receptacle) == (PUT_INTO, "bottle", "trash_bin")
+
+
+def test_safety_options_are_the_tools_that_can_open_the_parcel():
+    plan = resolve_task("hand me something to open this parcel", reset_of("safety"), [])
+    assert plan.kind == GRASP and plan.concept == "safety"
+    # the spoon cannot open it and the parcel is fixed: neither is an option
+    assert plan.options == ["kitchen_knife", "scissors", "letter_opener"]
+
+
+def test_snacks_keep_every_object_as_an_option():
+    plan = resolve_task("grab me a snack", reset_of("snacks"), [])
+    assert plan.kind == GRASP and plan.concept is None
+    assert sorted(plan.options) == ["apple", "chocolate", "granola", "pasta"]
+
+
+@pytest.mark.parametrize("scene, request_text, words", [
+    ("eco", "put the bottle into the blue bin", ["'blue bin'", "recycling_bin", "compost_bin"]),
+    ("eco", "put the bottle in the bottle", ["not a receptacle"]),
+    ("snacks", "put the apple into the bowl", ["'bowl'", "no receptacles"]),
+    ("eco", "put the recycling bin into the trash bin", ["no object the robot can move"]),
+])
+def test_a_receptacle_the_scene_lacks_is_a_clear_error(scene, request_text, words):
+    with pytest.raises(TaskError) as err:
+        resolve_task(request_text, reset_of(scene), [])
+    assert all(w in str(err.value) for w in words), str(err.value)
+
+
+# --------------------------------------------------------------------------------------
+# episodes on the real sim (in process)
+# --------------------------------------------------------------------------------------
+class CountingWorld:
+    """The real SimWorld, counting the trajectories it is sent."""
+
+    def __init__(self, world):
+        self.world, self.executed = world, 0
+
+    def reset(self, **kw):
+        return self.world.reset(**kw)
+
+    def observe(self, *a, **kw):
+        return self.world.observe(*a, **kw)
+
+    def execute(self, *a, **kw):
+        self.executed += 1
+        return self.world.execute(*a, **kw)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    from services.sim.settings import SimSettings
+    from services.sim.world import SimWorld
+    with SimWorld(SimSettings(record=False)) as world:
+        yield world
+
+
+def run_episode(sim, instruction: str, scene: str, prefer: str, seed: int = 4):
+    world = CountingWorld(sim)
+    published = []
+    runner = EpisodeRunner(LmpRuntime(oracle_model(prefer=prefer)), world, published.append)
+    report = runner.run(TaskRequested(source="test", user_id="u", instruction=instruction,
+                                      scene=scene, scene_seed=seed), {"eco": 1.0})
+    return report.closed, world, runner
+
+
+def test_put_into_episode_drops_the_bottle_into_the_chosen_bin(sim):
+    # "recycling bin" as spoken: the decision scores spoken names, not identifiers
+    closed, world, runner = run_episode(sim, "throw this bottle away", "eco",
+                                        prefer="recycling bin")
+    assert closed.success, (closed.failure_mode, closed.reason)
+    assert (closed.task_kind, closed.chosen_object, closed.grasped_object, closed.placed_in) \
+        == ("put_into", "recycling_bin", "bottle", "recycling_bin")
+    assert sorted(closed.objects) == sorted(BINS) and closed.attributes == ["eco"]
+    assert set(closed.decision) == set(BINS)
+    assert world.executed >= 3      # grasp, carry, let go
+    # the curve the calibrator asks for later uses the same put-into prompt
+    assert runner.decision_contexts.movable_for("throw this bottle away", closed.objects) == "bottle"
+
+
+def test_a_bad_receptacle_closes_the_episode_before_any_motion(sim):
+    closed, world, _ = run_episode(sim, "put the bottle into the blue bin", "eco",
+                                   prefer="recycling bin")
+    assert closed.failure_mode == "bad_request" and not closed.success
+    assert "blue bin" in closed.reason and "recycling_bin" in closed.reason
+    assert world.executed == 0
