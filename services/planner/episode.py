@@ -237,7 +237,7 @@ class EpisodeRunner:
             planner_call = self.runtime.code(
                 "planner", task.instruction, objects, self.steering_for("planner", alpha),
                 decision, slot_sequence=([plan_of_task.movable, decision]
-                                         if task_kind == PUT_INTO and decision else None))
+                                         if plan_of_task.movable and decision else None))
             record.add_call(planner_call)
             if chosen is None and planner_call.slot_choices:
                 chosen = planner_call.slot_choices[0]

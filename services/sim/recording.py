@@ -28,6 +28,7 @@ import numpy as np  # noqa: E402
 import pybullet as pb  # noqa: E402
 import rerun as rr  # noqa: E402
 
+from services.sim.scene import receptacle_slabs  # noqa: E402
 from spine.recordings import APPLICATION_ID  # noqa: E402
 
 SERVICE = "sim"
@@ -80,8 +81,12 @@ class EpisodeRecording:
         for obj in world.scene.objects:
             s.log(f"world/objects/{obj.name}", _shape(obj), static=True)
         lines = [f"scene {world.scene.name!r}, seed {world.seed}"]
-        lines += [f"- {o.name}: {o.shape} {o.size}, {o.mass} kg, {o.attributes}"
+        lines += [f"- {o.name}: {'receptacle, ' if o.receptacle else ''}"
+                  f"{'fixed, ' if o.is_fixed else ''}{o.shape} {o.size}, {o.mass} kg, "
+                  f"{o.attributes}"
                   for o in map(world.scene.object, world.object_names())]  # as listed
+        if world.scene.task is not None:
+            lines.append(f"task: {world.scene.task.model_dump(exclude_none=True)}")
         s.log("scene", rr.TextDocument("\n".join(lines)), static=True)
         self._log_poses(world)
         self._log_robot(world)
@@ -144,10 +149,19 @@ class EpisodeRecording:
         self._log_poses(world)
         self._log_robot(world)
         verdict = "completed" if reply.completed else f"not completed ({reply.failure})"
+        released = (f" released={reply.released_object} placed_in={reply.placed_in}"
+                    if reply.released_object else "")
         self.stream.log("outcome", rr.TextLog(
             f"{verdict}; grasped={reply.grasped_object} lifted={reply.lifted} "
-            f"holding={reply.holding}; {reply.reason or ''}",
+            f"holding={reply.holding}{released}; {reply.reason or ''}",
             level="INFO" if reply.completed else "WARN"))
+        if reply.released_object:
+            # where the let-go object came to rest, and in which receptacle (or none)
+            pos = world.object_pose(reply.released_object)[0]
+            where = reply.placed_in or "no receptacle"
+            self.stream.log("world/outcome/placed", rr.Points3D(
+                [pos], radii=0.012, labels=[f"{reply.released_object} -> {where}"],
+                colors=[[40, 200, 80] if reply.placed_in else [230, 60, 60]]))
         self.flush()
 
     def _send_ticks(self) -> None:
@@ -251,6 +265,11 @@ def _shape(obj):
     """The object's shape in its own frame (poses are logged as transforms)."""
     sx, sy, sz = obj.size
     colour = [_rgb255(obj.colour)]
+    if obj.receptacle:   # an open box: its floor and walls, as the physics has them
+        slabs = receptacle_slabs(obj)
+        return rr.Boxes3D(centers=[c for c, _ in slabs], half_sizes=[h for _, h in slabs],
+                          colors=colour * len(slabs), fill_mode="solid",
+                          labels=[obj.name] + [""] * (len(slabs) - 1))
     if obj.shape == "box":
         return rr.Boxes3D(half_sizes=[[sx / 2, sy / 2, sz / 2]], colors=colour, labels=[obj.name],
                           fill_mode="solid")

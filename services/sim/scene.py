@@ -230,6 +230,17 @@ def load_scene(name_or_path: str | Path | None = None,
         raise SceneError(f"scene file {path}: {describe_validation_error(e)}") from None
 
 
+def receptacle_slabs(spec: ObjectSpec) -> list[tuple[tuple[float, float, float],
+                                                     tuple[float, float, float]]]:
+    """(centre, half extents) of a receptacle's floor and four walls, in its own frame
+    (origin at the box's centre): what the physics, the cameras and the recording show."""
+    hx, hy, hz = (v / 2 for v in spec.size)
+    w = RECEPTACLE_WALL / 2
+    return [((0.0, 0.0, -hz + w), (hx, hy, w)),
+            ((hx - w, 0.0, 0.0), (w, hy, hz)), ((-hx + w, 0.0, 0.0), (w, hy, hz)),
+            ((0.0, hy - w, 0.0), (hx - 2 * w, w, hz)), ((0.0, -hy + w, 0.0), (hx - 2 * w, w, hz))]
+
+
 class Placement(StrictModel):
     name: str
     x: float

@@ -51,6 +51,7 @@ from services.sim.scene import (
     SceneSpec,
     listing_order,
     load_scene,
+    receptacle_slabs,
     sample_placements,
 )
 from services.sim.settings import SimSettings
@@ -704,17 +705,6 @@ class SimWorld:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def receptacle_slabs(spec: ObjectSpec) -> list[tuple[tuple[float, float, float],
-                                                     tuple[float, float, float]]]:
-    """(centre, half extents) of a receptacle's floor and four walls, in its own frame
-    (origin at the box's centre): what the physics, the cameras and the recording show."""
-    hx, hy, hz = (v / 2 for v in spec.size)
-    w = RECEPTACLE_WALL / 2
-    return [((0.0, 0.0, -hz + w), (hx, hy, w)),
-            ((hx - w, 0.0, 0.0), (w, hy, hz)), ((-hx + w, 0.0, 0.0), (w, hy, hz)),
-            ((0.0, hy - w, 0.0), (hx - 2 * w, w, hz)), ((0.0, -hy + w, 0.0), (hx - 2 * w, w, hz))]
 
 
 def _vec(values) -> tuple[float, float, float]:
