@@ -204,6 +204,8 @@ class ObjectObservation(StrictModel):
     #: seen extent: close a top-down gripper along this direction. None for round shapes
     #: and the table.
     grasp_yaw: float | None = None
+    #: An open box things can be dropped into (the scene file's ``receptacle``).
+    receptacle: bool = False
 
 
 class GripperState(StrictModel):

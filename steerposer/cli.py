@@ -276,10 +276,13 @@ def what(ev) -> str:
         return f"to {ev.target_object or '?'}, {len(ev.waypoints)} waypoints"
     if t == "outcome_recorded":
         done = "completed" if ev.completed else f"failed ({ev.failure or ev.reason or '?'})"
-        return f"{done}; grasped {ev.grasped_object or 'nothing'}"
+        placed = (f", let go of {ev.released_object} into {ev.placed_in or 'no receptacle'}"
+                  if ev.released_object else "")
+        return f"{done}; grasped {ev.grasped_object or 'nothing'}{placed}"
     if t == "episode_closed":
         verdict = "success" if ev.success else f"failure ({ev.failure_mode})"
-        return (f"chose {ev.chosen_object or '-'}, grasped {ev.grasped_object or '-'}: "
+        placed = f", placed in {ev.placed_in or '-'}" if ev.task_kind == "put_into" else ""
+        return (f"chose {ev.chosen_object or '-'}, grasped {ev.grasped_object or '-'}{placed}: "
                 f"{verdict}; alpha {_alphas(ev.alpha) or 'none'}")
     if t == "rating_submitted":
         score = (("like" if ev.score > 0 else "dislike") if ev.scale == "binary"

@@ -26,6 +26,10 @@ GRASP, PUT_INTO = "grasp", "put_into"
 #: "put/place/drop/throw/toss X into/in/inside Y": the request names where X goes.
 _PUT = re.compile(r"\b(?:put|place|drop|throw|toss)\s+(?P<movable>.+?)\s+"
                   r"(?:into|inside|in)\s+(?P<target>.+?)\s*[.!?]*\s*$", re.IGNORECASE)
+#: "throw X away", "get rid of X", "dispose of X", "bin X": X goes into a receptacle.
+_DISPOSE = re.compile(r"\b(?:throw\s+(?P<a>.+?)\s+(?:away|out)|get\s+rid\s+of\s+(?P<b>.+?)"
+                      r"|dispose\s+of\s+(?P<c>.+?)|bin\s+(?P<d>.+?))\s*(?:[,.!?]|$)",
+                      re.IGNORECASE)
 _ARTICLES = re.compile(r"^(?:the|a|an|this|that|my|your)\s+", re.IGNORECASE)
 
 
@@ -142,12 +146,29 @@ class DecisionContexts:
     def movable_for(self, instruction: str, options: list[str], kind: str | None = None,
                     movable: str | None = None) -> str | None:
         """The movable of a put-into decision (None: a grasp). An explicit ``kind`` (the
-        curve request's) wins over what was remembered."""
+        curve request's) wins over what was remembered, and that over what the request
+        says ("throw this bottle away": the bottle; a reference curve, asked for before
+        any episode ran, has only the request)."""
         if kind == GRASP:
             return None
         if kind == PUT_INTO and movable:
             return movable
         known = self._known.get(self._key(instruction, options))
-        if known is not None and known[0] == PUT_INTO:
-            return movable or known[1]
+        if known is not None:
+            return (movable or known[1]) if known[0] == PUT_INTO else None
+        return movable or disposed_object(instruction)
+
+
+def disposed_object(instruction: str) -> str | None:
+    """What a request asks to throw away, as a name ("throw this bottle away": bottle),
+    or None when it asks no such thing."""
+    found = _DISPOSE.search(instruction) or _PUT.search(instruction)
+    if found is None:
         return None
+    phrase = next((g for g in found.groups() if g), "") if found.re is _DISPOSE \
+        else found.group("movable")
+    words = _ARTICLES.sub("", phrase.strip().lower()).strip()
+    if words in ("it", "this", "that", "them", "these", "those") \
+            or not re.fullmatch(r"[a-z][a-z0-9 _]{0,63}", words):
+        return None
+    return words.replace(" ", "_")

@@ -466,7 +466,8 @@ class SimWorld:
         return ObjectObservation(
             name=name, position=_vec(position), aabb_min=_vec(lo), aabb_max=_vec(hi),
             points=[tuple(p) for p in wire.tolist()], n_points=int(len(points)),
-            occupancy=[tuple(v) for v in voxels.astype(int).tolist()], grasp_yaw=yaw)
+            occupancy=[tuple(v) for v in voxels.astype(int).tolist()], grasp_yaw=yaw,
+            receptacle=name in self.objects and self.objects[name].spec.receptacle)
 
     def gripper_state(self) -> GripperState:
         pos, orn = self._arm.ee_pose()

@@ -88,14 +88,17 @@ def cmd_ask(args: argparse.Namespace) -> int:
            "success": event.success, "alpha": event.alpha, "chosen_object": event.chosen_object,
            "failure_mode": event.failure_mode, "reason": event.reason,
            "seconds": round(event.seconds, 2), "recording": event.recording,
-           "recordings": recordings, "view": view}
+           "recordings": recordings, "view": view, "task": event.task_kind,
+           "placed_in": event.placed_in}
     if args.json:
         print(json.dumps(out))
     else:
         alpha = ", ".join(f"{c}={v:+.2f}" for c, v in event.alpha.items()) or "none"
         verdict = "success" if event.success else f"failure ({event.failure_mode}: {event.reason})"
-        print(f"{event.episode_id}: chose {event.chosen_object}, grasped {event.grasped_object} — "
-              f"{verdict}; alpha {alpha}; {event.seconds:.1f} s")
+        placed = (f", put it into {event.placed_in or 'no receptacle'}"
+                  if event.task_kind == "put_into" else "")
+        print(f"{event.episode_id}: chose {event.chosen_object}, grasped {event.grasped_object}"
+              f"{placed} — {verdict}; alpha {alpha}; {event.seconds:.1f} s")
         for path in recordings:
             print(f"recording: {path}")
         if view:

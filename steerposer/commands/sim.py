@@ -4,13 +4,14 @@
     steerposer sim reset --seed 3         a new scene
     steerposer sim observe apple gripper  what the cameras see
     steerposer sim grasp apple            a scripted top-down grasp from the detection
+    steerposer sim grasp bottle --into recycling_bin   ... then drop it into a receptacle
 """
 from __future__ import annotations
 
 import argparse
 
 from steerposer.cli_args import between, name
-from steerposer.cli_common import call, connect, print_json, print_table, require_alive
+from steerposer.cli_common import CliError, call, connect, print_json, print_table, require_alive
 
 
 def register(subparsers) -> None:
@@ -39,6 +40,8 @@ def register(subparsers) -> None:
 
     s = verbs.add_parser("grasp", help="pick an object up with a scripted top-down grasp")
     s.add_argument("name", type=_object_name)
+    s.add_argument("--into", type=_object_name, metavar="RECEPTACLE",
+                   help="then carry it above this receptacle and let go (scripted place)")
     s.add_argument("--episode", type=name("episode id"), help="episode id (default: a new one)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_grasp)
@@ -66,14 +69,24 @@ def cmd_scenes(args) -> int:
     scenes = [load_scene(name) for name in list_scenes()]
     if args.json:
         print_json({"scenes": [{"name": s.name, "description": s.description,
+                                "task": s.task.model_dump() if s.task else None,
                                 "objects": [o.describe().model_dump() for o in s.objects]}
                                for s in scenes]})
         return 0
     for scene in scenes:
         print_table(["object", "shape", "size (m)", "mass (kg)", "attributes"],
-                    [[o.name, o.shape, " x ".join(f"{v:.3f}" for v in o.size), o.mass,
+                    [[o.name, ("receptacle" if o.receptacle else o.shape)
+                      + (", fixed" if o.is_fixed and not o.receptacle else ""),
+                      " x ".join(f"{v:.3f}" for v in o.size), o.mass,
                       ", ".join(f"{k}={v}" for k, v in o.attributes.items())]
                      for o in scene.objects], title=f"{scene.name}: {scene.description}")
+        if scene.task is not None:
+            t = scene.task
+            print(f"task: {t.kind} ({t.concept} decides"
+                  + (f"; options need {t.requires}" if t.requires else "")
+                  + (f"; moves the {t.movable}" if t.movable else "") + ")"
+                  + (f", e.g. `steerposer ask --scene {scene.name} \"{t.example}\"`"
+                     if t.example else ""))
     return 0
 
 
@@ -118,7 +131,7 @@ def cmd_observe(args) -> int:
 
 def cmd_grasp(args) -> int:
     from schemas.events import new_episode_id
-    from schemas.grasping import top_down_grasp
+    from schemas.grasping import place_into, top_down_grasp
     from schemas.sim import (
         EXECUTE_KEY,
         OBSERVE_KEY,
@@ -131,20 +144,42 @@ def cmd_grasp(args) -> int:
     episode = args.episode or new_episode_id()
     with connect(durable=False) as bus:
         require_alive(bus, "sim")
-        seen = call(bus, OBSERVE_KEY, ObserveRequest(names=[args.name], max_points=2000,
+        names = [args.name] + ([args.into] if args.into else [])
+        # both detected before anything moves: an unknown receptacle is refused first
+        seen = call(bus, OBSERVE_KEY, ObserveRequest(names=names, max_points=2000,
                                                      episode_id=episode), ObserveReply)
+        if args.into and not seen.objects[1].receptacle:
+            raise CliError(f"{args.into!r} is not a receptacle: nothing can be dropped into "
+                           "it (a scene's receptacles: `steerposer sim scenes`)", 2)
         reply = call(bus, EXECUTE_KEY, ExecuteRequest(
             episode_id=episode, waypoints=top_down_grasp(seen.objects[0],
                                                          table_top=seen.table.top_z)),
             ExecuteReply, timeout=120)
+        place = None
+        if args.into and reply.completed and reply.lifted:
+            place = call(bus, EXECUTE_KEY, ExecuteRequest(
+                episode_id=episode, waypoints=place_into(seen.objects[1], seen.objects[0],
+                                                         table_top=seen.table.top_z)),
+                ExecuteReply, timeout=120)
     if args.json:
-        print_json(reply.model_dump(exclude={"ee_path"}))
+        out = reply.model_dump(exclude={"ee_path"})
+        if args.into:
+            out["place"] = place.model_dump(exclude={"ee_path"}) if place else None
+        print_json(out)
     else:
         verdict = "completed" if reply.completed else f"failed ({reply.failure}: {reply.reason})"
         print(f"{episode}: {verdict}; grasped {reply.grasped_object or 'nothing'}, "
               f"lifted {'yes' if reply.lifted else 'no'}, {reply.sim_seconds:.1f} s simulated "
               f"in {reply.wall_seconds:.1f} s")
-    return 0 if reply.completed and reply.grasped_object == args.name else 1
+        if place is not None:
+            done = "completed" if place.completed else f"failed ({place.failure}: {place.reason})"
+            print(f"place: {done}; {place.released_object or 'nothing'} came to rest in "
+                  f"{place.placed_in or 'no receptacle'}")
+    grasped = reply.completed and reply.grasped_object == args.name
+    if args.into:
+        return 0 if grasped and place is not None and place.placed_in == args.into else 1
+    return 0 if grasped else 1
+
 
 
 def _xyz(v) -> str:

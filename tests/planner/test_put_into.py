@@ -14,7 +14,7 @@ from schemas.events import TaskRequested
 from schemas.sim import ResetReply, TableInfo, WorkspaceGrid
 from services.planner.episode import EpisodeRunner
 from services.planner.lmps import LmpRuntime
-from services.planner.tasks import GRASP, PUT_INTO, TaskError, resolve_task
+from services.planner.tasks import GRASP, PUT_INTO, DecisionContexts, TaskError, resolve_task
 from services.sim.scene import load_scene
 from tests.planner.planner_fakes import oracle_model
 
@@ -68,6 +68,19 @@ def test_a_receptacle_the_scene_lacks_is_a_clear_error(scene, request_text, word
     with pytest.raises(TaskError) as err:
         resolve_task(request_text, reset_of(scene), [])
     assert all(w in str(err.value) for w in words), str(err.value)
+
+
+def test_a_curve_asked_for_later_uses_the_put_into_prompt_when_the_request_disposes():
+    contexts = DecisionContexts()
+    # no episode ran (a reference curve): the request says what goes into the bins
+    assert contexts.movable_for("throw this bottle away", BINS) == "bottle"
+    assert contexts.movable_for("hand me something to open this parcel", ["scissors"]) is None
+    # an episode's own context wins, and an explicit kind wins over it
+    contexts.remember("get rid of it", BINS, PUT_INTO, "bottle")
+    assert contexts.movable_for("get rid of it", BINS) == "bottle"
+    assert contexts.movable_for("get rid of it", BINS, kind=GRASP) is None
+    contexts.remember("throw this bottle away", ["apple", "pasta"], GRASP, None)
+    assert contexts.movable_for("throw this bottle away", ["pasta", "apple"]) is None
 
 
 # --------------------------------------------------------------------------------------

@@ -1,0 +1,85 @@
+"""The scene tasks through the LMPs on the real default model: code written, run in the
+sandbox, executed in the sim.
+
+    python bench/bench_tasks.py [--seeds 3] [--scenes eco safety snacks] [--alpha 1.5]
+
+Per scene and seed, one episode of the scene's example request (snacks: "grab me a
+snack") with the planner's own EpisodeRunner, LmpRuntime (constrained decoding, decision
+LMP) and sandbox, llm_steer's SteerEngine in this process and the PyBullet world in
+process. The alpha is ``--alpha`` on the scene's concept. Prints per episode what the
+decision chose, what the code did (grasped, placed in) and the failure mode, then the
+success ratio per scene. Heavy (minutes on CPU): run it alone.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
+
+
+def main() -> int:
+    from schemas.events import TaskRequested
+    from services.llm_steer.engine import SteerEngine
+    from services.llm_steer.settings import LlmSteerSettings
+    from services.planner.episode import EpisodeRunner
+    from services.planner.llm_client import EngineLanguageModel
+    from services.planner.lmps import LmpRuntime
+    from services.sim.scene import load_scene
+    from services.sim.settings import SimSettings
+    from services.sim.world import SimWorld
+    from spine.settings import CommonSettings
+
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--scenes", nargs="+", default=["eco", "safety", "snacks"])
+    ap.add_argument("--alpha", type=float, default=1.5)
+    ap.add_argument("--data-dir", type=Path)
+    args = ap.parse_args()
+
+    t0 = time.perf_counter()
+    cache = os.environ.get("STEERPOSER_LLM_MODEL_CACHE_DIR") or str(REPO / "data" / "models")
+    data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="bench-tasks-"))
+    engine = SteerEngine(LlmSteerSettings(model_cache_dir=cache), CommonSettings(data_dir=data_dir))
+    engine.train_builtin([c for c in ("healthiness", "eco", "safety") if c not in engine.vectors],
+                         progress=False)
+    runtime = LmpRuntime(EngineLanguageModel(engine))
+    totals = {}
+    with SimWorld(SimSettings(record=False)) as world:
+        runner = EpisodeRunner(runtime, world, lambda event: None)
+        for scene_name in args.scenes:
+            scene = load_scene(scene_name)
+            concept = scene.task.concept if scene.task else "healthiness"
+            request = scene.task.example if scene.task and scene.task.example else "grab me a snack"
+            ok = 0
+            for seed in range(args.seeds):
+                started = time.perf_counter()
+                report = runner.run(TaskRequested(source="bench", user_id="bench",
+                                                  instruction=request, scene=scene_name,
+                                                  scene_seed=seed), {concept: args.alpha})
+                c = report.closed
+                ok += c.success
+                code = [f"{call.lmp}: {call.code.strip()!r}" for call in report.calls
+                        if call.lmp in ("planner", "composer")]
+                print(f"{scene_name} seed {seed}: chose {c.chosen_object}, grasped "
+                      f"{c.grasped_object}, placed in {c.placed_in}; "
+                      f"{'success' if c.success else f'{c.failure_mode}: {c.reason}'} "
+                      f"({time.perf_counter() - started:.0f} s)", flush=True)
+                for line in code:
+                    print(f"    {line[:300]}")
+            totals[scene_name] = ok
+    for scene_name, ok in totals.items():
+        print(f"{scene_name}: {ok}/{args.seeds} episodes succeeded")
+    print(f"{time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
