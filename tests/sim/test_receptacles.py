@@ -163,3 +163,18 @@ def test_the_recording_shows_the_bins_and_where_the_bottle_came_to_rest(tmp_path
                    "world/objects/compost_bin", "world/outcome/placed"):
         assert entity in printed.stdout, entity
     assert "bottle -> recycling_bin" in printed.stdout
+
+
+@pytest.mark.parametrize("concept", ["safety", "eco"])
+def test_each_reference_table_is_its_scenes_decision(concept):
+    from services.calibrator.reference import REFERENCES_DIR, load_reference
+    from services.planner.tasks import disposed_object
+    ref = load_reference(REFERENCES_DIR / f"{concept}.reference.json")
+    scene = load_scene(concept)
+    assert scene.task is not None and ref.concept == scene.task.concept == concept
+    assert ref.instruction == scene.task.example
+    options = task_options(scene.task, [o.describe() for o in scene.objects])
+    assert set(ref.levels) == set(options)
+    assert ref.levels == {o: scene.object(o).attributes[concept] for o in ref.levels}
+    # the planner's curve of the reference request asks the scene's own prompt
+    assert disposed_object(ref.instruction) == scene.task.movable
