@@ -82,6 +82,9 @@ class Recorder(Protocol):
 
     def close(self) -> str | None: ...
 
+    # Optional: ``log_outcome(closed, observation)`` shows the result (the task, where the
+    # object came to rest) before the recording is closed.
+
 
 @dataclass(frozen=True)
 class EpisodeOptions:
@@ -189,6 +192,7 @@ class EpisodeRunner:
         plan_of_task: TaskPlan | None = None
         task_kind: str | None = None
         options: list[str] | None = None
+        state: _SceneState | None = None
         decision_probs: dict[str, float] = {}
         if record.recorder:
             record.recorder.log_alpha(alpha)
@@ -282,18 +286,22 @@ class EpisodeRunner:
             self.publish(_code_event(task, call))
         for event in record.plans:
             self.publish(event)
-        recording = record.recorder.close() if record.recorder else None
-        # The sim's file is finished before the episode closes: `ask` prints both.
-        sim_recording = self._close_world_episode(episode) if scene_name is not None else None
         closed = EpisodeClosed(
             source=SOURCE, episode_id=episode, user_id=task.user_id,
             instruction=task.instruction, chosen_object=chosen, grasped_object=grasped,
             success=success, alpha=dict(alpha), failure_mode=failure_mode,
-            reason=(reason or None) and reason[:4000], seconds=time.perf_counter() - started,
-            recording=recording, recordings=[r for r in (recording, sim_recording) if r],
+            reason=(reason or None) and reason[:4000],
             scene=scene_name, objects=options if options is not None else listed,
             attributes=attributes, decision={o: round(p, 6) for o, p in decision_probs.items()},
             task_kind=task_kind, placed_in=placed_in)
+        if record.recorder is not None and hasattr(record.recorder, "log_outcome"):
+            record.recorder.log_outcome(closed, state.observation if state else None)
+        recording = record.recorder.close() if record.recorder else None
+        # The sim's file is finished before the episode closes: `ask` prints both.
+        sim_recording = self._close_world_episode(episode) if scene_name is not None else None
+        closed = closed.model_copy(update={
+            "seconds": time.perf_counter() - started, "recording": recording,
+            "recordings": [r for r in (recording, sim_recording) if r]})
         self.publish(closed)
         record.timings["total"] = closed.seconds
         return EpisodeReport(closed=closed, calls=record.calls, executions=record.executions,

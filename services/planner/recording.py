@@ -10,7 +10,10 @@ as one recording (``rerun <data_dir>/recordings/<episode_id>.*.rrd``). Entity pa
 - ``world/planner/<n>/maps/<kind>``: the non-neutral voxels of each value map
   (affordance, avoidance, gripper closed, slow velocity) as points, coloured by value;
 - ``world/planner/<n>/cost``: a thinned sample of the cost map;
-- ``world/planner/<n>/path``: the smoothed path; ``.../waypoints``: the waypoints sent.
+- ``world/planner/<n>/path``: the smoothed path; ``.../waypoints``: the waypoints sent;
+- ``planner/outcome``: the task, the decision's options and choice, what was grasped and
+  where it came to rest; ``world/planner/receptacles/<name>``: each receptacle as the
+  cameras last saw it; ``world/planner/outcome/placed``: where the put object lies.
 
 Timeline ``planner_step``: one step per execute call.
 """
@@ -105,6 +108,35 @@ class EpisodeRecording:
         s.log(f"{base}/waypoints", rr.Points3D(
             [w.position for w in waypoints], radii=0.006,
             colors=[(60, 200, 60) if w.gripper_open else (220, 40, 40) for w in waypoints]))
+
+    def log_outcome(self, closed, observation=None) -> None:
+        """The episode's result (an EpisodeClosed) and, for a put-into, the receptacles
+        and where the object came to rest, from the planner's last observation."""
+        s = self.stream
+        s.set_time("planner_step", sequence=max(1, self._calls))
+        lines = [f"task: {closed.task_kind or 'grasp'}",
+                 f"options: {', '.join(closed.objects) or '-'}",
+                 f"chosen: {closed.chosen_object or '-'}",
+                 f"grasped: {closed.grasped_object or '-'}"]
+        if closed.task_kind == "put_into":
+            lines.append(f"placed in: {closed.placed_in or 'no receptacle'}")
+        lines.append("success" if closed.success else
+                     f"failure: {closed.failure_mode}: {closed.reason or ''}")
+        s.log("planner/outcome", rr.TextDocument("\n".join(lines)), static=True)
+        if observation is None or closed.task_kind != "put_into":
+            return
+        for obs in observation.objects:
+            if obs.receptacle:
+                chosen = obs.name == closed.chosen_object
+                s.log(f"world/planner/receptacles/{obs.name}", rr.Boxes3D(
+                    mins=[obs.aabb_min], sizes=[np.subtract(obs.aabb_max, obs.aabb_min)],
+                    labels=[obs.name + (" (chosen)" if chosen else "")],
+                    colors=[(40, 200, 80) if chosen else (160, 160, 160)]))
+            elif obs.name == closed.grasped_object and obs.n_points:
+                s.log("world/planner/outcome/placed", rr.Points3D(
+                    [obs.position], radii=0.012,
+                    labels=[f"{obs.name} -> {closed.placed_in or 'no receptacle'}"],
+                    colors=[(40, 200, 80) if closed.success else (230, 60, 60)]))
 
     def close(self) -> str:
         self.stream.flush(timeout_sec=10.0)

@@ -8,6 +8,11 @@ measured in docs/steering.md, not here (it takes minutes).
 """
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
 from schemas.events import TaskRequested
@@ -111,19 +116,25 @@ def sim():
         yield world
 
 
-def run_episode(sim, instruction: str, scene: str, prefer: str, seed: int = 4):
+def run_episode(sim, instruction: str, scene: str, prefer: str, seed: int = 4,
+                recordings=None):
     world = CountingWorld(sim)
     published = []
-    runner = EpisodeRunner(LmpRuntime(oracle_model(prefer=prefer)), world, published.append)
+    factory = None
+    if recordings is not None:
+        from services.planner.recording import recorder_factory
+        factory = recorder_factory(recordings)
+    runner = EpisodeRunner(LmpRuntime(oracle_model(prefer=prefer)), world, published.append,
+                           recorder_factory=factory)
     report = runner.run(TaskRequested(source="test", user_id="u", instruction=instruction,
                                       scene=scene, scene_seed=seed), {"eco": 1.0})
     return report.closed, world, runner
 
 
-def test_put_into_episode_drops_the_bottle_into_the_chosen_bin(sim):
+def test_put_into_episode_drops_the_bottle_into_the_chosen_bin(sim, tmp_path):
     # "recycling bin" as spoken: the decision scores spoken names, not identifiers
     closed, world, runner = run_episode(sim, "throw this bottle away", "eco",
-                                        prefer="recycling bin")
+                                        prefer="recycling bin", recordings=tmp_path)
     assert closed.success, (closed.failure_mode, closed.reason)
     assert (closed.task_kind, closed.chosen_object, closed.grasped_object, closed.placed_in) \
         == ("put_into", "recycling_bin", "bottle", "recycling_bin")
@@ -132,6 +143,15 @@ def test_put_into_episode_drops_the_bottle_into_the_chosen_bin(sim):
     assert world.executed >= 3      # grasp, carry, let go
     # the curve the calibrator asks for later uses the same put-into prompt
     assert runner.decision_contexts.movable_for("throw this bottle away", closed.objects) == "bottle"
+    # the planner's recording shows the bins, the choice and where the bottle lies
+    printed = subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "print",
+                              "--verbose", closed.recording], capture_output=True, text=True,
+                             timeout=120, env={**os.environ, "RERUN_TELEMETRY_ENABLED": "false"})
+    assert printed.returncode == 0, printed.stderr[-2000:]
+    for entity in ["planner/outcome", "world/planner/outcome/placed",
+                   *(f"world/planner/receptacles/{b}" for b in BINS)]:
+        assert entity in printed.stdout, entity
+    assert "bottle -> recycling_bin" in printed.stdout
 
 
 def test_a_bad_receptacle_closes_the_episode_before_any_motion(sim):
