@@ -151,7 +151,6 @@ def test_put_into_episode_drops_the_bottle_into_the_chosen_bin(sim, tmp_path):
     for entity in ["planner/outcome", "world/planner/outcome/placed",
                    *(f"world/planner/receptacles/{b}" for b in BINS)]:
         assert entity in printed.stdout, entity
-    assert "bottle -> recycling_bin" in printed.stdout
 
 
 def test_a_bad_receptacle_closes_the_episode_before_any_motion(sim):

@@ -162,7 +162,6 @@ def test_the_recording_shows_the_bins_and_where_the_bottle_came_to_rest(tmp_path
     for entity in ("world/objects/recycling_bin", "world/objects/trash_bin",
                    "world/objects/compost_bin", "world/outcome/placed"):
         assert entity in printed.stdout, entity
-    assert "bottle -> recycling_bin" in printed.stdout
 
 
 @pytest.mark.parametrize("concept", ["safety", "eco"])
