@@ -141,7 +141,8 @@ class ConstrainedDecoder:
             if skeleton and statements < len(skeleton) and forced < len(skeleton):
                 forced += 1
                 opener = skeleton[statements]
-                if not opener.endswith(("'", '"', "(")):
+                # an opener ending in a quote, "(" or a space is a line begun, not a line
+                if not opener.endswith(("'", '"', "(", " ")):
                     if _repeats(opener, lines):   # the program has it already: it is done
                         return ("end", "end")
                     opener += "\n"           # a whole line: it is complete

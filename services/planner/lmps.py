@@ -49,6 +49,13 @@ def _policy(functions, max_statements: int) -> CheckPolicy:
                        max_statements=max_statements)
 
 
+#: How the planner's put-into programs begin, line by line, up to the object slot (the
+#: openers of planner.txt's put-into examples). Its prompt is fixed (the prefix cache),
+#: so its skeleton would be the last example's, one line: the default model ended the
+#: program after the pick-up there (bench/bench_tasks.py: 0 of 3 put the bottle away).
+PUT_INTO_PLANNER_SKELETON = ['composer("pick up the ', 'composer("drop it into the ']
+
+
 def lmp_policies() -> dict[str, CheckPolicy]:
     """The API each LMP's code may call: exactly what its prompt shows, no more."""
     geometry = {"detect", "cm2index", "set_voxel_by_radius"}
@@ -280,7 +287,8 @@ class LmpRuntime:
             prefix=prefix, prompt=lmp_prompt(lmp, query, objects, decision),
             policy=self.policies[lmp], objects=objects, steering=steering,
             object_slots=(lmp == "planner" and self.planner_object_slots),
-            skeleton=example_skeleton(prefix, query, objects),
+            skeleton=(PUT_INTO_PLANNER_SKELETON if lmp == "planner" and slot_sequence
+                      else example_skeleton(prefix, query, objects)),
             decision_lines=(lmp == "planner" and decision is None),
             slot_objects=[decision] if decision in objects else None,
             slot_sequence=[o for o in slot_sequence or () if o in objects] or None,
