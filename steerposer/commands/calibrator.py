@@ -44,6 +44,13 @@ def _score(args) -> tuple[str, float]:
 
 def episode_text(payload: dict) -> tuple[str, str]:
     """An episode as the interaction text a rating is projected from."""
+    if payload.get("task_kind") == "put_into":
+        # what the user rates is where it went: the receptacle, not the object carried
+        thing = payload.get("grasped_object") or "object"
+        where = payload.get("placed_in") or payload.get("chosen_object")
+        did = (f"The robot put the {thing} into the {where.replace('_', ' ')}." if where
+               else f"The robot put the {thing} nowhere.")
+        return payload.get("instruction", ""), did
     obj = payload.get("grasped_object") or payload.get("chosen_object")
     did = f"The robot brought the {obj}." if obj else "The robot brought nothing."
     return payload.get("instruction", ""), did

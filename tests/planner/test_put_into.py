@@ -159,3 +159,14 @@ def test_a_bad_receptacle_closes_the_episode_before_any_motion(sim):
     assert closed.failure_mode == "bad_request" and not closed.success
     assert "blue bin" in closed.reason and "recycling_bin" in closed.reason
     assert world.executed == 0
+
+
+def test_a_rated_put_into_is_the_text_of_where_the_object_went():
+    from steerposer.commands.calibrator import episode_text
+    closed = {"instruction": "throw this bottle away", "task_kind": "put_into",
+              "chosen_object": "recycling_bin", "grasped_object": "bottle",
+              "placed_in": "recycling_bin"}
+    assert episode_text(closed) == ("throw this bottle away",
+                                    "The robot put the bottle into the recycling bin.")
+    grasp = {"instruction": "grab me a snack", "chosen_object": "apple", "grasped_object": "apple"}
+    assert episode_text(grasp)[1] == "The robot brought the apple."
