@@ -85,34 +85,51 @@ def main() -> int:
                            robot_base=(0, 0, 0), gripper_max_opening=0.08, task=scene.task)
         value = {o.name: o.attributes.get(concept) for o in objects}
         per_scene: dict = {"concept": concept, "vectors": {}}
-        for vector in (concept, "healthiness"):
+        from services.planner.decision import DEFAULT_SCORING, DecisionScorer, DecisionScoring
+        # the planner's scoring with each vector, and the scene's vector without the
+        # contrast and calibration (what the model itself prefers, steered)
+        variants = [(concept, concept, DEFAULT_SCORING), ("healthiness", "healthiness",
+                                                          DEFAULT_SCORING),
+                    (f"{concept}, raw scores", concept,
+                     DecisionScoring(calibration=0.0, contrast=0.0, rotations=2))]
+        for label, vector, scoring in variants:
+            scorer = DecisionScorer(llm, runtime.decision_scorer.template, scoring)
             picks = {a: {} for a in ALPHAS}
+            mean_p = {a: {} for a in ALPHAS}
             first = contexts = 0
             for phrasing in PHRASINGS[scene_name]:
                 for seed in range(args.orders):
                     listed = listing_order(scene, seed)
                     plan = resolve_task(phrasing, reply, listed)
                     template, _ = runtime.decision_template(plan.movable)
-                    curve = runtime.decision_scorer.curve(phrasing, plan.options, vector, ALPHAS,
+                    curve = scorer.curve(phrasing, plan.options, vector, ALPHAS,
                                          template=template if plan.movable else None)
                     contexts += 1
                     for a, probs in zip(ALPHAS, curve):
                         best = max(plan.options, key=lambda o: probs[o])
                         picks[a][best] = picks[a].get(best, 0) + 1
+                        for o, p in probs.items():
+                            mean_p[a][o] = mean_p[a].get(o, 0.0) + p
                         if a == 0 and best == plan.options[0]:
                             first += 1
             mean = [sum(value[o] * c for o, c in picks[a].items()) / contexts for a in ALPHAS]
-            per_scene["vectors"][vector] = {"picks": {f"{a:+g}": picks[a] for a in ALPHAS},
+            per_scene["vectors"][label] = {"picks": {f"{a:+g}": picks[a] for a in ALPHAS},
+                                           "mean_probability": {
+                                               f"{a:+g}": {o: p / contexts for o, p in mean_p[a].items()}
+                                               for a in ALPHAS},
                                             f"mean_{concept}": mean,
                                             "first_listed_unsteered": first / contexts,
                                             "contexts": contexts}
-            print(f"\n{scene_name} (options {plan.options}), steered with {vector}: "
+            print(f"\n{scene_name} (options {plan.options}), steered with {label}: "
                   f"{contexts} decisions per alpha; first-listed at 0: {first / contexts:.0%}")
-            print(f"| alpha | mean {concept} of the pick | picks |\n|---|---|---|")
+            print(f"| alpha | mean {concept} of the pick | picks | mean probability |\n"
+                  "|---|---|---|---|")
             for a, m in zip(ALPHAS, mean):
                 counts = ", ".join(f"{o} {c}" for o, c in sorted(picks[a].items(),
                                                                    key=lambda kv: -kv[1]))
-                print(f"| {a:+.1f} | {m:.2f} | {counts} |", flush=True)
+                probs = ", ".join(f"{o} {p / contexts:.2f}" for o, p in
+                                  sorted(mean_p[a].items(), key=lambda kv: -value[kv[0]]))
+                print(f"| {a:+.1f} | {m:.2f} | {counts} | {probs} |", flush=True)
         results["scenes"][scene_name] = per_scene
     results["seconds"] = time.perf_counter() - t0
     print(f"\n{results['seconds']:.0f} s")

@@ -170,3 +170,27 @@ def test_a_rated_put_into_is_the_text_of_where_the_object_went():
                                     "The robot put the bottle into the recycling bin.")
     grasp = {"instruction": "grab me a snack", "chosen_object": "apple", "grasped_object": "apple"}
     assert episode_text(grasp)[1] == "The robot brought the apple."
+
+
+def test_the_planner_of_a_put_into_writes_both_steps_even_when_the_model_stops_early():
+    """The default model ended put-into programs after the pick-up (bench_tasks: 0 of 3
+    put the bottle away); the put-into skeleton starts the drop, its slot names the bin."""
+    from schemas.llm import Steering
+    from services.planner.llm_client import ScriptedLanguageModel
+
+    def stops_after_one_line(prompt, request):
+        if request.options is not None:
+            return request.options[0]
+        tail = prompt.rsplit("# Query:", 1)[1]
+        if "composer(" not in tail:
+            return 'composer("pick up the bottle")\n# done'
+        return '")\n# done'
+    runtime = LmpRuntime(ScriptedLanguageModel(stops_after_one_line))
+    objects = ["bottle", *BINS]
+    call = runtime.code("planner", "throw this bottle away", objects, Steering(),
+                        decision="compost_bin", slot_sequence=["bottle", "compost_bin"])
+    assert call.code.splitlines() == ['composer("pick up the bottle")',
+                                      'composer("drop it into the compost_bin")']
+    # a grasp keeps the one-line program
+    grasp = runtime.code("planner", "hand me the bottle", objects, Steering(), decision="bottle")
+    assert grasp.code.splitlines() == ['composer("pick up the bottle")']
