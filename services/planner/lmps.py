@@ -143,9 +143,9 @@ def _example_object_map(example_query: str, query: str, objects, lexicon) -> dic
     (the query, chocolate in the scene) give {"mug": "chocolate"}: the example's
     ``mug = detect('mug')`` then opens this program as ``chocolate = detect('``.
     """
-    scene = {o.lower() for o in objects}
     theirs = [w for w in _WORDS.findall(example_query.lower()) if w in lexicon]
-    ours = [w for w in _WORDS.findall(query.lower()) if w in scene]
+    # by name, not by word: "the trash_bin" names trash_bin, whose words are trash, bin
+    ours = [o.lower() for o in _named_objects(query, objects)]
     if len(set(theirs)) == 1 and len(set(ours)) == 1:
         return {theirs[0]: ours[0]}
     return {}
