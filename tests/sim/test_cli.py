@@ -46,3 +46,12 @@ def test_reset_observe_and_grasp_through_the_cli(service, bus):
     assert missing.returncode == 1 and "no object named 'banana'" in missing.stderr
     bad = run("reset", "--seed", "-4")
     assert bad.returncode == 2 and "seed" in bad.stderr
+
+    # the eco scene: a scripted grasp-and-place, and a "receptacle" that is none
+    assert run("reset", "--scene", "eco", "--seed", "1").returncode == 0
+    refused = run("grasp", "bottle", "--into", "bottle")
+    assert refused.returncode == 2 and "not a receptacle" in refused.stderr
+    placed = run("grasp", "bottle", "--into", "trash_bin", "--json")
+    assert placed.returncode == 0, placed.stderr
+    place = json.loads(placed.stdout)["place"]
+    assert (place["released_object"], place["placed_in"]) == ("bottle", "trash_bin")
