@@ -88,6 +88,7 @@ def prompt_parts(lmp: str) -> tuple[str, tuple[str, ...]]:
 
 
 _WORDS = re.compile(r"[a-z]+")
+_NUMBERS = re.compile(r"\d+")
 _STOPWORDS = frozenset({"the", "a", "of", "to", "me", "i", "it", "and", "you", "my"})
 
 
@@ -107,11 +108,13 @@ def ordered_prefix(lmp: str, query: str) -> str:
     """
     header, examples = prompt_parts(lmp)
     lexicon = object_lexicon()
-    query_words = _words(query, lexicon)
+    # numbers count too: "20cm above" is nearer the 20 cm example than the 15 cm one
+    query_words = _words(query, lexicon) | set(_NUMBERS.findall(query))
 
     def similarity(example: str) -> float:
         asked = re.search(r"# Query: (.*)", example)
-        words = _words(asked.group(1) if asked else "", lexicon)
+        text = asked.group(1) if asked else ""
+        words = _words(text, lexicon) | set(_NUMBERS.findall(text))
         union = words | query_words
         return len(words & query_words) / len(union) if union else 0.0
 
