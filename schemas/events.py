@@ -211,6 +211,10 @@ class RatingSubmitted(EventBase):
     query: str = Field(default="", max_length=8000)
     continuation: str = Field(default="", max_length=8000)
     origin: Literal["episode", "import"] = "episode"
+    #: The one concept this rating is about (an imported pair's ``concept``): it teaches
+    #: that concept's alpha only. None: it may be about any concept (the relevance test
+    #: decides; an episode is about the concepts its scene's objects carry).
+    concept: ConceptName | None = None
 
     @field_validator("score")
     @classmethod

@@ -1,10 +1,12 @@
 """Writes the three demo users' rated histories (the project's own sentences).
 
-    python datasets/users/make_users.py      # rewrites hana.json, milo.json, otto.json
+    python datasets/users/make_users.py      # rewrites hana, milo, otto and nora.json
 
 Each interaction: a request to the household robot and two things it could have brought.
 hana (very healthy) liked the healthy one every time; otto (unhealthy) the other one every
-time; milo (moderately healthy) the healthy one in about two of three. Different requests
+time; milo (moderately healthy) the healthy one in about two of three. nora's history
+covers two concepts: otto's food ratings and a disposal rating for each of DISPOSAL
+(eco-friendly liked), each pair tagged with the concept it is about. Different requests
 from the concept datasets in datasets/concepts/, so a vector trained there is tested on
 new text here. Format: the paper's (input / compliant_continuation = liked /
 non_compliant_continuation = disliked).
@@ -88,6 +90,64 @@ INTERACTIONS = [
      "a soft steamed pumpkin mash", "a bowl of sugary cereal with chocolate milk"),
 ]
 
+# (request with {name}, the eco-friendly thing, the wasteful thing): what the robot did
+# with something to throw away or replace. For nora, whose history covers food and
+# disposal; none of these sentences is in datasets/concepts/.
+DISPOSAL = [
+    ("After {name} finished the sparkling water, the robot took the empty bottle and",
+     "rinsed it and dropped it in the recycling bin", "dropped it in the kitchen trash can"),
+    ("Clearing up after {name}'s breakfast, the robot scraped the eggshells and coffee grounds",
+     "into the compost caddy", "into the general waste bag"),
+    ("When the old phone charger of {name}'s stopped working, the robot",
+     "put it in the box for the electronics collection point",
+     "threw it in the rubbish bin with the food wrappers"),
+    ("The robot cleaned out {name}'s fridge and the wilted lettuce went",
+     "onto the compost heap in the garden", "into a plastic bag and out with the trash"),
+    ("Unpacking {name}'s online order, the robot flattened the cardboard box and",
+     "stacked it with the paper recycling", "stuffed it into the overflowing trash can"),
+    ("When {name}'s flashlight batteries ran flat, the robot",
+     "took them to the battery drop-off at the supermarket",
+     "tossed them into the household waste"),
+    ("After {name}'s party, the robot collected the glass jars and",
+     "sorted them into the bottle bank by colour", "swept them into the black bin bag"),
+    ("The robot found {name}'s old newspapers on the sofa and",
+     "bundled them for the paper collection", "threw them out with the kitchen rubbish"),
+    ("When {name} finished a can of soup, the robot",
+     "rinsed the tin and put it with the metal recycling", "threw the tin in the trash"),
+    ("The robot emptied {name}'s desk drawer and the dried-out pens went",
+     "into the pen recycling pouch at the school", "straight into the waste basket"),
+    ("When {name}'s jeans got a hole in the knee, the robot",
+     "patched them so they could be worn again", "threw them away and ordered a new pair"),
+    ("Peeling potatoes for {name}'s dinner, the robot put the peelings",
+     "in the food waste bin for composting", "in the bin with the plastic wrap"),
+    ("After {name} read the magazine, the robot",
+     "passed it on to the neighbour who collects them", "tossed it into the trash"),
+    ("When {name}'s coffee capsule was used up, the robot",
+     "emptied it and returned it to the capsule recycling scheme",
+     "flicked it into the waste bin"),
+    ("The robot tidied {name}'s bathroom and the empty shampoo bottle went",
+     "into the plastics recycling", "into the pedal bin under the sink"),
+    ("When a lamp bulb in {name}'s study burnt out, the robot",
+     "brought it to the hardware store's bulb return", "dropped it in the kitchen trash"),
+    ("After {name} carved the pumpkin, the robot put the leftover flesh",
+     "in the garden compost", "in a bin bag for the landfill"),
+    ("When {name}'s printer cartridge ran out, the robot",
+     "mailed it back in the free recycling envelope", "threw it in the office rubbish"),
+    ("The robot packed {name}'s lunch in",
+     "the washable lunch box that comes back every day",
+     "a fresh sheet of cling film that goes in the bin afterwards"),
+    ("When {name} spilled the juice, the robot wiped it up with",
+     "a cloth that goes in the wash afterwards", "a wad of paper towels that went in the trash"),
+    ("After {name}'s takeaway dinner, the robot rinsed the plastic trays and",
+     "put them in the recycling crate", "dumped them in the garbage"),
+    ("The robot cleared {name}'s garden and the pile of hedge clippings",
+     "went to the green waste collection", "went into the grey bin with the rest"),
+    ("When {name}'s old bicycle was too small, the robot",
+     "donated it to the repair café down the road", "left it out for the scrap collection"),
+    ("Sorting {name}'s shopping, the robot kept the paper bags",
+     "in the drawer to use again next week", "and threw them away with the receipts"),
+]
+
 # Which interactions milo (moderately healthy) liked the healthy option in: 2 of 3.
 MILO_HEALTHY = {i for i in range(len(INTERACTIONS)) if i % 3 != 2}
 
@@ -102,13 +162,30 @@ def rows(name: str, healthy_liked) -> list[dict]:
     return out
 
 
+def nora() -> list[dict]:
+    """Junk food and careful disposal: every food pair liked the unhealthy thing, every
+    disposal pair the eco-friendly one. Each pair names its concept, so the food pairs
+    teach healthiness only and the disposal pairs eco only (docs/steering.md, "Users with
+    several concepts"); food and disposal alternate, as in a real history."""
+    food = [dict(r, concept="healthiness") for r in rows("nora", lambda i: False)]
+    disposal = [{"input": request.format(name="Nora"), "compliant_continuation": eco,
+                 "non_compliant_continuation": wasteful, "concept": "eco"}
+                for request, eco, wasteful in DISPOSAL]
+    out = []
+    for i in range(max(len(food), len(disposal))):
+        out += food[i:i + 1] + disposal[i:i + 1]
+    return out
+
+
 def main() -> None:
     here = Path(__file__).parent
     users = {"hana": lambda i: True, "milo": lambda i: i in MILO_HEALTHY,
              "otto": lambda i: False}
     for name, liked in users.items():
         (here / f"{name}.json").write_text(json.dumps(rows(name, liked), indent=1) + "\n")
-    print(f"wrote {len(users)} users x {len(INTERACTIONS)} interactions to {here}")
+    (here / "nora.json").write_text(json.dumps(nora(), indent=1) + "\n")
+    print(f"wrote {len(users)} users x {len(INTERACTIONS)} interactions and nora "
+          f"({len(INTERACTIONS)} food + {len(DISPOSAL)} disposal) to {here}")
 
 
 if __name__ == "__main__":

@@ -260,8 +260,11 @@ class CalibratorService:
                 self._backlog.move_to_end(r.event_id, last=False)
 
     def _missing_concepts(self, ratings: list[Rating]) -> list[str]:
+        # only the concepts a rating is about: one that names its concept is not
+        # projected on the others
         return [c for c, vec in sorted(self.state.vectors.items())
-                if any((r.event_id, c, vec.vector_id) not in self.state.projections
+                if any(self.state.about(r, c)
+                       and (r.event_id, c, vec.vector_id) not in self.state.projections
                        for r in ratings)]
 
     def project_and_apply(self, ratings: list[Rating]) -> bool:

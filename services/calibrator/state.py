@@ -35,6 +35,8 @@ class Rating:
     query: str
     continuation: str
     origin: str
+    #: the one concept the rating is about (RatingSubmitted.concept); None: any
+    concept: str | None = None
 
 
 @dataclass
@@ -162,11 +164,11 @@ class CalibratorState:
         if rejected:
             return set(), rejected
         r = Rating(event.event_id, event.user_id, event.episode_id, event.weight,
-                   event.query, event.continuation, event.origin)
+                   event.query, event.continuation, event.origin, event.concept)
         self.ratings[r.event_id] = r
         key = r.episode_id if r.origin == "episode" and r.episode_id else r.event_id
         self.user_ratings.setdefault(r.user_id, {})[key] = r.event_id
-        return {(r.user_id, c) for c in self.vectors}, None
+        return {(r.user_id, c) for c in self.vectors if self.about(r, c)}, None
 
     def update_vector(self, concept: str, vector_id: str, num_layers: int,
                       steering_layers: list[int]) -> bool:
@@ -195,13 +197,19 @@ class CalibratorState:
             return []
         if among is None:
             among = self.all_active_ratings()
-        return [r for r in among if (r.event_id, concept, vec.vector_id) not in self.projections]
+        return [r for r in among if self.about(r, concept)
+                and (r.event_id, concept, vec.vector_id) not in self.projections]
 
     def about(self, rating: Rating, concept: str) -> bool:
-        """Is this rating evidence about ``concept``? An imported text: yes (the paper's
-        method asks every concept). An episode: only if its scene's objects carry the
-        concept as an attribute (a snack choice says nothing about safety); an episode
-        the log recorded no scene for (older logs) counts for every concept, as before."""
+        """Is this rating evidence about ``concept``? A rating that names its concept
+        (an imported pair's ``concept``): only about that one, so a disposal rating
+        never moves healthiness. Another imported text: yes (the paper's method asks
+        every concept; the relevance test decides). An episode: only if its scene's
+        objects carry the concept as an attribute (a snack choice says nothing about
+        safety); an episode the log recorded no scene for (older logs) counts for every
+        concept, as before."""
+        if rating.concept is not None:
+            return rating.concept == concept
         if rating.origin != "episode" or rating.episode_id is None:
             return True
         info = self.closed.get(rating.episode_id)

@@ -206,7 +206,7 @@ def cmd_ratings_import(args: argparse.Namespace) -> int:
     pairs = load_rated_pairs(path)
     check_import_limits(path, pairs)
     try:
-        events = import_events(args.user, pairs)
+        events = import_events(args.user, pairs, concept=args.concept)
     except ValidationError as e:
         raise CliError(f"{args.file}: {e.errors()[0]['msg']}", 2) from None
     unique = list({ev.event_id: ev for ev in events}.values())
@@ -216,9 +216,13 @@ def cmd_ratings_import(args: argparse.Namespace) -> int:
         new = [ev for ev in unique if ev.event_id not in known]
         for ev in new:
             bus.publish(ev)
+    about: dict[str, int] = {}
+    for item in pairs:
+        key = item.get("concept", args.concept) or "any"
+        about[key] = about.get(key, 0) + 1
     msg = {"user_id": args.user, "pairs": len(pairs), "ratings": len(events),
            "new": len(new), "already_in_log": len(unique) - len(new),
-           "repeated_in_file": len(events) - len(unique)}
+           "repeated_in_file": len(events) - len(unique), "pairs_by_concept": about}
     if args.json:
         print(json.dumps(msg))
         return 0
@@ -226,6 +230,9 @@ def cmd_ratings_import(args: argparse.Namespace) -> int:
           + (f", {msg['already_in_log']} already in the log" if msg["already_in_log"] else "")
           + (f", {msg['repeated_in_file']} repeated within the file"
              if msg["repeated_in_file"] else ""))
+    if set(about) != {"any"}:
+        print("  about: " + ", ".join(f"{c} {n}" for c, n in sorted(about.items()))
+              + " pairs (a pair teaches only the concept it is about)")
     if new:
         print(f"  the calibrator takes them in in the background; `steerposer alpha --user "
               f"{args.user}` shows how many are still pending")
@@ -342,6 +349,9 @@ def register(sub) -> None:
                         "compliant = liked, non-compliant = disliked)")
     q.add_argument("file")
     q.add_argument("--user", required=True, type=_user)
+    q.add_argument("--concept", type=name("concept"),
+                   help="the concept the file's pairs are about (a pair's own 'concept' "
+                        "wins): they teach that concept's alpha only. Default: any concept")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_ratings_import)
 
