@@ -1,4 +1,4 @@
-"""CLI verbs of llm_steer: ``vectors train|list|export``, ``generate``, ``choose``.
+"""CLI verbs of llm_steer: ``vectors train|list|export|check``, ``generate``, ``choose``.
 
 Each verb uses a running llm_steer when one is alive (no model load in the CLI) and
 loads the model in-process otherwise (``--local`` forces that). Training in-process
@@ -350,6 +350,91 @@ def cmd_vectors_export(args) -> int:
     return 0
 
 
+def _parse_layers(text: str, num_layers: int) -> list[int]:
+    from services.llm_steer.settings import LlmSteerSettings
+    try:
+        return LlmSteerSettings(layers=text).steering_layers(num_layers)
+    except ValueError as e:
+        raise CliError(f"--layers {text!r}: {e}", 2) from None
+
+
+def cmd_vectors_check(args) -> int:
+    """Per-layer held-out accuracy, explained variance and the surface control of a
+    concept's dataset (services/llm_steer/dataset_check.py). In this process: it reads
+    every layer's hidden states, which llm_steer does not serve."""
+    from services.llm_steer.engine import BUILTIN_CONCEPTS, builtin_dataset
+    from services.llm_steer.vectors import DatasetError, load_dataset
+    try:  # the dataset first: a bad file must not wait for a model load
+        if args.dataset:
+            pairs, _ = load_dataset(Path(args.dataset))
+            source = args.dataset
+        elif args.concept in BUILTIN_CONCEPTS:
+            pairs, _, paths = builtin_dataset(args.concept)
+            source = ", ".join(str(p) for p in paths)
+        else:
+            raise CliError(f"{args.concept!r} is not a built-in concept "
+                           f"({', '.join(BUILTIN_CONCEPTS)}): give --dataset FILE.json", 2)
+    except DatasetError as e:
+        raise CliError(str(e), 2) from None
+    except OSError as e:
+        raise CliError(f"cannot read dataset {args.dataset}: {e.strerror}", 2) from None
+    if not 2 <= args.folds <= len(pairs):
+        raise CliError(f"--folds {args.folds}: between 2 and the {len(pairs)} pairs", 2)
+    if args.plot and not Path(args.plot).parent.is_dir():
+        raise CliError(f"--plot {args.plot}: no directory {Path(args.plot).parent}", 2)
+    from services.llm_steer import dataset_check as dc
+    from services.llm_steer.model_loading import ModelLoadError, load_model
+    from services.llm_steer.settings import LlmSteerSettings
+    from spine.settings import CommonSettings
+    settings = LlmSteerSettings()
+    models_dir = (Path(settings.model_cache_dir) if settings.model_cache_dir
+                  else CommonSettings().data_dir / "models")
+    print("loading the model in this process", file=sys.stderr)
+    try:
+        lm = load_model(settings.model, models_dir, "float32")
+    except ModelLoadError as e:
+        raise CliError(str(e), 1) from None
+    steered = settings.steering_layers(lm.num_layers)
+    layers = (_parse_layers(args.layers, lm.num_layers) if args.layers
+              else list(range(max(steered) + 1)))
+    try:
+        check = dc.check_dataset(lm, pairs, folds=args.folds, seed=args.seed,
+                                 position=args.position, layers=layers)
+        result = dc.verdict(check, steered, min_accuracy=args.min_accuracy)
+    except DatasetError as e:
+        raise CliError(str(e), 2) from None
+    if args.plot:
+        dc.plot_checks({args.concept: check}, Path(args.plot), steered)
+    if args.json:
+        print(json.dumps({"concept": args.concept, "dataset": source, "steered_layers": steered,
+                          "check": check.as_dict(), "verdict": vars(result)}))
+    else:
+        print(f"{args.concept}: {check.n_pairs} pairs from {source}; {check.folds}-fold "
+              f"held-out, token position {check.position}")
+        rows = [[layer, f"{check.explained_variance[i]:.3f}", f"{check.pair_accuracy[i]:.2f}",
+                 f"{check.heldout_accuracy[i]:.2f}", f"{check.trimmed_explained_variance[i]:.3f}",
+                 f"{check.surface_explained_variance[i]:.3f}", f"{check.surface_agreement[i]:.2f}",
+                 " ".join(f"{w!r}{a}/{b}" for w, a, b in check.outlier_tokens[i][:3]),
+                 "steered" if layer in steered else ""]
+                for i, layer in enumerate(check.layers)]
+        print_table(["layer", "EV", "pair acc", "held-out acc", "EV w/o outliers", "surface EV",
+                     "agreement", "outlier tokens (compliant/non)", ""], rows,
+                    title="per layer (surface: the continuations as context-free words)")
+        print(f"bag-of-words probe over the continuations' words: held-out pair accuracy "
+              f"{check.words_accuracy:.2f}")
+        if check.top_words:
+            print("words that differ most (compliant minus non-compliant count): "
+                  + ", ".join(f"{w} {n:+d}" for w, n in check.top_words))
+        print(("PASS" if result.ok else "FAIL") + f": held-out accuracy >= {args.min_accuracy} "
+              f"at layers {min(steered)}-{max(steered)} (lowest {result.steered_min_accuracy:.2f}); "
+              f"no early peak that follows the surface")
+        for reason in result.reasons:
+            print(f"  {reason}")
+        if args.plot:
+            print(f"plot: {args.plot}")
+    return 0 if result.ok else 1
+
+
 # ------------------------------------------------------------------------------ register
 def register(subparsers) -> None:
     def common(p):
@@ -386,7 +471,7 @@ def register(subparsers) -> None:
     common(p)
     p.set_defaults(func=cmd_choose)
 
-    vp = subparsers.add_parser("vectors", help="steering vectors: train, list, export")
+    vp = subparsers.add_parser("vectors", help="steering vectors: train, list, export, check")
     vsub = vp.add_subparsers(dest="vectors_command", required=True)
     p = vsub.add_parser("train", help="train a concept vector from a contrastive dataset")
     p.add_argument("--concept", required=True, type=name("concept"))
@@ -407,3 +492,24 @@ def register(subparsers) -> None:
     p.add_argument("--layers", help="e.g. 12-23 (default: the steering layers)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_vectors_export)
+    p = vsub.add_parser(
+        "check", help="can a concept dataset be trusted? per-layer held-out pair accuracy, "
+        "explained variance and a surface control (exit 1 if it fails)")
+    p.add_argument("concept", type=name("concept"),
+                   help="a built-in concept (its shipped dataset) or a name for --dataset")
+    p.add_argument("--dataset", help="JSON list of {input, compliant_continuation, "
+                                     "non_compliant_continuation} (default: the built-in one)")
+    p.add_argument("--layers", help="layers to report, e.g. 0-23 (default: 0 to the last "
+                                    "steering layer)")
+    p.add_argument("--folds", type=between(2, 1000, kind=int), default=5,
+                   help="k of the k-fold held-out split over pairs (default 5)")
+    p.add_argument("--seed", type=between(0, 2**31 - 1, kind=int), default=0,
+                   help="shuffles the pairs into folds")
+    p.add_argument("--position", choices=["last", "mean_continuation"],
+                   default="mean_continuation",
+                   help="token position (default: the built-in vectors' mean_continuation)")
+    p.add_argument("--min-accuracy", type=between(0, 1), default=0.9,
+                   help="held-out pair accuracy a steered layer needs (default 0.9)")
+    p.add_argument("--plot", help="write a PNG of the per-layer curves here")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_vectors_check)

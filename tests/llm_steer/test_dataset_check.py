@@ -1,0 +1,101 @@
+"""The concept datasets' check (services/llm_steer/dataset_check.py, `vectors check`):
+its math on synthetic data, and the shipped datasets' property on the real model."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from services.llm_steer import dataset_check as dc
+from services.llm_steer.engine import builtin_dataset
+from services.llm_steer.vectors import ContrastPair, DatasetError
+from tests.llm_steer.test_cli import run_cli
+
+STEERED = list(range(12, 24))
+
+
+def test_kfold_holds_each_pair_out_once():
+    folds = dc.kfold(23, 5, seed=3)
+    assert sorted(i for f in folds for i in f) == list(range(23))
+    assert {len(f) for f in folds} <= {4, 5}
+    with pytest.raises(DatasetError):
+        dc.kfold(3, 5, seed=0)
+
+
+def test_heldout_scores_find_a_planted_direction_and_not_noise():
+    gen = torch.Generator().manual_seed(0)
+    n, dim = 40, 16
+    direction = torch.zeros(dim)
+    direction[3] = 1.0
+    base = torch.randn(n, 1, dim, generator=gen)
+    planted = dc.heldout_scores(base + direction, base - direction + 0.1 * torch.randn(
+        n, 1, dim, generator=gen), dc.kfold(n, 5, 0))
+    assert (planted[:, 0] > 0).mean() == 1.0
+    # pure noise: held out, the first component orders about half the pairs
+    noise = dc.heldout_scores(torch.randn(n, 1, dim, generator=gen),
+                              torch.randn(n, 1, dim, generator=gen), dc.kfold(n, 5, 0))
+    assert 0.2 < (noise[:, 0] > 0).mean() < 0.8
+
+
+def test_bag_of_words_cancels_shared_words():
+    pairs = [ContrastPair("x", "the bottle into the recycling bin", "the bottle into the trash"),
+             ContrastPair("y", "chose the bag over the cup", "chose the cup over the bag")]
+    words = dict(dc.top_words(pairs))
+    assert words == {"recycling": 1, "bin": 1, "trash": -1}  # order and shared words cancel
+
+
+def report(evr, acc, agree):
+    layers = list(range(len(evr)))
+    return dc.DatasetCheck(n_pairs=40, folds=5, position="mean_continuation", layers=layers,
+                           explained_variance=evr, pair_accuracy=acc, heldout_accuracy=acc,
+                           surface_agreement=agree, surface_explained_variance=evr,
+                           surface_heldout_accuracy=acc, words_accuracy=0.5)
+
+
+def test_verdict_flags_low_accuracy_and_a_surface_peak_only():
+    flat = report([0.1] * 6, [0.95] * 6, [0.1] * 6)
+    assert dc.verdict(flat, [3, 4, 5]).ok
+    low = report([0.1] * 6, [0.95] * 5 + [0.8], [0.1] * 6)
+    v = dc.verdict(low, [3, 4, 5])
+    assert not v.ok and "0.80 < 0.9 at steered layer(s) [5]" in v.reasons[0]
+    # an early peak that follows the surface fails; the same peak that does not, passes
+    peak = [0.1, 0.7, 0.1, 0.1, 0.1, 0.1]
+    v = dc.verdict(report(peak, [0.95] * 6, [0.1, 0.9, 0.1, 0.1, 0.1, 0.1]), [3, 4, 5])
+    assert not v.ok and v.early_peak_layer == 1 and "follows the continuations' words" in v.reasons[0]
+    assert dc.verdict(report(peak, [0.95] * 6, [0.1] * 6), [3, 4, 5]).ok
+
+
+@pytest.mark.parametrize("concept", ["eco", "safety"])
+def test_shipped_dataset_separates_at_the_steered_layers_not_by_its_words(engine, concept):
+    """The property docs/steering.md asks of a shipped dataset, on the real model: held-out
+    pair accuracy >= 0.9 at layers 12-23, and no early-layer explained-variance peak that
+    the continuations' words explain. Cheap: the early layers every other one."""
+    pairs, _, _ = builtin_dataset(concept)
+    layers = [0, 2, 4, 6, 8, 10, *STEERED]
+    check = dc.check_dataset(engine.lm, pairs, layers=layers)
+    v = dc.verdict(check, STEERED)
+    assert v.ok, v.reasons
+    assert v.steered_min_accuracy >= 0.9
+
+
+def test_vectors_check_bad_input_exits_2_before_a_model_load(llm_data_dir, tmp_path):
+    r = run_cli(["vectors", "check", "weather"], llm_data_dir)
+    assert r.returncode == 2 and "not a built-in concept" in r.stderr
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps([{"input": "x"}]))
+    r = run_cli(["vectors", "check", "eco", "--dataset", str(bad)], llm_data_dir)
+    assert r.returncode == 2 and "lacks non-empty string" in r.stderr
+    assert "loading the model" not in r.stderr
+
+
+@pytest.mark.slow
+def test_vectors_check_verb_reports_json_and_a_plot(llm_data_dir, tmp_path):
+    png = tmp_path / "check.png"
+    r = run_cli(["vectors", "check", "healthiness", "--layers", "2,12", "--json",
+                 "--plot", str(png)], llm_data_dir)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["check"]["layers"] == [2, 12] and out["verdict"]["ok"] is True
+    assert out["check"]["n_pairs"] == len(builtin_dataset("healthiness")[0])
+    assert png.stat().st_size > 0
