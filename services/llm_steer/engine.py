@@ -62,6 +62,7 @@ from services.llm_steer.steering import (
 )
 from services.llm_steer.vectors import (
     ContrastPair,
+    DatasetError,
     SteeringVector,
     load_all,
     load_dataset,
@@ -94,6 +95,25 @@ def builtin_dataset(concept: str) -> tuple[list[ContrastPair], str, list[Path]]:
     digest = digests[0] if len(digests) == 1 else hashlib.sha256(
         "+".join(digests).encode()).hexdigest()
     return pairs, digest, paths
+
+
+def _stale_builtin(vector: SteeringVector, position: str) -> bool:
+    """Trained the built-in way (pca, matched, ``position``) from the built-in dataset
+    files (by name: the repository may have moved), whose content has changed since. A
+    vector trained on a user's own file, or another way, is never stale: it is the
+    user's."""
+    names = [Path(p).name for p in str(vector.meta.get("dataset_path") or "").split(",") if p]
+    concept, meta = vector.concept, vector.meta
+    if not names or not set(names) <= {f"{concept}.json", f"{concept}.decision.json"}:
+        return False
+    if (meta.get("method"), meta.get("pairing"), meta.get("token_position")) != \
+            ("pca", "matched", position):
+        return False
+    try:
+        digest = builtin_dataset(concept)[1]
+    except (DatasetError, OSError):
+        return False
+    return vector.meta.get("dataset_hash") != digest
 
 
 #: HF-style logits processor: (input_ids [B, T], scores [B, V]) -> scores [B, V].
@@ -363,7 +383,12 @@ class SteerEngine:
         return vector
 
     def missing_builtin_concepts(self) -> list[str]:
-        return [c for c in BUILTIN_CONCEPTS if c not in self.vectors]
+        """Built-in concepts without a vector, or whose vector was trained on another
+        version of the shipped dataset (e.g. eco.json rebuilt by its generator): a data
+        dir from before a dataset change would otherwise keep steering with the old one."""
+        return [c for c in BUILTIN_CONCEPTS
+                if c not in self.vectors
+                or _stale_builtin(self.vectors[c], self.settings.builtin_token_position)]
 
     def train_builtin(self, concepts: Sequence[str] | None = None, progress: bool = True) -> list[SteeringVector]:
         out = []

@@ -210,6 +210,6 @@ class LlmSteerService:
         missing = self.engine.missing_builtin_concepts()
         if not missing or not self.engine.settings.train_on_start:
             return
-        log.info("training built-in concept vectors %s (first start)", missing)
+        log.info("training built-in concept vectors %s (first start, or their dataset changed)", missing)
         for vector in self.engine.train_builtin(missing, progress=True):
             self.bus.publish(trained_event(self.engine, vector))

@@ -66,6 +66,21 @@ def test_verdict_flags_low_accuracy_and_a_surface_peak_only():
     assert dc.verdict(report(peak, [0.95] * 6, [0.1] * 6), [3, 4, 5]).ok
 
 
+def test_token_states_pool_to_what_extraction_reads(engine):
+    """The check's token-level view is the same hidden states as training's
+    mean_continuation (and last token), padding and batch order notwithstanding."""
+    from services.llm_steer.extraction import extract_hidden_at, tokenize_pair
+    pairs, _, _ = builtin_dataset("eco")
+    texts = [tokenize_pair(engine.lm.tokenizer, p.input, c) for p in pairs[:3]
+             for c in (p.compliant, p.non_compliant)]
+    layers = [2, 12, 23]
+    states = dc.continuation_states(engine.lm, texts, layers, batch_size=4)
+    want = extract_hidden_at(engine.lm, texts, ("mean_continuation", "last"), layers=layers)
+    for position in ("mean_continuation", "last"):
+        got = dc.pooled(states, position)
+        assert torch.allclose(got, want[position], rtol=1e-4, atol=1e-3)
+
+
 @pytest.mark.parametrize("concept", ["eco", "safety"])
 def test_shipped_dataset_separates_at_the_steered_layers_not_by_its_words(engine, concept):
     """The property docs/steering.md asks of a shipped dataset, on the real model: held-out
@@ -99,3 +114,17 @@ def test_vectors_check_verb_reports_json_and_a_plot(llm_data_dir, tmp_path):
     assert out["check"]["layers"] == [2, 12] and out["verdict"]["ok"] is True
     assert out["check"]["n_pairs"] == len(builtin_dataset("healthiness")[0])
     assert png.stat().st_size > 0
+
+
+def test_a_builtin_vector_of_an_older_dataset_is_retrained_and_a_users_is_not(engine):
+    vector = engine.vectors["healthiness"]
+    assert "healthiness" not in engine.missing_builtin_concepts()
+    saved = dict(vector.meta)
+    try:
+        vector.meta["dataset_hash"] = "0" * 64           # trained on an older healthiness.json
+        assert "healthiness" in engine.missing_builtin_concepts()
+        vector.meta["dataset_path"] = "/home/me/my_pairs.json"     # the user's own file
+        assert "healthiness" not in engine.missing_builtin_concepts()
+    finally:
+        vector.meta.clear()
+        vector.meta.update(saved)
