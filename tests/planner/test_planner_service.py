@@ -87,8 +87,11 @@ def test_task_becomes_an_episode_with_events_and_a_recording(bus, fake_llm_and_s
         # the user's alpha arrives as an event; the decision LMP must be steered with it
         bus.publish(AlphaUpdated(source="calibrator", user_id="sammy", concept="healthiness",
                                  alpha=1.25, n_ratings=4))
+        # an eco alpha too: the snacks carry no eco attribute, so it must not steer here
+        bus.publish(AlphaUpdated(source="calibrator", user_id="sammy", concept="eco",
+                                 alpha=-1.5, n_ratings=4))
         deadline = time.monotonic() + 10
-        while service.alphas.alpha("sammy") != {"healthiness": 1.25}:
+        while service.alphas.alpha("sammy") != {"healthiness": 1.25, "eco": -1.5}:
             assert time.monotonic() < deadline, "AlphaUpdated never reached the planner"
             time.sleep(0.05)
         task = TaskRequested(source="cli", user_id="sammy", instruction="grab me a snack",
