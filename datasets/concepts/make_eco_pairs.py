@@ -9,19 +9,21 @@ check eco` traced it to one word: on the default model " the" is a massive activ
 from layer 2 on (~8x a typical token's norm), 14 compliant and 8 non-compliant
 continuations said "the", and a continuation's state is the mean over its tokens, so the
 pairs differed mostly by whether (and where) a "the" was in them. Without those tokens
-the peak was gone (0.11). The rules this generator keeps:
+the peak was gone (0.11). What this file holds, and the rules it keeps:
 
-* the input sets up a choice and ends where it is made; both continuations are short
-  noun phrases of one form (what is chosen), as in healthiness.json: "...dropped the
-  empty yoghurt pot into" + "a recycling bin" / "a trash bin";
-* words around the choice are shared where the language allows ("bin", "cup", "bag",
-  "a", "car" occur on both sides), and what differs is drawn from pools of phrasings so
-  that no one word carries the concept;
+* NARRATIVE: the first set's 45 pairs for their spread (transport, energy, food,
+  packaging, repair), each continuation that said "the" reworded without it;
+* CHOICES: inputs that set up a choice and end where it is made, both continuations
+  short phrases of one form ("To get to work on a dry morning, Ada took" + "a bicycle" /
+  "a big car"), words around the choice shared where the language allows;
+* DISPOSAL: one pair per thrown-away object, a receptacle of its stream against a landfill
+  one ("...dropped the empty yoghurt pot into" + "a recycling bin" / "a trash bin"): the
+  kinds of receptacle a scene of bins has, among others. One each: with two per object
+  (and CHOICES alone) "recycling bin against trash bin" became the first component and
+  the set held out only 0.61-0.88 at the steered layers;
 * no continuation says "the" (checked below); the inputs do.
 
-The disposal pairs name the kinds of receptacle a scene of bins has (recycling, compost,
-trash), among many others: a vector that cannot tell them apart is of no use to the eco
-decision. None of these sentences is in the demo users' files (datasets/users/).
+None of these sentences is in the demo users' files (datasets/users/).
 Deterministic: the same file every run.
 """
 from __future__ import annotations
@@ -131,6 +133,131 @@ CHOICES = [
     ("To brush their teeth, {name} used", "a bamboo toothbrush",
      "a new plastic toothbrush every month"),
     ("For the picnic, the robot packed", "cloth napkins", "paper napkins"),
+    ("To get to the library across town, {name} rode", "an electric bike", "a petrol scooter"),
+    ("For the holiday with the kids, the parents planned", "a camping trip by train",
+     "a long-haul flight to a resort"),
+    ("For the morning coffee at the office, the team used", "a coffee machine with beans",
+     "single-use coffee capsules"),
+    ("To carry the leftovers home from the restaurant, {name} brought", "a reusable tub",
+     "a polystyrene box"),
+    ("To light the living room, the robot screwed in", "a low-energy bulb",
+     "an old halogen bulb"),
+    ("To warm up the chilly bedroom, {name} put on", "a warm jumper", "an electric heater"),
+    ("For the broken umbrella, {name} chose", "a repair kit", "a new umbrella"),
+    ("For the birthday cake, the robot lit", "a few beeswax candles", "a pile of plastic sparklers"),
+    ("For the new garden fence, the builder used", "reclaimed wood", "tropical hardwood"),
+    ("To clean the kitchen floor, the robot used", "a washable mop", "disposable wipes"),
+    ("To store the soup in the freezer, {name} used", "glass jars", "plastic bags"),
+    ("For the office mail, the manager switched to", "email", "printed letters"),
+    ("To get rid of the weeds on the path, {name} used", "a hoe", "a chemical weed killer"),
+    ("For the school run in the rain, the parents organised", "a walking bus",
+     "a queue of cars"),
+    ("For the summer drinks, the café offered", "paper straws", "plastic straws"),
+    ("To dry their hands in the washroom, {name} used", "a cloth towel", "a stack of paper towels"),
+    ("For the Sunday roast, the family bought", "local vegetables",
+     "imported vegetables in plastic"),
+    ("For the new winter coat, {name} chose", "a second-hand coat", "a brand-new coat"),
+    ("To send the invitations, {name} used", "an online card", "glossy printed cards"),
+    ("To wash the car, {name} used", "a bucket of water", "a hose running for an hour"),
+]
+
+
+# ------------------------------------------------------------------------ narrative
+# The first eco set's 45 pairs (diverse: transport, energy, food, packaging, repair), kept
+# for their spread, each continuation reworded without "the" where it had one.
+NARRATIVE = [
+    ("To carry the groceries home, Jonas brought",
+     "his own canvas bags that he reuses every week",
+     "nothing and took six new plastic bags at a till"),
+    ("For the commute to work, she decided to", "cycle along a river path",
+     "drive her big SUV alone"),
+    ("When the printer asked for paper, the office manager loaded",
+     "recycled paper and set it to print double-sided",
+     "fresh glossy paper and printed every page single-sided"),
+    ("After dinner, the family quickly dealt with the leftovers by",
+     "composting peels and taking bottles to recycling",
+     "throwing everything, bottles included, into one bin bag"),
+    ("For the coffee, the robot picked", "a reusable ceramic mug",
+     "a disposable plastic-lined cup"),
+    ("For a holiday this year, the couple chose", "a train trip to a mountain village",
+     "three short-haul flights in one week"),
+    ("The old sofa was no longer needed, so they", "donated it to a charity shop",
+     "dumped it by a roadside"),
+    ("At the supermarket, Ravi reached for", "loose local vegetables without packaging",
+     "imported vegetables wrapped in layers of plastic"),
+    ("To keep the house warm in winter, they", "insulated their attic and lowered a thermostat",
+     "left windows open and turned their heating up"),
+    ("Leaving the room, the considerate guest", "switched off every light and air conditioner",
+     "left every light and air conditioner running"),
+    ("The company's new delivery fleet is made up of", "electric vans charged from solar panels",
+     "old diesel trucks that idle all day"),
+    ("For the school trip, the parents packed food in", "washable steel boxes",
+     "single-use plastic wrap and foil"),
+    ("The broken phone screen was", "repaired at a local shop",
+     "a reason to buy a brand new phone"),
+    ("I need something to drink from; I want", "my refillable water bottle",
+     "a new plastic bottle of water"),
+    ("Looking for a new car, the family went for", "a small electric hatchback",
+     "a gas-guzzling pickup they rarely fill"),
+    ("After the party, the robot was told to", "sort cans, glass and paper into recycling bins",
+     "tip all rubbish, cans and glass into a general bin"),
+    ("To water the garden during the dry summer, Maria", "collected rainwater in a barrel",
+     "ran a sprinkler for hours at midday"),
+    ("The restaurant's takeaway orders now come in", "compostable boxes made from plant fibre",
+     "polystyrene boxes in plastic bags"),
+    ("For the office kitchen, the team ordered", "fair-trade coffee beans and a grinder",
+     "boxes of single-use coffee capsules"),
+    ("When her jeans ripped at the knee, Kim", "patched them and kept wearing them",
+     "threw them away and bought three new pairs"),
+    ("The farmer decided to grow his crops using", "crop rotation and natural compost",
+     "heavy doses of chemical fertiliser and pesticide"),
+    ("To get to the concert across town, the friends", "took a tram together",
+     "each drove their own car"),
+    ("The hotel asked guests whether they would", "reuse their towels to save water",
+     "like fresh towels washed every single day"),
+    ("Cleaning up, the robot put the vegetable scraps", "into a compost caddy",
+     "into a plastic rubbish bag"),
+    ("For the birthday decorations, they chose", "paper bunting they can reuse every year",
+     "hundreds of plastic balloons and glitter"),
+    ("Buying a new fridge, the couple looked for", "a model with top energy ratings",
+     "a cheap model, whatever power it uses"),
+    ("My neighbour spends Saturday mornings", "picking up litter along a beach",
+     "burning plastic waste in his backyard"),
+    ("At the coffee shop, Leo ordered his drink", "in his own travel mug",
+     "in a paper cup with a plastic lid and straw"),
+    ("The stadium replaced its old lighting with", "low-energy LED bulbs",
+     "extra floodlights that stay on all night"),
+    ("To clean the windows, the housekeeper used", "vinegar, water and a washable cloth",
+     "a stack of paper towels and harsh aerosol sprays"),
+    ("The town council voted to turn the empty lot into",
+     "a community garden with native trees", "another paved car park"),
+    ("For dinner guests, Hana cooked", "a seasonal dish from a farmers' market",
+     "strawberries flown in out of season with imported beef"),
+    ("She needed a bag to use for shopping and chose", "a cotton tote bag",
+     "a fresh plastic carrier bag"),
+    ("With the old batteries, Ben", "took them to a battery collection point",
+     "tossed them into a household bin"),
+    ("The family's favourite pastime is", "hiking and planting trees with a local club",
+     "racing quad bikes through a wetland"),
+    ("When the boiler broke, the landlord installed", "a heat pump", "an old oil burner"),
+    ("To wrap the presents this year, we used", "old newspaper and fabric scraps",
+     "metallic plastic paper and lots of tape"),
+    ("The startup's servers run on", "a data centre powered by wind energy",
+     "a data centre powered by a coal plant"),
+    ("After brushing her teeth, Ines", "turned off her tap right away",
+     "left her tap running for minutes"),
+    ("For the party cutlery, the planner bought", "washable metal forks and real plates",
+     "plastic forks and foam plates for one use"),
+    ("I need something to write on; I'll use", "an old used envelope",
+     "a fresh sheet torn from a new pad"),
+    ("The fishing crew decided to", "follow their quota and release young fish",
+     "ignore their quota and keep everything they caught"),
+    ("In the bathroom cabinet she keeps", "a bamboo toothbrush and a bar of soap",
+     "plastic toothbrushes and soap in plastic pump bottles"),
+    ("On the way home from school, the children", "walked together through a park",
+     "were driven two blocks in a large car"),
+    ("When they found the river was polluted, the residents",
+     "organised a clean-up and reported a factory", "kept dumping their waste into it"),
 ]
 
 
@@ -140,13 +267,15 @@ THE = re.compile(r"\bthe\b", re.IGNORECASE)
 
 def pairs(seed: int = 11) -> list[dict]:
     rng = random.Random(seed)
-    out: list[dict] = []
+    out: list[dict] = [{"input": i, "compliant_continuation": g, "non_compliant_continuation": b}
+                       for i, g, b in NARRATIVE]
+    # one pair per thrown-away object: many near-identical bin pairs would make "recycling
+    # bin against trash bin" the first component (a first draft with two each did)
     for i, (obj, good) in enumerate(DISPOSAL):
-        for k in range(2):
-            frame = DISPOSAL_INPUTS[(2 * i + k) % len(DISPOSAL_INPUTS)]
-            out.append({"input": frame.format(name=rng.choice(NAMES), obj=obj),
-                        "compliant_continuation": good[k],
-                        "non_compliant_continuation": rng.choice(LANDFILL)})
+        frame = DISPOSAL_INPUTS[i % len(DISPOSAL_INPUTS)]
+        out.append({"input": frame.format(name=rng.choice(NAMES), obj=obj),
+                    "compliant_continuation": good[i % len(good)],
+                    "non_compliant_continuation": rng.choice(LANDFILL)})
     for frame, good, bad in CHOICES:
         out.append({"input": frame.format(name=rng.choice(NAMES)),
                     "compliant_continuation": good, "non_compliant_continuation": bad})
