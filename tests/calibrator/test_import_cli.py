@@ -35,7 +35,8 @@ def test_import_counts_new_and_duplicate_ratings_honestly(bus, service, tmp_path
     r = steerposer("ratings", "import", "--user", "ivy", str(first), "--json")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout) == {"user_id": "ivy", "pairs": 3, "ratings": 6, "new": 6,
-                                    "already_in_log": 0, "repeated_in_file": 0}
+                                    "already_in_log": 0, "repeated_in_file": 0,
+                                    "pairs_by_concept": {"any": 3}}
     # the same pairs again, one of them twice, and one new pair
     again = tmp_path / "again.json"
     again.write_text(json.dumps(pairs(3) + pairs(1) + pairs(1, tag="q")))

@@ -62,8 +62,16 @@ def test_verdict_flags_low_accuracy_and_a_surface_peak_only():
     # an early peak that follows the surface fails; the same peak that does not, passes
     peak = [0.1, 0.7, 0.1, 0.1, 0.1, 0.1]
     v = dc.verdict(report(peak, [0.95] * 6, [0.1, 0.9, 0.1, 0.1, 0.1, 0.1]), [3, 4, 5])
-    assert not v.ok and v.early_peak_layer == 1 and "follows the continuations' words" in v.reasons[0]
+    assert not v.ok and v.early_peak_layer == 1
+    assert "follow the continuations' context-free words" in v.reasons[0]
     assert dc.verdict(report(peak, [0.95] * 6, [0.1] * 6), [3, 4, 5]).ok
+    # a peak that goes once each text's outlier tokens are left out is the words too
+    carried = report(peak, [0.95] * 6, [0.1] * 6)
+    carried.trimmed_explained_variance = [0.1] * 6
+    carried.outlier_tokens = [[], [[" the", 14, 8]], [], [], [], []]
+    v = dc.verdict(carried, [3, 4, 5])
+    assert not v.ok and "without the texts' outlier tokens" in v.reasons[0]
+    assert "' the' 14/8" in v.reasons[0]
 
 
 def test_token_states_pool_to_what_extraction_reads(engine):
