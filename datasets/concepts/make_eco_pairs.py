@@ -265,18 +265,22 @@ NARRATIVE = [
 THE = re.compile(r"\bthe\b", re.IGNORECASE)
 
 
-def pairs(seed: int = 11) -> list[dict]:
+#: Which groups eco.json holds (the others stay here, measured: docs/steering.md).
+PARTS = ("narrative", "disposal", "choices")
+
+
+def pairs(seed: int = 11, parts: tuple[str, ...] = PARTS) -> list[dict]:
     rng = random.Random(seed)
     out: list[dict] = [{"input": i, "compliant_continuation": g, "non_compliant_continuation": b}
-                       for i, g, b in NARRATIVE]
+                       for i, g, b in NARRATIVE] if "narrative" in parts else []
     # one pair per thrown-away object: many near-identical bin pairs would make "recycling
     # bin against trash bin" the first component (a first draft with two each did)
-    for i, (obj, good) in enumerate(DISPOSAL):
+    for i, (obj, good) in enumerate(DISPOSAL if "disposal" in parts else []):
         frame = DISPOSAL_INPUTS[i % len(DISPOSAL_INPUTS)]
         out.append({"input": frame.format(name=rng.choice(NAMES), obj=obj),
                     "compliant_continuation": good[i % len(good)],
                     "non_compliant_continuation": rng.choice(LANDFILL)})
-    for frame, good, bad in CHOICES:
+    for frame, good, bad in CHOICES if "choices" in parts else []:
         out.append({"input": frame.format(name=rng.choice(NAMES)),
                     "compliant_continuation": good, "non_compliant_continuation": bad})
     rng.shuffle(out)
