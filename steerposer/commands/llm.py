@@ -425,9 +425,9 @@ def cmd_vectors_check(args) -> int:
         if check.top_words:
             print("words that differ most (compliant minus non-compliant count): "
                   + ", ".join(f"{w} {n:+d}" for w, n in check.top_words))
-        print(("PASS" if result.ok else "FAIL") + f": held-out accuracy >= {args.min_accuracy} "
-              f"at layers {min(steered)}-{max(steered)} (lowest {result.steered_min_accuracy:.2f}); "
-              f"no early peak that follows the surface")
+        print(("PASS" if result.ok else "FAIL") + f" (wanted: held-out accuracy >= "
+              f"{args.min_accuracy} at layers {min(steered)}-{max(steered)}, lowest here "
+              f"{result.steered_min_accuracy:.2f}; no early peak that is the continuations' words)")
         for reason in result.reasons:
             print(f"  {reason}")
         if args.plot:
