@@ -9,19 +9,18 @@ check eco` traced it to one word: on the default model " the" is a massive activ
 from layer 2 on (~8x a typical token's norm), 14 compliant and 8 non-compliant
 continuations said "the", and a continuation's state is the mean over its tokens, so the
 pairs differed mostly by whether (and where) a "the" was in them. Without those tokens
-the peak was gone (0.11). What this file holds, and the rules it keeps:
+the peak was gone (0.11).
 
-* NARRATIVE: the first set's 45 pairs for their spread (transport, energy, food,
-  packaging, repair), each continuation that said "the" reworded without it;
-* CHOICES: inputs that set up a choice and end where it is made, both continuations
-  short phrases of one form ("To get to work on a dry morning, Ada took" + "a bicycle" /
-  "a big car"), words around the choice shared where the language allows;
-* DISPOSAL: one pair per thrown-away object, a receptacle of its stream against a landfill
-  one ("...dropped the empty yoghurt pot into" + "a recycling bin" / "a trash bin"): the
-  kinds of receptacle a scene of bins has, among others. One each: with two per object
-  (and CHOICES alone) "recycling bin against trash bin" became the first component and
-  the set held out only 0.61-0.88 at the steered layers;
-* no continuation says "the" (checked below); the inputs do.
+eco.json is NARRATIVE: the first set's 45 pairs, for their spread (transport, energy,
+food, packaging, repair), each continuation that said "the" reworded without it (checked
+below; the inputs say it). Two other groups are here, measured and left out (PARTS):
+
+* CHOICES: inputs that end where a choice is made, both continuations short phrases of
+  one form ("To get to work on a dry morning, Ada took" + "a bicycle" / "a big car");
+* DISPOSAL: one pair per thrown-away object, a receptacle of its stream against a
+  landfill one ("...dropped the empty yoghurt pot into" + "a recycling bin" / "a trash
+  bin"). With two per object and CHOICES alone, "recycling bin against trash bin" became
+  the first component and the set held out only 0.61-0.88 at the steered layers.
 
 None of these sentences is in the demo users' files (datasets/users/).
 Deterministic: the same file every run.
@@ -265,8 +264,10 @@ NARRATIVE = [
 THE = re.compile(r"\bthe\b", re.IGNORECASE)
 
 
-#: Which groups eco.json holds (the others stay here, measured: docs/steering.md).
-PARTS = ("narrative", "disposal", "choices")
+#: Which groups eco.json holds. The others stay here, measured (docs/steering.md): with
+#: them the set held out worse at the steered layers (narrative + disposal 0.81-0.95,
+#: all three 0.75-0.87, against 0.84-0.96 for the narrative pairs alone).
+PARTS: tuple[str, ...] = ("narrative",)
 
 
 def pairs(seed: int = 11, parts: tuple[str, ...] = PARTS) -> list[dict]:

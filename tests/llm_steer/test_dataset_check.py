@@ -17,7 +17,7 @@ STEERED = list(range(12, 24))
 #: where (docs/steering.md, "Can a concept dataset be trusted?"); strict, so a dataset
 #: that comes to pass fails here until it is taken off this list
 SHORT_AT_THE_STEERED_LAYERS: dict[str, str] = {
-    "eco": "held out 0.75-0.87 at layers 12-23 on the default model (16 December 2026)"}
+    "eco": "held out 0.84-0.89 at layers 20-23 on the default model (16 December 2026)"}
 
 
 def test_kfold_holds_each_pair_out_once():
