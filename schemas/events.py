@@ -34,6 +34,12 @@ NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
 UserId = Annotated[str, Field(pattern=NAME_PATTERN)]
 ConceptName = Annotated[str, Field(pattern=NAME_PATTERN)]
 EpisodeId = Annotated[str, Field(pattern=NAME_PATTERN)]
+#: A robot's id (``STEERPOSER_ROBOT_ID``): it is a segment of the robot's key expressions
+#: (``steerposer/robots/<robot>/...``), so lowercase letters, digits and '-' only.
+ROBOT_ID_PATTERN = r"^[a-z0-9-]{1,32}$"
+RobotId = Annotated[str, Field(pattern=ROBOT_ID_PATTERN)]
+#: The robot of a stack with one robot, and of events logged before robots had ids.
+DEFAULT_ROBOT = "r1"
 
 #: The range alpha is meaningful in (paper III.D); services may configure narrower.
 ALPHA_LIMIT = 2.0
@@ -101,6 +107,9 @@ class TaskRequested(EventBase):
     type: Literal["task_requested"] = "task_requested"
     episode_id: EpisodeId = Field(default_factory=new_episode_id)
     user_id: UserId
+    #: The robot that serves it (``steerposer ask --robot``); events logged before
+    #: robots had ids parse as the default robot.
+    robot_id: RobotId = DEFAULT_ROBOT
     instruction: str = Field(min_length=1, max_length=2000)
     alpha_override: dict[ConceptName, Alpha] | None = None
     scene_seed: int | None = Field(default=None, ge=0, le=2**31 - 1)
@@ -113,6 +122,7 @@ class LmpCodeGenerated(EventBase):
     type: Literal["lmp_code_generated"] = "lmp_code_generated"
     episode_id: EpisodeId
     user_id: UserId | None = None
+    robot_id: RobotId = DEFAULT_ROBOT
     lmp: str = Field(max_length=64)
     prompt_id: str = Field(max_length=128)
     query: str = Field(max_length=8000)
@@ -141,6 +151,7 @@ class TrajectoryPlanned(EventBase):
     type: Literal["trajectory_planned"] = "trajectory_planned"
     episode_id: EpisodeId
     user_id: UserId | None = None
+    robot_id: RobotId = DEFAULT_ROBOT
     target_object: str | None = Field(default=None, max_length=128)
     waypoints: list[Waypoint] = Field(max_length=10_000)
     planning_seconds: float = Field(default=0.0, ge=0)
@@ -152,6 +163,7 @@ class OutcomeRecorded(EventBase):
     type: Literal["outcome_recorded"] = "outcome_recorded"
     episode_id: EpisodeId
     user_id: UserId | None = None
+    robot_id: RobotId = DEFAULT_ROBOT
     completed: bool
     grasped_object: str | None = Field(default=None, max_length=128)
     lifted: bool = False
@@ -167,6 +179,8 @@ class EpisodeClosed(EventBase):
     type: Literal["episode_closed"] = "episode_closed"
     episode_id: EpisodeId
     user_id: UserId
+    #: The robot that ran it (old events: the default robot).
+    robot_id: RobotId = DEFAULT_ROBOT
     instruction: str = Field(max_length=2000)
     chosen_object: str | None = Field(default=None, max_length=128)
     grasped_object: str | None = Field(default=None, max_length=128)
@@ -394,6 +408,7 @@ class ErrorRaised(EventBase):
     key_expr: str | None = Field(default=None, max_length=1024)
     episode_id: EpisodeId | None = None
     user_id: UserId | None = None
+    robot_id: RobotId | None = None
     offending_event_id: str | None = Field(default=None, max_length=64)
     payload_excerpt: str | None = Field(default=None, max_length=1000)
 

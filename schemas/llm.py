@@ -142,6 +142,9 @@ class ChooseRequest(StrictModel):
     history: list[ChatMessage] = Field(default_factory=list, max_length=256)
     prefix: str | None = Field(default=None, max_length=200_000)
     use_prefix_cache: bool = True
+    #: Who asks ("planner-r2", "calibrator"): llm_steer batches concurrent requests into
+    #: one forward pass and takes them round-robin per requester (None: anonymous).
+    requester: str | None = Field(default=None, max_length=64)
 
 
 class OptionScore(StrictModel):
@@ -183,6 +186,9 @@ class ChooseBatchRequest(StrictModel):
     history: list[ChatMessage] = Field(default_factory=list, max_length=256)
     prefix: str | None = Field(default=None, max_length=200_000)
     use_prefix_cache: bool = True
+    #: Who asks ("planner-r2", "calibrator"): llm_steer batches concurrent requests into
+    #: one forward pass and takes them round-robin per requester (None: anonymous).
+    requester: str | None = Field(default=None, max_length=64)
 
 
 class ChooseBatchReply(StrictModel):

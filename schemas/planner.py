@@ -1,6 +1,9 @@
 """Request/reply models of the planner's queryables.
 
-- ``steerposer/planner/decision_curve``  DecisionCurveRequest -> DecisionCurveReply
+- ``steerposer/planner/decision_curve``  DecisionCurveRequest -> DecisionCurveReply (any
+  one planner answers: the curve does not depend on the robot)
+- ``steerposer/robots/<robot>/planner/state``  PlannerStateRequest -> PlannerState (what
+  the robot's planner is doing: ``steerposer status``, and ``ask`` picking a free robot)
 
 The decision curve is what the planner's decision LMP would give one request in one
 scene at each of several alphas of one concept: the calibrator uses it to find the alpha
@@ -10,9 +13,37 @@ from __future__ import annotations
 
 from pydantic import Field, model_validator
 
-from schemas.events import ALPHA_LIMIT, ConceptName, StrictModel
+from schemas.events import ALPHA_LIMIT, ConceptName, EpisodeId, RobotId, StrictModel, UserId
 
 KEY_DECISION_CURVE = "steerposer/planner/decision_curve"
+
+
+def planner_state_key(robot_id: str) -> str:
+    return f"steerposer/robots/{robot_id}/planner/state"
+
+
+class PlannerStateRequest(StrictModel):
+    pass
+
+
+class PlannerState(StrictModel):
+    """What one robot's planner is doing. A robot is *free* when no episode runs on it and
+    none waits for it (``steerposer ask`` without ``--robot`` takes the first free one)."""
+
+    robot_id: RobotId
+    #: the episode running now, its user and request (None: idle)
+    episode_id: EpisodeId | None = None
+    user_id: UserId | None = None
+    instruction: str | None = Field(default=None, max_length=2000)
+    #: seconds the running episode has taken so far
+    running_seconds: float | None = None
+    #: tasks received and waiting behind it
+    queued: int = Field(default=0, ge=0)
+    episodes_closed: int = Field(default=0, ge=0)
+
+    @property
+    def free(self) -> bool:
+        return self.episode_id is None and self.queued == 0
 
 
 class DecisionCurveRequest(StrictModel):

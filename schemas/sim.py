@@ -12,18 +12,62 @@ and never has to guess the grid the sim used.
 from __future__ import annotations
 
 import math
+import re
+from dataclasses import dataclass
 from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from schemas.events import EpisodeId, StrictModel, UserId, Waypoint
+from schemas.events import (
+    DEFAULT_ROBOT,
+    ROBOT_ID_PATTERN,
+    EpisodeId,
+    StrictModel,
+    UserId,
+    Waypoint,
+)
 
-#: The sim's request/reply keys (served by ``python -m services.sim``).
-RESET_KEY = "steerposer/sim/reset"
-OBSERVE_KEY = "steerposer/sim/observe"
-EXECUTE_KEY = "steerposer/sim/execute"
-#: Finish an episode's recording (the planner calls it before it closes the episode).
-CLOSE_EPISODE_KEY = "steerposer/sim/close_episode"
+#: Every robot's keys are under ``steerposer/robots/<robot id>/`` (the id is
+#: ``STEERPOSER_ROBOT_ID``): its sim (or a real robot, docs/robot.md) serves
+#: ``.../sim/{reset,observe,execute,close_episode}``.
+ROBOTS_PREFIX = "steerposer/robots"
+SIM_OPERATIONS = ("reset", "observe", "execute", "close_episode")
+
+
+@dataclass(frozen=True)
+class SimKeys:
+    """The request/reply keys of one robot's sim (served by ``python -m services.sim``)."""
+
+    robot_id: str
+
+    def key(self, operation: str) -> str:
+        if operation not in SIM_OPERATIONS:
+            raise ValueError(f"unknown sim operation {operation!r}")
+        return f"{ROBOTS_PREFIX}/{self.robot_id}/sim/{operation}"
+
+    @property
+    def reset(self) -> str:
+        return self.key("reset")
+
+    @property
+    def observe(self) -> str:
+        return self.key("observe")
+
+    @property
+    def execute(self) -> str:
+        return self.key("execute")
+
+    @property
+    def close_episode(self) -> str:
+        """Finish an episode's recording (the planner calls it before it closes the episode)."""
+        return self.key("close_episode")
+
+
+def sim_keys(robot_id: str = DEFAULT_ROBOT) -> SimKeys:
+    if not re.match(ROBOT_ID_PATTERN, robot_id):
+        raise ValueError(f"robot id {robot_id!r}: lowercase letters, digits and '-', 1..32")
+    return SimKeys(robot_id)
+
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]

@@ -15,7 +15,8 @@ No service touches raw Zenoh payloads. What this module gives:
 - :meth:`Bus.serve` / :meth:`Bus.request` — typed request/reply over queryables, with
   error replies ``{"code", "message"}`` that become :class:`RequestFailed`.
 - :meth:`Bus.declare_alive` / :meth:`Bus.alive_services` — liveliness tokens on
-  ``steerposer/alive/<service>``.
+  ``steerposer/alive/<service>``; :meth:`Bus.claim_robot` / :meth:`Bus.robots` — a robot's
+  processes on ``steerposer/alive/robots/<robot>/<role>/<claim>`` (one holder per id).
 - :meth:`Bus.run_forever` — a service's life until SIGINT/SIGTERM, and its orderly stop:
   a ``steerposer/stopping/<instance>`` token while it finishes and flushes what it owes
   (the event log and the local router stay up while such tokens exist,
@@ -50,7 +51,7 @@ from schemas.events import (
     describe_validation_error,
     parse_event,
 )
-from spine.errors import Cancelled, RequestFailed, ServiceError, Unavailable
+from spine.errors import Cancelled, Conflict, RequestFailed, ServiceError, Unavailable
 from spine.settings import CommonSettings
 
 log = logging.getLogger("steerposer.bus")
@@ -60,6 +61,8 @@ ACK_PREFIX = "steerposer/log/ack"
 ALIVE_PREFIX = "steerposer/alive"
 #: A process that is stopping holds a liveliness token here until its bus is closed.
 STOPPING_PREFIX = "steerposer/stopping"
+#: A robot's sim and planner each hold ``<ROBOTS_ALIVE>/<robot>/<role>/<claim>``.
+ROBOTS_ALIVE = f"{ALIVE_PREFIX}/robots"
 MAX_REQUEST_BYTES = 4_000_000
 
 M = TypeVar("M", bound=BaseModel)
@@ -396,14 +399,17 @@ class Bus:
     # -- request / reply ---------------------------------------------------------------
     def serve(self, key: str, request_model: type[M],
               handler: Callable[[M], BaseModel | Iterable[BaseModel]], *,
-              workers: int = 1, stream: bool = False) -> None:
+              workers: int = 1, stream: bool = False, complete: bool = False) -> None:
         """Answer queries on ``key`` with ``handler``; errors become error replies.
 
         ``stream=True``: the handler returns an iterable; each item is one reply.
         ``workers``: how many queries are handled at once (1 = strictly in order).
+        ``complete``: this answer is the whole answer, so a ``request(..., one=True)`` is
+        sent to one such server only (several planners serve the decision curve).
         """
         inbox: queue.Queue = queue.Queue()
-        self._resources.append(self.session.declare_queryable(key, inbox.put))
+        self._resources.append(self.session.declare_queryable(key, inbox.put,
+                                                              complete=complete))
 
         def answer(query: zenoh.Query) -> None:
             try:
@@ -467,8 +473,10 @@ class Bus:
             time.sleep(0.02)
 
     def request_stream(self, key: str, request: BaseModel, reply_model: type[M], *,
-                       timeout: float | None = None, grace: float = 1.0) -> Iterator[M]:
-        """Send ``request`` and yield every reply, parsed as ``reply_model``."""
+                       timeout: float | None = None, grace: float = 1.0,
+                       one: bool = False) -> Iterator[M]:
+        """Send ``request`` and yield every reply, parsed as ``reply_model``. ``one``: to a
+        single server of ``key`` among several that serve it ``complete``."""
         timeout = timeout or self.settings.request_timeout
         if not self._matching(key, grace):
             raise Unavailable(f"nobody serves {key} (is the service running? "
@@ -478,7 +486,8 @@ class Bus:
             self._inflight.add(cancel)
         try:
             replies = self.session.get(key, payload=request.model_dump_json().encode(),
-                                       target=zenoh.QueryTarget.ALL,
+                                       target=(zenoh.QueryTarget.BEST_MATCHING if one
+                                               else zenoh.QueryTarget.ALL),
                                        consolidation=zenoh.ConsolidationMode.NONE,
                                        timeout=timeout, cancellation_token=cancel[1])
             start = time.monotonic()
@@ -508,10 +517,10 @@ class Bus:
             raise Unavailable(f"nobody answered on {key}")
 
     def request(self, key: str, request: BaseModel, reply_model: type[M], *,
-                timeout: float | None = None, grace: float = 1.0) -> M:
+                timeout: float | None = None, grace: float = 1.0, one: bool = False) -> M:
         """Send ``request`` and return the first reply (see :meth:`request_stream`)."""
         for item in self.request_stream(key, request, reply_model, timeout=timeout,
-                                        grace=grace):
+                                        grace=grace, one=one):
             return item
         raise Unavailable(f"nobody answered on {key}")  # pragma: no cover
 
@@ -535,7 +544,46 @@ class Bus:
         for reply in self.session.liveliness().get(f"{ALIVE_PREFIX}/**", timeout=timeout):
             if reply.ok is not None:
                 names.add(str(reply.ok.key_expr)[len(ALIVE_PREFIX) + 1:])
-        return sorted(names)
+        # robots' claims are listed by robots(), not as services
+        return sorted(n for n in names if not n.startswith("robots/"))
+
+    def claim_robot(self, robot_id: str, role: str, settle: float = 0.5) -> None:
+        """Hold ``steerposer/alive/robots/<robot_id>/<role>/<claim>`` while this bus is open,
+        or raise :class:`Conflict` when an earlier process holds that robot id and role.
+
+        The claim names its time and this instance, so of two processes starting at once
+        the later one gives way, and the earlier keeps serving: call this before serving
+        the robot's keys. ``settle``: time for the token to reach the other processes."""
+        claim = f"{time.time_ns():020d}-{self.instance_id}"
+        key = f"{ROBOTS_ALIVE}/{robot_id}/{role}"
+        token = self.session.liveliness().declare_token(f"{key}/{claim}")
+        time.sleep(settle)
+        others = []
+        for reply in self.session.liveliness().get(f"{key}/*", timeout=max(1.0, settle)):
+            if reply.ok is not None:
+                held = str(reply.ok.key_expr).rsplit("/", 1)[-1]
+                if held != claim:
+                    others.append(held)
+        earlier = sorted(o for o in others if o < claim)
+        if earlier:
+            token.undeclare()
+            since = int(earlier[0].split("-", 1)[0]) / 1e9
+            holder = earlier[0].split("-", 1)[1]
+            raise Conflict(
+                f"robot id {robot_id!r} is taken: a {role} of that id ({holder}) has served "
+                f"since {time.strftime('%H:%M:%S', time.localtime(since))}; give this one "
+                f"another id (STEERPOSER_ROBOT_ID)")
+        self._tokens.append(token)
+
+    def robots(self, timeout: float = 1.0) -> dict[str, set[str]]:
+        """The robots on the bus: robot id -> the roles alive for it ({"sim", "planner"})."""
+        out: dict[str, set[str]] = {}
+        for reply in self.session.liveliness().get(f"{ROBOTS_ALIVE}/**", timeout=timeout):
+            if reply.ok is not None:
+                parts = str(reply.ok.key_expr)[len(ROBOTS_ALIVE) + 1:].split("/")
+                if len(parts) >= 2:
+                    out.setdefault(parts[0], set()).add(parts[1])
+        return dict(sorted(out.items()))
 
     def is_alive(self, service: str, timeout: float = 1.0) -> bool:
         for reply in self.session.liveliness().get(f"{ALIVE_PREFIX}/{service}",

@@ -29,6 +29,10 @@ class Cancelled(Unavailable):
     An :class:`Unavailable`: callers that handle a peer being away handle this too."""
 
 
+class Conflict(BusError):
+    """Another process already holds the claim (two robots with one id)."""
+
+
 class ServiceError(Exception):
     """Raised by a request handler for a clean, user-facing error reply."""
 

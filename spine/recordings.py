@@ -18,6 +18,16 @@ from pathlib import Path
 APPLICATION_ID = "steerposer"
 
 
+def tag_robot(stream, episode_id: str, robot_id: str) -> None:
+    """Say in a recording which robot it is of: the recording's name ("<episode> on
+    <robot>") and a ``robot`` property (``id``), the same in the sim's and the planner's
+    file of an episode."""
+    import rerun as rr
+
+    stream.send_recording_name(f"{episode_id} on {robot_id}")
+    stream.send_property("robot", rr.AnyValues(id=robot_id))
+
+
 class WebViewer:
     """``rerun --serve-web`` on 127.0.0.1, as a child process; recordings stream to ``url``.
 

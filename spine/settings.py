@@ -10,6 +10,8 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from schemas.events import DEFAULT_ROBOT, ROBOT_ID_PATTERN
+
 
 class CommonSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="STEERPOSER_", extra="ignore")
@@ -40,6 +42,10 @@ class CommonSettings(BaseSettings):
     #: The router only: the user/password dictionary (`user:password` lines), replacing
     #: `transport/auth/usrpwd/dictionary_file` of `zenoh_router_config`.
     zenoh_credentials_file: Path | None = None
+    #: The robot this process belongs to (its sim and planner): a segment of the robot's
+    #: key expressions (``steerposer/robots/<robot>/...``) and the ``robot_id`` of its
+    #: events. ``steerposer up --robots N`` gives r1..rN; two robots may not share one.
+    robot_id: str = Field(default=DEFAULT_ROBOT, pattern=ROBOT_ID_PATTERN)
     #: Default timeout of a request/reply over the bus, seconds.
     request_timeout: float = 30.0
     #: How long a CLI call tries to reach the router before it says it can't (services

@@ -330,7 +330,9 @@ class CalibratorService:
         req = DecisionCurveRequest(instruction=instruction, objects=objects,
                                    concept=concept, alphas=list(DEFAULT_GRID))
         try:
-            reply = self.bus.request(KEY_DECISION_CURVE, req, DecisionCurveReply, timeout=300)
+            # one planner of the fleet answers (each serves it `complete`)
+            reply = self.bus.request(KEY_DECISION_CURVE, req, DecisionCurveReply, timeout=300,
+                                     one=True)
         except (Unavailable, RequestFailed, TimeoutError) as e:
             self._planner_retry_at = time.monotonic() + self.settings.llm_retry_seconds
             log.warning("calibrator: no %s from the planner (%s); asking again in %gs",

@@ -254,6 +254,9 @@ class SteerEngine:
         #: so a generation in progress ends within one step (llm_steer's stop waits for it).
         self.stopping = threading.Event()
         self.prefix_cache = PrefixCache(self.settings.prefix_cache_entries)
+        #: forward passes of the float32 model so far (prefill, options, prefix): what
+        #: the fleet's batching saves is counted here (tests, bench/bench_fleet.py)
+        self.forward_passes = 0
         forward_params = inspect.signature(self.lm.model.forward).parameters
         # transformers 5 renamed past_key_values to cache; support both spellings.
         self._cache_kw = "cache" if "cache" in forward_params else "past_key_values"
@@ -419,11 +422,32 @@ class SteerEngine:
             request_only = rows
         return list(prefix_ids), [list(r) for r in rows], [list(r) for r in request_only]
 
+    def _encode_folded(self, prompts: Sequence[str], prefixes: Sequence[str | None]
+                       ) -> tuple[list[int], list[list[int]], list[list[int]]]:
+        """:meth:`_encode` of raw rows that each have their own prefix: each row is its
+        prefix's ids then its own, as the shared-prefix path sees them, with no shared
+        prefix (the fleet's batches merge requests whose prefixes differ)."""
+        tok = self.lm.tokenizer
+        rows: list[list[int]] = []
+        request_only: list[list[int]] = []
+        for i, (p, prefix) in enumerate(zip(prompts, prefixes)):
+            if not p or not p.strip():
+                raise LlmError("empty_prompt", f"prompt {i} is empty")
+            if prefix:
+                own = list(tok(p, add_special_tokens=False)["input_ids"])
+                rows.append(list(tok(prefix, add_special_tokens=True)["input_ids"]) + own)
+            else:
+                own = list(tok(p, add_special_tokens=True)["input_ids"])
+                rows.append(own)
+            request_only.append(own)
+        return [], rows, request_only
+
     # ------------------------------------------------------------------ forward helpers
     def _forward(self, ids: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor,
                  cache, plan: SteeringPlan, logits_last_only: bool = True):
         if self.stopping.is_set():
             raise LlmError("stopping", "llm_steer is stopping")
+        self.forward_passes += 1
         kwargs = {self._cache_kw: cache}
         with plan.applied(self.lm.layers):
             out = self.lm.model(input_ids=ids, attention_mask=mask, position_ids=positions,
@@ -521,8 +545,12 @@ class SteerEngine:
         return rows
 
     def _prepare(self, prompts, rows_steering, chat, system, history, prefix, use_prefix_cache,
-                 new_tokens: int):
-        prefix_ids, row_ids, request_ids = self._encode(prompts, chat, system, history, prefix)
+                 new_tokens: int, row_prefixes: Sequence[str | None] | None = None):
+        if row_prefixes is not None:
+            prefix_ids, row_ids, request_ids = self._encode_folded(prompts, row_prefixes)
+        else:
+            prefix_ids, row_ids, request_ids = self._encode(prompts, chat, system, history,
+                                                            prefix)
         limit = self._token_limit(new_tokens)
         for i, ids in enumerate(row_ids):
             if len(prefix_ids) + len(ids) > limit:
@@ -755,7 +783,8 @@ class SteerEngine:
     def choose_batch(self, rows: Sequence[tuple[str, Sequence[str], Steering | None]], *,
                      chat: bool = False, system: str | None = None,
                      history: Sequence[ChatMessage] = (), prefix: str | None = None,
-                     use_prefix_cache: bool = True) -> list[ChoiceResult]:
+                     use_prefix_cache: bool = True,
+                     row_prefixes: Sequence[str | None] | None = None) -> list[ChoiceResult]:
         """:meth:`choose` for many (prompt, options, steering) rows in two forward passes.
 
         All rows share the frame (chat/system/history/prefix) and have the same number of
@@ -763,6 +792,10 @@ class SteerEngine:
         the same as :meth:`choose` of that row alone (left padding, positions counted over
         real tokens), which is what lets a decision average over option orders, or a
         calibrator scan alphas, for about the price of one call.
+
+        ``row_prefixes`` (raw prompts only, instead of ``prefix``): each row's own prefix,
+        folded into the row (no shared prefix KV), so requests with different prefixes
+        share a batch (llm_steer's fleet batching).
         """
         if not rows:
             raise LlmError("bad_request", "choose needs at least one row")
@@ -783,6 +816,10 @@ class SteerEngine:
         steerings = [steering for _, _, steering in rows]
         for s in steerings:
             self.check_steering(s)
+        if row_prefixes is not None and (chat or prefix is not None
+                                         or len(row_prefixes) != len(rows)):
+            raise LlmError("bad_request", "row_prefixes: one per row, raw prompts only "
+                                              "(no chat, no shared prefix)")
         tok = self.lm.tokenizer
         opt_ids = [[tok(o, add_special_tokens=False)["input_ids"] for o in options]
                    for options in option_lists]
@@ -791,7 +828,7 @@ class SteerEngine:
             longest = max(len(o) for ids_ in opt_ids for o in ids_)
             prefix_ids, row_ids, plan, cache, _, steered = self._prepare(
                 [prompt for prompt, _, _ in rows], steerings, chat, system, list(history),
-                prefix, use_prefix_cache, longest)
+                prefix, use_prefix_cache, longest, row_prefixes)
             last_logits, cache, mask, next_pos, _ = self._prefill(prefix_ids, row_ids, plan, cache)
             first_lp = torch.log_softmax(last_logits, -1)          # [n, V]
             width = longest

@@ -1,6 +1,11 @@
 """llm_steer on the bus: ``steerposer/llm/{generate,choose,project,vectors}``.
 
 The handlers only translate: request model -> :class:`SteerEngine` call -> reply model.
+``choose`` and ``choose_batch`` requests from the fleet (each robot's decision, the
+calibrator's curves) go through :class:`~services.llm_steer.batcher.ChooseBatcher`:
+those that arrive while the model is busy share one forward pass, taken round-robin per
+requester. ``generate`` stays one request at a time, in arrival order: its prompt-lookup
+decoding is for one row, and ~6 tokens a pass alone beat 1 token a row batched.
 Every bad input becomes a clean error reply (``ServiceError(code, message)``) and the
 service keeps serving; the bus answers malformed JSON before a handler runs.
 """
@@ -29,6 +34,7 @@ from schemas.llm import (
     VectorsReply,
     VectorsRequest,
 )
+from services.llm_steer.batcher import ChooseBatcher
 from services.llm_steer.engine import BUILTIN_CONCEPTS, BUILTIN_DATASETS, SteerEngine
 from services.llm_steer.errors import LlmError
 from services.llm_steer.vectors import (
@@ -65,6 +71,9 @@ class LlmSteerService:
         self._busy = 0
         self._idle = threading.Condition()
         self._stopping = False
+        settings = engine.settings
+        self.batcher = ChooseBatcher(engine.choose_batch, max_rows=settings.batch_rows,
+                                     wait_seconds=settings.batch_wait_ms / 1000.0)
 
     def stop(self, timeout: float = 10.0) -> bool:
         """Refuse new requests, end the ones in progress at their next forward pass, and
@@ -77,12 +86,16 @@ class LlmSteerService:
         with self._idle:
             self._stopping = True
             self.engine.stopping.set()
+            self.batcher.close()
             return self._idle.wait_for(lambda: self._busy == 0, timeout)
 
     def start(self) -> None:
         self.bus.serve(KEY_GENERATE, GenerateRequest, self._guard(self.generate))
-        self.bus.serve(KEY_CHOOSE, ChooseRequest, self._guard(self.choose))
-        self.bus.serve(KEY_CHOOSE_BATCH, ChooseBatchRequest, self._guard(self.choose_batch))
+        # several workers: concurrent requests wait together, and share a batch
+        workers = self.engine.settings.choose_workers
+        self.bus.serve(KEY_CHOOSE, ChooseRequest, self._guard(self.choose), workers=workers)
+        self.bus.serve(KEY_CHOOSE_BATCH, ChooseBatchRequest, self._guard(self.choose_batch),
+                       workers=workers)
         self.bus.serve(KEY_PROJECT, ProjectRequest, self._guard(self.project))
         self.bus.serve(KEY_VECTORS, VectorsRequest, self._guard(self.vectors))
         self.bus.declare_alive(SERVICE)
@@ -125,18 +138,21 @@ class LlmSteerService:
 
     def choose(self, req: ChooseRequest) -> ChooseReply:
         t0 = time.perf_counter()
-        res = self.engine.choose(req.prompt, req.options, req.steering, chat=req.chat,
-                                 system=req.system, history=req.history, prefix=req.prefix,
-                                 use_prefix_cache=req.use_prefix_cache)
+        res = self.batcher.submit(req.requester, [(req.prompt, req.options, req.steering)],
+                                  chat=req.chat, system=req.system, history=req.history,
+                                  prefix=req.prefix, use_prefix_cache=req.use_prefix_cache)[0]
         return ChooseReply(options=res.options, scores=res.scores, model_id=self.engine.lm.model_id,
                            steered=res.steered, seconds=time.perf_counter() - t0,
                            vector_ids=self.engine.vector_ids(req.steering))
 
     def choose_batch(self, req: ChooseBatchRequest) -> ChooseBatchReply:
         t0 = time.perf_counter()
-        results = self.engine.choose_batch(
-            [(row.prompt, row.options, row.steering) for row in req.rows], chat=req.chat,
-            system=req.system, history=req.history, prefix=req.prefix,
+        if len({len(row.options) for row in req.rows}) > 1:
+            raise ServiceError("bad_request",
+                               "every row of a batch needs the same number of options")
+        results = self.batcher.submit(
+            req.requester, [(row.prompt, row.options, row.steering) for row in req.rows],
+            chat=req.chat, system=req.system, history=req.history, prefix=req.prefix,
             use_prefix_cache=req.use_prefix_cache)
         seconds = time.perf_counter() - t0
         model_id = self.engine.lm.model_id

@@ -51,6 +51,15 @@ class LlmSteerSettings(BaseSettings):
     max_new_tokens_limit: int = Field(default=1024, ge=1)
     #: Largest batch (rows) one request may carry.
     max_batch: int = Field(default=64, ge=1)
+    #: The fleet's batching (services/llm_steer/batcher.py): concurrent choose requests
+    #: (robots' decisions, the calibrator's curves) share one forward pass of at most this
+    #: many rows, taken round-robin per requester; 1 turns merging off.
+    batch_rows: int = Field(default=64, ge=1, le=256)
+    #: How long a batch waits for requests sent at the same moment (ms; 0: it takes what
+    #: queued while the previous batch ran).
+    batch_wait_ms: float = Field(default=0.0, ge=0.0, le=1000.0)
+    #: choose requests accepted at once (each waits for its batch).
+    choose_workers: int = Field(default=16, ge=1, le=256)
     #: Prefix KV-cache entries kept (least recently used evicted).
     prefix_cache_entries: int = Field(default=16, ge=0)
     #: Extraction batch size (rows of text per forward pass).

@@ -23,6 +23,7 @@ from schemas.events import describe_validation_error  # noqa: E402
 from services.planner.service import SERVICE, PlannerService  # noqa: E402
 from services.planner.settings import PlannerSettings  # noqa: E402
 from spine.bus import Bus  # noqa: E402
+from spine.errors import Conflict  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,8 +45,10 @@ def main(argv: list[str] | None = None) -> int:
         overrides["record"] = False
     try:
         settings = PlannerSettings(**overrides)
+        robot = settings.common.robot_id
     except ValidationError as e:
-        print(f"planner: bad settings (STEERPOSER_PLANNER_*): {describe_validation_error(e)}",
+        print(f"planner: bad settings (STEERPOSER_PLANNER_*, STEERPOSER_ROBOT_ID): "
+              f"{describe_validation_error(e)}",
               file=sys.stderr)
         return 2
     viewer = None
@@ -57,11 +60,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"planner: Rerun web viewer at {viewer.web_url}", flush=True)
     try:
         bus = Bus.open(SERVICE)
+        try:  # before taking tasks: two planners of one robot would run its episodes twice
+            bus.claim_robot(robot, SERVICE)
+        except Conflict as e:
+            print(f"planner: {e}", file=sys.stderr, flush=True)
+            bus.close()
+            return 1
         service = PlannerService(bus, settings, serve_url=viewer.url if viewer else None)
         service.start()
         bus.declare_alive()
-        logging.info("planner ready (steering %s, %d alpha(s) replayed)", settings.steering_mode,
-                     len(service.alphas))
+        logging.info("planner of robot %s ready (steering %s, %d alpha(s) replayed)", robot,
+                     settings.steering_mode, len(service.alphas))
         bus.run_forever(on_stop=service.stop)
     finally:
         if viewer is not None:

@@ -44,6 +44,8 @@ log = logging.getLogger("steerposer.planner")
 #: EpisodeClosed.failure_mode of an episode the planner's stop cut short (or never ran).
 INTERRUPTED = "interrupted"
 STOPPING_REASON = "the planner is stopping"
+#: EpisodeClosed.failure_mode of an episode whose robot (its sim) went away during it.
+ROBOT_LOST = "robot_lost"
 
 
 class EpisodeInterrupted(Exception):
@@ -144,8 +146,9 @@ class EpisodeRunner:
                     reason: str = STOPPING_REASON, publish: bool = True) -> EpisodeClosed:
         """The EpisodeClosed of a task the stop left unrun (or unfinished)."""
         closed = EpisodeClosed(source=SOURCE, episode_id=task.episode_id, user_id=task.user_id,
-                               instruction=task.instruction, success=False, alpha=dict(alpha),
-                               failure_mode=INTERRUPTED, reason=reason)
+                               robot_id=task.robot_id, instruction=task.instruction,
+                               success=False, alpha=dict(alpha), failure_mode=INTERRUPTED,
+                               reason=reason)
         if publish:
             self.publish(closed)
         return closed
@@ -167,6 +170,9 @@ class EpisodeRunner:
             return EpisodeReport(closed=self.interrupted(task, alpha), calls=[])
         started = time.perf_counter()
         episode = task.episode_id
+        take_lost = getattr(self.world, "take_lost", None)   # BusWorld: did the robot go away?
+        if take_lost:
+            take_lost()
         record = _EpisodeRecord(
             recorder=self.recorder_factory(episode) if self.recorder_factory else None)
         chosen: str | None = None
@@ -240,6 +246,11 @@ class EpisodeRunner:
             failure_mode = "no_grasp" if grasped is None else "not_lifted"
             reason = reason or (last.reason if last and last.reason else
                                 "the code ran but nothing was grasped and lifted")
+        lost = take_lost() if take_lost else None
+        if lost and not success:
+            # whatever step noticed it (reset, observe, execute inside the code), the cause
+            # is the robot: the episode closes as failed, with why
+            failure_mode, reason = ROBOT_LOST, lost
         if self.stopping.is_set() and not success:
             # whatever the step that was cut short said (a cancelled model call, code
             # whose execute() was refused), the cause is the stop
@@ -251,9 +262,10 @@ class EpisodeRunner:
             self.publish(event)
         recording = record.recorder.close() if record.recorder else None
         # The sim's file is finished before the episode closes: `ask` prints both.
-        sim_recording = self._close_world_episode(episode) if scene_name is not None else None
+        sim_recording = (self._close_world_episode(episode)
+                         if scene_name is not None and not lost else None)
         closed = EpisodeClosed(
-            source=SOURCE, episode_id=episode, user_id=task.user_id,
+            source=SOURCE, episode_id=episode, user_id=task.user_id, robot_id=task.robot_id,
             instruction=task.instruction, chosen_object=chosen, grasped_object=grasped,
             success=success, alpha=dict(alpha), failure_mode=failure_mode,
             reason=(reason or None) and reason[:4000], seconds=time.perf_counter() - started,
@@ -380,7 +392,8 @@ class _Host:
         record.timings["planning"] += planning
         record.plans.append(TrajectoryPlanned(
             source=SOURCE, episode_id=self.task.episode_id, user_id=self.task.user_id,
-            target_object=target, waypoints=waypoints, planning_seconds=planning))
+            robot_id=self.task.robot_id, target_object=target, waypoints=waypoints,
+            planning_seconds=planning))
         if record.recorder:
             record.recorder.log_plan(len(record.plans) - 1, maps, result, state.workspace,
                                      waypoints)
@@ -464,7 +477,8 @@ def _failure_mode(result: SandboxResult) -> str:
 
 def _code_event(task: TaskRequested, call: LmpCall) -> LmpCodeGenerated:
     return LmpCodeGenerated(
-        source=SOURCE, episode_id=task.episode_id, user_id=task.user_id, lmp=call.lmp,
+        source=SOURCE, episode_id=task.episode_id, user_id=task.user_id,
+        robot_id=task.robot_id, lmp=call.lmp,
         prompt_id=call.prompt_id, query=call.query[:8000], code=call.code[:50_000],
         steering=call.steering, layers=call.layers, prompt_tokens=call.prompt_tokens,
         new_tokens=call.new_tokens, seconds=call.seconds, ran=call.ran,

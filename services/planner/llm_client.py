@@ -42,17 +42,23 @@ class LanguageModel(Protocol):
 class BusLanguageModel:
     """llm_steer's ``steerposer/llm/{generate,choose}`` through :class:`spine.bus.Bus`."""
 
-    def __init__(self, bus, timeout: float = 120.0):
+    def __init__(self, bus, timeout: float = 120.0, requester: str | None = None):
         self.bus = bus
         self.timeout = timeout
+        #: who asks (llm_steer forms its batches round-robin over requesters)
+        self.requester = requester
 
     def generate(self, request: GenerateRequest) -> GenerateReply:
         return self.bus.request(KEY_GENERATE, request, GenerateReply, timeout=self.timeout)
 
     def choose(self, request: ChooseRequest) -> ChooseReply:
+        if self.requester and request.requester is None:
+            request = request.model_copy(update={"requester": self.requester})
         return self.bus.request(KEY_CHOOSE, request, ChooseReply, timeout=self.timeout)
 
     def choose_batch(self, request: ChooseBatchRequest) -> ChooseBatchReply:
+        if self.requester and request.requester is None:
+            request = request.model_copy(update={"requester": self.requester})
         return self.bus.request(KEY_CHOOSE_BATCH, request, ChooseBatchReply,
                                 timeout=self.timeout)
 

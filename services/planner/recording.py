@@ -12,6 +12,7 @@ as one recording (``rerun <data_dir>/recordings/<episode_id>.*.rrd``). Entity pa
 - ``world/planner/<n>/cost``: a thinned sample of the cost map;
 - ``world/planner/<n>/path``: the smoothed path; ``.../waypoints``: the waypoints sent.
 
+Named "<episode> on <robot>", with a ``robot`` property (``id``), like the sim's file.
 Timeline ``planner_step``: one step per execute call.
 """
 from __future__ import annotations
@@ -25,8 +26,9 @@ os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
 import numpy as np  # noqa: E402
 import rerun as rr  # noqa: E402
 
+from schemas.events import DEFAULT_ROBOT  # noqa: E402
 from services.planner.value_maps import Workspace  # noqa: E402
-from spine.recordings import APPLICATION_ID  # noqa: E402
+from spine.recordings import APPLICATION_ID, tag_robot  # noqa: E402
 
 SERVICE = "planner"
 _MAX_POINTS = 20_000
@@ -48,7 +50,8 @@ def recording_path(data_dir: Path, episode_id: str) -> Path:
 
 
 class EpisodeRecording:
-    def __init__(self, episode_id: str, path: Path, serve_url: str | None = None):
+    def __init__(self, episode_id: str, path: Path, serve_url: str | None = None,
+                 robot_id: str = DEFAULT_ROBOT):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=episode_id)
@@ -56,6 +59,7 @@ class EpisodeRecording:
         if serve_url:
             sinks.append(rr.GrpcSink(serve_url))
         self.stream.set_sinks(*sinks)
+        tag_robot(self.stream, episode_id, robot_id)
         self._calls = 0
 
     def log_alpha(self, alpha: dict[str, float]) -> None:
@@ -112,7 +116,9 @@ class EpisodeRecording:
         return str(self.path)
 
 
-def recorder_factory(data_dir: Path, serve_url: str | None = None):
+def recorder_factory(data_dir: Path, serve_url: str | None = None,
+                     robot_id: str = DEFAULT_ROBOT):
     def make(episode_id: str) -> EpisodeRecording:
-        return EpisodeRecording(episode_id, recording_path(data_dir, episode_id), serve_url)
+        return EpisodeRecording(episode_id, recording_path(data_dir, episode_id), serve_url,
+                                robot_id)
     return make

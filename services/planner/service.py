@@ -1,12 +1,18 @@
-"""The planner behind the bus: TaskRequested in; LMP events, plans and EpisodeClosed out.
+"""One robot's planner behind the bus: TaskRequested in; LMP events, plans and EpisodeClosed
+out. Each robot (``STEERPOSER_ROBOT_ID``) has its own planner and sim.
 
-- subscribes to TaskRequested (one episode at a time, in arrival order; a task whose
-  episode id was already run is ignored, since a durable publisher may deliver twice);
+- subscribes to TaskRequested and takes those for its robot (``robot_id``; one episode at
+  a time, in arrival order; a task whose episode id was already run is ignored, since a
+  durable publisher may deliver twice);
+- answers ``steerposer/robots/<robot>/planner/state``: the episode running, the queue;
 - subscribes to AlphaUpdated and, at start, replays them from the event log
   (``steerposer/log/replay``), so each user's current alpha is known; a task's
   ``alpha_override`` wins over it;
-- reaches llm_steer (``steerposer/llm/{generate,choose}``) and sim
-  (``steerposer/sim/{reset,observe,execute}``) by request/reply;
+- reaches llm_steer (``steerposer/llm/{generate,choose}``) and its robot's sim
+  (``steerposer/robots/<robot>/sim/{reset,observe,execute}``) by request/reply; a sim
+  that stops answering closes the episode as ``robot_lost``, with the reason;
+- serves ``steerposer/planner/decision_curve`` as one of possibly several planners (the
+  calibrator asks any one);
 - publishes LmpCodeGenerated per LMP call, TrajectoryPlanned per execute call and
   EpisodeClosed per episode; a task that cannot be run at all gets an ErrorRaised.
 
@@ -18,6 +24,7 @@ flushes until the event log has acknowledged every EpisodeClosed, and closes the
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import queue
 import threading
@@ -34,7 +41,14 @@ from schemas.events import (
 )
 from schemas.llm import Steering
 from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
-from schemas.planner import KEY_DECISION_CURVE, DecisionCurveReply, DecisionCurveRequest
+from schemas.planner import (
+    KEY_DECISION_CURVE,
+    DecisionCurveReply,
+    DecisionCurveRequest,
+    PlannerState,
+    PlannerStateRequest,
+    planner_state_key,
+)
 from services.planner.alpha_book import AlphaBook
 from services.planner.decision import DecisionScoring
 from services.planner.episode import STOPPING_REASON, EpisodeOptions, EpisodeRunner
@@ -64,8 +78,10 @@ class PlannerService:
     def __init__(self, bus, settings: PlannerSettings | None = None, serve_url: str | None = None):
         self.bus = bus
         self.settings = settings or PlannerSettings()
+        self.robot_id = self.settings.common.robot_id
         self.alphas = AlphaBook()
-        self.runtime = LmpRuntime(BusLanguageModel(bus, timeout=self.settings.llm_timeout),
+        self.runtime = LmpRuntime(BusLanguageModel(bus, timeout=self.settings.llm_timeout,
+                                                   requester=f"planner-{self.robot_id}"),
                                   lmp_cache=self.settings.lmp_cache,
                                   order_examples=self.settings.order_examples,
                                   decision_style=self.settings.decision_style,
@@ -74,8 +90,12 @@ class PlannerService:
                                       rotations=self.settings.decision_rotations or None,
                                       calibration=self.settings.decision_calibration,
                                       contrast=self.settings.decision_contrast))
-        self.world = BusWorld(bus, timeout=self.settings.sim_timeout)
-        factory = (recorder_factory(self.settings.common.data_dir, serve_url)
+        # the calibrator's curves wait their own turn in llm_steer's batches, not this robot's
+        self.curve_scorer = dataclasses.replace(
+            self.runtime.decision_scorer,
+            llm=BusLanguageModel(bus, timeout=self.settings.llm_timeout, requester="calibrator"))
+        self.world = BusWorld(bus, timeout=self.settings.sim_timeout, robot_id=self.robot_id)
+        factory = (recorder_factory(self.settings.common.data_dir, serve_url, self.robot_id)
                    if self.settings.record else None)
         self.runner = EpisodeRunner(self.runtime, self.world, self._publish,
                                     episode_options(self.settings), factory)
@@ -85,6 +105,8 @@ class PlannerService:
         self._stopping = threading.Event()
         #: the task being run, and the episodes closed (by the runner, or for it by stop)
         self._current: TaskRequested | None = None
+        self._current_since = 0.0
+        self._episodes_closed = 0
         self._closed: OrderedDict[str, None] = OrderedDict()
         self._close_lock = threading.Lock()
 
@@ -92,7 +114,10 @@ class PlannerService:
     def start(self) -> None:
         self.bus.subscribe([AlphaUpdated], self.alphas.update)
         self.bus.subscribe([TaskRequested], self._enqueue)
-        self.bus.serve(KEY_DECISION_CURVE, DecisionCurveRequest, self.decision_curve)
+        # complete: one planner of the fleet answers a calibrator's request, not each one
+        self.bus.serve(KEY_DECISION_CURVE, DecisionCurveRequest, self.decision_curve,
+                       complete=True)
+        self.bus.serve(planner_state_key(self.robot_id), PlannerStateRequest, self.state)
         self.replay_alphas()
         self._worker = threading.Thread(target=self._work, name="planner-episodes", daemon=True)
         self._worker.start()
@@ -110,6 +135,16 @@ class PlannerService:
         for task in [self._current, *self._drain()]:
             if task is not None:   # still running (a call that ignores cancelling) or queued
                 self._close_interrupted(task)
+
+    def state(self, _request: PlannerStateRequest | None = None) -> PlannerState:
+        """What this robot's planner is doing (``steerposer status``, ``ask``'s free robot)."""
+        task = self._current
+        return PlannerState(
+            robot_id=self.robot_id, episode_id=task.episode_id if task else None,
+            user_id=task.user_id if task else None,
+            instruction=task.instruction if task else None,
+            running_seconds=round(time.monotonic() - self._current_since, 2) if task else None,
+            queued=self._tasks.qsize(), episodes_closed=self._episodes_closed)
 
     def _drain(self) -> list[TaskRequested]:
         left: list[TaskRequested] = []
@@ -164,7 +199,7 @@ class PlannerService:
         """What the decision LMP gives this request in this scene at each alpha."""
         started = time.perf_counter()
         layers = list(self.settings.layers) or None
-        curve = self.runtime.decision_scorer.curve(
+        curve = self.curve_scorer.curve(
             req.instruction.strip(), list(req.objects), req.concept, list(req.alphas),
             Steering(alpha=dict(req.base_alpha), layers=layers))
         return DecisionCurveReply(alphas=list(req.alphas), probabilities=curve,
@@ -173,6 +208,8 @@ class PlannerService:
 
     # ------------------------------------------------------------------ episodes
     def _enqueue(self, task: TaskRequested) -> None:
+        if task.robot_id != self.robot_id:   # another robot's (every planner hears every task)
+            return
         if task.episode_id in self._seen:
             return
         self._seen[task.episode_id] = None
@@ -196,6 +233,7 @@ class PlannerService:
             if self._stopping.is_set():
                 self._close_interrupted(task)
                 continue
+            self._current_since = time.monotonic()
             self._current = task
             try:
                 report = self.runner.run(task, self.alpha_for(task))
@@ -208,6 +246,8 @@ class PlannerService:
                 self.bus.publish(ErrorRaised(source=SERVICE, code="episode_failed",
                                              message=f"{type(e).__name__}: {e}"[:4000],
                                              episode_id=task.episode_id, user_id=task.user_id,
+                                             robot_id=task.robot_id,
                                              offending_event_id=task.event_id))
             finally:
                 self._current = None
+                self._episodes_closed += 1

@@ -19,6 +19,7 @@ from services.sim.service import SERVICE, SimService
 from services.sim.settings import SimSettings
 from services.sim.world import SimError, SimWorld
 from spine.bus import Bus
+from spine.errors import Conflict
 from spine.recordings import WebViewer
 
 
@@ -50,8 +51,10 @@ def main(argv: list[str] | None = None) -> int:
         overrides["record"] = False
     try:
         settings = SimSettings(**overrides)
+        robot = settings.common.robot_id
     except ValidationError as e:
-        print(f"sim: bad settings (STEERPOSER_SIM_*): {describe_validation_error(e)}",
+        print(f"sim: bad settings (STEERPOSER_SIM_*, STEERPOSER_ROBOT_ID): "
+              f"{describe_validation_error(e)}",
               file=sys.stderr)
         return 2
 
@@ -61,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if viewer is not None:
             print(f"sim: Rerun web viewer at {viewer.web_url}", flush=True)
-        recordings = (Recordings(settings.common.data_dir, serve_url=viewer.url if viewer else None)
+        recordings = (Recordings(settings.common.data_dir, serve_url=viewer.url if viewer else None,
+                                 robot_id=robot)
                       if settings.record or viewer else None)
         world = SimWorld(settings, recordings=recordings)
         try:
@@ -70,10 +74,17 @@ def main(argv: list[str] | None = None) -> int:
             print(f"sim: {e}", file=sys.stderr)
             return 2
         bus = Bus.open(SERVICE)
-        service = SimService(bus, world)
+        try:  # before serving: a second sim of one robot id must not answer its requests
+            bus.claim_robot(robot, SERVICE)
+        except Conflict as e:
+            print(f"sim: {e}", file=sys.stderr, flush=True)
+            bus.close()
+            return 1
+        service = SimService(bus, world, robot)
         service.register()
         bus.declare_alive()
-        logging.info("serving steerposer/sim/{reset,observe,execute,close_episode} (scene %s, %s)",
+        logging.info("robot %s: serving steerposer/robots/%s/sim/{reset,observe,execute,"
+                     "close_episode} (scene %s, %s)", robot, robot,
                      settings.default_scene, "GUI" if settings.gui else "headless")
         # on stop: the request in progress ends and the recording is finished before the
         # bus flushes its OutcomeRecorded events and closes; the world closes after

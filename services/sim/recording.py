@@ -12,6 +12,9 @@ the same recording id, and the viewer merges the two. Entity paths:
 - ``world/perception/<name>``: the points and bounding box each detection returned;
 - ``outcome``: one text line per execution.
 
+The recording is named "<episode> on <robot>" and carries a ``robot`` property (``id``):
+the robot (``STEERPOSER_ROBOT_ID``) whose sim recorded it.
+
 Timeline ``sim_time`` is the simulation clock (seconds since the reset).
 With ``serve_url`` every recording is also streamed to a Rerun gRPC proxy (``--serve``).
 """
@@ -28,7 +31,8 @@ import numpy as np  # noqa: E402
 import pybullet as pb  # noqa: E402
 import rerun as rr  # noqa: E402
 
-from spine.recordings import APPLICATION_ID  # noqa: E402
+from schemas.events import DEFAULT_ROBOT  # noqa: E402
+from spine.recordings import APPLICATION_ID, tag_robot  # noqa: E402
 
 SERVICE = "sim"
 #: While the robot moves (60 controller ticks per simulated second): object poses every
@@ -44,7 +48,8 @@ def recording_path(data_dir: Path, episode_id: str, service: str = SERVICE) -> P
 class EpisodeRecording:
     """One episode's stream; the world calls the ``log_*`` hooks."""
 
-    def __init__(self, episode_id: str, path: Path, serve_url: str | None = None):
+    def __init__(self, episode_id: str, path: Path, serve_url: str | None = None,
+                 robot_id: str = DEFAULT_ROBOT):
         self.episode_id = episode_id
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -54,6 +59,7 @@ class EpisodeRecording:
             sinks.append(rr.GrpcSink(serve_url))
         self.stream.set_sinks(*sinks)
         self.stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        tag_robot(self.stream, episode_id, robot_id)
         self._ticks = 0
         self._times: list[float] = []
         self._ee: list = []
@@ -203,9 +209,11 @@ class Recordings:
     must not overwrite its finished file.
     """
 
-    def __init__(self, data_dir: Path, serve_url: str | None = None):
+    def __init__(self, data_dir: Path, serve_url: str | None = None,
+                 robot_id: str = DEFAULT_ROBOT):
         self.data_dir = Path(data_dir)
         self.serve_url = serve_url
+        self.robot_id = robot_id
         self.current: EpisodeRecording | None = None
         self._closed: OrderedDict[str, None] = OrderedDict()
 
@@ -216,7 +224,7 @@ class Recordings:
             if self.current is not None:
                 self.current.close()
             self.current = EpisodeRecording(episode_id, recording_path(self.data_dir, episode_id),
-                                            self.serve_url)
+                                            self.serve_url, self.robot_id)
         return self.current
 
     def close_episode(self, episode_id: str) -> Path | None:

@@ -1,5 +1,5 @@
-"""The sim behind the bus: ``steerposer/sim/{reset,observe,execute,close_episode}`` and
-OutcomeRecorded.
+"""One robot's sim behind the bus: ``steerposer/robots/<robot>/sim/{reset,observe,execute,
+close_episode}`` and OutcomeRecorded (with the robot's id).
 
 All the behaviour is in :class:`~services.sim.world.SimWorld`; this module only maps
 requests to it, its :class:`~services.sim.world.SimError` to clean error replies, and
@@ -15,12 +15,8 @@ import logging
 import threading
 from contextlib import contextmanager
 
-from schemas.events import OutcomeRecorded
+from schemas.events import DEFAULT_ROBOT, OutcomeRecorded
 from schemas.sim import (
-    CLOSE_EPISODE_KEY,
-    EXECUTE_KEY,
-    OBSERVE_KEY,
-    RESET_KEY,
     CloseEpisodeReply,
     CloseEpisodeRequest,
     ExecuteReply,
@@ -29,6 +25,7 @@ from schemas.sim import (
     ObserveRequest,
     ResetReply,
     ResetRequest,
+    sim_keys,
 )
 from services.sim.scene import is_scene_name
 from services.sim.world import SimError, SimWorld
@@ -41,18 +38,20 @@ SERVICE = "sim"
 
 
 class SimService:
-    def __init__(self, bus: Bus, world: SimWorld):
+    def __init__(self, bus: Bus, world: SimWorld, robot_id: str = DEFAULT_ROBOT):
         self.bus = bus
         self.world = world
+        self.robot_id = robot_id
+        self.keys = sim_keys(robot_id)
         # One PyBullet world, four queryables with their own worker threads.
         self._lock = threading.Lock()
         self._stopped = False
 
     def register(self) -> None:
-        self.bus.serve(RESET_KEY, ResetRequest, self.reset)
-        self.bus.serve(OBSERVE_KEY, ObserveRequest, self.observe)
-        self.bus.serve(EXECUTE_KEY, ExecuteRequest, self.execute)
-        self.bus.serve(CLOSE_EPISODE_KEY, CloseEpisodeRequest, self.close_episode)
+        self.bus.serve(self.keys.reset, ResetRequest, self.reset)
+        self.bus.serve(self.keys.observe, ObserveRequest, self.observe)
+        self.bus.serve(self.keys.execute, ExecuteRequest, self.execute)
+        self.bus.serve(self.keys.close_episode, CloseEpisodeRequest, self.close_episode)
 
     def stop(self, timeout: float = 10.0) -> None:
         """Let the request in progress finish (at most ``timeout`` s), refuse the rest, and
@@ -101,7 +100,7 @@ class SimService:
             reply = world.execute(request.waypoints, episode_id=request.episode_id)
         event = OutcomeRecorded(
             source=SERVICE, episode_id=request.episode_id, user_id=request.user_id,
-            completed=reply.completed, grasped_object=reply.grasped_object,
+            robot_id=self.robot_id, completed=reply.completed, grasped_object=reply.grasped_object,
             lifted=reply.lifted, reason=reply.reason, failure=reply.failure,
             sim_seconds=reply.sim_seconds)
         self.bus.publish(event)
