@@ -69,6 +69,13 @@ def sim_keys(robot_id: str = DEFAULT_ROBOT) -> SimKeys:
     return SimKeys(robot_id)
 
 
+#: The default robot's (r1) keys: a stack with one robot, tests, benchmarks.
+RESET_KEY = sim_keys().reset
+OBSERVE_KEY = sim_keys().observe
+EXECUTE_KEY = sim_keys().execute
+CLOSE_EPISODE_KEY = sim_keys().close_episode
+
+
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 Voxel = tuple[int, int, int]

@@ -41,6 +41,7 @@ from spine.router import router_answers
 from spine.settings import CommonSettings
 from steerposer.cli_args import between, name, non_empty, positive_seconds
 from steerposer.cli_common import (
+    ROBOT_SERVICES,
     SERVICES,
     call,
     connect,
@@ -48,6 +49,7 @@ from steerposer.cli_common import (
     print_json,
     print_table,
     require_alive,
+    robot_states,
     service_exists,
     service_module,
 )
@@ -64,6 +66,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     unknown = [s for s in wanted if s not in SERVICES]
     if unknown:
         raise CliError(f"unknown service(s) {unknown}; known: {SERVICES}", 2)
+    robots = ([settings.robot_id] if args.robots == 1
+              else [f"r{k}" for k in range(1, args.robots + 1)])
     sup = Supervisor()
     if not router_answers(settings.zenoh_router):
         print(f"up: starting a Zenoh router on {settings.zenoh_router}", flush=True)
@@ -80,8 +84,16 @@ def cmd_up(args: argparse.Namespace) -> int:
         if not service_exists(service):
             missing.append(service)
             continue
-        print(f"up: starting {service} (python -m {service_module(service)})", flush=True)
-        sup.start(service, [sys.executable, "-m", service_module(service)])
+        argv = [sys.executable, "-m", service_module(service)]
+        if service not in ROBOT_SERVICES:
+            print(f"up: starting {service} (python -m {service_module(service)})", flush=True)
+            sup.start(service, argv)
+            continue
+        for robot in robots:   # each robot: its own sim and planner
+            label = service if len(robots) == 1 else f"{service}-{robot}"
+            print(f"up: starting {label} of robot {robot} (STEERPOSER_ROBOT_ID={robot} "
+                  f"python -m {service_module(service)})", flush=True)
+            sup.start(label, argv, env={**os.environ, "STEERPOSER_ROBOT_ID": robot})
     if missing:
         print(f"up: not built yet, not started: {', '.join(missing)}", flush=True)
     print(f"up: data in {settings.data_dir.resolve()}; a service that exits is restarted; "
@@ -128,6 +140,8 @@ def cmd_status(args: argparse.Namespace) -> int:
         return 1
     try:
         alive = bus.alive_services(timeout=args.timeout)
+        robots = bus.robots(timeout=args.timeout)
+        states = robot_states(bus, [r for r, roles in robots.items() if "planner" in roles])
         log_status = None
         if "event_log" in alive:
             with suppress(CliError):
@@ -139,8 +153,16 @@ def cmd_status(args: argparse.Namespace) -> int:
             for s in SERVICES]
     rows += [[s, "alive"] for s in alive if s not in SERVICES]
     by_name = {p.name: p for p in supervised.processes} if supervised else {}
+    # each robot's processes under `up --robots N` (sim-r2, planner-r2, ...)
+    rows += [[n, "supervised"] for n in by_name
+             if n != "router" and n not in {r[0] for r in rows}]
+    robot_rows = {r: {"sim": "alive" if "sim" in roles else "down",
+                      "planner": "alive" if "planner" in roles else "down",
+                      "doing": _doing(states.get(r), "planner" in roles),
+                      "state": states[r].model_dump() if states.get(r) else None}
+                  for r, roles in robots.items()}
     if args.json:
-        print_json({"services": {r[0]: r[1] for r in rows},
+        print_json({"services": {r[0]: r[1] for r in rows}, "robots": robot_rows,
                     "event_log": log_status.model_dump() if log_status else None,
                     "up": supervised.model_dump() if supervised else None})
     else:
@@ -157,11 +179,30 @@ def cmd_status(args: argparse.Namespace) -> int:
         columns = ["service", "state"] + (["under `steerposer up`"] if by_name else [])
         print_table(columns, [r + ([restarts(r[0])] if by_name else []) for r in rows],
                     title="steerposer status")
+        if robot_rows:
+            print_table(["robot", "sim", "planner", "doing"],
+                        [[r, v["sim"], v["planner"], v["doing"]] for r, v in robot_rows.items()],
+                        title="robots")
+        else:
+            print("robots: none on the bus")
         if log_status:
             print(f"event log: {log_status.events} events ({log_status.wal_events} in the "
                   f"WAL), {log_status.parquet_files} Parquet files, under "
                   f"{log_status.data_dir}")
     return 0
+
+
+def _doing(state, planner_alive: bool) -> str:
+    """One robot's activity for `status`: idle, or the episode running and what waits."""
+    if not planner_alive:
+        return "no planner: takes no tasks"
+    if state is None:
+        return "planner does not answer"
+    waiting = f"; {state.queued} waiting" if state.queued else ""
+    if state.episode_id is None:
+        return f"idle (free){waiting}; {state.episodes_closed} episodes so far"
+    return (f"running {state.episode_id} for {state.user_id}: {state.instruction!r} "
+            f"({state.running_seconds:.0f} s){waiting}")
 
 
 def _up_status(bus):
@@ -317,9 +358,13 @@ def build_parser() -> argparse.ArgumentParser:
                        "that exits (Ctrl-C stops)")
     p.add_argument("--only", nargs="+", metavar="SERVICE", help=f"of {SERVICES}")
     p.add_argument("--without", nargs="+", metavar="SERVICE")
+    p.add_argument("--robots", type=between(1, 64, kind=int), default=1, metavar="N",
+                   help="robots to run: a sim and a planner each, ids r1..rN (default 1: "
+                   "STEERPOSER_ROBOT_ID, r1), beside one event_log, llm_steer, calibrator")
     p.set_defaults(func=cmd_up)
 
-    p = sub.add_parser("status", help="which services are alive (and restarts under `up`)")
+    p = sub.add_parser("status", help="which services are alive (and restarts under `up`), "
+                       "the robots and what each is doing")
     p.add_argument("--json", action="store_true")
     p.add_argument("--timeout", type=positive_seconds, default=1.0,
                    help="seconds to collect liveliness tokens (default 1)")

@@ -21,6 +21,8 @@ from steerposer.cli_errors import CliError
 
 #: What `steerposer up` starts, in order (the event log first: others publish to it).
 SERVICES = ["event_log", "llm_steer", "sim", "calibrator", "planner"]
+#: One of each per robot (`steerposer up --robots N`).
+ROBOT_SERVICES = ("sim", "planner")
 
 
 def service_module(name: str) -> str:
@@ -62,6 +64,46 @@ def require_alive(bus, service: str, timeout: float = 2.0) -> None:
     if not bus.wait_alive(service, timeout=timeout):
         raise CliError(f"{service} is not running (start everything with `steerposer up`, "
                        f"or `python -m {service_module(service)}`)", 1)
+
+
+def robot_id(text: str) -> str:
+    """argparse type of ``--robot``: a robot id (lowercase letters, digits, '-', 1..32)."""
+    import argparse
+    import re
+
+    from schemas.events import ROBOT_ID_PATTERN
+
+    if not re.match(ROBOT_ID_PATTERN, text):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a robot id (lowercase letters, digits and '-', 1 to 32)")
+    return text
+
+
+def require_robot(bus, robot: str, role: str = "sim") -> None:
+    """CliError (exit 1) unless robot ``robot``'s ``role`` (sim, planner) is on the bus,
+    naming the robots that are."""
+    robots = bus.robots(timeout=1.0)
+    if role in robots.get(robot, set()):
+        return
+    known = ", ".join(f"{r} ({'+'.join(sorted(roles))})" for r, roles in robots.items())
+    what = (f"no robot {robot!r} on the bus" if robot not in robots
+            else f"robot {robot!r} has no {role} running")
+    raise CliError(what + (f"; robots: {known}" if known
+                           else "; no robot runs (start them: `steerposer up`)"), 1)
+
+
+def robot_states(bus, robots: list[str], timeout: float = 3.0) -> dict:
+    """robot id -> its planner's PlannerState (None when its planner does not answer)."""
+    from schemas.planner import PlannerState, PlannerStateRequest, planner_state_key
+
+    out: dict = {}
+    for robot in robots:
+        try:
+            out[robot] = bus.request(planner_state_key(robot), PlannerStateRequest(),
+                                     PlannerState, timeout=timeout, grace=0.3)
+        except (Unavailable, RequestFailed, TimeoutError):
+            out[robot] = None
+    return out
 
 
 def call(bus, key: str, request, reply_model, timeout: float | None = None):

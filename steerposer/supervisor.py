@@ -24,6 +24,8 @@ from schemas.supervisor import SupervisedProcess, UpStatusReply
 class Supervised:
     name: str
     argv: list[str]
+    #: the process's environment (None: this one's)
+    env: dict[str, str] | None = None
     proc: subprocess.Popen | None = None
     started_at: float = 0.0
     restarts: int = 0
@@ -54,14 +56,15 @@ class Supervisor:
     def say(self, message: str) -> None:
         print(f"up: {message}", file=self.out, flush=True)
 
-    def start(self, name: str, argv: list[str]) -> Supervised:
-        item = Supervised(name, argv)
+    def start(self, name: str, argv: list[str], env: dict[str, str] | None = None
+              ) -> Supervised:
+        item = Supervised(name, argv, env)
         self.items.append(item)
         self._spawn(item)
         return item
 
     def _spawn(self, item: Supervised) -> subprocess.Popen:
-        item.proc = proc = subprocess.Popen(item.argv)
+        item.proc = proc = subprocess.Popen(item.argv, env=item.env)
         item.started_at = time.monotonic()
         item.restart_at = None
         return proc

@@ -1,10 +1,12 @@
 """``python -m examples.table_robot``: a scripted table behind the robot contract.
 
-Serves ``steerposer/sim/{reset,observe,execute,close_episode}`` (schemas/sim.py), publishes an
-OutcomeRecorded per execution, and declares the liveliness token ``steerposer/alive/sim``
-once it serves: to the planner and the CLI it is "the sim". Run it instead of
-``python -m services.sim``, never beside it (two servers of one key both answer and the
-planner takes whichever reply comes first). docs/robot.md is the contract.
+Serves ``steerposer/robots/<robot>/sim/{reset,observe,execute,close_episode}``
+(schemas/sim.py; the robot id is ``STEERPOSER_ROBOT_ID``, default r1), publishes an
+OutcomeRecorded with that robot id per execution, claims the robot id
+(``steerposer/alive/robots/<robot>/sim/...``: it exits 1 when a sim of that id already
+serves) and declares ``steerposer/alive/sim`` once it serves: to the robot's planner and
+the CLI it is the robot's sim. Run it instead of that robot's ``python -m services.sim``,
+or beside the sims of other robot ids. docs/robot.md is the contract.
 """
 from __future__ import annotations
 
@@ -19,10 +21,6 @@ from examples.table_robot.settings import TableRobotSettings
 from examples.table_robot.table import ScriptedTable
 from schemas.events import OutcomeRecorded, describe_validation_error
 from schemas.sim import (
-    CLOSE_EPISODE_KEY,
-    EXECUTE_KEY,
-    OBSERVE_KEY,
-    RESET_KEY,
     CloseEpisodeReply,
     CloseEpisodeRequest,
     ExecuteReply,
@@ -31,8 +29,10 @@ from schemas.sim import (
     ObserveRequest,
     ResetReply,
     ResetRequest,
+    sim_keys,
 )
 from spine.bus import Bus
+from spine.errors import Conflict
 
 SOURCE = "table_robot"           # the bus session's and the events' name
 ALIVE = "sim"                    # the token the planner's side looks for
@@ -40,15 +40,17 @@ log = logging.getLogger("steerposer.table_robot")
 
 
 class TableRobotService:
-    def __init__(self, bus: Bus, table: ScriptedTable):
+    def __init__(self, bus: Bus, table: ScriptedTable, robot_id: str = "r1"):
         self.bus, self.table = bus, table
+        self.robot_id = robot_id
+        self.keys = sim_keys(robot_id)
         self._lock = threading.Lock()   # each key has its own worker thread
 
     def register(self) -> None:
-        self.bus.serve(RESET_KEY, ResetRequest, self.reset)
-        self.bus.serve(OBSERVE_KEY, ObserveRequest, self.observe)
-        self.bus.serve(EXECUTE_KEY, ExecuteRequest, self.execute)
-        self.bus.serve(CLOSE_EPISODE_KEY, CloseEpisodeRequest, self.close_episode)
+        self.bus.serve(self.keys.reset, ResetRequest, self.reset)
+        self.bus.serve(self.keys.observe, ObserveRequest, self.observe)
+        self.bus.serve(self.keys.execute, ExecuteRequest, self.execute)
+        self.bus.serve(self.keys.close_episode, CloseEpisodeRequest, self.close_episode)
 
     def close_episode(self, request: CloseEpisodeRequest) -> CloseEpisodeReply:
         # nothing recorded here; answering spares the planner the "anybody there?" wait
@@ -67,7 +69,8 @@ class TableRobotService:
         with self._lock:
             reply = self.table.execute(request.waypoints, request.episode_id)
         event = OutcomeRecorded(source=SOURCE, episode_id=request.episode_id,
-                                user_id=request.user_id, completed=reply.completed,
+                                user_id=request.user_id, robot_id=self.robot_id,
+                                completed=reply.completed,
                                 grasped_object=reply.grasped_object, lifted=reply.lifted,
                                 reason=reply.reason, failure=reply.failure,
                                 sim_seconds=reply.sim_seconds)
@@ -92,6 +95,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"table_robot: bad settings (STEERPOSER_TABLE_ROBOT_*): "
               f"{describe_validation_error(e)}", file=sys.stderr)
         return 2
+    try:
+        robot = settings.common.robot_id
+    except ValidationError as e:
+        print(f"table_robot: bad STEERPOSER_ROBOT_ID: {describe_validation_error(e)}",
+              file=sys.stderr)
+        return 2
     table = ScriptedTable(settings)
     try:
         table.reset(0)                   # a table from the start, so observe works at once
@@ -99,10 +108,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"table_robot: {e}", file=sys.stderr)
         return 2
     bus = Bus.open(SOURCE, settings.common)
-    TableRobotService(bus, table).register()
+    try:  # before serving: one robot id, one sim
+        bus.claim_robot(robot, ALIVE)
+    except Conflict as e:
+        print(f"table_robot: {e}", file=sys.stderr, flush=True)
+        bus.close()
+        return 1
+    TableRobotService(bus, table, robot).register()
     bus.declare_alive(ALIVE)
-    log.info("serving steerposer/sim/{reset,observe,execute} as 'sim' (scene %s)",
-             settings.default_scene)
+    log.info("serving steerposer/robots/%s/sim/{reset,observe,execute,close_episode} as "
+             "robot %s's sim (scene %s)", robot, robot, settings.default_scene)
     bus.run_forever()
     return 0
 

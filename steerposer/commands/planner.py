@@ -1,8 +1,11 @@
-"""CLI verb of the planner: ``steerposer ask --user NAME "..." [--alpha c=v] [--json]``.
+"""CLI verb of the planner: ``steerposer ask --user NAME "..." [--robot R] [--alpha c=v]
+[--json]``.
 
-Publishes a TaskRequested (durably, to the event log) and waits for the planner's
-EpisodeClosed of that episode. The planner, llm_steer, sim and event_log must be running
-(``steerposer up``).
+Publishes a TaskRequested for one robot (durably, to the event log) and waits for that
+robot's planner's EpisodeClosed of the episode. The robot's planner and sim, llm_steer and
+event_log must be running (``steerposer up [--robots N]``). Without ``--robot`` the task
+goes to the first free robot (no episode running on it and none waiting), else to the
+one with the fewest waiting.
 """
 from __future__ import annotations
 
@@ -15,7 +18,7 @@ import time
 from pydantic import ValidationError
 
 from steerposer.cli_args import positive_seconds, seed
-from steerposer.cli_common import open_bus
+from steerposer.cli_common import open_bus, require_robot, robot_id, robot_states
 from steerposer.cli_errors import CliError
 
 #: While it waits, `ask` checks the planner's liveliness this often (seconds).
@@ -30,6 +33,8 @@ def register(subparsers) -> None:
     p.add_argument("--user", required=True, help="who asks (their alpha steers the choice)")
     p.add_argument("--alpha", action="append", metavar="CONCEPT=VALUE",
                    help="override the user's alpha for this episode (repeatable)")
+    p.add_argument("--robot", type=robot_id, help="the robot to serve it (default: the "
+                   "first free one: no episode running or waiting on it)")
     p.add_argument("--scene", help="sim scene name: shipped (`steerposer sim scenes`) or "
                    "<data_dir>/scenes/<name>.json (default: the sim's)")
     p.add_argument("--seed", type=seed, help="scene seed (default: random)")
@@ -58,8 +63,9 @@ def cmd_ask(args: argparse.Namespace) -> int:
     try:
         if override:
             check_concepts(bus, override)
-        if not bus.is_alive("planner", timeout=2.0):
-            raise CliError("the planner is not running (start it: `steerposer up`)", 1)
+        robot = args.robot or pick_robot(bus)
+        require_robot(bus, robot, "planner")
+        task = task.model_copy(update={"robot_id": robot})
         results: queue.Queue = queue.Queue()
 
         def on_event(event) -> None:
@@ -70,7 +76,7 @@ def cmd_ask(args: argparse.Namespace) -> int:
         bus.subscribe([EpisodeClosed, ErrorRaised], on_event)
         time.sleep(0.2)
         bus.publish(task)
-        event = wait_for_episode(bus, results, task.episode_id, args.timeout)
+        event = wait_for_episode(bus, results, task.episode_id, args.timeout, robot)
         bus.flush(timeout=float(os.environ.get("STEERPOSER_CLI_FLUSH", "5")))
     finally:
         bus.close()
@@ -84,7 +90,8 @@ def cmd_ask(args: argparse.Namespace) -> int:
 
     recordings = list(event.recordings) or ([event.recording] if event.recording else [])
     view = shell_join(["rerun", *recordings]) if recordings else None
-    out = {"episode_id": event.episode_id, "object": event.grasped_object,
+    out = {"episode_id": event.episode_id, "robot": event.robot_id,
+           "object": event.grasped_object,
            "success": event.success, "alpha": event.alpha, "chosen_object": event.chosen_object,
            "failure_mode": event.failure_mode, "reason": event.reason,
            "seconds": round(event.seconds, 2), "recording": event.recording,
@@ -94,8 +101,8 @@ def cmd_ask(args: argparse.Namespace) -> int:
     else:
         alpha = ", ".join(f"{c}={v:+.2f}" for c, v in event.alpha.items()) or "none"
         verdict = "success" if event.success else f"failure ({event.failure_mode}: {event.reason})"
-        print(f"{event.episode_id}: chose {event.chosen_object}, grasped {event.grasped_object} — "
-              f"{verdict}; alpha {alpha}; {event.seconds:.1f} s")
+        print(f"{event.episode_id} on {event.robot_id}: chose {event.chosen_object}, grasped "
+              f"{event.grasped_object} — {verdict}; alpha {alpha}; {event.seconds:.1f} s")
         for path in recordings:
             print(f"recording: {path}")
         if view:
@@ -105,9 +112,26 @@ def cmd_ask(args: argparse.Namespace) -> int:
     return 0
 
 
-def wait_for_episode(bus, results: queue.Queue, episode_id: str, timeout: float):
+def pick_robot(bus) -> str:
+    """The first free robot (by id: no episode running on it, none waiting), else the one
+    with the fewest tasks running and waiting; CliError when no robot's planner runs."""
+    robots = [r for r, roles in bus.robots(timeout=1.0).items() if "planner" in roles]
+    if not robots:
+        raise CliError("no robot's planner is running (start them: `steerposer up`)", 1)
+    states = robot_states(bus, robots)
+    answering = {r: s for r, s in states.items() if s is not None}
+    if not answering:
+        return robots[0]
+    free = [r for r, s in answering.items() if s.free]
+    if free:
+        return free[0]
+    return min(answering, key=lambda r: (answering[r].queued, r))
+
+
+def wait_for_episode(bus, results: queue.Queue, episode_id: str, timeout: float,
+                     robot: str = "r1"):
     """The episode's EpisodeClosed (or ErrorRaised); CliError when the timeout passes or
-    the planner goes away (`up` stopped, a crash): then the episode never closes."""
+    the robot's planner goes away (`up` stopped, a crash): then the episode never closes."""
     deadline = time.monotonic() + timeout
     missed = 0
     while True:
@@ -119,14 +143,15 @@ def wait_for_episode(bus, results: queue.Queue, episode_id: str, timeout: float)
         except queue.Empty:
             pass
         # two misses in a row: a loaded machine can miss one liveliness reply
-        missed = 0 if bus.is_alive("planner", timeout=1.0) else missed + 1
+        alive = "planner" in bus.robots(timeout=1.0).get(robot, set())
+        missed = 0 if alive else missed + 1
         if missed >= 2:
             try:  # closed just before it went away
                 return results.get_nowait()
             except queue.Empty:
-                raise CliError(f"episode {episode_id}: the planner stopped before the episode "
-                               "closed; it will not finish (ask again once `steerposer status` "
-                               "shows the planner alive)", 1) from None
+                raise CliError(f"episode {episode_id}: robot {robot}'s planner stopped before "
+                               "the episode closed; it will not finish (ask again once "
+                               "`steerposer status` shows the robot alive)", 1) from None
 
 
 def check_scene(scene: str) -> None:

@@ -4,13 +4,36 @@
     steerposer sim reset --seed 3         a new scene
     steerposer sim observe apple gripper  what the cameras see
     steerposer sim grasp apple            a scripted top-down grasp from the detection
+
+``--robot R`` drives robot R's sim (default: STEERPOSER_ROBOT_ID, r1).
 """
 from __future__ import annotations
 
 import argparse
 
 from steerposer.cli_args import between, name
-from steerposer.cli_common import call, connect, print_json, print_table, require_alive
+from steerposer.cli_common import (
+    call,
+    connect,
+    print_json,
+    print_table,
+    require_robot,
+    robot_id,
+)
+
+
+def _default_robot() -> str:
+    from spine.settings import CommonSettings
+
+    try:
+        return CommonSettings().robot_id
+    except ValueError:   # a bad STEERPOSER_ROBOT_ID: --robot is then required
+        return "r1"
+
+
+def _robot_arg(parser) -> None:
+    parser.add_argument("--robot", type=robot_id, default=None,
+                        help="the robot whose sim (default: STEERPOSER_ROBOT_ID, r1)")
 
 
 def register(subparsers) -> None:
@@ -28,6 +51,7 @@ def register(subparsers) -> None:
     s.add_argument("--episode", type=name("episode id"),
                    help="episode id (starts its Rerun recording)")
     s.add_argument("--json", action="store_true")
+    _robot_arg(s)
     s.set_defaults(func=cmd_reset)
 
     s = verbs.add_parser("observe", help="detect objects (and 'gripper', 'table')")
@@ -35,12 +59,14 @@ def register(subparsers) -> None:
     s.add_argument("--max-points", type=between(0, 20_000, kind=int), default=0,
                    help="points per object in the reply (default 0: summary only)")
     s.add_argument("--json", action="store_true")
+    _robot_arg(s)
     s.set_defaults(func=cmd_observe)
 
     s = verbs.add_parser("grasp", help="pick an object up with a scripted top-down grasp")
     s.add_argument("name", type=_object_name)
     s.add_argument("--episode", type=name("episode id"), help="episode id (default: a new one)")
     s.add_argument("--json", action="store_true")
+    _robot_arg(s)
     s.set_defaults(func=cmd_grasp)
 
 
@@ -78,14 +104,15 @@ def cmd_scenes(args) -> int:
 
 
 def cmd_reset(args) -> int:
-    from schemas.sim import RESET_KEY, ResetReply, ResetRequest
+    from schemas.sim import ResetReply, ResetRequest, sim_keys
     from steerposer.commands.planner import check_scene
 
     if args.scene is not None:
         check_scene(args.scene)
+    robot = args.robot or _default_robot()
     with connect(durable=False) as bus:
-        require_alive(bus, "sim")
-        reply = call(bus, RESET_KEY, ResetRequest(seed=args.seed, scene=args.scene,
+        require_robot(bus, robot)
+        reply = call(bus, sim_keys(robot).reset, ResetRequest(seed=args.seed, scene=args.scene,
                                                   episode_id=args.episode), ResetReply)
     if args.json:
         print_json(reply.model_dump())
@@ -97,11 +124,12 @@ def cmd_reset(args) -> int:
 
 
 def cmd_observe(args) -> int:
-    from schemas.sim import OBSERVE_KEY, ObserveReply, ObserveRequest
+    from schemas.sim import ObserveReply, ObserveRequest, sim_keys
 
+    robot = args.robot or _default_robot()
     with connect(durable=False) as bus:
-        require_alive(bus, "sim")
-        reply = call(bus, OBSERVE_KEY, ObserveRequest(names=args.names,
+        require_robot(bus, robot)
+        reply = call(bus, sim_keys(robot).observe, ObserveRequest(names=args.names,
                                                       max_points=args.max_points), ObserveReply)
     if args.json:
         print_json(reply.model_dump())
@@ -119,21 +147,16 @@ def cmd_observe(args) -> int:
 def cmd_grasp(args) -> int:
     from schemas.events import new_episode_id
     from schemas.grasping import top_down_grasp
-    from schemas.sim import (
-        EXECUTE_KEY,
-        OBSERVE_KEY,
-        ExecuteReply,
-        ExecuteRequest,
-        ObserveReply,
-        ObserveRequest,
-    )
+    from schemas.sim import ExecuteReply, ExecuteRequest, ObserveReply, ObserveRequest, sim_keys
 
     episode = args.episode or new_episode_id()
+    robot = args.robot or _default_robot()
+    keys = sim_keys(robot)
     with connect(durable=False) as bus:
-        require_alive(bus, "sim")
-        seen = call(bus, OBSERVE_KEY, ObserveRequest(names=[args.name], max_points=2000,
+        require_robot(bus, robot)
+        seen = call(bus, keys.observe, ObserveRequest(names=[args.name], max_points=2000,
                                                      episode_id=episode), ObserveReply)
-        reply = call(bus, EXECUTE_KEY, ExecuteRequest(
+        reply = call(bus, keys.execute, ExecuteRequest(
             episode_id=episode, waypoints=top_down_grasp(seen.objects[0],
                                                          table_top=seen.table.top_z)),
             ExecuteReply, timeout=120)

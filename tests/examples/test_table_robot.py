@@ -1,6 +1,6 @@
 """The robot contract (docs/robot.md) proven by something other than the PyBullet sim:
 examples/table_robot, a scripted table with no physics, serves
-``steerposer/sim/{reset,observe,execute}``.
+``steerposer/robots/r1/sim/{reset,observe,execute}``.
 
 - fast: the table's own rules (grasp inside the box, across the narrow side; refusals,
   error replies) and the planner's episode on it in process with the scripted oracle
