@@ -86,7 +86,7 @@ def require_robot(bus, robot: str, role: str = "sim") -> None:
     if role in robots.get(robot, set()):
         return
     known = ", ".join(f"{r} ({'+'.join(sorted(roles))})" for r, roles in robots.items())
-    what = (f"no robot {robot!r} on the bus" if robot not in robots
+    what = (f"no robot {robot!r} on the bus: its {role} is not running" if robot not in robots
             else f"robot {robot!r} has no {role} running")
     raise CliError(what + (f"; robots: {known}" if known
                            else "; no robot runs (start them: `steerposer up`)"), 1)

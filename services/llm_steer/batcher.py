@@ -70,19 +70,22 @@ def take_fair(queues: OrderedDict[str, deque[Pending]], turn: int, max_rows: int
     rotation = order[start:] + order[:start]
     leader = queues[rotation[0]].popleft()
     batch, rows = [leader], leader.n_rows
-    took = True
-    while took:          # rounds: at most one more request per requester per round
-        took = False
+    round_no = 0
+    while True:          # rounds: at most one request per requester per round
+        first, took = round_no == 0, False
         for requester in rotation:
             q = queues[requester]
-            if not q:
-                continue
+            if not q or (first and requester == leader.requester):
+                continue  # (the leader was its requester's request of the first round)
             head = q[0]  # a requester's requests keep their order: only its oldest may go
             if head.frame != leader.frame or rows + head.n_rows > max_rows:
                 continue
             batch.append(q.popleft())
             rows += head.n_rows
             took = True
+        round_no += 1
+        if not took and not first:
+            break
     for requester in [r for r, q in queues.items() if not q]:
         del queues[requester]
     return batch, turn + 1

@@ -87,6 +87,9 @@ class LlmSteerService:
             self._stopping = True
             self.engine.stopping.set()
             self.batcher.close()
+            b = self.batcher
+            log.info("choose requests: %d in %d batches (largest %d requests); %d forward "
+                     "passes", b.requests, b.batches, b.largest, self.engine.forward_passes)
             return self._idle.wait_for(lambda: self._busy == 0, timeout)
 
     def start(self) -> None:

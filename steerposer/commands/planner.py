@@ -117,7 +117,8 @@ def pick_robot(bus) -> str:
     with the fewest tasks running and waiting; CliError when no robot's planner runs."""
     robots = [r for r, roles in bus.robots(timeout=1.0).items() if "planner" in roles]
     if not robots:
-        raise CliError("no robot's planner is running (start them: `steerposer up`)", 1)
+        raise CliError("the planner is not running: no robot is on the bus (start them: "
+                       "`steerposer up`)", 1)
     states = robot_states(bus, robots)
     answering = {r: s for r, s in states.items() if s is not None}
     if not answering:
@@ -149,8 +150,8 @@ def wait_for_episode(bus, results: queue.Queue, episode_id: str, timeout: float,
             try:  # closed just before it went away
                 return results.get_nowait()
             except queue.Empty:
-                raise CliError(f"episode {episode_id}: robot {robot}'s planner stopped before "
-                               "the episode closed; it will not finish (ask again once "
+                raise CliError(f"episode {episode_id}: the planner stopped before the episode "
+                               f"closed on robot {robot}; it will not finish (ask again once "
                                "`steerposer status` shows the robot alive)", 1) from None
 
 

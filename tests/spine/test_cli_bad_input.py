@@ -90,6 +90,9 @@ CASES: list[tuple[list[str], int, str]] = [
     (["ask", "--user", "bad/name", "hi"], 2, "user_id"),
     (["ask", "--user", "u", ""], 2, "instruction"),
     (["ask", "--user", "u", "hi"], 1, "planner is not running"),
+    (["ask", "--user", "u", "hi", "--robot", "r9"], 1, "no robot 'r9' on the bus"),
+    (["ask", "--user", "u", "hi", "--robot", "R 9"], 2, "not a robot id"),
+    (["sim", "reset", "--robot", "r9"], 1, "no robot 'r9' on the bus"),
     # eval / demo: refused before any service is started
     (["eval", "sweep", "--runs", "0"], 2, "at least 1"),
     (["eval", "sweep", "--alphas=5"], 2, "alphas must be in"),
@@ -220,6 +223,7 @@ def test_ask_exits_2_when_the_planner_says_bad_request(bus):
                                   reason="RequestFailed: invalid_scene: unknown scene"))
 
     bus.subscribe([TaskRequested], refuse)
+    bus.claim_robot("r1", "planner", settle=0.1)   # robot r1's planner, as ask sees it
     bus.declare_alive("planner")
     r = run(["ask", "--user", "u", "hi", "--timeout", "30"], REPO,  # no event_log to wait for
             {**os.environ, "PYTHONPATH": str(REPO), "STEERPOSER_CLI_FLUSH": "0.5"})

@@ -78,6 +78,7 @@ def test_ask_fails_when_the_planner_goes_away_mid_episode(zenoh_router):
     planner = Bus.open("planner", durable=False)   # alive, takes the task, never answers
     tasks: queue.Queue = queue.Queue()
     planner.subscribe([TaskRequested], tasks.put)
+    planner.claim_robot("r1", "planner", settle=0.1)   # robot r1's planner, as ask sees it
     planner.declare_alive()
     ask = subprocess.Popen([sys.executable, "-m", "steerposer.cli", "ask", "--user", "sammy",
                             "grab me a snack"], env=os.environ.copy(), cwd=REPO,
