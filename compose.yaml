@@ -19,6 +19,10 @@ x-health: &health
   start_period: 5m
   start_interval: 5s
 
+# A robot's sim and planner carry its id (STEERPOSER_ROBOT_ID: their keys are under
+# steerposer/robots/<id>/, and a second process claiming a taken id exits 1). The first
+# robot's id is ${STEERPOSER_ROBOT_ID:-r1}; `docker compose --profile fleet up` adds a
+# second robot (sim-2, planner-2) with id ${STEERPOSER_ROBOT2_ID:-r2} beside it.
 x-service: &service
   build: .
   image: steerposer:latest
@@ -86,6 +90,9 @@ services:
     depends_on:
       router: {condition: service_started}
       event_log: {condition: service_healthy}
+    environment:
+      <<: *env
+      STEERPOSER_ROBOT_ID: ${STEERPOSER_ROBOT_ID:-r1}
     command: ["python", "-m", "services.sim"]
     healthcheck:
       <<: *health
@@ -109,6 +116,40 @@ services:
       event_log: {condition: service_healthy}
       llm_steer: {condition: service_healthy}
       sim: {condition: service_healthy}
+    environment:
+      <<: *env
+      STEERPOSER_ROBOT_ID: ${STEERPOSER_ROBOT_ID:-r1}
+    command: ["python", "-m", "services.planner"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "steerposer", "health", "planner"]
+
+  # The second robot of `--profile fleet`: the same images, another robot id.
+  sim-2:
+    <<: *service
+    profiles: [fleet]
+    depends_on:
+      router: {condition: service_started}
+      event_log: {condition: service_healthy}
+    environment:
+      <<: *env
+      STEERPOSER_ROBOT_ID: ${STEERPOSER_ROBOT2_ID:-r2}
+    command: ["python", "-m", "services.sim"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "steerposer", "health", "sim"]
+
+  planner-2:
+    <<: *service
+    profiles: [fleet]
+    depends_on:
+      router: {condition: service_started}
+      event_log: {condition: service_healthy}
+      llm_steer: {condition: service_healthy}
+      sim-2: {condition: service_healthy}
+    environment:
+      <<: *env
+      STEERPOSER_ROBOT_ID: ${STEERPOSER_ROBOT2_ID:-r2}
     command: ["python", "-m", "services.planner"]
     healthcheck:
       <<: *health

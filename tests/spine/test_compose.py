@@ -67,3 +67,19 @@ def test_every_service_in_compose_has_a_main(module):
     if not path.exists():
         pytest.xfail(f"{module} is not built yet")
     assert path.read_text().strip()
+
+
+def test_each_robot_carries_its_id_and_the_fleet_profile_adds_a_second():
+    """The robot id is a setting of the robot's sim and planner (STEERPOSER_ROBOT_ID)."""
+    services = json.loads(config(REPO / "compose.yaml").stdout)["services"]
+    assert services["sim"]["environment"]["STEERPOSER_ROBOT_ID"] == "r1"
+    assert services["planner"]["environment"]["STEERPOSER_ROBOT_ID"] == "r1"
+    assert "sim-2" not in services                      # only with --profile fleet
+    r = subprocess.run([str(compose_binary()), "-f", str(REPO / "compose.yaml"), "--profile",
+                        "fleet", "config", "--format", "json"], capture_output=True, text=True,
+                       timeout=60, env={"PATH": "/usr/bin:/bin", "STEERPOSER_ROBOT2_ID": "kitchen"})
+    assert r.returncode == 0, r.stderr
+    fleet = json.loads(r.stdout)["services"]
+    assert fleet["sim-2"]["environment"]["STEERPOSER_ROBOT_ID"] == "kitchen"
+    assert fleet["planner-2"]["environment"]["STEERPOSER_ROBOT_ID"] == "kitchen"
+    assert set(fleet["planner-2"]["depends_on"]) == {"router", "event_log", "llm_steer", "sim-2"}
