@@ -243,7 +243,7 @@ def main() -> int:
               flush=True)
 
         def phase(n: int, label: str) -> dict:
-            done = run_episodes(bus, ROBOTS[:n], seconds, f"{label}{n}")
+            done = run_episodes(bus, ROBOTS[:n], seconds, f"{label.strip()}{n}")
             ok = sum(1 for e in done if e.success)
             per_min = 60.0 * len(done) / seconds
             print(f"bench_fleet: {label or ''}{n} robot(s): {len(done)} episodes in {seconds:.0f} s "

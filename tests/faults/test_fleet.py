@@ -156,11 +156,16 @@ def test_two_robots_share_one_stack_and_one_users_alpha(bus, service, data_dir, 
     first = {r: _result(p) for r, p in asks.items()}
     for r, res in first.items():
         assert res["success"] and res["robot"] == r and res["alpha"] == {}, res
-    rows = bus.request(QUERY_KEY, QueryRequest(sql=(
-        "select episode_id, type, payload->>'$.robot_id' robot from events where episode_id in "
-        f"('{first['r1']['episode_id']}', '{first['r2']['episode_id']}') and type in "
-        "('task_requested', 'trajectory_planned', 'outcome_recorded', 'episode_closed')")),
-        QueryReply, timeout=30).rows
+    sql = ("select episode_id, type, payload->>'$.robot_id' robot from events where "
+           f"episode_id in ('{first['r1']['episode_id']}', '{first['r2']['episode_id']}') and "
+           "type in ('task_requested', 'trajectory_planned', 'outcome_recorded', "
+           "'episode_closed')")
+
+    def logged():   # the log stores in batches: the last events may be a moment behind
+        rows = bus.request(QUERY_KEY, QueryRequest(sql=sql), QueryReply, timeout=30).rows
+        return rows if sum(1 for row in rows if row[1] == "episode_closed") == 2 else None
+
+    rows = _wait(logged, 30, "the episodes' events never reached the log")
     by_episode = {res["episode_id"]: r for r, res in first.items()}
     assert {row[1] for row in rows} == {"task_requested", "trajectory_planned",
                                         "outcome_recorded", "episode_closed"}, rows
