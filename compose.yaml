@@ -137,7 +137,7 @@ services:
     command: ["python", "-m", "services.sim"]
     healthcheck:
       <<: *health
-      test: ["CMD", "steerposer", "health", "sim"]
+      test: ["CMD", "steerposer", "health", "sim", "--robot", "${STEERPOSER_ROBOT2_ID:-r2}"]
 
   planner-2:
     <<: *service
@@ -153,15 +153,15 @@ services:
     command: ["python", "-m", "services.planner"]
     healthcheck:
       <<: *health
-      test: ["CMD", "steerposer", "health", "planner"]
+      test: ["CMD", "steerposer", "health", "planner", "--robot", "${STEERPOSER_ROBOT2_ID:-r2}"]
 
   # --- A second machine: its own router, joined to `router` as a mesh, and a robot
   # (planner + sim) that connects to it (`docker compose --profile mesh up`). On two
   # real machines, router2 and the robot run on the robot's machine and
   # STEERPOSER_ZENOH_ROUTER_PEERS names the main router's address there; the event log,
   # llm_steer and the calibrator stay behind `router`. docs/architecture.md, "Zenoh".
-  # STEERPOSER_ROBOT_ID gives the second robot its own sim and planner keys (issue 17,
-  # robots as a dimension): without it both robots would answer the same requests.
+  # Its robot's id is ${STEERPOSER_REMOTE_ROBOT_ID:-r3}, so the mesh and fleet profiles
+  # can run together (a second process claiming a taken id exits 1).
   router2:
     image: steerposer:latest
     build: .
@@ -195,11 +195,11 @@ services:
     environment:
       <<: *env
       STEERPOSER_ZENOH_ROUTER: tcp/router2:7447
-      STEERPOSER_ROBOT_ID: r2
+      STEERPOSER_ROBOT_ID: ${STEERPOSER_REMOTE_ROBOT_ID:-r3}
     command: ["python", "-m", "services.sim"]
     healthcheck:
       <<: *health
-      test: ["CMD", "steerposer", "health", "sim"]
+      test: ["CMD", "steerposer", "health", "sim", "--robot", "${STEERPOSER_REMOTE_ROBOT_ID:-r3}"]
 
   planner2:
     <<: *service
@@ -212,11 +212,11 @@ services:
     environment:
       <<: *env
       STEERPOSER_ZENOH_ROUTER: tcp/router2:7447
-      STEERPOSER_ROBOT_ID: r2
+      STEERPOSER_ROBOT_ID: ${STEERPOSER_REMOTE_ROBOT_ID:-r3}
     command: ["python", "-m", "services.planner"]
     healthcheck:
       <<: *health
-      test: ["CMD", "steerposer", "health", "planner"]
+      test: ["CMD", "steerposer", "health", "planner", "--robot", "${STEERPOSER_REMOTE_ROBOT_ID:-r3}"]
 
   # The CLI, for `docker compose run --rm cli <verb> ...`
   cli:

@@ -49,6 +49,7 @@ from steerposer.cli_common import (
     print_json,
     print_table,
     require_alive,
+    robot_id,
     robot_states,
     service_exists,
     service_module,
@@ -220,11 +221,15 @@ def cmd_health(args: argparse.Namespace) -> int:
     bus = open_bus(durable=False)
     try:
         alive = bus.is_alive(args.service, timeout=args.timeout)
+        # every robot's sim holds the token `sim`: one robot's health is its own claim
+        if alive and args.robot is not None:
+            alive = args.service in bus.robots(timeout=args.timeout).get(args.robot, set())
     finally:
         bus.close()
+    what = f"robot {args.robot}'s {args.service}" if args.robot else args.service
     if not alive:
-        raise CliError(f"{args.service} is not alive on the bus", 1)
-    print(f"{args.service} is alive")
+        raise CliError(f"{what} is not alive on the bus", 1)
+    print(f"{what} is alive")
     return 0
 
 
@@ -375,6 +380,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("health", help="exit 0 if SERVICE is alive on the bus (healthchecks)")
     p.add_argument("service", help=f"e.g. {', '.join(SERVICES)}")
+    p.add_argument("--robot", type=robot_id, default=None,
+                   help="for sim or planner: that robot's (default: any robot's)")
     p.add_argument("--timeout", type=positive_seconds, default=2.0)
     p.set_defaults(func=cmd_health)
 

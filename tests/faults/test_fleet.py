@@ -63,6 +63,11 @@ def test_a_second_robot_claiming_a_taken_id_exits_1_and_the_first_keeps_serving(
     # another id serves beside it; an id that is no id is refused at start
     service("examples.table_robot", env={"STEERPOSER_ROBOT_ID": "r8"})
     _wait(lambda: set(bus.robots()) >= {"r7", "r8"}, 60, "robot r8 never claimed")
+    # a robot's healthcheck (compose) asks for its own claim, not any robot's `sim` token
+    healthy = _cli("health", "sim", "--robot", "r8", timeout=60)
+    assert healthy.returncode == 0 and "robot r8's sim is alive" in healthy.stdout, healthy.stderr
+    absent = _cli("health", "sim", "--robot", "r9", timeout=60)
+    assert absent.returncode == 1 and "robot r9's sim is not alive" in absent.stderr
     bad = service("examples.table_robot", env={"STEERPOSER_ROBOT_ID": "Robot 1"})
     assert bad.proc.wait(30) == 2 and "STEERPOSER_ROBOT_ID" in bad.output()
 

@@ -76,8 +76,23 @@ def test_the_mesh_profile_puts_a_robot_behind_a_second_router_joined_to_the_firs
         svc = services[name]
         assert svc["command"] == ["python", "-m", module]
         assert svc["environment"]["STEERPOSER_ZENOH_ROUTER"] == "tcp/router2:7447"
-        assert svc["environment"]["STEERPOSER_ROBOT_ID"] == "r2"
+        assert svc["environment"]["STEERPOSER_ROBOT_ID"] == "r3"   # beside the fleet's r2
         assert "router2" in svc["depends_on"]
+
+
+def test_the_fleet_and_mesh_profiles_run_together_without_sharing_a_robot_id():
+    r = config(REPO / "compose.yaml", "fleet", "mesh")
+    assert r.returncode == 0, r.stderr
+    services = json.loads(r.stdout)["services"]
+    ids = {role: [svc["environment"]["STEERPOSER_ROBOT_ID"] for name, svc in services.items()
+                  if svc.get("command", [None] * 3)[2:3] == [f"services.{role}"]]
+           for role in ("sim", "planner")}
+    for role, robot_ids in ids.items():
+        assert len(robot_ids) == 3 and len(set(robot_ids)) == 3, (role, robot_ids)
+        for name, svc in services.items():   # each robot's healthcheck asks for its own id
+            if svc.get("command", [None] * 3)[2:3] == [f"services.{role}"] and name != role:
+                assert svc["healthcheck"]["test"][-2:] == ["--robot",
+                                                           svc["environment"]["STEERPOSER_ROBOT_ID"]]
 
 
 def test_the_validator_does_reject_a_broken_file(tmp_path):
