@@ -60,7 +60,9 @@ STOPPED = [
     ("list_doubling", "x = [0, 0, 0, 0]\nfor i in range(40):\n    x = x + x",
      {"memory", "timeout", "cpu"}),
     ("bigint_squaring", "x = 7\nfor i in range(40):\n    x = x * x", {"memory", "timeout", "cpu"}),
-    ("range_scan", "x = max(range(10 ** 8))", {"timeout", "cpu"}),
+    # 10 ** 9 (the checker bounds exponents at 8): ~20 s of CPU, far past the limits;
+    # 10 ** 8 once finished in 1.96 s, under the 2 s wall
+    ("range_scan", "x = max(range(10 ** 8 * 10))", {"timeout", "cpu"}),
     ("subscript_object", "x = detect('apple')['__class__']", {"runtime"}),
     ("item_assign_api", "detect[0] = 1", {"runtime"}),
     ("index_past_map", "m = get_empty_affordance_map()\nx = m[10 ** 8]", {"runtime"}),
