@@ -24,12 +24,13 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from bench.shared_engine import bench_engine  # noqa: E402
+
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
 
 ALPHAS = [-2.0, -1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5, 2.0]
@@ -47,13 +48,10 @@ PHRASINGS = {
 
 def main() -> int:
     from schemas.sim import ResetReply, TableInfo, WorkspaceGrid
-    from services.llm_steer.engine import SteerEngine
-    from services.llm_steer.settings import LlmSteerSettings
     from services.planner.llm_client import EngineLanguageModel
     from services.planner.lmps import LmpRuntime
     from services.planner.tasks import resolve_task
     from services.sim.scene import listing_order, load_scene
-    from spine.settings import CommonSettings
 
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -64,11 +62,7 @@ def main() -> int:
     args = ap.parse_args()
 
     t0 = time.perf_counter()
-    cache = os.environ.get("STEERPOSER_LLM_MODEL_CACHE_DIR") or str(REPO / "data" / "models")
-    data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="bench-scenes-"))
-    engine = SteerEngine(LlmSteerSettings(model_cache_dir=cache), CommonSettings(data_dir=data_dir))
-    engine.train_builtin([c for c in ("healthiness", "eco", "safety") if c not in engine.vectors],
-                         progress=False)
+    engine, data_dir = bench_engine(args.data_dir, "bench-scenes-")
     print(f"model {engine.lm.model_id}; vectors ready after {time.perf_counter() - t0:.0f} s",
           flush=True)
     llm = EngineLanguageModel(engine)

@@ -15,26 +15,24 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from bench.shared_engine import bench_engine  # noqa: E402
+
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
 
 
 def main() -> int:
     from schemas.events import TaskRequested
-    from services.llm_steer.engine import SteerEngine
-    from services.llm_steer.settings import LlmSteerSettings
     from services.planner.episode import EpisodeRunner
     from services.planner.llm_client import EngineLanguageModel
     from services.planner.lmps import LmpRuntime
     from services.sim.scene import load_scene
     from services.sim.settings import SimSettings
     from services.sim.world import SimWorld
-    from spine.settings import CommonSettings
 
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -45,11 +43,7 @@ def main() -> int:
     args = ap.parse_args()
 
     t0 = time.perf_counter()
-    cache = os.environ.get("STEERPOSER_LLM_MODEL_CACHE_DIR") or str(REPO / "data" / "models")
-    data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="bench-tasks-"))
-    engine = SteerEngine(LlmSteerSettings(model_cache_dir=cache), CommonSettings(data_dir=data_dir))
-    engine.train_builtin([c for c in ("healthiness", "eco", "safety") if c not in engine.vectors],
-                         progress=False)
+    engine, data_dir = bench_engine(args.data_dir, "bench-tasks-")
     runtime = LmpRuntime(EngineLanguageModel(engine))
     totals = {}
     with SimWorld(SimSettings(record=False)) as world:

@@ -7,6 +7,7 @@ import time
 from schemas.events import RatingSubmitted
 from schemas.log import QUERY_KEY, STATUS_KEY, LogStatus, QueryReply, QueryRequest, StatusRequest
 from tests.conftest import REPO
+from tests.helpers.waiting import wait_for
 
 PRODUCER = str(REPO / "tests" / "helpers" / "producer.py")
 
@@ -24,14 +25,6 @@ def counts(bus, source):
     return sql(bus, f"select count(*), count(distinct event_id) from events "
                     f"where source = '{source}'")[0]
 
-
-def wait_for(pred, timeout=60.0, step=0.1):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(step)
-    return False
 
 
 def test_two_producers_land_exactly_once_in_parquet(bus, service, tmp_path, data_dir):

@@ -18,6 +18,7 @@ from spine.bus import Bus, open_router
 from spine.settings import CommonSettings
 from tests.conftest import REPO, free_port
 from tests.helpers.tcp_proxy import TcpProxy
+from tests.helpers.waiting import wait_for
 
 PRODUCER = str(REPO / "tests" / "helpers" / "producer.py")
 
@@ -38,14 +39,6 @@ def sql(bus, q):
     return bus.request(QUERY_KEY, QueryRequest(sql=q, max_rows=100_000), QueryReply,
                        timeout=30).rows
 
-
-def wait_for(pred, timeout=30.0, step=0.05):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(step)
-    return False
 
 
 def published_between(bus, source, start, end):
