@@ -42,6 +42,8 @@ def main() -> int:
     ap.add_argument("--scenes", nargs="+", default=["eco", "safety", "snacks"])
     ap.add_argument("--alpha", type=float, default=1.5)
     ap.add_argument("--data-dir", type=Path)
+    ap.add_argument("--full-code", action="store_true",
+                    help="print every LMP program (helpers too) whole, with its end reason")
     args = ap.parse_args()
 
     t0 = time.perf_counter()
@@ -66,14 +68,20 @@ def main() -> int:
                                                   scene_seed=seed), {concept: args.alpha})
                 c = report.closed
                 ok += c.success
-                code = [f"{call.lmp}: {call.code.strip()!r}" for call in report.calls
-                        if call.lmp in ("planner", "composer")]
+                code = [f"{call.lmp} (end: {call.end_reason}): {call.code.strip()!r}"
+                        for call in report.calls
+                        if args.full_code or call.lmp in ("planner", "composer")]
                 print(f"{scene_name} seed {seed}: chose {c.chosen_object}, grasped "
                       f"{c.grasped_object}, placed in {c.placed_in}; "
                       f"{'success' if c.success else f'{c.failure_mode}: {c.reason}'} "
                       f"({time.perf_counter() - started:.0f} s)", flush=True)
                 for line in code:
-                    print(f"    {line[:300]}")
+                    print(f"    {line if args.full_code else line[:300]}")
+                if args.full_code:
+                    for x in report.executions:
+                        print(f"    execute: completed {x.completed}, reached "
+                              f"{x.waypoints_reached}, holding {x.holding}, released "
+                              f"{x.released_object}, failure {x.failure}: {x.reason}")
             totals[scene_name] = ok
     for scene_name, ok in totals.items():
         print(f"{scene_name}: {ok}/{args.seeds} episodes succeeded")
