@@ -30,7 +30,7 @@ from functools import cache
 from pathlib import Path
 
 from schemas.llm import ChooseRequest, Steering
-from services.planner.code_check import CheckPolicy
+from services.planner.code_check import CheckPolicy, parse_checked
 from services.planner.decision import DEFAULT_SCORING, DecisionScorer, DecisionScoring, spoken
 from services.planner.decoding import ConstrainedDecoder, Decoded, DecoderLimits
 from services.planner.llm_client import LanguageModel
@@ -187,6 +187,27 @@ def example_skeleton(prefix: str, query: str | None = None, objects=()) -> list[
     return out
 
 
+def exact_example_program(prefix: str, query: str, objects=()) -> str | None:
+    """The code of the prompt's example whose query is ``query`` word for word (case and
+    final punctuation aside), when it names no object; else None."""
+    def norm(text: str) -> str:
+        return " ".join(text.lower().split()).rstrip(".?! ")
+    if _named_objects(query, objects) or _words(query, ()) & object_lexicon():
+        return None
+    for example in prefix.split("# Query:")[1:]:
+        asked, _, body = example.partition("\n")
+        if norm(asked) != norm(query):
+            continue
+        lines = []
+        for line in body.split("\n"):
+            if line.startswith("# done") or line.startswith("# objects = "):
+                break
+            if line.strip() and not line.startswith("#"):
+                lines.append(line)
+        return "".join(line + "\n" for line in lines) or None
+    return None
+
+
 @cache
 def object_lexicon(extra=()) -> frozenset[str]:
     """Words that name objects: the prompts' example objects and every sim scene's objects.
@@ -286,6 +307,20 @@ class LmpRuntime:
                            steering=dict(steering.alpha), layers=list(steering.layers or []),
                            from_cache=True, end_reason=hit.end_reason,
                            slot_choices=list(hit.slot_choices))
+        exact = exact_example_program(prefix, query, objects) if lmp in MAP_LMPS else None
+        if exact is not None:
+            # The query is an example's query word for word and names no object: the
+            # example is its program. Measured on the default model (bench_tasks, eco):
+            # asked "open everywhere" with that example right before the query, it wrote
+            # "closed everywhere"'s ``gripper_map[:, :, :] = 0`` (the two programs share
+            # their first line), so no put-into let go of the bottle.
+            parse_checked(exact, self.policies[lmp].with_scene(objects))
+            call = LmpCall(lmp=lmp, prompt_id=prompt_id, query=query, code=exact,
+                           steering=dict(steering.alpha), layers=list(steering.layers or []),
+                           end_reason="example")
+            if cacheable:
+                self._cache[key] = call
+            return call
         decoded: Decoded = self.decoder.decode(
             prefix=prefix, prompt=lmp_prompt(lmp, query, objects, decision),
             policy=self.policies[lmp], objects=objects, steering=steering,

@@ -254,3 +254,18 @@ def test_given_a_decision_the_planner_slot_is_the_decided_object():
     assert call.code == 'composer("pick up the chocolate")\n'
     assert call.slot_choices == ["chocolate"]
     assert "# Decision: chocolate" in model.requests[0].prompt
+
+
+def test_a_helper_query_that_is_an_example_word_for_word_gets_that_examples_code():
+    # the default model, asked "open everywhere", wrote the "closed everywhere" example's
+    # body (the two share their first line): no put-into ever let go (bench_tasks, eco)
+    model = scripted(["gripper_map = get_empty_gripper_map()\ngripper_map[:, :, :] = 0\n"
+                      "ret_val = gripper_map\n# done"] * 2)
+    runtime = LmpRuntime(model)
+    opened = runtime.code("get_gripper_map", "open everywhere", OBJECTS, Steering())
+    assert opened.code == "gripper_map = get_empty_gripper_map()\nret_val = gripper_map\n"
+    assert opened.end_reason == "example" and model.requests == []
+    # a query that names an object still goes to the model
+    named = runtime.code("get_gripper_map", "open everywhere except 1cm around the apple",
+                         OBJECTS, Steering())
+    assert named.end_reason != "example" and len(model.requests) >= 1
