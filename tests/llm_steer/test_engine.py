@@ -386,6 +386,8 @@ def test_prompt_lookup_decoding_equals_one_token_at_a_time(engine, decoder, monk
             # at a time otherwise: different arithmetic. The two may part only where the
             # model is torn between two next tokens (float32 choose: a near tie).
             _assert_parted_at_a_near_tie(engine, case, plain.text, fast.text)
+            assert fast_passes <= plain_passes
+            ratios.append(None)   # after the parting its drafts copy another line
             continue
         assert (fast.text, fast.finish_reason, fast.new_tokens) == \
             (plain.text, plain.finish_reason, plain.new_tokens), case
@@ -393,4 +395,5 @@ def test_prompt_lookup_decoding_equals_one_token_at_a_time(engine, decoder, monk
         assert fast_passes <= plain_passes
         ratios.append(fast_passes / plain_passes)
     # The code cases copy most of each line from the examples: far fewer passes.
-    assert ratios[0] < 0.6 and ratios[1] < 0.6, ratios
+    assert all(r < 0.6 for r in ratios[:2] if r is not None), ratios
+    assert any(r is not None for r in ratios[:2]), ratios   # at least one code case compared
