@@ -775,7 +775,7 @@ class SteerEngine:
     @staticmethod
     def _pick(scores: torch.Tensor, temperature: float, top_p: float, top_k: int,
               generator: torch.Generator | None) -> torch.Tensor:
-        if temperature < GREEDY_BELOW_TEMPERATURE:
+        if temperature <= 0:   # the caller has made vanishing temperatures 0
             return scores.argmax(-1)
         scores = scores / temperature
         if top_k > 0:
