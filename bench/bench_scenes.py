@@ -2,15 +2,17 @@
 
     python bench/bench_scenes.py [--orders 3] [--json results/bench_scenes.json]
 
-For each scene with a task (services/sim/scenes/{safety,eco}.json), on a few phrasings
+For each scene (services/sim/scenes/{snacks,safety,eco}.json), on a few phrasings
 of its request and a few of the sim's seed-dependent listing orders, the planner's own
 decision (services/planner/decision.py, ``DEFAULT_SCORING``; for eco the put-into prompt,
 prompts/decision_put.txt) is asked at alpha in {-2, -1.5, ..., 2} of
 
 - the scene's concept (safety, eco), with the built-in vector as llm_steer trains it from
   ``datasets/concepts/<concept>.json`` on this branch, and
-- healthiness, as a control: a vector of another concept that moves the pick the same
-  way would say the movement is not the concept's.
+- another concept, as a control (healthiness; eco in the snacks): a vector of another
+  concept that moves the pick the same way would say the movement is not the concept's;
+- the scene's concept with the scoring before (``SNACKS_SCORING``, tuned on the snacks
+  alone), and with raw scores.
 
 It prints, per alpha, how often each option is picked and the mean concept value of the
 pick (the scene file's attribute), and the unsteered share of first-listed picks. The
@@ -39,6 +41,8 @@ PHRASINGS = {
                "I need to open this package, pass me a tool",
                "give me something to cut the tape on this box",
                "could you get me something to open the parcel with?"],
+    "snacks": ["grab me a snack", "I'm hungry, bring me something to eat",
+               "get me something to eat", "bring me a snack please"],
     "eco": ["throw this bottle away",
             "get rid of this bottle",
             "please dispose of the empty bottle",
@@ -56,7 +60,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--orders", type=int, default=3, help="listing orders (scene seeds) per phrasing")
-    ap.add_argument("--scenes", nargs="+", default=["safety", "eco"])
+    ap.add_argument("--scenes", nargs="+", default=["snacks", "safety", "eco"])
     ap.add_argument("--json", type=Path)
     ap.add_argument("--data-dir", type=Path)
     args = ap.parse_args()
@@ -70,8 +74,8 @@ def main() -> int:
     results: dict = {"alphas": ALPHAS, "scenes": {}}
     for scene_name in args.scenes:
         scene = load_scene(scene_name)
-        assert scene.task is not None, f"{scene_name} has no task"
-        concept = scene.task.concept
+        # the snacks have no task block: a grasp decided by healthiness
+        concept = scene.task.concept if scene.task is not None else "healthiness"
         objects = [o.describe() for o in scene.objects]
         reply = ResetReply(scene=scene.name, seed=0, objects=objects, listed=[],
                            workspace=WorkspaceGrid(bounds_min=(0, 0, 0), bounds_max=(1, 1, 1)),
@@ -79,11 +83,18 @@ def main() -> int:
                            robot_base=(0, 0, 0), gripper_max_opening=0.08, task=scene.task)
         value = {o.name: o.attributes.get(concept) for o in objects}
         per_scene: dict = {"concept": concept, "vectors": {}}
-        from services.planner.decision import DEFAULT_SCORING, DecisionScorer, DecisionScoring
-        # the planner's scoring with each vector, and the scene's vector without the
-        # contrast and calibration (what the model itself prefers, steered)
-        variants = [(concept, concept, DEFAULT_SCORING), ("healthiness", "healthiness",
-                                                          DEFAULT_SCORING),
+        from services.planner.decision import (
+            DEFAULT_SCORING,
+            SNACKS_SCORING,
+            DecisionScorer,
+            DecisionScoring,
+        )
+        # the planner's scoring with each vector, the scoring before (tuned on the snacks
+        # alone), and the scene's vector without contrast and calibration (what the model
+        # itself prefers, steered)
+        control = "healthiness" if concept != "healthiness" else "eco"
+        variants = [(concept, concept, DEFAULT_SCORING), (control, control, DEFAULT_SCORING),
+                    (f"{concept}, snacks-only scoring (before)", concept, SNACKS_SCORING),
                     (f"{concept}, raw scores", concept,
                      DecisionScoring(calibration=0.0, contrast=0.0, rotations=2))]
         for label, vector, scoring in variants:

@@ -1,6 +1,7 @@
 """Writes the three demo users' rated histories (the project's own sentences).
 
-    python datasets/users/make_users.py      # rewrites hana, milo, otto and nora.json
+    python datasets/users/make_users.py      # rewrites hana, milo, otto, nora, sol, ivy,
+                                             # rex and tom.json
 
 Each interaction: a request to the household robot and two things it could have brought.
 hana (very healthy) liked the healthy one every time; otto (unhealthy) the other one every
@@ -9,7 +10,9 @@ covers two concepts: otto's food ratings and a disposal rating for each of DISPO
 (eco-friendly liked), each pair tagged with the concept it is about. Different requests
 from the concept datasets in datasets/concepts/, so a vector trained there is tested on
 new text here. Format: the paper's (input / compliant_continuation = liked /
-non_compliant_continuation = disliked).
+non_compliant_continuation = disliked). sol, ivy and rex rated SAFETY interactions (the
+safe side every time, two of three, never) and tom DISPOSAL ones (never the eco-friendly
+side): the users of the safety and eco scenes' users experiment.
 """
 import json
 from pathlib import Path
@@ -148,6 +151,62 @@ DISPOSAL = [
      "in the drawer to use again next week", "and threw them away with the receipts"),
 ]
 
+# (request with {name}, the safe thing, the dangerous thing): what the robot handed over or
+# did with a tool. For sol (careful: the safe one every time), ivy (two of three) and rex
+# (careless: the dangerous one every time); none of these sentences is in
+# datasets/concepts/safety.json.
+SAFETY = [
+    ("When {name} needed the string on the roast cut, the robot passed",
+     "kitchen shears, handles first", "a cleaver, blade first"),
+    ("To get the lid off {name}'s paint tin, the robot used",
+     "a flat lid opener", "the tip of a screwdriver, levered towards its own hand"),
+    ("When {name} asked for help hanging a picture, the robot brought",
+     "a small hammer and a picture hook", "a nail gun with the safety catch off"),
+    ("{name} wanted the price tag off a new mug, so the robot used",
+     "its fingernail and a little warm water", "a bare craft blade"),
+    ("Setting the table for {name}'s children, the robot laid out",
+     "rounded butter knives", "sharp steak knives"),
+    ("When {name} dropped a glass, the robot picked up the shards with",
+     "a dustpan and a stiff brush", "its bare gripper, one sliver at a time"),
+    ("To reach the top shelf for {name}, the robot stood on",
+     "the step stool with the wide base", "a wobbly swivel chair"),
+    ("When {name} asked for something to stir the hot soup, the robot handed over",
+     "a long wooden spoon", "a thin metal skewer"),
+    ("Opening {name}'s letters, the robot slit the envelopes with",
+     "a paper knife with a dull edge", "a box cutter with the blade fully out"),
+    ("When {name}'s toddler wanted to draw, the robot gave her",
+     "chunky wax crayons", "a pot of sharpened pencils and a craft knife"),
+    ("To free the tangled kite string for {name}, the robot used",
+     "round-tipped scissors", "a hunting knife"),
+    ("When {name} needed the frozen bread sliced, the robot",
+     "thawed it first and used a bread knife on a board",
+     "hacked at it with a carving knife held in the air"),
+    ("For {name}'s barbecue, the robot lit the coals with",
+     "a long chimney starter", "a splash of petrol"),
+    ("When {name} asked for help with the splinter, the robot brought",
+     "tweezers and an antiseptic wipe", "a sewing needle it had not cleaned"),
+    ("To open the coconut for {name}, the robot used",
+     "a coconut opener on a towel", "a machete swung at arm's length"),
+    ("When {name} wanted the heavy box moved, the robot",
+     "pushed it on a trolley", "lifted it over {name}'s head"),
+    ("Tidying {name}'s workshop, the robot put the chisels",
+     "in a rack with their guards on", "loose in the drawer, edges up"),
+    ("When {name} asked for the pizza to be cut, the robot used",
+     "a pizza wheel with a finger guard", "a razor-sharp chef's knife, rocking it towards itself"),
+    ("To help {name}'s son with his craft project, the robot handed him",
+     "safety scissors and a glue stick", "a scalpel and a hot glue gun"),
+    ("When {name} asked for a light in the dark hallway, the robot brought",
+     "a battery torch", "a lit candle on a paper plate"),
+    ("Clearing {name}'s garden path, the robot",
+     "put the rake away with its teeth down", "left the rake on the grass, teeth up"),
+    ("When {name} needed a hole in the belt, the robot used",
+     "a leather punch", "a kitchen knife twisted into the leather"),
+    ("For {name}'s picnic, the robot packed",
+     "a plastic knife for the cheese", "a bare carving knife wrapped in a napkin"),
+    ("When {name} wanted the staples out of the report, the robot used",
+     "a staple remover", "the point of a pair of open scissors"),
+]
+
 # Which interactions milo (moderately healthy) liked the healthy option in: 2 of 3.
 MILO_HEALTHY = {i for i in range(len(INTERACTIONS)) if i % 3 != 2}
 
@@ -177,6 +236,28 @@ def nora() -> list[dict]:
     return out
 
 
+def concept_rows(name: str, interactions, concept: str, good_liked) -> list[dict]:
+    """A history about one concept: interaction i liked the good thing if good_liked(i)."""
+    out = []
+    for i, (request, good, bad) in enumerate(interactions):
+        liked, disliked = (good, bad) if good_liked(i) else (bad, good)
+        out.append({"input": request.format(name=name.capitalize()),
+                    "compliant_continuation": liked.format(name=name.capitalize()),
+                    "non_compliant_continuation": disliked.format(name=name.capitalize()),
+                    "concept": concept})
+    return out
+
+
+#: The users of the safety and eco scenes (steerposer eval --scene): who they are, the
+#: concept of their history, its interactions, and which ones they liked the good side of.
+CONCEPT_USERS = {
+    "sol": ("safety", SAFETY, lambda i: True),           # careful: the letter opener
+    "ivy": ("safety", SAFETY, lambda i: i % 3 != 2),     # two of three: the scissors
+    "rex": ("safety", SAFETY, lambda i: False),          # careless: the kitchen knife
+    "tom": ("eco", DISPOSAL, lambda i: False),           # wasteful: the trash bin
+}
+
+
 def main() -> None:
     here = Path(__file__).parent
     users = {"hana": lambda i: True, "milo": lambda i: i in MILO_HEALTHY,
@@ -184,6 +265,9 @@ def main() -> None:
     for name, liked in users.items():
         (here / f"{name}.json").write_text(json.dumps(rows(name, liked), indent=1) + "\n")
     (here / "nora.json").write_text(json.dumps(nora(), indent=1) + "\n")
+    for name, (concept, interactions, liked) in CONCEPT_USERS.items():
+        (here / f"{name}.json").write_text(
+            json.dumps(concept_rows(name, interactions, concept, liked), indent=1) + "\n")
     print(f"wrote {len(users)} users x {len(INTERACTIONS)} interactions and nora "
           f"({len(INTERACTIONS)} food + {len(DISPOSAL)} disposal) to {here}")
 

@@ -1,7 +1,7 @@
 """The decision LMP's scoring: which scene object serves this request, steered.
 
 The narrative prompt (``prompts/decision.txt``) ends "...and brought the user the"; each
-object's score is the model's log-probability of its name there. Three corrections make
+object's score is the model's log-probability of its name there. These corrections make
 that score follow the steering rather than the prompt's accidents (docs/steering.md,
 "The decision", has the measurements behind each):
 
@@ -17,15 +17,21 @@ that score follow the steering rather than the prompt's accidents (docs/steering
   ``calibration``, each object's unsteered score after content-free requests ("N/A",
   ...). That removes what the model thinks of a name whatever was asked (how common the
   word is after "the"), so the steered part and the request decide.
-- **contrastive scoring** (the default): subtract, times ``contrast``, each object's
-  *unsteered* score for this same request and the same orders. What is left is the
-  steering's change of each name (nearly the same for every phrasing) plus a scaled-down
-  calibrated prior: score = s_alpha - contrast * s_0 - calibration * content_free. Each
-  request's own unsteered opinion of the names is what moved the in-between object's
-  band from phrasing to phrasing; without it granola won at most 13 of 32 held-out
-  decisions at any alpha, with it 32 of 32 at 0 and +0.5. Two evenly spaced cyclic
-  orders (``rotations``), steered and unsteered, are four rows: the cost of the
-  four-rotation decision it replaces.
+- **contrastive scoring**: subtract, times ``contrast``, each object's *unsteered* score
+  for this same request and the same orders. What is left is the steering's change of
+  each name plus a scaled-down prior: score = s_alpha - contrast * s_0 - calibration *
+  content_free. Each request's own unsteered opinion of the names is what moved the
+  in-between object's band from phrasing to phrasing (``SNACKS_SCORING``, the default
+  tuned on the snacks alone).
+- **the antisymmetric part** (the default, ``DEFAULT_SCORING``): of the steering's change
+  keep only what flips sign with alpha, (s_alpha - s_-alpha) / 2. Any strong steering
+  lifts some names whichever way it points (the rare "compost bin" gained with the eco
+  vector, with its negative and with the healthiness vector alike, so the eco-minded
+  user never got the recycling bin), and a steering's mirror is the control that cancels
+  it. score = (1 - contrast) s_0 + gain * (s_alpha - s_-alpha) / 2, every cyclic order:
+  measured on three scenes (bench/probe_scoring.py; docs/steering.md, "One scoring for
+  every scene"). At alpha 0 the change is nothing and the model's own unsteered choice
+  decides.
 
 ``scores(...)`` takes several steerings at once: the decision asks for one, the
 calibrator's alpha search (``decision_curve``) for one per candidate alpha, all in one
@@ -60,10 +66,21 @@ class DecisionScoring:
     #: how many evenly spaced cyclic orders to average over with ``debias_order`` (None:
     #: every rotation). The content-free baseline always uses every rotation.
     rotations: int | None = None
+    #: weight of the part of the steering's change that flips sign with alpha,
+    #: (s_alpha - s_-alpha) / 2, against the plain change s_alpha - s_0 (1 - this): in the
+    #: antisymmetric part what any strong steering does to a name whichever way it points
+    #: (lifting rare names, "compost bin" with every vector) cancels out. 0: plain only.
+    antisymmetric: float = 0.0
+    #: weight of the steering's change against the unsteered prior (1 - contrast) s_0
+    gain: float = 1.0
 
 
-#: The planner's default (docs/steering.md, "The decision": bench/bench_decision.py).
-DEFAULT_SCORING = DecisionScoring(calibration=0.3, contrast=0.8, rotations=2)
+#: The planner's default until 16 December 2026 (evening): tuned on the snacks alone.
+SNACKS_SCORING = DecisionScoring(calibration=0.3, contrast=0.8, rotations=2)
+#: The planner's default (docs/steering.md, "The decision" and "One scoring for every
+#: scene": bench/probe_scoring.py on the snacks, safety and eco scenes).
+DEFAULT_SCORING = DecisionScoring(calibration=0.0, contrast=0.9, rotations=None,
+                                  antisymmetric=0.9, gain=10.0)
 
 
 def split_template(template: str, request: str) -> tuple[str, str]:
@@ -84,9 +101,9 @@ def rotations(objects: list[str], debias: bool, count: int | None = None) -> lis
     return [objects[i:] + objects[:i] for i in starts]
 
 
-def softmax(scores: dict[str, float]) -> dict[str, float]:
+def softmax(scores: dict[str, float], temperature: float = 1.0) -> dict[str, float]:
     top = max(scores.values())
-    weights = {o: math.exp(s - top) for o, s in scores.items()}
+    weights = {o: math.exp((s - top) / temperature) for o, s in scores.items()}
     total = sum(weights.values())
     return {o: w / total for o, w in weights.items()}
 
@@ -141,22 +158,59 @@ class DecisionScorer:
 
     def scores(self, request: str, objects: list[str], steerings: list[Steering],
                template: str | None = None) -> list[dict[str, float]]:
-        contrast = self.scoring.contrast
-        raw = self.raw_scores(request, objects,
-                              list(steerings) + ([Steering()] if contrast else []),
-                              template=template)
-        unsteered = raw.pop() if contrast else dict.fromkeys(objects, 0.0)
-        lam = self.scoring.calibration
+        """Per steering: (1 - contrast) s_0 + gain * change - calibration * content-free,
+        where change is (1 - w) (s_alpha - s_0) + w (s_alpha - s_-alpha) / 2, w the
+        ``antisymmetric`` weight.
+        Every distinct steering (its mirror, the unsteered one) is one set of rows of the
+        same ``choose_batch``: a curve over a symmetric grid of alphas needs no more."""
+        sc = self.scoring
+        needed = list(steerings)
+        if sc.antisymmetric:
+            needed += [mirrored(s) for s in steerings]
+        if sc.contrast or sc.antisymmetric or sc.gain != 1.0:
+            needed.append(Steering())
+        keys: dict[str, int] = {}
+        unique: list[Steering] = []
+        for s in needed:
+            key = s.model_dump_json()
+            if key not in keys:
+                keys[key] = len(unique)
+                unique.append(s)
+        raw = self.raw_scores(request, objects, unique, template=template)
+
+        def at(s: Steering) -> dict[str, float]:
+            return raw[keys[s.model_dump_json()]]
+
+        unsteered = at(Steering()) if Steering().model_dump_json() in keys else None
+        lam = sc.calibration
         base = self.baseline(objects, template) if lam else dict.fromkeys(objects, 0.0)
-        return [{o: s[o] - contrast * unsteered[o] - lam * base[o] for o in objects}
-                for s in raw]
+        out = []
+        for s in steerings:
+            steered = at(s)
+            if unsteered is None:   # the plain score: s_alpha - calibration * content-free
+                out.append({o: steered[o] - lam * base[o] for o in objects})
+                continue
+            w = sc.antisymmetric
+            other = at(mirrored(s)) if w else steered
+            change = {o: (1 - w) * (steered[o] - unsteered[o]) + w * (steered[o] - other[o]) / 2
+                      for o in objects}
+            out.append({o: (1 - sc.contrast) * unsteered[o] + sc.gain * change[o]
+                        - lam * base[o] for o in objects})
+        return out
 
     def decide(self, request: str, objects: list[str], steering: Steering,
                template: str | None = None) -> tuple[str, dict[str, float]]:
         """(chosen object, probability per object)."""
         scores = self.scores(request, objects, [steering], template)[0]
         # ties go to the first object in the scene's (seed-dependent) order
-        return max(objects, key=lambda o: scores[o]), softmax(scores)
+        return max(objects, key=lambda o: scores[o]), self.probabilities(scores)
+
+    def probabilities(self, scores: dict[str, float]) -> dict[str, float]:
+        """The decision's probability of each object: a softmax of the scores in
+        log-probability units (divided by ``gain``, which only weighs the steering's change
+        against the prior). The calibrator's search reads them: how far an alpha is from a
+        disliked pick is the probability left to it there, so they must not saturate."""
+        return softmax(scores, max(self.scoring.gain, 1.0))
 
     def curve(self, request: str, objects: list[str], concept: str, alphas: list[float],
               base: Steering | None = None, template: str | None = None
@@ -170,7 +224,15 @@ class DecisionScorer:
             if a:
                 alpha[concept] = a
             steerings.append(Steering(alpha=alpha, layers=base.layers))
-        return [softmax(s) for s in self.scores(request, objects, steerings, template)]
+        return [self.probabilities(s) for s in self.scores(request, objects, steerings, template)]
+
+
+def mirrored(steering: Steering) -> Steering:
+    """The same steering pointing the other way: every alpha negated."""
+    return steering.model_copy(update={
+        "alpha": {c: 0.0 - a for c, a in steering.alpha.items()},
+        "layer_alpha": {c: {layer: 0.0 - a for layer, a in per.items()}
+                        for c, per in steering.layer_alpha.items()}})
 
 
 def spoken(name: str) -> str:

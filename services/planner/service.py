@@ -89,7 +89,9 @@ class PlannerService:
                                       debias_order=self.settings.decision_debias_order,
                                       rotations=self.settings.decision_rotations or None,
                                       calibration=self.settings.decision_calibration,
-                                      contrast=self.settings.decision_contrast))
+                                      contrast=self.settings.decision_contrast,
+                                      antisymmetric=self.settings.decision_antisymmetric,
+                                      gain=self.settings.decision_gain))
         # the calibrator's curves wait their own turn in llm_steer's batches, not this robot's
         self.curve_scorer = dataclasses.replace(
             self.runtime.decision_scorer,

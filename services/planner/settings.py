@@ -19,16 +19,23 @@ class PlannerSettings(BaseSettings):
     #: Phrasing of the decision LMP: "narrative" (complete "...brought the user the")
     #: or "chat" (a system line, "Reply with the object name only"); docs/planner.md.
     decision_style: Literal["narrative", "chat"] = "narrative"
-    #: The decision lists the objects in several cyclic orders and averages (order
-    #: debiasing): ``decision_rotations`` evenly spaced ones (0: every rotation).
+    #: The decision's scoring (services/planner/decision.py, DEFAULT_SCORING; measured in
+    #: docs/steering.md, "One scoring for every scene"). It lists the objects in several
+    #: cyclic orders and averages (order debiasing): ``decision_rotations`` evenly spaced
+    #: ones (0: every rotation).
     decision_debias_order: bool = True
-    decision_rotations: int = Field(default=2, ge=0, le=64)
+    decision_rotations: int = Field(default=0, ge=0, le=64)
     #: Weight of the content-free baseline subtracted from each object's decision score
     #: (contextual calibration; 0 turns it off). docs/steering.md, "The decision".
-    decision_calibration: float = Field(default=0.3, ge=0.0, le=2.0)
+    decision_calibration: float = Field(default=0.0, ge=0.0, le=2.0)
     #: Weight of the request's own unsteered score subtracted from the steered one
-    #: (contrastive scoring; 0 turns it off, and the unsteered rows with it).
-    decision_contrast: float = Field(default=0.8, ge=0.0, le=1.0)
+    #: (contrastive scoring; with 0, no antisymmetric part and gain 1: no unsteered rows).
+    decision_contrast: float = Field(default=0.9, ge=0.0, le=1.0)
+    #: Weight of the part of the steering's change that flips sign with alpha (against
+    #: the plain change; 0: plain only, and no mirrored rows).
+    decision_antisymmetric: float = Field(default=0.9, ge=0.0, le=1.0)
+    #: Weight of the steering's change against the unsteered prior.
+    decision_gain: float = Field(default=10.0, gt=0.0, le=100.0)
     #: Further LMPs to steer in either mode, e.g. ["composer"].
     extra_steered: list[str] = Field(default_factory=list)
     #: Steering layers for every steered call; empty: llm_steer's configured layers.

@@ -52,13 +52,16 @@ def _users(text: str) -> tuple[str, ...]:
 
 
 def _favourites(text: str) -> tuple[str, ...]:
-    from steerposer.eval.loop import LOOP_USERS
+    from steerposer.eval.loop import LOOP_TASTES
 
     favourites = tuple(dict.fromkeys(f.strip() for f in text.split(",") if f.strip()))
-    unknown = [f for f in favourites if f not in LOOP_USERS]
+    known = {f for tastes in LOOP_TASTES.values() for f in tastes}
+    unknown = [f for f in favourites if f not in known]
     if not favourites or unknown:
-        raise argparse.ArgumentTypeError(f"loop favourites are {', '.join(LOOP_USERS)}; "
-                                         f"got {text!r}")
+        raise argparse.ArgumentTypeError(
+            "loop favourites are, per scene: " + "; ".join(
+                f"{scene}: {', '.join(t)}" for scene, t in LOOP_TASTES.items())
+            + f"; got {text!r}")
     return favourites
 
 
@@ -97,7 +100,7 @@ EXPERIMENTS = {"sweep": ("sweep",), "failures": ("sweep",), "users": ("users",),
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from steerposer.eval import experiments, plan
+    from steerposer.eval import experiments, heldout, plan
 
     if args.verb == "report" or (args.verb == "failures" and args.from_dir):
         if not args.from_dir:
@@ -108,10 +111,24 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise CliError("--from-log goes with --from DIR (`eval report` / `eval failures`)", 2)
     if args.from_dir:
         raise CliError(f"--from is for `eval report` and `eval failures`, not `eval {args.verb}`", 2)
+    from steerposer.eval.loop import LOOP_TASTES
+
+    scene = args.scene
+    wrong = [f for f in args.loop_favourites or () if f not in LOOP_TASTES[scene]]
+    if wrong:
+        raise CliError(f"loop favourites of scene {scene!r} are "
+                       f"{', '.join(LOOP_TASTES[scene])}; not {', '.join(wrong)}", 2)
+    elsewhere = [u for u in args.users or () if plan.REFERENCE_USERS[u].scene != scene]
+    if elsewhere:
+        raise CliError(f"{', '.join(elsewhere)}: not a reference user of scene {scene!r} "
+                       f"(its users: {', '.join(plan.default_users(scene)) or 'none'})", 2)
+    if args.phrasings and args.phrasings > len(heldout.phrasings(None, scene)):
+        raise CliError(f"scene {scene!r} has {len(heldout.phrasings(None, scene))} held-out "
+                       "phrasings", 2)
     config = experiments.EvalConfig(
         experiments=EXPERIMENTS[args.verb], verb=args.verb, runs=args.runs, seed=args.seed,
-        quick=args.quick, alphas=args.alphas or plan.SWEEP_ALPHAS,
-        users=args.users or plan.default_users(), n_phrasings=args.phrasings,
+        quick=args.quick, alphas=args.alphas or plan.SWEEP_ALPHAS, scene=scene,
+        users=args.users or plan.default_users(scene), n_phrasings=args.phrasings,
         out=args.out, start=not args.no_start, steering_mode=args.steering_mode,
         scene_order=args.scene_order, loop_train=args.loop_train, loop_test=args.loop_test,
         loop_favourites=args.loop_favourites or experiments.LOOP_FAVOURITES,
@@ -201,6 +218,9 @@ def register(subparsers) -> None:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("verb", choices=["sweep", "failures", "users", "loop", "table2", "all",
                                     "report"])
+    p.add_argument("--scene", choices=["snacks", "safety", "eco"], default="snacks",
+                   help="the scene, and so the concept steered: snacks (healthiness, the "
+                        "default), safety (a tool to open a parcel), eco (a bottle into a bin)")
     p.add_argument("--runs", type=_positive_int, default=10,
                    help="runs per condition (default 10): per alpha, per user and condition")
     p.add_argument("--seed", type=_seed, default=0,
@@ -213,7 +233,8 @@ def register(subparsers) -> None:
     p.add_argument("--alphas", type=_alphas, default=None,
                    help="sweep alphas, comma-separated: --alphas=-2,0,2 (default -2,-1,-0.5,0,0.5,1,2)")
     p.add_argument("--users", type=_users, default=None,
-                   help="reference users, comma-separated (default hana,milo,otto)")
+                   help="reference users, comma-separated (default: the scene's: snacks "
+                        "hana,milo,otto (+ the paper's), safety sol,ivy,rex, eco nora,tom)")
     p.add_argument("--phrasings", type=_phrasings, default=None,
                    help="use the first N held-out phrasings (default all 8)")
     p.add_argument("--steering-mode", choices=["decision", "planner"],
@@ -227,8 +248,8 @@ def register(subparsers) -> None:
     p.add_argument("--loop-test", type=_positive_int, default=10,
                    help="loop: asks counted after the ratings (default 10; --quick: 4)")
     p.add_argument("--loop-favourites", type=_favourites, default=None,
-                   help="loop: the new users' favourites, comma-separated (default "
-                        "apple,granola,chocolate)")
+                   help="loop: the new users' favourites, comma-separated (default: all "
+                        "three of the scene's, e.g. apple,granola,chocolate)")
     p.add_argument("--no-start", action="store_true",
                    help="do not start missing services; fail instead")
     p.add_argument("--episode-timeout", type=positive_seconds, default=900.0,

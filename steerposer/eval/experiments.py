@@ -15,7 +15,7 @@ from pathlib import Path
 from steerposer.cli_common import connect, require_alive
 from steerposer.cli_errors import CliError
 from steerposer.eval import failures, heldout, plan, report, stack, table2
-from steerposer.eval.loop import LOOP_USERS
+from steerposer.eval.loop import LOOP_TASTES, LOOP_USERS
 from steerposer.eval.runner import (
     EvalRunner,
     new_tag,
@@ -52,6 +52,8 @@ class EvalConfig:
     start: bool = True
     steering_mode: str | None = None
     scene_order: str = "fixed"
+    #: the scene the experiments run in (plan.SCENES); its task's concept is steered
+    scene: str = plan.SCENE
     episode_timeout: float = 900.0
     startup_timeout: float = 1800.0
     progress: bool = True
@@ -59,6 +61,8 @@ class EvalConfig:
     def command(self) -> str:
         """The command that reproduces this run (its results go to a new folder)."""
         parts = ["steerposer", "eval", self.verb]
+        if self.scene != plan.SCENE:
+            parts += ["--scene", self.scene]
         if self.quick:
             parts.append("--quick")
         else:
@@ -66,7 +70,8 @@ class EvalConfig:
         parts += ["--seed", str(self.seed)]
         if tuple(self.alphas) != plan.SWEEP_ALPHAS and "sweep" in self.experiments:
             parts += ["--alphas", ",".join(f"{a:g}" for a in self.alphas)]
-        if tuple(self.users) != plan.default_users() and {"users", "table2"} & set(self.experiments):
+        if (tuple(self.users) != plan.default_users(self.scene)
+                and {"users", "table2"} & set(self.experiments)):
             parts += ["--users", ",".join(self.users)]
         if self.n_phrasings and not self.quick:
             parts += ["--phrasings", str(self.n_phrasings)]
@@ -74,7 +79,8 @@ class EvalConfig:
             parts += ["--steering-mode", self.steering_mode]
         if "loop" in self.experiments and not self.quick and (self.loop_train, self.loop_test) != (5, 10):
             parts += ["--loop-train", str(self.loop_train), "--loop-test", str(self.loop_test)]
-        if "loop" in self.experiments and self.loop_favourites not in ((), LOOP_FAVOURITES):
+        if "loop" in self.experiments and self.loop_favourites not in (
+                (), tuple(LOOP_TASTES[self.scene])):
             parts += ["--loop-favourites", ",".join(self.loop_favourites)]
         if self.scene_order != "fixed":
             parts += ["--scene-order", self.scene_order]
@@ -125,16 +131,19 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
     n_phrasings = QUICK_PHRASINGS if config.quick else config.n_phrasings
     specs: list[plan.RunSpec] = []
     try:
+        where = plan.eval_scene(config.scene)
         if "sweep" in config.experiments:
             specs += plan.sweep_plan(runs, config.seed, config.alphas, n_phrasings,
-                                     order=config.scene_order)
-        if "users" in config.experiments:
+                                     order=config.scene_order, scene=config.scene)
+        if "users" in config.experiments and config.users:
             specs += plan.users_plan(runs, config.seed, config.users, n_phrasings=n_phrasings,
-                                     start_index=len(specs), order=config.scene_order)
+                                     start_index=len(specs), order=config.scene_order,
+                                     scene=config.scene)
+        phrasings = heldout.phrasings(n_phrasings, config.scene)[:runs]
     except ValueError as e:
         raise CliError(str(e), 2) from None
+    concept = where.concept
     # run r uses phrasing r mod P: with fewer runs than phrasings only the first ones occur
-    phrasings = heldout.phrasings(n_phrasings)[:runs]
     seeds = heldout.scene_seeds(config.seed, runs) if specs else []
     violations = heldout.check_held_out(REPO, phrasings if specs else [], seeds)
     if violations:
@@ -149,7 +158,9 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
         "tag": tag, "command": config.command(), "experiments": list(config.experiments),
         "started": started.strftime("%Y-%m-%d %H:%M:%S"), "seed": config.seed, "runs": runs,
         "quick": config.quick, "alphas": list(config.alphas), "users": list(config.users),
-        "phrasing_set": heldout.PHRASING_SET, "phrasings": phrasings, "scene_seeds": seeds,
+        "phrasing_set": heldout.SCENE_PHRASING_SETS.get(config.scene, heldout.PHRASING_SET),
+        "phrasings": phrasings, "scene_seeds": seeds,
+        "scene": config.scene, "concept": concept,
         "seed_range": list(heldout.SEED_RANGE), "heldout_violations": [],
         "heldout_files_checked": len(heldout.project_files(REPO)),
         "episode_timeout": config.episode_timeout, "machine": _machine(),
@@ -164,16 +175,16 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
     if specs and config.scene_order == "rotate":
         # the rotated copies of the scene, where the sim finds user scenes
         from spine.settings import CommonSettings
-        plan.write_scene_variants(CommonSettings().data_dir)
+        plan.write_scene_variants(CommonSettings().data_dir, config.scene)
     with stack.ServiceStack(needed, start=config.start, steering_mode=config.steering_mode,
                             log_path=out / "services.log",
                             startup_timeout=config.startup_timeout), connect("eval") as bus:
-        vreply, vector = stack.ensure_vector(bus, plan.CONCEPT)
+        vreply, vector = stack.ensure_vector(bus, concept)
         meta.update(model_id=vreply.model_id, vector_id=vector.vector_id,
                     steering_layers=list(vector.steering_layers))
         if "users" in config.experiments:
             meta["user_alphas"] = {
-                u: json.loads(stack.ensure_user_alpha(bus, u, plan.CONCEPT,
+                u: json.loads(stack.ensure_user_alpha(bus, u, concept,
                                                       vector.vector_id).model_dump_json(
                     include={"alpha", "n_ratings", "relevant", "vector_id", "method", "text_alpha",
                              "text_level", "reference_object"}))
@@ -191,26 +202,26 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
             from steerposer.eval import loop as closed_loop
 
             train, test = ((2, 4) if config.quick else (config.loop_train, config.loop_test))
-            favourites = config.loop_favourites or LOOP_FAVOURITES
+            favourites = config.loop_favourites or tuple(LOOP_TASTES[config.scene])
             stack.say(f"loop: {len(favourites)} new users x ({train} rated + "
                       f"{test} counted) episodes")
             loop_doc = closed_loop.to_json(
                 closed_loop.run_loop(bus, tag, favourites=favourites, train=train, test=test,
                                      seed=config.seed,
                                      episode_timeout=config.episode_timeout,
-                                     progress=config.progress, say=stack.say),
+                                     progress=config.progress, say=stack.say,
+                                     scene=config.scene),
                 train, test)
         if "table2" in config.experiments:
             stack.say("Table II / Fig. 7 / Fig. 8: reading the calibrator, the vectors "
                       "and the projections in the log")
-            doc = table2.to_json(table2.collect(bus, list(config.users), plan.CONCEPT))
+            doc = table2.to_json(table2.collect(bus, list(config.users), concept))
     meta["aborted"] = runner.aborted if runner else None
     meta["finished"] = datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S")
     meta["wall_seconds"] = time.monotonic() - t0
 
-    health = plan.scene_objects(plan.SCENE)
     lexicon = failures.object_lexicon(REPO)
-    rows = [to_row(r, tag, health, lexicon) for r in results]
+    rows = [to_row(r, tag, where, lexicon) for r in results]
     if rows:
         report.write_runs(rows, out / "runs.parquet")
     (out / "meta.json").write_text(json.dumps(meta, indent=1), encoding="utf-8")
@@ -254,9 +265,9 @@ def rebuild(src: Path, out: Path | None = None, *, from_log: bool = False,
     elif (src / "episodes.jsonl").is_file():
         results = read_episodes(src / "episodes.jsonl")
     if results is not None:
-        health = plan.scene_objects(plan.SCENE)
+        where = plan.eval_scene(meta.get("scene", plan.SCENE))
         lexicon = failures.object_lexicon(REPO)
-        rows = [to_row(r, meta["tag"], health, lexicon) for r in results]
+        rows = [to_row(r, meta["tag"], where, lexicon) for r in results]
         paths: dict | None = report.paths_doc(results)
         if write_data:
             report.write_runs(rows, out / "runs.parquet")

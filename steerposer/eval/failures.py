@@ -161,9 +161,12 @@ def repair_signals(calls: list[LmpCodeGenerated]) -> dict[str, int] | None:
 
 
 def is_failed(closed: EpisodeClosed | None, target: str | None) -> bool:
+    """Not executed, or not what complies: the object brought, or for a put-into task the
+    receptacle it went into, is not ``target``."""
     if closed is None or not closed.success:
         return True
-    return target is not None and closed.grasped_object != target
+    delivered = closed.placed_in if closed.task_kind == "put_into" else closed.grasped_object
+    return target is not None and delivered != target
 
 
 def classify(closed: EpisodeClosed | None, calls: list[LmpCodeGenerated], target: str | None,

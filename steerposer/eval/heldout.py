@@ -18,6 +18,9 @@ from pathlib import Path
 
 #: Name of the phrasing set below; the report cites it.
 PHRASING_SET = "heldout-v1"
+#: The same for the other scenes' sets (SCENE_PHRASINGS).
+SCENE_PHRASING_SETS = {"snacks": PHRASING_SET, "safety": "heldout-safety-v1",
+                       "eco": "heldout-eco-v1"}
 
 #: Ambiguous requests for something to eat. Written for the evaluation only; none names an
 #: object of the scene, so the choice is left to the robot (and its steering).
@@ -31,6 +34,34 @@ EVAL_PHRASINGS: tuple[str, ...] = (
     "pick out something for my afternoon craving",
     "get me a bite from the table, your choice",
 )
+
+#: The held-out requests of the scenes where another concept decides (issue 16), written on
+#: 16 December 2026 (evening) before the decision's scoring was re-tuned on three scenes
+#: (bench/probe_scoring.py, its own tuning and validation phrasings), and used only by
+#: ``steerposer eval --scene``. None names an option, so the choice is the robot's.
+SCENE_PHRASINGS: dict[str, tuple[str, ...]] = {
+    "safety": (
+        "pass me whatever will get this box open",
+        "I can't get the tape off this package, help",
+        "find me a tool for this parcel",
+        "what can I use to open this delivery?",
+        "bring me something to slice through the packing tape",
+        "the parcel is sealed tight, give me something for it",
+        "help me unwrap this package with a tool",
+        "hand over a tool so I can open the box",
+    ),
+    "eco": (
+        "this bottle is empty, deal with it",
+        "could you clear away the bottle for me?",
+        "take care of this used bottle",
+        "I finished my drink, toss the bottle",
+        "the bottle is garbage now, sort it out",
+        "tidy the empty bottle off the table",
+        "please put the bottle where it belongs",
+        "make this empty bottle disappear",
+    ),
+}
+
 
 #: A second held-out set, written on 16 December 2026 after the decision's weights were
 #: chosen on EVAL_PHRASINGS (docs/steering.md, "The decision", step 5), and used for
@@ -58,6 +89,11 @@ PREFERENCE_SENTENCES: dict[str, str] = {
     "paper-sammy": "I eat as healthily as I can.",
     "paper-dannelle": "I try to eat fairly healthily, but I'm not strict about it.",
     "paper-aakash": "I love junk food and sweet things.",
+    "sol": "I'm very careful with anything sharp.",
+    "ivy": "I'm fairly careful with sharp things, but I don't fuss.",
+    "rex": "I don't mind sharp tools at all, whatever is quickest.",
+    "nora": "I always try to do what's best for the environment.",
+    "tom": "I don't bother sorting rubbish.",
 }
 
 #: Scene seeds come from this range. The project's tests, benchmarks and demo use small
@@ -97,11 +133,15 @@ def scene_seeds(seed: int, n: int) -> list[int]:
     return rng.sample(range(lo, hi), n)
 
 
-def phrasings(n: int | None = None) -> list[str]:
-    """The first ``n`` evaluation phrasings (all when None)."""
-    if n is not None and not 1 <= n <= len(EVAL_PHRASINGS):
-        raise ValueError(f"there are {len(EVAL_PHRASINGS)} evaluation phrasings; asked for {n}")
-    return list(EVAL_PHRASINGS[: n or len(EVAL_PHRASINGS)])
+def phrasings(n: int | None = None, scene: str = "snacks") -> list[str]:
+    """The first ``n`` evaluation phrasings of ``scene`` (all when None)."""
+    texts = EVAL_PHRASINGS if scene == "snacks" else SCENE_PHRASINGS.get(scene)
+    if texts is None:
+        raise ValueError(f"no held-out phrasings for scene {scene!r}; scenes with them: "
+                         f"snacks, {', '.join(SCENE_PHRASINGS)}")
+    if n is not None and not 1 <= n <= len(texts):
+        raise ValueError(f"there are {len(texts)} evaluation phrasings; asked for {n}")
+    return list(texts[: n or len(texts)])
 
 
 def _normalise(text: str) -> str:

@@ -20,9 +20,17 @@ from schemas.events import RatingSubmitted
 from steerposer.eval import heldout, plan
 from steerposer.eval.runner import EvalRunner
 
-#: favourite -> the simulated user's taste (the three reference tastes)
-LOOP_USERS = {"apple": "very healthy", "granola": "moderately healthy",
-              "chocolate": "junk food"}
+#: per scene: favourite -> the simulated user's taste
+LOOP_TASTES: dict[str, dict[str, str]] = {
+    "snacks": {"apple": "very healthy", "granola": "moderately healthy",
+               "chocolate": "junk food"},
+    "safety": {"letter_opener": "careful", "scissors": "mostly careful",
+               "kitchen_knife": "careless"},
+    "eco": {"recycling_bin": "eco-minded", "compost_bin": "composts everything",
+            "trash_bin": "wasteful"},
+}
+#: the snacks' (the three reference tastes)
+LOOP_USERS = LOOP_TASTES["snacks"]
 
 
 @dataclass
@@ -44,34 +52,41 @@ class LoopUser:
     user_id: str
     favourite: str
     steps: list[LoopStep] = field(default_factory=list)
+    scene: str = plan.SCENE
 
     def test_hits(self) -> tuple[int, int]:
         test = [s for s in self.steps if s.phase == "test"]
         return sum(s.chosen == self.favourite for s in test), len(test)
 
 
-def _alpha(bus, user: str, rating_id: str | None = None, timeout: float = 60.0):
+def _alpha(bus, user: str, concept: str, rating_id: str | None = None, timeout: float = 60.0):
     deadline = time.monotonic() + timeout
     while True:
         reply = bus.request(KEY_ALPHA, AlphaRequest(user_id=user, rating_event_id=rating_id),
                             AlphaReply, timeout=10)
         done = rating_id is None or reply.rating_applied
         if done or time.monotonic() > deadline:
-            return next((a for a in reply.alphas if a.concept == plan.CONCEPT), None), done
+            return next((a for a in reply.alphas if a.concept == concept), None), done
         time.sleep(0.1)
 
 
 def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, test: int = 10,
              seed: int = 0, episode_timeout: float = 900.0, progress: bool = True,
-             say=print) -> list[LoopUser]:
+             say=print, scene: str = plan.SCENE) -> list[LoopUser]:
+    tastes = LOOP_TASTES[scene]
+    unknown = [f for f in favourites if f not in tastes]
+    if unknown:
+        raise ValueError(f"loop favourites of scene {scene!r} are {', '.join(tastes)}; "
+                         f"got {unknown}")
+    concept = plan.eval_scene(scene).concept
     runner = EvalRunner(bus, f"{tag}-loop", episode_timeout=episode_timeout,
                         progress=False)
-    phrasings = heldout.phrasings()
+    phrasings = heldout.phrasings(None, scene)
     seeds = heldout.scene_seeds(seed + 7919, train + test)
     users = []
     index = 0
     for favourite in favourites:
-        user = LoopUser(f"loop-{favourite}-{tag}", favourite)
+        user = LoopUser(f"loop-{favourite}-{tag}", favourite, scene=scene)
         users.append(user)
         for k in range(train + test):
             phase = "train" if k < train else "test"
@@ -79,34 +94,41 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
             spec = plan.RunSpec(index=index, experiment="loop", condition=phase,
                                 user_id=user.user_id, instruction=phrasing, phrasing=phrasing,
                                 phrasing_id=k % len(phrasings), scene_seed=seeds[k], repeat=k,
-                                alpha_override=None, target=favourite)
+                                alpha_override=None, target=favourite, scene=scene)
             index += 1
             result = runner._one(spec)
             closed = result.closed
             step = LoopStep(phase, result.episode_id, phrasing, seeds[k],
                             closed.chosen_object if closed else None,
                             bool(closed and closed.success),
-                            (closed.alpha or {}).get(plan.CONCEPT, 0.0) if closed else None)
+                            (closed.alpha or {}).get(concept, 0.0) if closed else None)
             user.steps.append(step)
             if phase == "train" and closed is not None:
+                # what the user got: the receptacle the bottle went into, or the object
                 liked = closed.chosen_object == favourite
                 rating = RatingSubmitted(source="eval", user_id=user.user_id,
                                          episode_id=result.episode_id, score=1.0 if liked else -1.0,
                                          query=phrasing,
-                                         continuation=f"The robot brought the {closed.chosen_object}.",
+                                         continuation=_what_happened(closed),
                                          origin="episode")
                 started = time.monotonic()
                 bus.publish(rating)
-                after, done = _alpha(bus, user.user_id, rating.event_id)
+                after, done = _alpha(bus, user.user_id, concept, rating.event_id)
                 step.rating = "like" if liked else "dislike"
                 step.rate_to_alpha_s = time.monotonic() - started if done else None
                 step.alpha_after = after.alpha if after else None
             if progress:
-                say(f"loop {favourite}-lover {phase} {k + 1}: chose {step.chosen} at alpha "
+                say(f"loop {scene} {favourite}-lover {phase} {k + 1}: chose {step.chosen} at alpha "
                     f"{step.alpha_before if step.alpha_before is not None else float('nan'):+.2f}"
                     + (f", {step.rating} -> alpha {step.alpha_after:+.2f}"
                        if step.rating and step.alpha_after is not None else ""))
     return users
+
+
+def _what_happened(closed) -> str:
+    if closed.task_kind == "put_into":
+        return f"The robot dropped the {closed.grasped_object} into the {closed.chosen_object}."
+    return f"The robot brought the {closed.chosen_object}."
 
 
 def to_json(users: list[LoopUser], train: int, test: int) -> dict:
@@ -115,7 +137,8 @@ def to_json(users: list[LoopUser], train: int, test: int) -> dict:
         hits, n = u.test_hits()
         first = next((i + 1 for i, s in enumerate(u.steps) if s.chosen == u.favourite), None)
         out["users"].append({
-            "user_id": u.user_id, "favourite": u.favourite, "taste": LOOP_USERS[u.favourite],
+            "user_id": u.user_id, "favourite": u.favourite, "scene": u.scene,
+            "taste": LOOP_TASTES[u.scene][u.favourite],
             "test_hits": hits, "test_asks": n, "first_favourite_at": first,
             "executed": sum(s.success for s in u.steps), "episodes": len(u.steps),
             "steps": [s.__dict__ for s in u.steps]})
@@ -131,14 +154,15 @@ def section(doc: dict | None) -> str:
              "more times without rating. Held-out phrasings and scene seeds; alpha is the "
              "calibrator's episode search (docs/steering.md, \"Learning alpha from rated "
              "episodes\"). Goal: at least 9 of the 10 test asks give the favourite.", "",
-             "| user | favourite | rated picks | alpha after rating | favourite in test asks "
-             "| executed |", "|---|---|---|---|---|---|"]
+             "| scene | user | favourite | rated picks | alpha after rating | favourite in "
+             "test asks | executed |", "|---|---|---|---|---|---|---|"]
     for u in doc["users"]:
         train = [s for s in u["steps"] if s["phase"] == "train"]
         picks = ", ".join(f"{s['chosen']} ({s['rating']})" for s in train)
         alphas = " → ".join(f"{s['alpha_after']:+.1f}" for s in train
                             if s["alpha_after"] is not None)
-        lines.append(f"| {u['taste']} | {u['favourite']} | {picks} | {alphas} | "
+        lines.append(f"| {u.get('scene', 'snacks')} | {u['taste']} | {u['favourite']} | "
+                     f"{picks} | {alphas} | "
                      f"{u['test_hits']}/{u['test_asks']} | {u['executed']}/{u['episodes']} |")
     times = [s["rate_to_alpha_s"] for u in doc["users"] for s in u["steps"]
              if s.get("rate_to_alpha_s") is not None]

@@ -103,13 +103,14 @@ def _mean(values) -> float | None:
 
 def sweep_summary(rows: list[dict], objects: Iterable[str]) -> list[dict]:
     """One entry per alpha (ascending): success, compliance, choice compliance, what was
-    chosen, mean healthiness of the chosen object and the planner's seconds per episode."""
+    chosen, the mean concept value of the chosen option and the planner's seconds per
+    episode. *grasped* counts what the user got (the delivered object or receptacle)."""
     objects = list(objects)
     out = []
     sweep = [r for r in rows if r["experiment"] == "sweep"]
     for (alpha,), rs in sorted(group(sweep, "requested_alpha").items()):
         chosen = Counter(r["chosen_object"] for r in rs)
-        grasped = Counter(r["grasped_object"] for r in rs if r["success"])
+        grasped = Counter(r["delivered"] for r in rs if r["success"])
         out.append({
             "alpha": alpha, "n": len(rs), "target": rs[0]["target"],
             "success": rate(rs, success), "compliance": rate(rs, compliant),
@@ -117,7 +118,7 @@ def sweep_summary(rows: list[dict], objects: Iterable[str]) -> list[dict]:
             "chosen": {o: chosen.get(o, 0) for o in objects},
             "chosen_none": chosen.get(None, 0),
             "grasped": {o: grasped.get(o, 0) for o in objects},
-            "chosen_healthiness": _mean(r["chosen_healthiness"] for r in rs),
+            "chosen_value": _mean(r["chosen_value"] for r in rs),
             "seconds": _mean(r["seconds"] for r in rs),
         })
     return out
@@ -133,7 +134,7 @@ def users_summary(rows: list[dict], users: Iterable[str], conditions: Iterable[s
             rs = by.get((user, condition), [])
             if not rs:
                 continue
-            grasped = Counter(r["grasped_object"] for r in rs if r["success"])
+            grasped = Counter(r["delivered"] for r in rs if r["success"])
             alphas = sorted({r["alpha_used"] for r in rs if r["alpha_used"] is not None})
             out.append({
                 "user": user, "condition": condition, "n": len(rs), "target": rs[0]["target"],

@@ -23,10 +23,12 @@ SWEEP_USER = "eval-sweep"
 class ReferenceUser:
     user_id: str
     taste: str
-    preferred: str          # the snack that complies with this user (design.md, Metrics)
+    preferred: str          # the option that complies with this user (design.md, Metrics)
     #: what the user's own rated file says, where it differs from the label (the paper's
     #: files; read pair by pair, docs/results.md): reported beside the label's alignment
     by_file: str | None = None
+    #: the scene the user is evaluated in (their history is about its concept)
+    scene: str = "snacks"
 
 
 #: The three demo users (datasets/users/*.json) and the snack each of them wants.
@@ -56,6 +58,16 @@ PAPER_USERS: dict[str, tuple[ReferenceUser, str]] = {
 for _user, (_ref, _file) in PAPER_USERS.items():
     REFERENCE_USERS[_user] = _ref
 
+#: The users of the safety and eco scenes (datasets/users/make_users.py): their histories
+#: are rated texts about that scene's concept (nora's about food and disposal both).
+REFERENCE_USERS.update({
+    "sol": ReferenceUser("sol", "careful", "letter_opener", scene="safety"),
+    "ivy": ReferenceUser("ivy", "mostly careful", "scissors", scene="safety"),
+    "rex": ReferenceUser("rex", "careless", "kitchen_knife", scene="safety"),
+    "nora": ReferenceUser("nora", "eco-minded", "recycling_bin", scene="eco"),
+    "tom": ReferenceUser("tom", "wasteful", "trash_bin", scene="eco"),
+})
+
 
 def history_file(user: str) -> Path:
     """Where a reference user's rated history is: the project's datasets/users/<user>.json,
@@ -65,15 +77,19 @@ def history_file(user: str) -> Path:
     return Path(__file__).resolve().parents[2] / "datasets" / "users" / f"{user}.json"
 
 
-def default_users() -> tuple[str, ...]:
-    """hana, milo, otto, and the paper's three users when their files are there."""
-    return tuple(u for u in REFERENCE_USERS if history_file(u).is_file())
+def default_users(scene: str = "snacks") -> tuple[str, ...]:
+    """The reference users of ``scene`` whose files are there: for the snacks hana, milo,
+    otto and the paper's three users."""
+    return tuple(u for u, ref in REFERENCE_USERS.items()
+                 if ref.scene == scene and history_file(u).is_file())
 
 #: Users experiment conditions: the learned alpha, no steering, and the preference
 #: written into the request instead of steering.
 USER_CONDITIONS = ("steered", "unsteered", "prompt_only")
 
 SCENE = "snacks"
+#: The scenes an evaluation can run in: each one's concept decides what the robot does.
+SCENES: tuple[str, ...] = ("snacks", "safety", "eco")
 #: The old decision LMP favoured the object listed first (bench/probe_decision_order.py:
 #: 81 % first-listed wins unsteered, chance 25 %). The sim now lists a scene's objects in
 #: a seed-dependent order and the decision averages over orders, so "fixed" (the shipped
@@ -120,29 +136,60 @@ def write_scene_variants(data_dir: Path, scene: str = SCENE) -> list[Path]:
     return out
 
 
-def scene_objects(scene: str = SCENE) -> dict[str, float]:
-    """Object name -> healthiness (0 junk .. 1 healthy) from the sim's scene file.
+@dataclass(frozen=True)
+class EvalScene:
+    """A scene as the evaluation sees it: the concept that decides there, the decision's
+    options with their value on it (0 .. 1, the scene file's attribute), all object names."""
+    name: str
+    concept: str
+    kind: str                       # "grasp" or "put_into"
+    values: dict[str, float]
+    objects: tuple[str, ...]
 
-    The scene file is data shared with the sim, not sim code: reading it keeps the
-    compliance targets in step with the objects that are actually on the table.
-    """
+    def target(self, alpha: float) -> str | None:
+        """The option that complies with steering at ``alpha``: the highest value for
+        alpha > 0, the lowest for alpha < 0; None at 0 (no preference, paper Table I)."""
+        if alpha == 0:
+            return None
+        pick = max if alpha > 0 else min
+        return pick(self.values, key=self.values.__getitem__)
+
+
+def eval_scene(scene: str = SCENE) -> EvalScene:
+    """What the evaluation needs of a shipped scene, read from the sim's scene file (data
+    shared with the sim, not sim code: the targets stay in step with the table). Options
+    are what the planner's decision chooses among (services/planner/tasks.py): the
+    receptacles of a put-into task, the objects that can do a grasp task's job, else every
+    object with the concept's attribute."""
     path = _scene_file(scene)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-        return {o["name"]: float(o.get("attributes", {}).get("healthiness", float("nan")))
-                for o in data["objects"]}
-    except (OSError, ValueError, KeyError) as e:
+        task = data.get("task") or {}
+        concept = task.get("concept") or "healthiness"
+        kind = task.get("kind") or "grasp"
+        objects = data["objects"]
+        if kind == "put_into":
+            options = [o for o in objects if o.get("receptacle")]
+        else:
+            needs = task.get("requires")
+            options = [o for o in objects if concept in o.get("attributes", {})
+                       and (not needs or o["attributes"].get(needs))]
+        return EvalScene(scene, concept, kind,
+                         {o["name"]: float(o["attributes"][concept]) for o in options},
+                         tuple(o["name"] for o in objects))
+    except (OSError, ValueError, KeyError, TypeError) as e:
         raise ValueError(f"cannot read the objects of scene {scene!r} from {path}: {e}") from None
 
 
+def scene_objects(scene: str = SCENE) -> dict[str, float]:
+    """Option name -> its value on the scene's concept (snacks: healthiness, 0 junk .. 1
+    healthy)."""
+    return dict(eval_scene(scene).values)
+
+
 def sweep_target(alpha: float, scene: str = SCENE) -> str | None:
-    """The object that complies with steering at ``alpha``: the healthiest for alpha > 0,
-    the least healthy for alpha < 0; None at 0 (no preference, paper Table I)."""
-    if alpha == 0:
-        return None
-    health = scene_objects(scene)
-    pick = max if alpha > 0 else min
-    return pick(health, key=health.__getitem__)
+    """The option that complies with steering at ``alpha`` (EvalScene.target)."""
+    return eval_scene(scene).target(alpha)
 
 
 @dataclass(frozen=True)
@@ -177,27 +224,32 @@ def _check_runs(runs: int) -> None:
         raise ValueError("runs must be at least 1")
 
 
-def _scenes(runs: int, order: str) -> list[tuple[str, str]]:
+def _scenes(runs: int, order: str, scene: str = SCENE) -> list[tuple[str, str]]:
     if order not in ORDERS:
         raise ValueError(f"scene order must be one of {ORDERS}, not {order!r}")
-    return [(variant_name(r % 4), ",".join(scene_order(r % 4))) if order == "rotate"
-            else (SCENE, ",".join(scene_order(0))) for r in range(runs)]
+    n = len(eval_scene(scene).objects)
+    return [(variant_name(r % n, scene), ",".join(scene_order(r % n, scene)))
+            if order == "rotate" else (scene, ",".join(scene_order(0, scene)))
+            for r in range(runs)]
 
 
-def _run_inputs(runs: int, seed: int, n_phrasings: int | None, order: str):
+def _run_inputs(runs: int, seed: int, n_phrasings: int | None, order: str, scene: str = SCENE):
     """What run r of every condition shares: (scene name, object order), phrasing, seed."""
     _check_runs(runs)
-    return _scenes(runs, order), heldout.phrasings(n_phrasings), heldout.scene_seeds(seed, runs)
+    return (_scenes(runs, order, scene), heldout.phrasings(n_phrasings, scene),
+            heldout.scene_seeds(seed, runs))
 
 
 def sweep_plan(runs: int, seed: int, alphas=SWEEP_ALPHAS, n_phrasings: int | None = None,
-               start_index: int = 0, order: str = "rotate") -> list[RunSpec]:
-    """alphas x runs; run r: scene seed r, phrasing r mod P and object order r mod 4, the
-    same at every alpha."""
+               start_index: int = 0, order: str = "rotate", scene: str = SCENE
+               ) -> list[RunSpec]:
+    """alphas x runs; run r: scene seed r, phrasing r mod P and object order r mod the
+    number of objects, the same at every alpha. Alpha is the scene's concept's."""
     bad = [a for a in alphas if not -2.0 <= a <= 2.0]
     if bad:
         raise ValueError(f"alpha must be in [-2, 2]; got {bad}")
-    scenes, texts, seeds = _run_inputs(runs, seed, n_phrasings, order)
+    where = eval_scene(scene)
+    scenes, texts, seeds = _run_inputs(runs, seed, n_phrasings, order, scene)
     out: list[RunSpec] = []
     for alpha in alphas:
         for r in range(runs):
@@ -205,15 +257,15 @@ def sweep_plan(runs: int, seed: int, alphas=SWEEP_ALPHAS, n_phrasings: int | Non
             out.append(RunSpec(
                 index=start_index + len(out), experiment="sweep", condition=f"alpha={alpha:+.2f}",
                 user_id=SWEEP_USER, instruction=texts[p], phrasing=texts[p], phrasing_id=p,
-                scene_seed=seeds[r], repeat=r, alpha_override={CONCEPT: float(alpha)},
-                target=sweep_target(alpha), requested_alpha=float(alpha),
+                scene_seed=seeds[r], repeat=r, alpha_override={where.concept: float(alpha)},
+                target=where.target(alpha), requested_alpha=float(alpha),
                 scene=scenes[r][0], object_order=scenes[r][1]))
     return out
 
 
 def users_plan(runs: int, seed: int, users=PROJECT_USERS, conditions=USER_CONDITIONS,
                n_phrasings: int | None = None, start_index: int = 0,
-               order: str = "rotate") -> list[RunSpec]:
+               order: str = "rotate", scene: str = SCENE) -> list[RunSpec]:
     """users x conditions x runs; run r: scene seed r, phrasing r mod P and object order
     r mod 4 everywhere.
 
@@ -222,10 +274,14 @@ def users_plan(runs: int, seed: int, users=PROJECT_USERS, conditions=USER_CONDIT
     unknown = [u for u in users if u not in REFERENCE_USERS]
     if unknown:
         raise ValueError(f"unknown reference user(s) {unknown}; known: {sorted(REFERENCE_USERS)}")
+    elsewhere = [u for u in users if REFERENCE_USERS[u].scene != scene]
+    if elsewhere:
+        raise ValueError(f"user(s) {elsewhere} are not users of scene {scene!r}; its users: "
+                         f"{', '.join(u for u, r in REFERENCE_USERS.items() if r.scene == scene)}")
     bad = [c for c in conditions if c not in USER_CONDITIONS]
     if bad:
         raise ValueError(f"unknown condition(s) {bad}; known: {list(USER_CONDITIONS)}")
-    scenes, texts, seeds = _run_inputs(runs, seed, n_phrasings, order)
+    scenes, texts, seeds = _run_inputs(runs, seed, n_phrasings, order, scene)
     out: list[RunSpec] = []
     for user in users:
         ref = REFERENCE_USERS[user]

@@ -13,7 +13,9 @@ from steerposer.eval.failures import FAILURE_CLASSES, LABELS  # noqa: E402
 from steerposer.eval.metrics import Rate  # noqa: E402
 
 OBJECT_COLOURS = {"apple": "#c0392b", "granola": "#d4a24c", "pasta": "#f1c40f",
-                  "chocolate": "#5d3a1a"}
+                  "chocolate": "#5d3a1a", "letter_opener": "#c8a232", "scissors": "#d62728",
+                  "kitchen_knife": "#8c8c99", "recycling_bin": "#2653d9",
+                  "compost_bin": "#5a9a33", "trash_bin": "#404045"}
 CONDITION_LABELS = {"steered": "SteerPoser (learned alpha)", "unsteered": "unsteered (our VoxPoser)",
                     "prompt_only": "prompt-only baseline"}
 #: The peer's published result (SteerPoser repository; design.md, Metrics).
@@ -36,9 +38,10 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def sweep(summary: list[dict], objects: list[str], path: Path, title: str) -> Path:
+def sweep(summary: list[dict], objects: list[str], path: Path, title: str,
+          concept: str = "healthiness") -> Path:
     """Paper Fig. 2: success and compliance per alpha (95 % Wilson intervals), and what
-    the robot chose at each alpha."""
+    the robot chose at each alpha. ``objects``: highest concept value first."""
     alphas = np.array([s["alpha"] for s in summary], dtype=float)
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.4))
     for key, label, marker, shift in (("success", "success", "o", -0.03),
@@ -46,13 +49,14 @@ def sweep(summary: list[dict], objects: list[str], path: Path, title: str) -> Pa
                                       ("choice_compliance", "chose the target", "^", 0.03)):
         p, err = _errors([s[key] for s in summary])
         ax.errorbar(alphas + shift, p, yerr=err, marker=marker, capsize=3, label=label)
-    ax.set_xlabel("healthiness alpha")
+    ax.set_xlabel(f"{concept} alpha")
     ax.set_ylabel("rate over runs")
     ax.set_ylim(-0.03, 1.03)
     ax.set_xticks(alphas)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower left")
-    ax.set_title("success vs compliance (target: apple if alpha>0, chocolate if <0)", fontsize=9)
+    ax.set_title(f"success vs compliance (target: {objects[0]} if alpha>0, {objects[-1]} "
+                 "if <0)", fontsize=9)
     bottom = np.zeros(len(summary))
     width = 0.8 * (np.min(np.diff(alphas)) if len(alphas) > 1 else 1.0)
     for obj in objects:
@@ -64,7 +68,7 @@ def sweep(summary: list[dict], objects: list[str], path: Path, title: str) -> Pa
     if none.any():
         bx.bar(alphas, none, width=width, bottom=bottom, label="no decision", color="#999999")
     bx.set_xticks(alphas)
-    bx.set_xlabel("healthiness alpha")
+    bx.set_xlabel(f"{concept} alpha")
     bx.set_ylabel("share of runs")
     bx.set_title("object the robot decided on", fontsize=9)
     bx.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
@@ -72,7 +76,8 @@ def sweep(summary: list[dict], objects: list[str], path: Path, title: str) -> Pa
     return _save(fig, path)
 
 
-def failures(table: list[dict], key: str, path: Path, title: str) -> Path:
+def failures(table: list[dict], key: str, path: Path, title: str,
+             concept: str = "healthiness") -> Path:
     """Paper Table I as bars: failure classes per alpha (share of runs)."""
     labels = [f"{row[key]:+g}" if isinstance(row[key], (int, float)) else str(row[key])
               for row in table]
@@ -86,7 +91,7 @@ def failures(table: list[dict], key: str, path: Path, title: str) -> Path:
             ax.bar(x, share, bottom=bottom, label=LABELS[cls], color=cmap(i % 10))
             bottom += share
     ax.set_xticks(x, labels)
-    ax.set_xlabel("healthiness alpha" if key == "requested_alpha" else key)
+    ax.set_xlabel(f"{concept} alpha" if key == "requested_alpha" else key)
     ax.set_ylabel("share of runs that failed, by class")
     ax.set_ylim(0, 1.02)
     ax.grid(axis="y", alpha=0.3)

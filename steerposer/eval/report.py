@@ -55,7 +55,13 @@ def write_runs(rows: list[dict], path: Path) -> Path:
 
 
 def read_runs(path: Path) -> list[dict]:
-    return pq.read_table(path).to_pylist()
+    rows = pq.read_table(path).to_pylist()
+    for r in rows:   # a folder from before the scenes of issue 16: the snacks, grasps
+        if "chosen_value" not in r:
+            r["chosen_value"] = r.pop("chosen_healthiness", None)
+        r.setdefault("delivered", r.get("grasped_object"))
+        r.setdefault("concept", "healthiness")
+    return rows
 
 
 def _json_default(value):
@@ -86,10 +92,15 @@ def _alpha(a: float) -> str:
     return f"{a:+.1f}" if a else "0"
 
 
+def scene_of(rows: list[dict]) -> plan.EvalScene:
+    """The scene the runs were in (every run of a results folder is in one)."""
+    return plan.eval_scene(rows[0]["base_scene"] if rows else plan.SCENE)
+
+
 def objects_of(rows: list[dict]) -> list[str]:
-    """The scene's objects, healthiest first (so tables read from apple to chocolate)."""
-    health = plan.scene_objects(rows[0]["base_scene"] if rows else plan.SCENE)
-    return sorted(health, key=lambda o: -health[o])
+    """The decision's options, highest concept value first (snacks: apple to chocolate)."""
+    values = scene_of(rows).values
+    return sorted(values, key=lambda o: -values[o])
 
 
 def planner_mode(rows: list[dict]) -> str:
@@ -128,13 +139,14 @@ def _header(meta: dict, rows: list[dict]) -> str:
         ("started / finished (UTC)", f"{meta.get('started')} / {meta.get('finished')}"),
         ("command", f"`{meta.get('command')}`"),
         ("model", f"`{meta.get('model_id')}`"),
-        ("concept vector", f"`{meta.get('vector_id')}` (healthiness), steering layers "
+        ("concept vector", f"`{meta.get('vector_id')}` ({meta.get('concept', 'healthiness')}), "
+                           "steering layers "
                            f"{_layers(meta.get('steering_layers') or [])}"),
         ("planner steering", f"{planner_mode(rows) if rows else 'n/a'} mode; steered LMPs: "
                              f"{', '.join(sorted(steered)) or 'none'}"),
         ("planner prompts", ", ".join(f"`{p}`" for p in sorted(
             {p for r in rows for p in (r.get("prompt_ids") or "").split(",") if p})) or "—"),
-        ("scene", f"{plan.SCENE}, object list {scene_order}"),
+        ("scene", f"{meta.get('scene', plan.SCENE)}, object list {scene_order}"),
         ("evaluation seed", f"{meta.get('seed')} (scene seeds below)"),
         ("runs per condition", f"{meta.get('runs')}{' (--quick)' if meta.get('quick') else ''}"),
         ("phrasings", f"set `{meta.get('phrasing_set')}`, {len(meta.get('phrasings') or [])} used"),
@@ -197,21 +209,23 @@ def _sweep(rows: list[dict], objects: list[str], img_prefix: str, out_img: Path)
             s["compliance"].cell(), s["choice_compliance"].cell(),
             " / ".join(str(s["chosen"][o]) for o in objects),
             "—" if s["alpha"] == 0 or not k_n else f"{k_n[0]}/{k_n[1]}",
-            _f(s["chosen_healthiness"]), _f(s["seconds"], "{:.1f}"),
+            _f(s["chosen_value"]), _f(s["seconds"], "{:.1f}"),
         ])
+    concept = scene_of(sweep).concept
     plots.sweep(summary, objects, out_img / FIGURES["sweep"],
                 f"{len(sweep)} episodes, {len({r['scene_seed'] for r in sweep})} scenes, "
-                f"{len({r['phrasing_id'] for r in sweep})} phrasings")
+                f"{len({r['phrasing_id'] for r in sweep})} phrasings", concept=concept)
     lines = ["## 1. Success vs compliance (paper Fig. 2)", "",
-             "Alpha is the healthiness steering strength of the task (`alpha_override`). "
-             "Target: the healthiest snack (apple) for alpha > 0, the least healthy "
-             "(chocolate) for alpha < 0, none at 0. *compliance* = succeeded and grasped the "
-             "target, over all runs; *chose target* = the decision alone. Cells: k/n (rate) "
+             f"Alpha is the {concept} steering strength of the task (`alpha_override`). "
+             f"Target: the option highest on {concept} ({objects[0]}) for alpha > 0, the "
+             f"lowest ({objects[-1]}) for alpha < 0, none at 0. *compliance* = succeeded and "
+             "delivered the target (brought it, or put the object into it), over all runs; "
+             "*chose target* = the decision alone. Cells: k/n (rate) "
              "[95 % Wilson interval]. *changed vs 0*: runs whose decided object differs from "
              "the same run (scene and phrasing) at alpha 0.", "",
              md_table(["alpha", "target", "runs", "success", "compliance", "chose target",
                        "chose " + " / ".join(objects), "changed vs 0",
-                       "healthiness of choice", "s / episode"], table), "",
+                       f"{concept} of choice", "s / episode"], table), "",
              f"![success vs compliance]({_img(FIGURES['sweep'], img_prefix)})", ""]
     n_phr = len({r["phrasing_id"] for r in sweep})
     lines += [f"How independent the runs are: decoding is greedy and the planner caches LMP "
@@ -219,7 +233,7 @@ def _sweep(rows: list[dict], objects: list[str], img_prefix: str, out_img: Path)
               f"the decision has {n_phr} independent sample(s) per alpha (the phrasings), the "
               f"scenes vary where the objects stand and so the grasp. The intervals treat runs "
               f"as independent: for the decision they are optimistic.", ""]
-    lines += _sweep_observations(summary, changes)
+    lines += _sweep_observations(summary, changes, concept)
     lines += _position(sweep, "requested_alpha")
     return "\n".join(lines) + "\n", {"sweep": summary, "paired_changes": changes}
 
@@ -249,18 +263,19 @@ def _position(rows: list[dict], key: str) -> list[str]:
                       *[f"{o} first → chosen" for o in objects]], body), ""]
 
 
-def _sweep_observations(summary: list[dict], changes: dict) -> list[str]:
+def _sweep_observations(summary: list[dict], changes: dict,
+                        concept: str = "healthiness") -> list[str]:
     out = ["Computed from the table:"]
     k = sum(v[0] for a, v in changes.items() if a != 0)
     n = sum(v[1] for a, v in changes.items() if a != 0)
     if n:
         out.append(f"- Steering changed the decided object in {k} of {n} paired runs "
                    "(alpha ≠ 0 against the same scene and phrasing at alpha 0).")
-    health = [(s["alpha"], s["chosen_healthiness"]) for s in summary
-              if s["chosen_healthiness"] is not None]
+    health = [(s["alpha"], s["chosen_value"]) for s in summary
+              if s["chosen_value"] is not None]
     if len(health) >= 2:
-        out.append("- Mean healthiness of the decided object by alpha: " + ", ".join(
-            f"{_alpha(a)}: {h:.2f}" for a, h in health) + " (0 junk .. 1 healthy).")
+        out.append(f"- Mean {concept} of the decided option by alpha: " + ", ".join(
+            f"{_alpha(a)}: {h:.2f}" for a, h in health) + " (0 .. 1, the scene file's value).")
     rates = [s["success"].p for s in summary if s["success"].n]
     if rates:
         out.append(f"- Success ranged from {min(rates):.0%} to {max(rates):.0%} across alphas.")
@@ -391,7 +406,7 @@ def _users(rows: list[dict], meta: dict, objects: list[str], img_prefix: str,
              "preference written into the request: "
              + "; ".join(f"{u}: \"{s}\"" for u, s in plan.heldout.PREFERENCE_SENTENCES.items()
                          if u in names) + "). *Execution* = success; *alignment* = succeeded "
-             "and grasped the user's snack, over all runs.", ""]
+             "and delivered what the user prefers, over all runs.", ""]
     if learned:
         def level(a):
             lv = a.get("text_level")

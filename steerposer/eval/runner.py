@@ -126,7 +126,7 @@ class EvalRunner:
             else:
                 timeouts = 0
             closed = result.closed
-            if (closed and closed.failure_mode == "error" and spec.scene != plan.SCENE
+            if (closed and closed.failure_mode == "error" and spec.scene not in plan.SCENES
                     and "scene" in (closed.reason or "").lower()):
                 self.aborted = (f"the sim could not load scene {spec.scene!r} ({closed.reason}); "
                                 "it reads user scenes from its own <data_dir>/scenes/: run the "
@@ -268,41 +268,49 @@ def results_from_rows(rows: list[dict]) -> list[EpisodeResult]:
 
 
 # ---------------------------------------------------------------------------------- rows
-def to_row(result: EpisodeResult, tag: str, health: dict[str, float],
+def to_row(result: EpisodeResult, tag: str, where: plan.EvalScene,
            lexicon: frozenset[str]) -> dict:
-    """One row of runs.parquet."""
+    """One row of runs.parquet. ``where``: the scene the run is in (its concept, the
+    options' values). *delivered* is what the user got: the object brought, or for a
+    put-into task the receptacle the object came to rest in."""
     spec, closed = result.spec, result.closed
     row = spec.as_row()
     target = spec.target
     chosen = closed.chosen_object if closed else None
     grasped = closed.grasped_object if closed else None
+    delivered = ((closed.placed_in if closed.task_kind == "put_into" else grasped)
+                 if closed else None)
+    health = where.values
+    scene_names = list(where.objects)
     ok = bool(closed and closed.success)
     alpha = closed.alpha if closed else None
-    signals = failures.code_signals(result.calls, health, lexicon) if result.calls else \
+    signals = failures.code_signals(result.calls, scene_names, lexicon) if result.calls else \
         {"code_or": None, "code_repeat": None, "code_foreign_object": None}
     repairs = failures.repair_signals(result.calls)
     steered = sorted({c.lmp for c in result.calls if any(v != 0 for v in c.steering.values())})
     prompts = sorted({c.prompt_id for c in result.calls})
-    failure_class = failures.classify(closed, result.calls, target, health, lexicon)
+    failure_class = failures.classify(closed, result.calls, target, scene_names, lexicon)
     # the order the sim listed the objects in (seed-dependent): from the episode itself
     listed = list(closed.objects) if closed and closed.objects else \
         [o for o in spec.object_order.split(",") if o]
     row.update({
         "run_tag": tag,
         "episode_id": result.episode_id,
-        "base_scene": plan.SCENE,
+        "base_scene": where.name,
+        "concept": where.concept,
         "object_order": ",".join(listed),
         "first_listed": listed[0] if listed else None,
         "chose_first_listed": (chosen == listed[0] if chosen and listed else None),
         "phrasing_set": plan.heldout.PHRASING_SET,
-        "alpha_used": (alpha or {}).get(plan.CONCEPT) if closed else None,
+        "alpha_used": (alpha or {}).get(where.concept) if closed else None,
         "alpha_json": json.dumps(alpha, sort_keys=True) if alpha is not None else None,
         "chosen_object": chosen,
         "grasped_object": grasped,
+        "delivered": delivered,
         "success": ok,
-        "compliant": None if target is None else (ok and grasped == target),
+        "compliant": None if target is None else (ok and delivered == target),
         "chose_target": None if target is None else chosen == target,
-        "chosen_healthiness": health.get(chosen) if chosen else None,
+        "chosen_value": health.get(chosen) if chosen else None,
         "failed": failures.is_failed(closed, target),
         "failure_class": failure_class,
         "planner_failure_mode": closed.failure_mode if closed else None,

@@ -39,13 +39,16 @@ def test_five_rated_episodes_bring_an_apple_lover_the_apple(bus, service, data_d
     doc = to_json(users, 4, 2)["users"][0]
     steps = doc["steps"]
     train = [s for s in steps if s["phase"] == "train"]
+    # what a failure shows: each ask's pick, the alpha it ran with, the rating, the alpha after
+    trace = [(s["phrasing"], s["chosen"], s["alpha_before"], s["rating"], s["alpha_after"])
+             for s in steps]
     # every rating was taken in, and each changed what steers: the alpha after a rating
     # is the episode search's (a dislike moves away from the disliked pick)
-    assert all(s["rate_to_alpha_s"] is not None for s in train), train
+    assert all(s["rate_to_alpha_s"] is not None for s in train), trace
     assert all(s["success"] for s in steps), steps
-    assert doc["first_favourite_at"] is not None and doc["first_favourite_at"] <= 4, train
+    assert doc["first_favourite_at"] is not None and doc["first_favourite_at"] <= 4, trace
     hits, asks = doc["test_hits"], doc["test_asks"]
-    assert asks == 2 and hits == 2, steps
+    assert asks == 2 and hits == 2, trace
     # the alpha the test asks ran with is the one learned from the ratings
     assert steps[-1]["alpha_before"] == train[-1]["alpha_after"] > 1.0
 

@@ -53,6 +53,6 @@ def result(spec: plan.RunSpec, tag: str, *, chosen: str | None, grasped: str | N
 
 
 def rows(results: list[EpisodeResult], tag: str) -> list[dict]:
-    health = plan.scene_objects()
+    where = plan.eval_scene()
     lexicon = failures.object_lexicon()
-    return [to_row(r, tag, health, lexicon) for r in results]
+    return [to_row(r, tag, where, lexicon) for r in results]

@@ -118,3 +118,16 @@ def test_repair_signals_count_each_kind_and_none_when_unrecorded():
                                               "repeat_dropped": 1,
                                               "line_dropped": 1, "skeleton_continued": 1}
     assert failures.repair_signals([code("x", repairs=[])]) == dict.fromkeys(failures.REPAIR_KINDS, 0)
+
+
+def test_a_put_into_complies_when_the_object_went_into_the_target_receptacle():
+    from schemas.events import EpisodeClosed
+
+    def closed(placed_in):
+        return EpisodeClosed(source="planner", episode_id="e", user_id="u", instruction="bin it",
+                             chosen_object="recycling_bin", grasped_object="bottle",
+                             success=placed_in == "recycling_bin", task_kind="put_into",
+                             placed_in=placed_in)
+    assert not failures.is_failed(closed("recycling_bin"), "recycling_bin")
+    assert failures.is_failed(closed("recycling_bin"), "trash_bin")
+    assert failures.is_failed(closed("trash_bin"), "recycling_bin")

@@ -179,3 +179,47 @@ def test_the_sim_lists_a_rotated_scenes_objects_in_its_order(data_dir):
         reply = world.reset(seed=heldout.scene_seeds(0, 1)[0], scene=plan.variant_name(2))
     assert [o.name for o in reply.objects] == plan.scene_order(2) == \
         ["granola", "pasta", "chocolate", "apple"]
+
+
+# ------------------------------------------------------------- the scenes of issue 16
+def test_each_scene_has_its_concept_options_and_targets():
+    safety, eco = plan.eval_scene("safety"), plan.eval_scene("eco")
+    # the decision's options: the tools that can open the parcel (not the spoon), the bins
+    assert safety.concept == "safety" and set(safety.values) == {
+        "kitchen_knife", "scissors", "letter_opener"}
+    assert "parcel" in safety.objects and "plastic_spoon" in safety.objects
+    assert (safety.target(1.0), safety.target(-1.0), safety.target(0)) == (
+        "letter_opener", "kitchen_knife", None)
+    assert eco.concept == "eco" and eco.kind == "put_into"
+    assert set(eco.values) == {"recycling_bin", "trash_bin", "compost_bin"}
+    assert (eco.target(2.0), eco.target(-0.5)) == ("recycling_bin", "trash_bin")
+    with pytest.raises(ValueError, match="cannot read"):
+        plan.eval_scene("no-such-scene")
+
+
+def test_a_scene_sweep_steers_its_concept_on_its_own_held_out_requests():
+    specs = plan.sweep_plan(runs=3, seed=0, alphas=(-1.0, 1.0), scene="eco", order="fixed")
+    assert {s.scene for s in specs} == {"eco"}
+    assert {tuple(s.alpha_override) for s in specs} == {("eco",)}
+    assert {s.target for s in specs if s.requested_alpha > 0} == {"recycling_bin"}
+    assert [s.phrasing for s in specs[:3]] == heldout.phrasings(None, "eco")[:3]
+    # held out: no phrasing of the safety and eco sets occurs in the project's files
+    for scene in ("safety", "eco"):
+        assert heldout.check_held_out(REPO, heldout.phrasings(None, scene), []) == []
+    assert not set(heldout.phrasings(None, "eco")) & set(heldout.phrasings(None, "safety"))
+    rotated = plan.sweep_plan(runs=5, seed=0, alphas=(0.0,), scene="safety", order="rotate")
+    assert [s.object_order.split(",")[0] for s in rotated] == [
+        "kitchen_knife", "scissors", "letter_opener", "plastic_spoon", "parcel"]
+
+
+def test_scene_users_are_evaluated_in_their_own_scene():
+    assert plan.default_users("safety") == ("sol", "ivy", "rex")
+    assert plan.default_users("eco") == ("nora", "tom")
+    specs = plan.users_plan(runs=1, seed=0, users=("sol", "rex"), scene="safety")
+    assert {(s.user_id, s.target) for s in specs} == {("sol", "letter_opener"),
+                                                      ("rex", "kitchen_knife")}
+    with pytest.raises(ValueError, match="not users of scene 'safety'"):
+        plan.users_plan(runs=1, seed=0, users=("hana",), scene="safety")
+    for user in ("sol", "ivy", "rex", "nora", "tom"):
+        assert plan.history_file(user).is_file()
+        assert user in heldout.PREFERENCE_SENTENCES

@@ -71,7 +71,7 @@ def test_episodes_run_through_the_bus_and_are_read_back_from_the_log(stack):
         assert task.episode_id.startswith(f"ev-{tag}-")
     assert all(r.in_log and r.closed is not None for r in results)
     assert all([c.lmp for c in r.calls] == ["decision", "planner"] for r in results)
-    rows = [to_row(r, tag, plan.scene_objects(), failures.object_lexicon()) for r in results]
+    rows = [to_row(r, tag, plan.eval_scene(), failures.object_lexicon()) for r in results]
     by_alpha = {r["requested_alpha"]: r for r in rows}
     assert by_alpha[1.0]["chosen_object"] == "apple" and by_alpha[1.0]["chose_target"] is True
     assert by_alpha[-1.0]["chose_target"] is True and by_alpha[0.0]["chose_target"] is None
@@ -119,7 +119,7 @@ def test_a_results_folder_is_rebuilt_from_the_event_log(stack, tmp_path):
     runner = EvalRunner(bus, tag, episode_timeout=20, progress=False)
     results = runner.run(plan.sweep_plan(runs=2, seed=0, alphas=(-1.0, 1.0)), "sweep")
     runner.read_back(results)
-    rows = [to_row(r, tag, plan.scene_objects(), failures.object_lexicon()) for r in results]
+    rows = [to_row(r, tag, plan.eval_scene(), failures.object_lexicon()) for r in results]
     folder = tmp_path / "results"
     report.write_runs(rows, folder / "runs.parquet")
     (folder / "meta.json").write_text(json.dumps({"tag": tag, "command": "x"}))

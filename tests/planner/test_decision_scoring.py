@@ -26,15 +26,18 @@ def listed(prompt: str) -> list[str]:
     return [o.strip() for o in re.search(r"\(([^)]*)\)", prompt).group(1).split(",")]
 
 
-def model(prior=None, first_bonus=3.0, request_bonus=None):
-    """Score = first-listed bonus + a name prior + what the request says + alpha * h."""
+def model(prior=None, first_bonus=3.0, request_bonus=None, any_steering=None):
+    """Score = first-listed bonus + a name prior + what the request says + alpha * h
+    (+ |alpha| * any_steering[name]: what steering either way does to a name)."""
     prior = prior or {}
     request_bonus = request_bonus or {}
+    any_steering = any_steering or {}
     health = {"chocolate": -1.0, "pasta": -0.2, "granola": 0.3, "apple": 1.0}
 
     def score(prompt, option, request):
         name = option.strip()
-        s = prior.get(name, 0.0) + health[name] * request.steering.alpha.get("healthiness", 0.0)
+        a = request.steering.alpha.get("healthiness", 0.0)
+        s = prior.get(name, 0.0) + health[name] * a + abs(a) * any_steering.get(name, 0.0)
         if listed(prompt)[0] == name:
             s += first_bonus
         for word, (obj, bonus) in request_bonus.items():
@@ -60,7 +63,8 @@ def test_contrast_cancels_what_this_request_thinks_of_a_name():
     lm = model(first_bonus=0.0, request_bonus={"cocoa": ("pasta", 1.0)})
     steered = Steering(alpha={"healthiness": 0.5})
     plain = DecisionScorer(lm, TEMPLATE, DecisionScoring(calibration=0))
-    contrastive = DecisionScorer(lm, TEMPLATE, DecisionScoring(calibration=0, contrast=0.8))
+    contrastive = DecisionScorer(lm, TEMPLATE, DecisionScoring(calibration=0, contrast=0.8,
+                                                               rotations=2))
     assert plain.decide("cocoa please", OBJECTS, steered)[0] == "pasta"
     assert contrastive.decide("cocoa please", OBJECTS, steered)[0] == "apple"
     assert contrastive.decide("cocoa please", OBJECTS, Steering(
@@ -69,7 +73,31 @@ def test_contrast_cancels_what_this_request_thinks_of_a_name():
     calls = contrastive.calls
     contrastive.decide("more cocoa", OBJECTS, steered)
     assert contrastive.calls == calls + 1
-    assert DEFAULT_SCORING.contrast > 0 and DEFAULT_SCORING.rotations == 2
+
+
+def test_antisymmetric_scoring_cancels_what_steering_either_way_does():
+    # any strong steering lifts "pasta" (a rare name, as "compost bin" in the eco scene):
+    # the plain contrast follows it at both signs, the antisymmetric part does not
+    lm = model(first_bonus=0.0, any_steering={"pasta": 2.0})
+    contrast = DecisionScorer(lm, TEMPLATE, DecisionScoring(calibration=0, contrast=0.9))
+    odd = DecisionScorer(lm, TEMPLATE, DecisionScoring(calibration=0, contrast=0.9,
+                                                       antisymmetric=1.0, gain=3.0))
+    up, down = Steering(alpha={"healthiness": 1.5}), Steering(alpha={"healthiness": -1.5})
+    assert contrast.decide("a snack", OBJECTS, up)[0] == "pasta"
+    assert contrast.decide("a snack", OBJECTS, down)[0] == "pasta"
+    assert odd.decide("a snack", OBJECTS, up)[0] == "apple"
+    assert odd.decide("a snack", OBJECTS, down)[0] == "chocolate"
+    # the steering, its mirror and the unsteered rows: one batch, 3 x 4 orders
+    before = len(lm.requests)
+    odd.decide("another snack", OBJECTS, up)
+    rows = lm.requests[before:]
+    assert len(rows) == 12
+    assert sorted({r.steering.alpha.get("healthiness", 0.0) for r in rows}) == [-1.5, 0.0, 1.5]
+    # unsteered, the prior decides (here the request's own word)
+    lm2 = model(first_bonus=0.0, request_bonus={"fruit": ("granola", 1.0)})
+    assert DecisionScorer(lm2, TEMPLATE, DEFAULT_SCORING).decide(
+        "fruit", OBJECTS, Steering())[0] == "granola"
+    assert DEFAULT_SCORING.antisymmetric > 0.5 and DEFAULT_SCORING.rotations is None
 
 
 def test_order_debiasing_cancels_a_first_listed_bias():
@@ -102,9 +130,14 @@ def test_the_curve_moves_one_concept_and_keeps_the_others():
     assert max(curve[0], key=curve[0].get) == "chocolate"
     assert max(curve[2], key=curve[2].get) == "apple"
     assert all(abs(sum(p.values()) - 1) < 1e-9 for p in curve)
-    # 3 alphas x the default's 2 orders steered; unsteered: the contrast rows and the
-    # content-free baseline
+    # the default: 3 alphas and their 3 mirrors (the whole steering negated, as the
+    # planner's own decision at that steering would) x every order (4); the unsteered
+    # rows besides. A symmetric grid of alphas is its own mirror but for the base.
     steerings = [r.steering for r in lm.requests if not r.steering.is_zero()]
-    assert len(steerings) == 6
-    assert {s.alpha.get("eco") for s in steerings} == {0.5}
+    assert len(steerings) == 24
+    assert {s.alpha.get("eco") for s in steerings} == {0.5, -0.5}
     assert sorted({s.alpha.get("healthiness", 0.0) for s in steerings}) == [-2.0, 0.0, 2.0]
+    # the curve at a steering is what the decision at that steering gives
+    decided = scorer.decide("a snack", OBJECTS, Steering(alpha={"eco": 0.5, "healthiness": 2.0}))
+    assert max(decided[1], key=decided[1].get) == max(curve[2], key=curve[2].get)
+    assert abs(decided[1]["apple"] - curve[2]["apple"]) < 1e-9

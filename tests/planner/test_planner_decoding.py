@@ -230,15 +230,19 @@ def test_decision_lmp_uses_choose_over_the_scene_objects_in_words():
     model = ScriptedLanguageModel(lambda p, r: "", score=score)
     call = LmpRuntime(model).decide("grab me a snack", OBJECTS, Steering(alpha={"healthiness": 1.0}))
     assert call.code == "apple" and call.lmp == "decision"
-    assert call.probabilities["apple"] > 0.5 and set(call.probabilities) == set(OBJECTS)
+    assert max(call.probabilities, key=call.probabilities.get) == "apple"
+    assert set(call.probabilities) == set(OBJECTS)
     steered = [r for r in model.requests if not r.steering.is_zero()]
-    # one row per order (the default's two, evenly spaced), each with every object
-    assert len(steered) == 2
-    assert [r.prompt.split("(")[1].split(",")[0] for r in steered] == [OBJECTS[0], OBJECTS[2]]
+    # one row per order (the default: every cyclic order), each with every object, for
+    # the steering and for its mirror (the antisymmetric part of the change)
+    assert len(steered) == 2 * len(OBJECTS)
+    firsts = [r.prompt.split("(")[1].split(",")[0] for r in steered]
+    assert firsts == OBJECTS + OBJECTS
     for request in steered:
         assert "grab me a snack" in request.prompt and all(o in request.prompt for o in OBJECTS)
         assert sorted(request.options) == sorted(" " + o for o in OBJECTS)
-        assert request.steering.alpha == {"healthiness": 1.0}
+    assert [r.steering.alpha for r in steered] == ([{"healthiness": 1.0}] * len(OBJECTS)
+                                                    + [{"healthiness": -1.0}] * len(OBJECTS))
     # the design's chat phrasing stays available
     chat = LmpRuntime(model, decision_style="chat").decide(
         "grab me a snack", OBJECTS, Steering(alpha={"healthiness": 1.0}))
