@@ -52,6 +52,50 @@ PROGRAM_STOPS = ["\n#"]
 
 
 _ASSIGNMENT = re.compile(r"^\s*[A-Za-z_][\w, \[\]:]*=[^=]")
+#: ``<name> = get_<kind>_map(``: a value map, assigned (every example names it after its
+#: helper: ``rotation_map = get_rotation_map(...)``)
+_MAP_ASSIGNMENT = re.compile(r"^(\s*)([A-Za-z_]\w*)(\s*=\s*get_(?:empty_)?)(\w+_map)\(")
+#: the keyword order of a canonical execute(): the examples' order
+_MAP_KINDS = ("affordance_map", "avoidance_map", "rotation_map", "velocity_map", "gripper_map")
+
+
+def canonical_map_name(line: str) -> str:
+    """``rotate_map = get_rotation_map(...)`` -> ``rotation_map = get_rotation_map(...)``
+    (and ``rot_map = get_empty_rotation_map()`` in a helper): a map variable named as
+    its helper, so the lines that follow can name it (seen on the default model, the
+    safety scene's tools: ``rotate_map`` assigned, then an execute() the checker had to
+    refuse, and the tool was never picked up)."""
+    m = _MAP_ASSIGNMENT.match(line)
+    if m is None or m.group(2) == m.group(4) or m.group(4) not in _MAP_KINDS:
+        return line
+    return f"{m.group(1)}{m.group(4)}{m.group(3)}{m.group(4)}(" + line[m.end():]
+
+
+def _with_aliases(line: str, aliases: dict[str, str]) -> str:
+    """``line`` with each renamed variable (``rot_map``) under its canonical name, outside
+    string literals."""
+    if not aliases:
+        return line
+    parts = re.split(r"""('[^']*'|"[^"]*")""", line)
+    for i in range(0, len(parts), 2):
+        for old, new in aliases.items():
+            parts[i] = re.sub(rf"\b{re.escape(old)}\b", new, parts[i])
+    return "".join(parts)
+
+
+def canonical_execute(lines: list[str]) -> str | None:
+    """The execute() the examples would write here: the movable, the latest affordance
+    map, and every other map assigned since the last execute() (the composer prompt's
+    examples all follow this). None without a movable or an affordance map."""
+    assigned = [m.group(4) for x in lines if (m := _MAP_ASSIGNMENT.match(x))]
+    if not any(x.lstrip().startswith("movable =") for x in lines) or "affordance_map" not in assigned:
+        return None
+    last = max((i for i, x in enumerate(lines) if x.lstrip().startswith("execute(")), default=-1)
+    fresh = {m.group(4) for x in lines[last + 1:] if (m := _MAP_ASSIGNMENT.match(x))}
+    if not fresh:
+        return None                    # nothing new to execute with: a repeat
+    kinds = [k for k in _MAP_KINDS if k == "affordance_map" or k in fresh]
+    return "execute(movable, " + ", ".join(f"{k}={k}" for k in kinds) + ")"
 
 
 def _repeats(line: str, lines: list[str]) -> bool:
@@ -65,6 +109,26 @@ def _repeats(line: str, lines: list[str]) -> bool:
         return False
     last = len(lines) - 1 - lines[::-1].index(line)
     return not any(_ASSIGNMENT.match(x) for x in lines[last + 1:])
+
+
+def _skeleton_position(skeleton: list[str], statements: list[str]) -> int:
+    """Where the program stands in the example's skeleton: after its k-th execute(), at
+    the example's line after its k-th execute() plus what was written since. A program
+    with a line the example lacks (a rotation map) is then still told to lift after the
+    grasp, not to open the gripper (seen: the safety scene's letter opener)."""
+    done = [i for i, x in enumerate(statements) if x.lstrip().startswith("execute(")]
+    marks = [i for i, x in enumerate(skeleton) if x.lstrip().startswith("execute(")]
+    if not done or len(done) > len(marks):
+        return len(statements)
+    return marks[len(done) - 1] + 1 + (len(statements) - done[-1] - 1)
+
+
+def _passes(code: str, policy: CheckPolicy) -> bool:
+    try:
+        parse_checked(code, policy)
+    except CodeRejected:
+        return False
+    return True
 
 
 @dataclass
@@ -83,7 +147,7 @@ class Decoded:
 
 @dataclass(frozen=True)
 class DecoderLimits:
-    max_new_tokens: int = 160        # per program
+    max_new_tokens: int = 256        # per program (a repair's discarded tokens count)
     max_statements: int = 10
     max_calls: int = 12              # generate calls per program, repairs included
     max_repairs: int = 4
@@ -130,6 +194,7 @@ class ConstrainedDecoder:
         tokens_left = limits.max_new_tokens
         repairs_made = 0
         forced = 0
+        aliases: dict[str, str] = {}   # a misnamed map variable -> its canonical name
 
         def program() -> str:
             return "".join(line + "\n" for line in lines)
@@ -138,9 +203,10 @@ class ConstrainedDecoder:
             """The model wants to end: go on along the skeleton if the program is short."""
             nonlocal forced
             statements = sum(1 for x in lines if not x.startswith("#"))
-            if skeleton and statements < len(skeleton) and forced < len(skeleton):
+            at = _skeleton_position(skeleton or [], [x for x in lines if not x.startswith("#")])
+            if skeleton and at < len(skeleton) and forced < len(skeleton):
                 forced += 1
-                opener = skeleton[statements]
+                opener = skeleton[at]
                 # an opener ending in a quote, "(" or a space is a line begun, not a line
                 if not opener.endswith(("'", '"', "(", " ")):
                     if _repeats(opener, lines):   # the program has it already: it is done
@@ -193,10 +259,29 @@ class ConstrainedDecoder:
                 if repair is not None:
                     action = repair
                     break
+                named = canonical_map_name(_with_aliases(line, aliases))
+                if named != line and not (is_last and not finished):
+                    old = line.split("=")[0].strip()
+                    new = named.split("=")[0].strip()
+                    if old != new and old.isidentifier():
+                        aliases[old] = new
+                        out.repairs.append(f"renamed {old!r} after its helper: {new!r}")
+                    line = named
                 try:
                     parse_checked(program() + line + "\n", scene_policy)
                 except CodeRejected as e:
-                    if is_last and not finished:   # cut mid-line by the token budget
+                    fixed = (canonical_execute(lines) if line.lstrip().startswith("execute(")
+                             else None)
+                    if fixed is not None and fixed != line and _passes(
+                            program() + fixed + "\n", scene_policy) and not _repeats(fixed, lines):
+                        # the model's execute() names a map it never assigned (seen:
+                        # "affondance_map"): the one the examples would write stands in, and
+                        # the model goes on after it (the lift)
+                        lines.append(fixed)
+                        decided_slots.clear()
+                        out.repairs.append(f"replaced line {line!r} ({e.reason}) with {fixed!r}")
+                        action = ("open", "", "")
+                    elif is_last and not finished:   # cut mid-line by the token budget
                         action = ("end", "tokens")
                     else:
                         action = ("end", f"invalid: {e.reason}")
@@ -228,7 +313,8 @@ class ConstrainedDecoder:
                     break
             if kind in ("close", "open"):
                 pending = head + "\n" if kind == "close" else head  # a closed line is complete
-                out.repairs.append(note)
+                if note:
+                    out.repairs.append(note)
                 continue
             choices = (slot_objects if kind in ("slot", "task") and slot_objects
                        else literal_objects)

@@ -103,6 +103,11 @@ class EpisodeOptions:
     approach_height: float = 0.10
     #: Speed (m/s) of the vertical descent (the sim's scripted grasp uses 0.15).
     descend_speed: float = 0.15
+    #: A grasp whose rotation map turns the hand sideways needs an object at least this
+    #: tall (metres): below it the sideways hand's lower finger is in the table, and the
+    #: grasp is made pointing down instead (seen: a letter opener 2.2 cm tall, the
+    #: composer's rotation copied from the "bottle from the side" example).
+    side_grasp_min_height: float = 0.06
     default_scene: str | None = None
 
 
@@ -381,6 +386,13 @@ class _SceneState:
                       "gripper": {"position": list(ws.to_voxel(obs.gripper.position))},
                       "workspace": {"low": list(ws.low), "high": list(ws.high)}}
 
+    def height(self, name: str | None) -> float:
+        """How tall an object stands (metres, its bounding box); inf when unknown."""
+        for o in self.observation.objects if self.observation and name else ():
+            if o.name == name:
+                return float(o.aabb_max[2] - o.aabb_min[2])
+        return float("inf")
+
     def yaw(self, name: str | None) -> float:
         for o in self.observation.objects if self.observation and name else ():
             if o.name == name and o.grasp_yaw is not None:
@@ -422,10 +434,15 @@ class _Host:
         except PlanningError as e:
             raise RuntimeError(f"planning failed: {e}") from None
         waypoints = to_world_waypoints(result, state.workspace)
-        if "rotation" not in maps:
+        closes = not waypoints[-1].gripper_open
+        rotation = "rotation" in maps
+        if rotation and closes and held is None and state.height(target) < options.side_grasp_min_height:
+            log.info("episode %s: %s is %.3f m tall, too flat to grasp sideways: pointing down",
+                     self.task.episode_id, target, state.height(target))
+            rotation = False
+        if not rotation:
             turn = top_down_orientation(state.yaw(target if held is None else held))
             waypoints = [w.model_copy(update={"orientation": turn}) for w in waypoints]
-        closes = not waypoints[-1].gripper_open
         if closes and held is None:
             waypoints = _approach_from_above(waypoints, options.approach_height,
                                              options.descend_speed)

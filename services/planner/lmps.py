@@ -129,6 +129,8 @@ def line_opener(line: str, lexicon: frozenset[str], allowed: frozenset[str] = fr
     than one in ``allowed``)."""
     quote = min((i for i in (line.find("'"), line.find('"')) if i >= 0), default=-1)
     opener = line[:quote + 1] if quote >= 0 else line
+    # an allowed name's own words too: kitchen_knife's "knife" is another scene's object
+    allowed = allowed | {w for name in allowed for w in _WORDS.findall(name.lower())}
     if (_words(opener, ()) & lexicon) - allowed:
         if quote >= 0:
             return None

@@ -84,7 +84,7 @@ def test_line_outside_the_allow_list_ends_the_program():
 
 
 def test_statement_bound():
-    lines = "".join(f"m{i} = get_affordance_map('the center of the apple')\n" for i in range(20))
+    lines = "".join(f"m{i} = parse_query_obj('apple')\n" for i in range(20))
     out = decode(scripted([lines]))
     assert len(out.code.splitlines()) == DecoderLimits().max_statements
     assert out.end_reason == "max_statements"
@@ -273,3 +273,81 @@ def test_a_helper_query_that_is_an_example_word_for_word_gets_that_examples_code
     named = runtime.code("get_gripper_map", "open everywhere except 1cm around the apple",
                          OBJECTS, Steering())
     assert named.end_reason != "example" and len(model.requests) >= 1
+
+
+def test_a_map_is_named_after_its_helper_and_a_bad_execute_gets_the_examples_one():
+    # seen on the default model (the safety scene's tools): "rotate_map" assigned, then an
+    # execute() naming "affondance_map"; the program ended before anything moved
+    out = decode(scripted(["movable = parse_query_obj('gripper')\n"
+                           "affordance_map = get_affordance_map('the center of the apple')\n"
+                           "rotate_map = get_rotation_map('point sideways near the apple')\n"
+                           "execute(movable, affondance_map=affondance_map)\n# done"]))
+    lines = out.code.splitlines()
+    assert lines[2].startswith("rotation_map = get_rotation_map(")
+    assert lines[3] == ("execute(movable, affordance_map=affordance_map, "
+                        "rotation_map=rotation_map)")
+    assert any("affondance_map" in r for r in out.repairs)
+    assert any("rotate_map" in r for r in out.repairs)
+
+
+def test_canonical_execute_uses_the_latest_affordance_and_the_maps_since_the_last_execute():
+    from services.planner.decoding import canonical_execute, canonical_map_name
+
+    grasp = ["movable = parse_query_obj('gripper')",
+             "affordance_map = get_affordance_map('a point 20cm above the bowl')",
+             "avoidance_map = get_avoidance_map('10cm around the mug')",
+             "gripper_map = get_gripper_map('closed everywhere')"]
+    assert canonical_execute(grasp) == ("execute(movable, affordance_map=affordance_map, "
+                                        "avoidance_map=avoidance_map, gripper_map=gripper_map)")
+    # the composer's put-into example: the release keeps the affordance map, not the avoidance
+    release = grasp + [canonical_execute(grasp), "gripper_map = get_gripper_map('open everywhere')"]
+    assert canonical_execute(release) == ("execute(movable, affordance_map=affordance_map, "
+                                          "gripper_map=gripper_map)")
+    assert canonical_execute(grasp[:1]) is None                      # no affordance map
+    assert canonical_execute(release[:5]) is None                    # nothing new: a repeat
+    assert canonical_map_name("m = get_gripper_map('open')") == "gripper_map = get_gripper_map('open')"
+    assert canonical_map_name("x = detect('apple')") == "x = detect('apple')"
+
+
+def test_after_an_extra_line_the_skeleton_still_lifts_after_the_grasp():
+    from services.planner.decoding import _skeleton_position
+
+    mug = ["movable = parse_query_obj('", "affordance_map = get_affordance_map('",
+           "gripper_map = get_gripper_map('", "execute(movable, affordance_map=affordance_map, "
+           "gripper_map=gripper_map)", "affordance_map = get_affordance_map('",
+           "gripper_map = get_gripper_map('", "execute(movable, affordance_map=affordance_map, "
+           "gripper_map=gripper_map)"]
+    written = ["movable = parse_query_obj('gripper')", "affordance_map = get_affordance_map('x')",
+               "rotation_map = get_rotation_map('y')", "gripper_map = get_gripper_map('z')",
+               "execute(movable, affordance_map=affordance_map, rotation_map=rotation_map, "
+               "gripper_map=gripper_map)"]
+    # five lines written, one more than the example's grasp: the next is the lift's map
+    assert mug[_skeleton_position(mug, written)].startswith("affordance_map =")
+    assert _skeleton_position(mug, written[:3]) == 3          # before any execute: as written
+
+
+def test_a_helper_map_renamed_after_its_helper_keeps_its_later_uses():
+    # seen on the default model: "rot_map = get_empty_rotation_map()", then
+    # "ret_val = rotation_map" refused: the helper set no ret_val and the episode failed
+    model = scripted(["apple = detect('apple')\n"
+                      "rot_map = get_empty_rotation_map()\n"
+                      "set_voxel_by_radius(rot_map, apple.position, 10, (0.7071, 0.0, 0.0, 0.7071))\n"
+                      "ret_val = rotation_map\n# done"])
+    out = ConstrainedDecoder(model, LEXICON).decode(
+        prefix=load_prompt("get_rotation_map")[0],
+        prompt=lmp_prompt("get_rotation_map", "point sideways near the apple", OBJECTS),
+        policy=lmp_policies()["get_rotation_map"], objects=OBJECTS, steering=Steering())
+    assert out.code.splitlines() == [
+        "apple = detect('apple')", "rotation_map = get_empty_rotation_map()",
+        "set_voxel_by_radius(rotation_map, apple.position, 10, (0.7071, 0.0, 0.0, 0.7071))",
+        "ret_val = rotation_map"]
+
+
+def test_an_object_whose_name_holds_another_objects_word_opens_its_skeleton():
+    from services.planner.lmps import example_skeleton, ordered_prefix
+
+    # "kitchen_knife" holds "knife", another scene's object: still this query's object
+    objects = ["kitchen_knife", "scissors", "letter_opener", "parcel"]
+    query = "point sideways near the kitchen_knife"
+    skeleton = example_skeleton(ordered_prefix("get_rotation_map", query), query, objects)
+    assert skeleton[0] == "kitchen_knife = detect('" and skeleton[-1] == "ret_val = rotation_map"
