@@ -111,7 +111,8 @@ class _Walk:
 def parse_checked(code: str, policy: CheckPolicy, filename: str = "<lmp>") -> ast.Module:
     """Parse ``code`` and return its AST if, and only if, every node is allowed.
 
-    Raises :class:`CodeRejected` with the first reason found. Never compiles or runs.
+    Raises :class:`CodeRejected` with the first reason found. Never runs it (the checked
+    tree is compiled, which executes nothing, for the errors only a compiler reports).
     """
     if not isinstance(code, str):
         raise CodeRejected(f"code must be text, got {type(code).__name__}")
@@ -137,6 +138,14 @@ def parse_checked(code: str, policy: CheckPolicy, filename: str = "<lmp>") -> as
         _check_block(tree.body, walk, depth=0, loop_budget=1)
     except RecursionError:
         raise CodeRejected("code is nested too deeply") from None
+    try:
+        # what only the compiler sees (a keyword argument given twice): compiling the
+        # checked tree runs nothing, and the sandbox would refuse it at the same step
+        compile(tree, filename, "exec", dont_inherit=True)
+    except SyntaxError as e:
+        raise CodeRejected(f"not valid Python: {e.msg}", e.lineno) from None
+    except (RecursionError, MemoryError, ValueError) as e:
+        raise CodeRejected(f"code could not be compiled safely: {type(e).__name__}") from None
     return tree
 
 

@@ -71,6 +71,20 @@ def canonical_map_name(line: str) -> str:
     return f"{m.group(1)}{m.group(4)}{m.group(3)}{m.group(4)}(" + line[m.end():]
 
 
+_EXECUTE_KEYWORD = re.compile(r"(\w+)\s*=\s*(\w+)")
+
+
+def odd_execute(line: str) -> bool:
+    """An execute() whose keywords are not the examples' ``<kind>_map=<kind>_map`` (seen:
+    ``trash_bin_map=gripper_map``, which the API takes and then fails on)."""
+    if not line.lstrip().startswith("execute("):
+        return False
+    pairs = _EXECUTE_KEYWORD.findall(line)
+    names = [k for k, _ in pairs]
+    return (any(k not in _MAP_KINDS or v != k for k, v in pairs)
+            or len(names) != len(set(names)))
+
+
 def _with_aliases(line: str, aliases: dict[str, str]) -> str:
     """``line`` with each renamed variable (``rot_map``) under its canonical name, outside
     string literals."""
@@ -268,6 +282,8 @@ class ConstrainedDecoder:
                         out.repairs.append(f"renamed {old!r} after its helper: {new!r}")
                     line = named
                 try:
+                    if odd_execute(line) and not (is_last and not finished):
+                        raise CodeRejected("execute() keywords are not <kind>_map=<kind>_map")
                     parse_checked(program() + line + "\n", scene_policy)
                 except CodeRejected as e:
                     fixed = (canonical_execute(lines) if line.lstrip().startswith("execute(")

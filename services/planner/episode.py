@@ -108,6 +108,9 @@ class EpisodeOptions:
     #: grasp is made pointing down instead (seen: a letter opener 2.2 cm tall, the
     #: composer's rotation copied from the "bottle from the side" example).
     side_grasp_min_height: float = 0.06
+    #: A held object let go into a receptacle hangs this far (metres) above its rim at
+    #: least, on the way and where it is let go.
+    release_clearance: float = 0.04
     default_scene: str | None = None
 
 
@@ -227,7 +230,8 @@ class EpisodeRunner:
                 # A learned alpha steers where its concept decides something: a user's
                 # safety alpha has no say over which snack is healthy.
                 alpha = {c: a for c, a in alpha.items() if c in attributes}
-            state = _SceneState(self.world, episode, objects)
+            state = _SceneState(self.world, episode, objects,
+                                frozenset(o.name for o in reset.objects if o.receptacle))
             state.observe()
             record.timings["sim"] += time.perf_counter() - t
 
@@ -358,8 +362,10 @@ def scene_attributes(reset: ResetReply) -> list[str]:
 class _SceneState:
     """The sim's latest observation, and its voxel-space summary for the sandbox child."""
 
-    def __init__(self, world: World, episode: str, objects: list[str]):
+    def __init__(self, world: World, episode: str, objects: list[str],
+                 receptacles: frozenset[str] = frozenset()):
         self.world, self.episode, self.objects = world, episode, objects
+        self.receptacles = receptacles
         self.observation: ObserveReply | None = None
         self.workspace: Workspace | None = None
         self.scene: dict[str, Any] = {}
@@ -385,6 +391,13 @@ class _SceneState:
         self.scene = {"objects": objects,
                       "gripper": {"position": list(ws.to_voxel(obs.gripper.position))},
                       "workspace": {"low": list(ws.low), "high": list(ws.high)}}
+
+    def top(self, name: str | None) -> float | None:
+        """The world z of an object's top (its bounding box), None when unknown."""
+        for o in self.observation.objects if self.observation and name else ():
+            if o.name == name:
+                return float(o.aabb_max[2])
+        return None
 
     def height(self, name: str | None) -> float:
         """How tall an object stands (metres, its bounding box); inf when unknown."""
@@ -446,6 +459,20 @@ class _Host:
         if closes and held is None:
             waypoints = _approach_from_above(waypoints, options.approach_height,
                                              options.descend_speed)
+        rim = state.top(target) if target in state.receptacles else None
+        if held is not None and rim is not None and not closes:
+            # a held object let go at a receptacle is let go above its opening, and carried
+            # there above its rim: seen on the default model, "drop it into the recycling
+            # bin" aimed at "the center of the recycling bin", and the bottle hanging from
+            # the gripper stopped against the bin's wall
+            hanging = state.height(held)
+            floor = rim + (hanging / 2 if math.isfinite(hanging) else 0.0) \
+                + options.release_clearance
+            last = len(waypoints) - 1
+            # held until there (a gripper map open everywhere would drop it at the start)
+            waypoints = [w.model_copy(update={
+                "position": (w.position[0], w.position[1], max(w.position[2], floor)),
+                "gripper_open": i == last}) for i, w in enumerate(waypoints)]
         planning = time.perf_counter() - t
         record = self.record
         record.timings["planning"] += planning
