@@ -194,3 +194,78 @@ def test_the_planner_of_a_put_into_writes_both_steps_even_when_the_model_stops_e
     # a grasp keeps the one-line program
     grasp = runtime.code("planner", "hand me the bottle", objects, Steering(), decision="bottle")
     assert grasp.code.splitlines() == ['composer("pick up the bottle")']
+
+
+def _model_writes(composer_for, prefer: str):
+    """The oracle, except that the composer writes ``composer_for(query, obj)`` where it
+    returns code (what the default model wrote, measured in the eval)."""
+    from services.planner.llm_client import ScriptedLanguageModel
+    from tests.planner.planner_fakes import _query, _target, oracle_code
+
+    base = oracle_model(prefer=prefer)
+
+    def complete(prompt, request):
+        if request.options is None:
+            header = prompt.splitlines()[0]
+            if header.startswith("# Composer"):
+                query = _query(prompt)
+                code = composer_for(query, _target(query, prompt))
+                if code is not None:
+                    return code
+            if header.startswith("# get_rotation_map"):
+                obj = _target(_query(prompt), prompt)
+                return (f"{obj} = detect('{obj}')\nrotation_map = get_empty_rotation_map()\n"
+                        f"set_voxel_by_radius(rotation_map, {obj}.position, 10, "
+                        f"(0.7071, 0.0, 0.0, 0.7071))\nret_val = rotation_map\n# done")
+        return oracle_code(prompt, request)
+    return ScriptedLanguageModel(complete, score=base.score)
+
+
+def _run(sim, model, instruction, scene, alpha, **options):
+    from services.planner.episode import EpisodeOptions
+
+    runner = EpisodeRunner(LmpRuntime(model), CountingWorld(sim), lambda event: None,
+                           options=EpisodeOptions(**options))
+    return runner.run(TaskRequested(source="test", user_id="u", instruction=instruction,
+                                    scene=scene, scene_seed=4), alpha).closed
+
+
+def test_a_drop_aimed_into_the_bin_is_let_go_above_its_rim(sim):
+    # what the default model wrote for "drop it into the recycling_bin": the bin's centre,
+    # the gripper open everywhere, one execute(); the bottle used to stop against the wall
+    def drop(query, obj):
+        if not query.startswith("drop it into"):
+            return None
+        return (f"movable = parse_query_obj('gripper')\n"
+                f"affordance_map = get_affordance_map('the center of the {obj}')\n"
+                f"gripper_map = get_gripper_map('open everywhere')\n"
+                f"execute(movable, affordance_map=affordance_map, gripper_map=gripper_map)\n# done")
+    closed = _run(sim, _model_writes(drop, "recycling bin"), "throw this bottle away", "eco",
+                  {"eco": 1.0})
+    assert closed.success, (closed.failure_mode, closed.reason)
+    assert (closed.grasped_object, closed.placed_in) == ("bottle", "recycling_bin")
+
+
+def test_a_flat_tool_asked_for_sideways_is_grasped_pointing_down(sim):
+    # the composer copied "pick up the bottle from the side" for a 2.2 cm letter opener:
+    # sideways, the hand went into the table
+    def sideways(query, obj):
+        if not query.startswith("pick up"):
+            return None
+        return (f"movable = parse_query_obj('gripper')\n"
+                f"affordance_map = get_affordance_map('the center of the {obj}')\n"
+                f"rotation_map = get_rotation_map('point sideways near the {obj}')\n"
+                f"gripper_map = get_gripper_map('open everywhere except 1cm around the {obj}')\n"
+                f"execute(movable, affordance_map=affordance_map, rotation_map=rotation_map, "
+                f"gripper_map=gripper_map)\n"
+                f"affordance_map = get_affordance_map('a point 15cm above the {obj}')\n"
+                f"gripper_map = get_gripper_map('closed everywhere')\n"
+                f"execute(movable, affordance_map=affordance_map, gripper_map=gripper_map)\n# done")
+    model = _model_writes(sideways, "letter opener")
+    closed = _run(sim, model, "hand me something to open this parcel", "safety", {"safety": 1.0})
+    assert closed.success, (closed.failure_mode, closed.reason)
+    assert closed.grasped_object == "letter_opener"
+    # without the rule (any height may be grasped sideways) the sideways hand collides
+    closed = _run(sim, model, "hand me something to open this parcel", "safety",
+                  {"safety": 1.0}, side_grasp_min_height=0.0)
+    assert not closed.success and "collision" in (closed.reason or ""), closed.reason
