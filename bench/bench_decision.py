@@ -23,13 +23,17 @@ SteerEngine in this process:
   whole-name, rotations, no calibration;
 - ``decision vector, calibrated``: the same plus contextual calibration (the default
   until 16 December);
-- ``contrastive, 2 rotations`` (the default, ``DEFAULT_SCORING``): the same vector; each
-  object's score is its steered log-probability minus ``contrast`` (0.8) times its
-  *unsteered* log-probability for the same request and the same orders, minus
-  ``calibration`` (0.3) times the content-free baseline. Two of the cyclic orders
-  (positions p and p+2), steered and unsteered, are four rows of one ``choose_batch``.
+- ``contrastive, 2 rotations`` (``SNACKS_SCORING``, the default until 16 December, evening,
+  tuned on these snacks): the same vector; each object's score is its steered
+  log-probability minus ``contrast`` (0.8) times its *unsteered* log-probability for the
+  same request and the same orders, minus ``calibration`` (0.3) times the content-free
+  baseline. Two of the cyclic orders (positions p and p+2), steered and unsteered, are
+  four rows of one ``choose_batch``;
+- ``antisymmetric, every order`` (the default, ``DEFAULT_SCORING``, chosen on three scenes:
+  docs/steering.md, "One scoring for every scene"): 0.1 x the unsteered score + 10 x
+  (0.9 x (s_a - s_-a) / 2 + 0.1 x (s_a - s_0)).
 
-``--fresh`` runs the default (and the calibrated decision before it) on a second held-out
+``--fresh`` runs the default (and the contrastive decision before it) on a second held-out
 set, phrasings and scene seeds that were written after the default's weights had been
 chosen on the first and were used for nothing else (steerposer.eval.heldout
 FRESH_PHRASINGS): the honest check of those weights. Its default --out is
@@ -73,7 +77,7 @@ def load_engine(data_dir: Path):
 
 
 def methods():
-    from services.planner.decision import DEFAULT_SCORING, DecisionScoring
+    from services.planner.decision import DEFAULT_SCORING, SNACKS_SCORING, DecisionScoring
     return {
         "before": ("healthiness_narrative",
                    DecisionScoring(debias_order=False, calibration=0.0, per_name="mean")),
@@ -82,6 +86,7 @@ def methods():
         "decision vector, raw": ("healthiness", DecisionScoring(calibration=0.0)),
         "decision vector, calibrated": ("healthiness", DecisionScoring()),
         # the default: steered - 0.8 x unsteered - 0.3 x content-free, orders p and p+2
+        "contrastive, 2 rotations": ("healthiness", SNACKS_SCORING),
         DEFAULT_METHOD: ("healthiness", DEFAULT_SCORING),
     }
 
@@ -101,7 +106,7 @@ def main() -> int:
     ap.add_argument("--scenes", type=int, default=4, help="held-out scene seeds (default 4)")
     ap.add_argument("--quick", action="store_true", help="2 scenes, 4 phrasings")
     ap.add_argument("--fresh", action="store_true",
-                    help="the default and the calibrated decision on the fresh check set")
+                    help="the default and the contrastive decision before it on the fresh check set")
     ap.add_argument("--out", type=Path, help="output stem (default docs/img/decision, "
                     "or docs/img/decision_fresh with --fresh)")
     ap.add_argument("--data-dir", type=Path, help="vectors dir (default: scratch)")
@@ -128,7 +133,7 @@ def main() -> int:
                      "objects": health}
     results["set"] = "fresh" if args.fresh else "held-out"
     chosen = {name: m for name, m in methods().items()
-              if not args.fresh or name in (DEFAULT_METHOD, "decision vector, calibrated")}
+              if not args.fresh or name in (DEFAULT_METHOD, "contrastive, 2 rotations")}
     for name, (concept, scoring) in chosen.items():
         scorer = DecisionScorer(llm, template, scoring)
         picks = {a: dict.fromkeys(health, 0) for a in ALPHAS}
@@ -216,7 +221,7 @@ def markdown(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-DEFAULT_METHOD = "contrastive, 2 rotations"
+DEFAULT_METHOD = "antisymmetric, every order"
 #: methods whose picks table the markdown leaves out (the default's is kept)
 PLAIN_METHODS = ("before", "whole-word + rotations", "decision vector, raw")
 
