@@ -131,7 +131,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         users=args.users or plan.default_users(scene), n_phrasings=args.phrasings,
         out=args.out, start=not args.no_start, steering_mode=args.steering_mode,
         scene_order=args.scene_order, loop_train=args.loop_train, loop_test=args.loop_test,
-        loop_favourites=args.loop_favourites or experiments.LOOP_FAVOURITES,
+        loop_favourites=args.loop_favourites or tuple(LOOP_TASTES[scene]),
         episode_timeout=args.episode_timeout, startup_timeout=args.startup_timeout,
         progress=not args.no_progress)
     out, summary = experiments.run(config)

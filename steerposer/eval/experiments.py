@@ -127,6 +127,11 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
         raise CliError(f"{out} exists and is not empty; choose another --out", 2)
     out.mkdir(parents=True, exist_ok=True)
 
+    wrong = [f for f in config.loop_favourites if f not in LOOP_TASTES.get(config.scene, {})]
+    if "loop" in config.experiments and wrong:
+        # checked before anything runs: the loop comes last
+        raise CliError(f"loop favourites of scene {config.scene!r} are "
+                       f"{', '.join(LOOP_TASTES.get(config.scene, {}))}; not {', '.join(wrong)}", 2)
     runs = QUICK_RUNS if config.quick else config.runs
     n_phrasings = QUICK_PHRASINGS if config.quick else config.n_phrasings
     specs: list[plan.RunSpec] = []

@@ -171,6 +171,10 @@ def test_publishing_keeps_the_hand_written_reading(folder, tmp_path):
     (["eval", "sweep", "--phrasings", "99"], "held-out phrasings"),
     (["eval", "report"], "needs --from"),
     (["eval", "sweep", "--from", "x"], "--from is for"),
+    (["eval", "loop", "--scene", "safety", "--loop-favourites", "apple"],
+     "loop favourites of scene 'safety' are letter_opener, scissors, kitchen_knife"),
+    (["eval", "users", "--scene", "eco", "--users", "hana"], "not a reference user of scene"),
+    (["eval", "sweep", "--scene", "kitchen"], "invalid choice"),
 ])
 def test_bad_arguments_exit_2_with_a_message(argv, message, capsys):
     from steerposer.cli import main
@@ -180,6 +184,24 @@ def test_bad_arguments_exit_2_with_a_message(argv, message, capsys):
         raise SystemExit(code)
     assert e.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_scene_evaluation_defaults_to_that_scenes_users_and_loop_favourites(monkeypatch):
+    from steerposer.cli import main
+    from steerposer.eval import experiments
+
+    seen = {}
+
+    def run(config):        # stands in for the run itself: what the CLI configured
+        seen["config"] = config
+        raise SystemExit(0)
+    monkeypatch.setattr(experiments, "run", run)
+    with pytest.raises(SystemExit):
+        main(["eval", "all", "--scene", "safety", "--quick"])
+    config = seen["config"]
+    assert config.scene == "safety" and config.users == ("sol", "ivy", "rex")
+    assert config.loop_favourites == ("letter_opener", "scissors", "kitchen_knife")
+    assert "--scene safety" in config.command()
 
 
 def test_rebuild_refuses_a_folder_that_is_not_a_results_folder(tmp_path):
