@@ -45,7 +45,7 @@ def sweep(summary: list[dict], objects: list[str], path: Path, title: str,
     alphas = np.array([s["alpha"] for s in summary], dtype=float)
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.4))
     for key, label, marker, shift in (("success", "success", "o", -0.03),
-                                      ("compliance", "compliance (grasped the target)", "s", 0.0),
+                                      ("compliance", "compliance (delivered the target)", "s", 0.0),
                                       ("choice_compliance", "chose the target", "^", 0.03)):
         p, err = _errors([s[key] for s in summary])
         ax.errorbar(alphas + shift, p, yerr=err, marker=marker, capsize=3, label=label)
