@@ -253,19 +253,26 @@ def bench_equivalence(engine, args) -> None:
     from services.llm_steer.fast_decode import decoder_agreement
     from services.llm_steer.sweep import HELD_OUT, NEUTRAL
     prompts = NEUTRAL + [p for p, _, _ in HELD_OUT]
+    # steps: float32 prompt, int4 one-token steps; pass: float32 prompt, the path in one
+    # pass (a lookup draft's verification: bfloat16 weights); prefill: the prompt through
+    # the fast decoder too, then one pass (what generate does with prompt lookup).
+    modes = {"steps": {}, "pass": {"one_pass": True},
+             "prefill": {"one_pass": True, "fast_prefill": True}}
     print(f"\n### fast vs float32 decoder along float32's greedy path: {len(prompts)} prompts, "
-          f"{args.equiv_tokens} positions\n")
-    print("| alpha | identical continuations | greedy picks agreeing | first difference at | "
+          f"{args.equiv_tokens} positions; fast decoder bf16 from "
+          f"{engine.fast.bf16_tokens if engine.fast else '-'} tokens\n")
+    print("| mode | alpha | identical continuations | greedy picks agreeing | first difference at | "
           "largest float32 logit gap where picks differ | max TV | mean TV |")
-    print("|---|---|---|---|---|---|---|")
-    for alpha in (-1.5, 0.0, 1.5):
+    print("|---|---|---|---|---|---|---|---|")
+    for mode, alpha in ((m, a) for m in args.equiv_modes.split(",") for a in (-1.5, 0.0, 1.5)):
         s = Steering(alpha={"healthiness": alpha}) if alpha else None
-        rows = decoder_agreement(engine, prompts, [s] * len(prompts), args.equiv_tokens)
+        rows = decoder_agreement(engine, prompts, [s] * len(prompts), args.equiv_tokens,
+                                 **modes[mode])
         same = sum(r.first_difference is None for r in rows)
         agree = sum(r.agreeing for r in rows) / sum(r.new_tokens for r in rows)
         firsts = sorted(r.first_difference for r in rows if r.first_difference is not None)
         gap = max((g for r in rows for g in r.gaps), default=0.0)
-        print(f"| {alpha:+g} | {same}/{len(rows)} | {agree:.3f} | {firsts or '-'} | {gap:.3f} | "
+        print(f"| {mode} | {alpha:+g} | {same}/{len(rows)} | {agree:.3f} | {firsts or '-'} | {gap:.3f} | "
               f"{max(r.max_tv for r in rows):.4f} | {statistics.mean(r.mean_tv for r in rows):.4f} |")
 
 
@@ -468,6 +475,9 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--alpha", type=float, default=1.5)
     ap.add_argument("--equiv-tokens", type=int, default=48)
+    ap.add_argument("--equiv-modes", default="steps,pass,prefill",
+                    help="equivalence: steps (int4 one token a pass), pass (the path in one "
+                         "pass), prefill (the prompt through the fast decoder, then one pass)")
     ap.add_argument("--sections", default=",".join(SECTIONS))
     ap.add_argument("--ibm-path", default=os.environ.get("STEERPOSER_BENCH_IBM_PATH"),
                     help="folder holding IBM's activation_steering package (ibm section)")

@@ -4,9 +4,10 @@
         one episode's wall time split into LLM (cold vs warm prefix cache, and with the
         LMP cache), planning, sandbox and sim; prints ratios.
 
-    python bench/bench_planner.py profile [--warm 2] [--top 30]
+    python bench/bench_planner.py profile [--warm 2] [--top 30] [--show-code]
         where a warm episode's time goes: one cold episode, then --warm warm ones (prefix
-        cache warm, LMP cache off) split per LMP call, then a cProfile of one more.
+        cache warm, LMP cache off) split per LMP call with a digest of their code, then a
+        cProfile of one more.
 
     python bench/bench_planner.py decision [--alphas -1.5,0,1.5]
         the decision LMP alone (llm_steer's choose, no sim): mean healthiness of the
@@ -26,6 +27,7 @@ the output states.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import random
@@ -147,6 +149,12 @@ def cmd_profile(args) -> int:
             for c in rep.calls:
                 print(f"  {c.lmp:20s} {c.seconds:6.2f} s  calls {c.llm_calls}  new {c.new_tokens}  "
                       f"prompt {c.prompt_tokens}  cached {c.cached_tokens}  {c.query[:40]!r}")
+            # One digest of every call's code: a decoder change that keeps it kept the
+            # robot's program (--show-code prints the code itself).
+            codes = "\n\n".join(f"# {c.lmp}: {c.query}\n{c.code}" for c in rep.calls)
+            print(f"  code sha256 {hashlib.sha256(codes.encode()).hexdigest()[:16]}")
+            if args.show_code:
+                print(codes)
         profiler = cProfile.Profile()
         profiler.enable()
         rep = run_episode(runner, INSTRUCTIONS[0], 7, {})
@@ -325,6 +333,7 @@ def main(argv=None) -> int:
     pr = sub.add_parser("profile")
     pr.add_argument("--warm", type=int, default=2)
     pr.add_argument("--top", type=int, default=30)
+    pr.add_argument("--show-code", action="store_true", help="print each episode's LMP code")
     pr.set_defaults(func=cmd_profile)
     d = sub.add_parser("decision")
     d.add_argument("--alphas", default="-1.5,0,1.5")

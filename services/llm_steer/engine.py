@@ -240,12 +240,14 @@ class _FloatSteps:
 
 
 class _FastSteps:
-    """Decode steps on the FastDecoder, from a copy of the prefill's KV state."""
+    """Decode steps on the FastDecoder, from a copy of the prefill's KV state (or from a
+    ready FastKV: ``kv``, when the fast decoder ran the prompt too)."""
 
     def __init__(self, engine: SteerEngine, fast: FastDecoder, cache, mask: torch.Tensor,
-                 plan: SteeringPlan, new_tokens: int):
+                 plan: SteeringPlan, new_tokens: int, kv: FastKV | None = None):
         self.engine, self.fast = engine, fast
-        self.kv = FastKV.from_cache(cache, mask, mask.shape[1] + new_tokens + 1)
+        self.kv = kv if kv is not None else FastKV.from_cache(
+            cache, mask, mask.shape[1] + new_tokens + 1)
         self.offsets = {layer: t.float() for layer, t in plan.offsets.items()}
 
     def step(self, ids: torch.Tensor, positions: torch.Tensor, last_only: bool = True
@@ -292,7 +294,8 @@ class SteerEngine:
             if self.lm.dtype != torch.float32:
                 self.fast_reason = f"the model is loaded as {self.lm.dtype}, not float32"
             else:
-                self.fast, self.fast_reason = build_fast_decoder(self.lm.model)
+                self.fast, self.fast_reason = build_fast_decoder(self.lm.model,
+                                                                 self.settings.bf16_tokens)
         if self.fast is None:
             log.info("decoding with the float32 model: %s", self.fast_reason)
         self.reload_vectors()
@@ -595,8 +598,12 @@ class SteerEngine:
         steered = [bool(k) for k in keys]
         return prefix_ids, row_ids, plan, cache, cached, steered
 
-    def _steps(self, cache, mask: torch.Tensor, plan: SteeringPlan, new_tokens: int):
-        """The decode-step runner for one request: fast when available, else float32."""
+    def _steps(self, cache, mask: torch.Tensor, plan: SteeringPlan, new_tokens: int,
+               kv: FastKV | None = None):
+        """The decode-step runner for one request: fast when available, else float32.
+        ``kv``: the fast decoder's own state after it ran the prompt (fast prefill)."""
+        if self.fast is not None and kv is not None:
+            return _FastSteps(self, self.fast, None, mask, plan, new_tokens, kv=kv)
         if self.fast is not None and cache is not None:
             try:
                 return _FastSteps(self, self.fast, cache, mask, plan, new_tokens)
@@ -624,6 +631,43 @@ class SteerEngine:
         full_ids = torch.cat([torch.tensor([prefix_ids] * n, dtype=torch.long).reshape(n, p), ids], 1)
         return logits[:, -1].float(), cache, mask, next_pos, full_ids
 
+    def _fast_prefill(self, prefix_ids, row_ids, plan, cache, new_tokens: int):
+        """:meth:`_prefill` on the fast decoder (generate only), or None where it does
+        not serve: no bfloat16 passes (the int4 kernel is slower than float32 on a
+        prompt), or a prefix cache it cannot copy. Returns (last logits, steps, next
+        positions, full ids): the steps continue from the KV state the prompt left."""
+        fast = self.fast
+        if fast is None or not self.settings.fast_prefill or fast.bf16_tokens <= 0:
+            return None
+        if self.stopping.is_set():
+            raise LlmError("stopping", "llm_steer is stopping")
+        pad = self.lm.tokenizer.pad_token_id
+        n = len(row_ids)
+        width = max(len(r) for r in row_ids)
+        p = len(prefix_ids)
+        ids = torch.full((n, width), pad, dtype=torch.long)
+        suffix_mask = torch.zeros((n, width), dtype=torch.long)
+        for i, r in enumerate(row_ids):
+            ids[i, width - len(r):] = torch.tensor(r)
+            suffix_mask[i, width - len(r):] = 1
+        mask = torch.cat([torch.ones((n, p), dtype=torch.long), suffix_mask], dim=1)
+        positions = (mask.cumsum(-1) - 1).clamp(min=0)[:, p:]
+        capacity = p + width + new_tokens + 1
+        try:
+            if cache is None:
+                kv = FastKV(fast.num_layers, n, fast.kv_heads, capacity, fast.head_dim)
+            else:
+                kv = FastKV.from_cache(cache, mask[:, :p], capacity)
+        except (AttributeError, ValueError) as e:    # a cache type it cannot copy
+            log.warning("fast prefill unavailable for this request: %s", e)
+            return None
+        steps = self._steps(None, mask, plan, new_tokens, kv=kv)
+        logits = fast.forward(ids, positions, kv, steps.offsets, last_only=True,
+                              valid=suffix_mask)
+        next_pos = positions[:, -1] + 1
+        full_ids = torch.cat([torch.tensor([prefix_ids] * n, dtype=torch.long).reshape(n, p), ids], 1)
+        return logits[:, -1], steps, next_pos, full_ids
+
     def _generate_locked(self, job: GenerationJob) -> list[Generation]:
         # the decoding below reads the job's fields by these names
         prompts, rows_steering, max_new_tokens = job.prompts, job.rows_steering, job.max_new_tokens
@@ -636,8 +680,17 @@ class SteerEngine:
         tok = self.lm.tokenizer
         prefix_ids, row_ids, plan, cache, cached, steered = self._prepare(
             prompts, rows_steering, chat, system, history, prefix, use_prefix_cache, max_new_tokens)
-        logits, cache, mask, next_pos, all_ids = self._prefill(prefix_ids, row_ids, plan, cache)
         n = len(prompts)
+        lookup = (n == 1 and temperature <= 0 and options is None and not processors
+                  and self.settings.lookup_tokens > 0)
+        capacity = max_new_tokens + (self.settings.lookup_tokens if lookup else 0)
+        fast_prompt = self._fast_prefill(prefix_ids, row_ids, plan, cache, capacity)
+        if fast_prompt is not None:
+            logits, steps, next_pos, all_ids = fast_prompt
+        else:
+            logits, cache, mask, next_pos, all_ids = self._prefill(prefix_ids, row_ids, plan,
+                                                                    cache)
+            steps = self._steps(cache, mask, plan, capacity)
         generator = None
         if temperature > 0:
             generator = torch.Generator().manual_seed(seed if seed is not None
@@ -649,10 +702,6 @@ class SteerEngine:
         texts = [""] * n
         eos = self._eos_ids
         pad = tok.pad_token_id
-        lookup = (n == 1 and temperature <= 0 and options is None and not processors
-                  and self.settings.lookup_tokens > 0)
-        steps = self._steps(cache, mask, plan,
-                            max_new_tokens + (self.settings.lookup_tokens if lookup else 0))
         if lookup:
             # Greedy, one row, nothing rewriting the scores: verifying a draft gives the
             # same tokens as one step at a time (see _decode_with_lookup).

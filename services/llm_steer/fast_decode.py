@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import torch
 
@@ -44,6 +44,25 @@ log = logging.getLogger("steerposer.llm_steer.fast_decode")
 GROUP = 32
 #: Logits re-scored exactly in float32 after the 4-bit LM head (greedy picks among them).
 RESCORE_TOP = 16
+#: Rows of logits from which the bfloat16 LM head is cheaper than the two 4-bit products
+#: (measured at 2 threads: 1 row 1.9 against 5.0 ms, 5 rows 6.9 against 5.3 ms, 17 rows
+#: 19 against 6 ms).
+BF16_HEAD_ROWS = 4
+#: The token count the bfloat16 weights are laid out for (oneDNN's blocked format; any
+#: count works, this one was as fast as any from 1 to 440 tokens).
+BF16_PACK_HINT = 64
+
+
+def amx_available() -> tuple[bool, str]:
+    """Can bfloat16 products run on AMX tiles here (oneDNN)? (yes, or why not)."""
+    if not torch.backends.mkldnn.is_available():
+        return False, "this torch has no oneDNN"
+    if not hasattr(torch.ops.mkldnn, "_reorder_linear_weight"):
+        return False, "this torch cannot pre-pack oneDNN linear weights"
+    check = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    if check is None or not check():
+        return False, "the CPU has no AMX tiles (bfloat16 products would be slower than int4)"
+    return True, ""
 
 
 def _int4_groups(weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
@@ -64,6 +83,10 @@ def _int4_groups(weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torc
     recon = q * scale.unsqueeze(-1) + lo.unsqueeze(-1)
     err = float((recon - w).abs().max())
     return q.reshape(n, k).to(torch.int32), scale, lo, err
+
+
+class _Linear(Protocol):
+    def __call__(self, x: torch.Tensor) -> torch.Tensor: ...
 
 
 class Int4Linear:
@@ -109,6 +132,30 @@ class Int8AsInt4Linear:
         return self.hi(x).float() + self.lo(x).float()
 
 
+class Bf16Linear:
+    """y = x @ W^T with W rounded to bfloat16, pre-packed for oneDNN (AMX tiles).
+
+    Its cost hardly grows with the number of tokens (17 tokens: 18 ms for the 120 block
+    matrices, 440 tokens: 73 ms, against 42 and 756 ms in the int4 kernel), so passes of
+    many tokens (draft verification, the prompt) use it; single-token steps keep the int4
+    kernel (7 against 17 ms). Products accumulate in float32; inputs, weights and outputs
+    are bfloat16. Q4_1 levels ``d*q + m`` need up to ~16 significant bits, bfloat16 has 8,
+    so the weights round (``max_error``, relative to each matrix's largest weight).
+    """
+
+    def __init__(self, weight: torch.Tensor):
+        w = weight.detach().to(torch.bfloat16).contiguous()
+        ref = weight.detach().float()
+        self.max_error = float((w.float() - ref).abs().max() / ref.abs().max().clamp_min(1e-30))
+        self.exact_fraction = float((w.float() == ref).float().mean())
+        self.out_features = w.shape[0]
+        self.packed = torch.ops.mkldnn._reorder_linear_weight(w, BF16_PACK_HINT)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.ops.mkldnn._linear_pointwise(x.to(torch.bfloat16), self.packed, None,
+                                                  "none", [], "")
+
+
 def _rotate_half(x: torch.Tensor) -> torch.Tensor:
     half = x.shape[-1] // 2
     return torch.cat((-x[..., half:], x[..., :half]), dim=-1)
@@ -124,6 +171,12 @@ class _Block:
     norm2: torch.Tensor
     eps1: float
     eps2: float
+    #: The same four matrices in bfloat16 (None: bfloat16 passes are off).
+    bf16: tuple[Bf16Linear, Bf16Linear, Bf16Linear, Bf16Linear] | None = None
+
+    @property
+    def int4(self) -> tuple[Int4Linear, Int4Linear, Int4Linear, Int4Linear]:
+        return self.qkv, self.o, self.gate_up, self.down
 
 
 class FastKV:
@@ -164,7 +217,7 @@ class FastKV:
 class FastDecoder:
     """The decode-step forward of a Llama-architecture model (see the module docstring)."""
 
-    def __init__(self, model: Any):
+    def __init__(self, model: Any, bf16_tokens: int = 0):
         # A transformers LlamaForCausalLM; its submodules are reached by attribute.
         config = model.config
         inner = model.model
@@ -178,24 +231,43 @@ class FastDecoder:
         self.final_norm = inner.norm.weight
         self.final_eps = float(inner.norm.variance_epsilon)
         self.lm_head_weight = model.lm_head.weight       # float32, for the exact re-score
+        #: Passes of at least this many tokens (rows x tokens) use the bfloat16 weights;
+        #: 0: never (every pass in the int4 kernel).
+        self.bf16_tokens = bf16_tokens
         self.max_error = 0.0
+        #: bfloat16 weights: largest rounding error relative to each matrix's largest
+        #: weight, and the fraction of weights bfloat16 holds exactly (0 / 1 when off).
+        self.bf16_max_error = 0.0
+        self.bf16_exact_fraction = 1.0
+        exact: list[float] = []
         self.blocks: list[_Block] = []
         for layer in inner.layers:
             att, mlp = layer.self_attn, layer.mlp
             qkv_w = torch.cat([att.q_proj.weight, att.k_proj.weight, att.v_proj.weight], 0)
             gate_up_w = torch.cat([mlp.gate_proj.weight, mlp.up_proj.weight], 0)
+            weights = (qkv_w, att.o_proj.weight, gate_up_w, mlp.down_proj.weight)
             lins = []
-            for w in (qkv_w, att.o_proj.weight, gate_up_w, mlp.down_proj.weight):
+            for w in weights:
                 codes, scale, lo, err = _int4_groups(w)
                 self.max_error = max(self.max_error, err)
                 lins.append(Int4Linear(codes, scale, lo))
+            bf16 = None
+            if bf16_tokens > 0:
+                b0, b1, b2, b3 = (Bf16Linear(w) for w in weights)
+                bf16 = (b0, b1, b2, b3)
+                self.bf16_max_error = max([self.bf16_max_error] + [b.max_error for b in bf16])
+                exact.extend(b.exact_fraction for b in bf16)
             self.blocks.append(_Block(lins[0], lins[1], lins[2], lins[3],
                                       layer.input_layernorm.weight,
                                       layer.post_attention_layernorm.weight,
                                       float(layer.input_layernorm.variance_epsilon),
-                                      float(layer.post_attention_layernorm.variance_epsilon)))
+                                      float(layer.post_attention_layernorm.variance_epsilon),
+                                      bf16))
         self.lm_head = Int8AsInt4Linear(self.lm_head_weight)
         self.lm_head_error = self.lm_head.max_error
+        self.lm_head_bf16 = Bf16Linear(self.lm_head_weight) if bf16_tokens > 0 else None
+        if exact:
+            self.bf16_exact_fraction = sum(exact) / len(exact)
         self.scaling = self.head_dim ** -0.5
 
     @staticmethod
@@ -205,15 +277,16 @@ class FastDecoder:
     @torch.inference_mode()
     def forward(self, ids: torch.Tensor, positions: torch.Tensor, kv: FastKV,
                 offsets: dict[int, torch.Tensor] | None = None,
-                last_only: bool = True) -> torch.Tensor:
+                last_only: bool = True, valid: torch.Tensor | None = None) -> torch.Tensor:
         """Logits [B, T or 1, V] (float32) for ``ids`` [B, T] at ``positions`` [B, T];
-        extends ``kv`` by T tokens (all real). ``offsets``: {layer: [B, hidden]}."""
+        extends ``kv`` by T tokens. ``offsets``: {layer: [B, hidden]}. ``valid`` [B, T]:
+        which new tokens are real (a left-padded prompt); None: all of them."""
         b, t = ids.shape
         start = kv.length
         end = start + t
         if end > kv.capacity:
             raise ValueError(f"fast KV cache full ({kv.capacity} tokens)")
-        kv.valid[:, start:end] = True
+        kv.valid[:, start:end] = True if valid is None else valid.bool()
         kv.length = end
         h = self.embed[ids]                                       # [B, T, H]
         cos, sin = self.rotary(h, positions)
@@ -223,13 +296,20 @@ class FastDecoder:
             mask = None
         else:
             key_pos = torch.arange(end)
-            causal = key_pos.view(1, -1) <= (start + torch.arange(t)).view(-1, 1)   # [T, end]
-            mask = (kv.valid[:, None, :end] & causal[None]).unsqueeze(1)
+            query_pos = (start + torch.arange(t)).view(-1, 1)
+            causal = key_pos.view(1, -1) <= query_pos                            # [T, end]
+            # Every query sees itself: a pad query with no real key before it would
+            # otherwise get NaN, and its NaN value would reach real rows through 0 * NaN.
+            mask = ((kv.valid[:, None, :end] & causal[None])
+                    | (key_pos.view(1, -1) == query_pos)[None]).unsqueeze(1)
         nq, nk, hd = self.heads, self.kv_heads, self.head_dim
         offsets = offsets or {}
+        use_bf16 = self.bf16_tokens > 0 and b * t >= self.bf16_tokens
         for i, blk in enumerate(self.blocks):
+            lins: tuple[_Linear, ...] = blk.bf16 if use_bf16 and blk.bf16 else blk.int4
+            qkv_l, o_l, gate_up_l, down_l = lins
             x = self._norm(h, blk.norm1, blk.eps1)
-            qkv = blk.qkv(x).float()
+            qkv = qkv_l(x).float()
             q = qkv[..., :nq * hd].view(b, t, nq, hd).transpose(1, 2)
             k = qkv[..., nq * hd:(nq + nk) * hd].view(b, t, nk, hd).transpose(1, 2)
             v = qkv[..., (nq + nk) * hd:].view(b, t, nk, hd).transpose(1, 2)
@@ -240,19 +320,22 @@ class FastDecoder:
             att = torch.nn.functional.scaled_dot_product_attention(
                 q, kv.keys[i][:, :, :end], kv.values[i][:, :, :end], attn_mask=mask,
                 scale=self.scaling, enable_gqa=nq != nk)
-            h = h + blk.o(att.transpose(1, 2).reshape(b, t, nq * hd)).float()
+            h = h + o_l(att.transpose(1, 2).reshape(b, t, nq * hd)).float()
             x = self._norm(h, blk.norm2, blk.eps2)
-            gu = blk.gate_up(x)
+            gu = gate_up_l(x)
             inter = gu.shape[-1] // 2
             g, u = gu[..., :inter].float(), gu[..., inter:].float()
-            h = h + blk.down(torch.nn.functional.silu(g) * u).float()
+            h = h + down_l(torch.nn.functional.silu(g) * u).float()
             off = offsets.get(i)
             if off is not None:
                 h = h + off.view(b, 1, -1)
         if last_only:
             h = h[:, -1:]
         h = self._norm(h, self.final_norm, self.final_eps)
-        logits = self.lm_head(h)
+        if self.lm_head_bf16 is not None and h.shape[0] * h.shape[1] >= BF16_HEAD_ROWS:
+            logits = self.lm_head_bf16(h).float()
+        else:
+            logits = self.lm_head(h)
         # Exact float32 logits for the best candidates: greedy picks are float32 argmaxes.
         top = torch.topk(logits, RESCORE_TOP, dim=-1).indices        # [B, T', k]
         exact = (self.lm_head_weight[top] * h.unsqueeze(-2)).sum(-1)
@@ -260,8 +343,11 @@ class FastDecoder:
         return logits
 
 
-def build_fast_decoder(model: Any) -> tuple[FastDecoder | None, str]:
-    """A FastDecoder for this model, or (None, why not)."""
+def build_fast_decoder(model: Any, bf16_tokens: int = 0) -> tuple[FastDecoder | None, str]:
+    """A FastDecoder for this model, or (None, why not). ``bf16_tokens`` > 0: passes of
+    that many tokens or more use bfloat16 weights on AMX (see :class:`Bf16Linear`), if the
+    CPU has AMX tiles (otherwise every pass runs in the int4 kernel, and a log line says
+    why)."""
     config = model.config
     if getattr(config, "model_type", None) != "llama":
         return None, f"model type {getattr(config, 'model_type', None)!r} is not llama"
@@ -273,8 +359,13 @@ def build_fast_decoder(model: Any) -> tuple[FastDecoder | None, str]:
         return None, f"hidden/intermediate sizes are not multiples of {GROUP}"
     if getattr(config, "attention_bias", False) or getattr(config, "mlp_bias", False):
         return None, "biases in attention or MLP"
+    if bf16_tokens > 0:
+        ok, why = amx_available()
+        if not ok:
+            log.info("bfloat16 passes off: %s", why)
+            bf16_tokens = 0
     try:
-        return FastDecoder(model), ""
+        return FastDecoder(model, bf16_tokens), ""
     except Exception as e:   # an unexpected layout: decode with the float32 model instead
         log.warning("fast decoder unavailable: %s", e)
         return None, str(e)
@@ -299,13 +390,18 @@ class RowAgreement:
 
 
 @torch.inference_mode()
-def decoder_agreement(engine, prompts, steerings, new_tokens: int) -> list[RowAgreement]:
+def decoder_agreement(engine, prompts, steerings, new_tokens: int, *, one_pass: bool = False,
+                      fast_prefill: bool = False) -> list[RowAgreement]:
     """Float32 greedy decoding of each row, and the fast decoder teacher-forced along it.
 
     The fast decoder's greedy continuation equals float32's exactly when its pick agrees
     at every position of the float32 path (by induction), so one batched pass of each
-    measures both the identity and the distance of the distributions. Both start from
-    the same float32 prefill (the engine's), as in :meth:`SteerEngine.generate`.
+    measures both the identity and the distance of the distributions. By default both
+    start from the same float32 prefill and the fast decoder steps one token at a time
+    (int4 single-token steps). ``one_pass``: it reads the whole path in one pass instead,
+    the arithmetic of a prompt-lookup draft's verification (bfloat16 weights when that
+    pass is long enough). ``fast_prefill``: the prompt runs through the fast decoder too,
+    as :meth:`SteerEngine.generate` does with ``STEERPOSER_LLM_FAST_PREFILL``.
     """
     from services.llm_steer.engine import _FastSteps, _FloatSteps  # engine imports us
     if engine.fast is None:
@@ -314,16 +410,32 @@ def decoder_agreement(engine, prompts, steerings, new_tokens: int) -> list[RowAg
         rows = engine._row_steering(steerings, len(prompts))
         prefix_ids, row_ids, plan, cache, _, _ = engine._prepare(
             list(prompts), rows, False, None, [], None, False, new_tokens)
+        fast_first = None
+        if fast_prefill:
+            # reads the prefix cache (copies it into its own buffers), never writes it
+            prompt = engine._fast_prefill(prefix_ids, row_ids, plan, cache, new_tokens)
+            if prompt is None:
+                raise ValueError("the fast prefill is off (no bfloat16 passes)")
+            fast_first, fast, _, _ = prompt
         logits, cache, mask, next_pos, _ = engine._prefill(prefix_ids, row_ids, plan, cache)
-        fast = _FastSteps(engine, engine.fast, cache, mask, plan, new_tokens)   # copies the KV
+        if not fast_prefill:
+            fast = _FastSteps(engine, engine.fast, cache, mask, plan, new_tokens)   # copies the KV
         ref = _FloatSteps(engine, cache, mask, plan)
-        ref_logits, fast_logits = [logits], [logits]       # position 0: the prefill's own
+        ref_logits = [logits]
         pos = next_pos.view(-1, 1)
-        for _ in range(new_tokens - 1):
-            token = ref_logits[-1].argmax(-1, keepdim=True)
-            ref_logits.append(ref.step(token, pos)[:, -1])
-            fast_logits.append(fast.step(token, pos)[:, -1])
-            pos = pos + 1
+        path = []
+        for i in range(new_tokens - 1):
+            path.append(ref_logits[-1].argmax(-1, keepdim=True))
+            ref_logits.append(ref.step(path[-1], pos + i)[:, -1])
+        fast_logits = [logits if fast_first is None else fast_first]
+        if one_pass and path:
+            tokens = torch.cat(path, 1)
+            positions = pos + torch.arange(tokens.shape[1]).view(1, -1)
+            out = fast.step(tokens, positions, last_only=False)
+            fast_logits.extend(out[:, j] for j in range(out.shape[1]))
+        else:
+            for i, token in enumerate(path):
+                fast_logits.append(fast.step(token, pos + i)[:, -1])
     out = []
     for b in range(len(prompts)):
         picks_ref = [int(x[b].argmax()) for x in ref_logits]

@@ -32,6 +32,16 @@ class LlmSteerSettings(BaseSettings):
     #: model, as prompts are. Prompts, choose, project and extraction always use float32
     #: (docs/steering.md, "Fast decoding").
     decoder: str = "int4"
+    #: With the fast decoder, passes of at least this many tokens (rows x tokens: prompt
+    #: lookup's draft verification, a generate prompt) use bfloat16 weights on AMX tiles
+    #: (oneDNN) instead of the int4 kernel, whose cost grows with the tokens (17 tokens:
+    #: 18 against 42 ms for the block matrices). Only where the CPU has AMX; 0 turns it
+    #: off (every pass int4, as before). docs/steering.md, "Fast decoding".
+    bf16_tokens: int = Field(default=6, ge=0)
+    #: generate's prompt tokens after the cached prefix run through the fast decoder (in
+    #: bfloat16) instead of the float32 model; only with bfloat16 passes on. choose,
+    #: project, conditions and extraction stay float32 whatever this says.
+    fast_prefill: bool = True
     #: Explicit steering layers ("12-23" or "12,14,16"); empty: use the depth fractions.
     layers: str = ""
     #: Default steering layers as [start, end) fractions of the number of decoder blocks.
