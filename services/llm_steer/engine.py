@@ -246,7 +246,7 @@ class _FastSteps:
     def __init__(self, engine: SteerEngine, fast: FastDecoder, cache, mask: torch.Tensor,
                  plan: SteeringPlan, new_tokens: int, kv: FastKV | None = None):
         self.engine, self.fast = engine, fast
-        self.kv = kv if kv is not None else FastKV.from_cache(
+        self.kv = kv if kv is not None else fast.kv_from_cache(
             cache, mask, mask.shape[1] + new_tokens + 1)
         self.offsets = {layer: t.float() for layer, t in plan.offsets.items()}
 
@@ -294,8 +294,9 @@ class SteerEngine:
             if self.lm.dtype != torch.float32:
                 self.fast_reason = f"the model is loaded as {self.lm.dtype}, not float32"
             else:
-                self.fast, self.fast_reason = build_fast_decoder(self.lm.model,
-                                                                 self.settings.bf16_tokens)
+                self.fast, self.fast_reason = build_fast_decoder(
+                    self.lm.model, self.settings.bf16_tokens,
+                    getattr(torch, self.settings.fast_kv_dtype))
         if self.fast is None:
             log.info("decoding with the float32 model: %s", self.fast_reason)
         self.reload_vectors()
@@ -654,10 +655,8 @@ class SteerEngine:
         positions = (mask.cumsum(-1) - 1).clamp(min=0)[:, p:]
         capacity = p + width + new_tokens + 1
         try:
-            if cache is None:
-                kv = FastKV(fast.num_layers, n, fast.kv_heads, capacity, fast.head_dim)
-            else:
-                kv = FastKV.from_cache(cache, mask[:, :p], capacity)
+            kv = fast.new_kv(n, capacity) if cache is None else \
+                fast.kv_from_cache(cache, mask[:, :p], capacity)
         except (AttributeError, ValueError) as e:    # a cache type it cannot copy
             log.warning("fast prefill unavailable for this request: %s", e)
             return None

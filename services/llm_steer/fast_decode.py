@@ -180,29 +180,34 @@ class _Block:
 
 
 class FastKV:
-    """Preallocated keys/values [B, kv_heads, capacity, head_dim] per layer, float32.
+    """Preallocated keys/values [B, kv_heads, capacity, head_dim] per layer (``dtype``:
+    float32, or bfloat16, which halves what each pass reads and lets attention run in
+    bfloat16).
 
     ``length`` tokens are valid in every row; ``valid`` [B, capacity] marks which of them
     are real (left padding of a batch is False). Cropping is moving ``length`` back.
     """
 
     def __init__(self, num_layers: int, batch: int, kv_heads: int, capacity: int,
-                 head_dim: int):
-        self.keys = [torch.zeros(batch, kv_heads, capacity, head_dim) for _ in range(num_layers)]
-        self.values = [torch.zeros(batch, kv_heads, capacity, head_dim) for _ in range(num_layers)]
+                 head_dim: int, dtype: torch.dtype = torch.float32):
+        shape = (batch, kv_heads, capacity, head_dim)
+        self.keys = [torch.zeros(shape, dtype=dtype) for _ in range(num_layers)]
+        self.values = [torch.zeros(shape, dtype=dtype) for _ in range(num_layers)]
         self.valid = torch.zeros(batch, capacity, dtype=torch.bool)
         self.length = 0
         self.capacity = capacity
+        self.dtype = dtype
 
     @classmethod
-    def from_cache(cls, cache, mask: torch.Tensor, capacity: int) -> FastKV:
+    def from_cache(cls, cache, mask: torch.Tensor, capacity: int,
+                   dtype: torch.dtype = torch.float32) -> FastKV:
         """Copy a transformers cache (DynamicCache) and its attention mask [B, L]."""
         layers = cache.layers
         k0 = layers[0].keys
         batch, kv_heads, length, head_dim = k0.shape
         if mask.shape != (batch, length):
             raise ValueError(f"mask {tuple(mask.shape)} does not match the cache ({batch}, {length})")
-        kv = cls(len(layers), batch, kv_heads, max(capacity, length), head_dim)
+        kv = cls(len(layers), batch, kv_heads, max(capacity, length), head_dim, dtype)
         for i, layer in enumerate(layers):
             kv.keys[i][:, :, :length] = layer.keys
             kv.values[i][:, :, :length] = layer.values
@@ -217,7 +222,8 @@ class FastKV:
 class FastDecoder:
     """The decode-step forward of a Llama-architecture model (see the module docstring)."""
 
-    def __init__(self, model: Any, bf16_tokens: int = 0):
+    def __init__(self, model: Any, bf16_tokens: int = 0,
+                 kv_dtype: torch.dtype = torch.float32):
         # A transformers LlamaForCausalLM; its submodules are reached by attribute.
         config = model.config
         inner = model.model
@@ -234,6 +240,8 @@ class FastDecoder:
         #: Passes of at least this many tokens (rows x tokens) use the bfloat16 weights;
         #: 0: never (every pass in the int4 kernel).
         self.bf16_tokens = bf16_tokens
+        #: The dtype of the KV caches it decodes on (:meth:`new_kv`, :meth:`kv_from_cache`).
+        self.kv_dtype = kv_dtype
         self.max_error = 0.0
         #: bfloat16 weights: largest rounding error relative to each matrix's largest
         #: weight, and the fraction of weights bfloat16 holds exactly (0 / 1 when off).
@@ -270,9 +278,14 @@ class FastDecoder:
             self.bf16_exact_fraction = sum(exact) / len(exact)
         self.scaling = self.head_dim ** -0.5
 
-    @staticmethod
-    def _norm(x: torch.Tensor, weight: torch.Tensor, eps: float) -> torch.Tensor:
-        return weight * (x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + eps))
+    def new_kv(self, batch: int, capacity: int) -> FastKV:
+        """An empty KV cache for this model."""
+        return FastKV(self.num_layers, batch, self.kv_heads, capacity, self.head_dim,
+                      self.kv_dtype)
+
+    def kv_from_cache(self, cache, mask: torch.Tensor, capacity: int) -> FastKV:
+        """A copy of a transformers cache (the float32 model's prefix or prefill)."""
+        return FastKV.from_cache(cache, mask, capacity, self.kv_dtype)
 
     @torch.inference_mode()
     def forward(self, ids: torch.Tensor, positions: torch.Tensor, kv: FastKV,
@@ -288,9 +301,9 @@ class FastDecoder:
             raise ValueError(f"fast KV cache full ({kv.capacity} tokens)")
         kv.valid[:, start:end] = True if valid is None else valid.bool()
         kv.length = end
-        h = self.embed[ids]                                       # [B, T, H]
+        h = self.embed[ids]                          # [B, T, H], a new tensor: added into in place
         cos, sin = self.rotary(h, positions)
-        cos, sin = cos.unsqueeze(1), sin.unsqueeze(1)             # [B, 1, T, D]
+        cos, sin = cos.unsqueeze(2), sin.unsqueeze(2)             # [B, T, 1, D]
         # Causal over the new tokens, padding masked: [B, 1, T, end].
         if t == 1 and bool(kv.valid[:, :end].all()):
             mask = None
@@ -300,38 +313,40 @@ class FastDecoder:
             causal = key_pos.view(1, -1) <= query_pos                            # [T, end]
             # Every query sees itself: a pad query with no real key before it would
             # otherwise get NaN, and its NaN value would reach real rows through 0 * NaN.
-            mask = ((kv.valid[:, None, :end] & causal[None])
+            seen = ((kv.valid[:, None, :end] & causal[None])
                     | (key_pos.view(1, -1) == query_pos)[None]).unsqueeze(1)
+            # additive, in the cache's dtype: SDPA's CPU kernel converts a boolean mask
+            # per call (measured: 27 against 22 ms for 30 layers of 17 queries, 1.5k keys)
+            mask = torch.zeros(seen.shape, dtype=kv.dtype).masked_fill_(~seen, float("-inf"))
         nq, nk, hd = self.heads, self.kv_heads, self.head_dim
         offsets = offsets or {}
         use_bf16 = self.bf16_tokens > 0 and b * t >= self.bf16_tokens
+        rms_norm = torch.nn.functional.rms_norm
+        hidden = (self.hidden,)
         for i, blk in enumerate(self.blocks):
             lins: tuple[_Linear, ...] = blk.bf16 if use_bf16 and blk.bf16 else blk.int4
             qkv_l, o_l, gate_up_l, down_l = lins
-            x = self._norm(h, blk.norm1, blk.eps1)
-            qkv = qkv_l(x).float()
-            q = qkv[..., :nq * hd].view(b, t, nq, hd).transpose(1, 2)
-            k = qkv[..., nq * hd:(nq + nk) * hd].view(b, t, nk, hd).transpose(1, 2)
-            v = qkv[..., (nq + nk) * hd:].view(b, t, nk, hd).transpose(1, 2)
-            q = q * cos + _rotate_half(q) * sin
-            k = k * cos + _rotate_half(k) * sin
-            kv.keys[i][:, :, start:end] = k
-            kv.values[i][:, :, start:end] = v
+            qkv = qkv_l(rms_norm(h, hidden, blk.norm1, blk.eps1)).float()
+            # Queries and keys rotated together, in [B, T, heads, D]: one rotation per block.
+            qk = qkv[..., :(nq + nk) * hd].view(b, t, nq + nk, hd)
+            qk = qk * cos + _rotate_half(qk) * sin
+            q = qk[:, :, :nq].transpose(1, 2).to(kv.dtype)
+            kv.keys[i][:, :, start:end] = qk[:, :, nq:].transpose(1, 2)
+            kv.values[i][:, :, start:end] = qkv[..., (nq + nk) * hd:].view(b, t, nk, hd).transpose(1, 2)
             att = torch.nn.functional.scaled_dot_product_attention(
                 q, kv.keys[i][:, :, :end], kv.values[i][:, :, :end], attn_mask=mask,
                 scale=self.scaling, enable_gqa=nq != nk)
-            h = h + o_l(att.transpose(1, 2).reshape(b, t, nq * hd)).float()
-            x = self._norm(h, blk.norm2, blk.eps2)
-            gu = gate_up_l(x)
+            # (the projections take bfloat16 inputs: a float32 attention output rounds here)
+            h += o_l(att.transpose(1, 2).reshape(b, t, nq * hd))     # bf16 added into float32
+            gu = gate_up_l(rms_norm(h, hidden, blk.norm2, blk.eps2))
             inter = gu.shape[-1] // 2
-            g, u = gu[..., :inter].float(), gu[..., inter:].float()
-            h = h + down_l(torch.nn.functional.silu(g) * u).float()
+            h += down_l(torch.nn.functional.silu(gu[..., :inter].float()) * gu[..., inter:])
             off = offsets.get(i)
             if off is not None:
-                h = h + off.view(b, 1, -1)
+                h += off.view(b, 1, -1)
         if last_only:
             h = h[:, -1:]
-        h = self._norm(h, self.final_norm, self.final_eps)
+        h = torch.nn.functional.rms_norm(h, (self.hidden,), self.final_norm, self.final_eps)
         if self.lm_head_bf16 is not None and h.shape[0] * h.shape[1] >= BF16_HEAD_ROWS:
             logits = self.lm_head_bf16(h).float()
         else:
@@ -343,7 +358,8 @@ class FastDecoder:
         return logits
 
 
-def build_fast_decoder(model: Any, bf16_tokens: int = 0) -> tuple[FastDecoder | None, str]:
+def build_fast_decoder(model: Any, bf16_tokens: int = 0, kv_dtype: torch.dtype = torch.float32
+                       ) -> tuple[FastDecoder | None, str]:
     """A FastDecoder for this model, or (None, why not). ``bf16_tokens`` > 0: passes of
     that many tokens or more use bfloat16 weights on AMX (see :class:`Bf16Linear`), if the
     CPU has AMX tiles (otherwise every pass runs in the int4 kernel, and a log line says
@@ -365,7 +381,7 @@ def build_fast_decoder(model: Any, bf16_tokens: int = 0) -> tuple[FastDecoder | 
             log.info("bfloat16 passes off: %s", why)
             bf16_tokens = 0
     try:
-        return FastDecoder(model, bf16_tokens), ""
+        return FastDecoder(model, bf16_tokens, kv_dtype), ""
     except Exception as e:   # an unexpected layout: decode with the float32 model instead
         log.warning("fast decoder unavailable: %s", e)
         return None, str(e)

@@ -42,6 +42,11 @@ class LlmSteerSettings(BaseSettings):
     #: bfloat16) instead of the float32 model; only with bfloat16 passes on. choose,
     #: project, conditions and extraction stay float32 whatever this says.
     fast_prefill: bool = True
+    #: The fast decoder's KV cache: ``bfloat16`` halves what every pass reads (46 KB a
+    #: token in float32 over 30 layers) and runs attention in bfloat16 (30 layers, 17
+    #: queries over 1.5k keys: 13 against 22 ms); ``float32`` keeps keys and values as the
+    #: float32 model wrote them.
+    fast_kv_dtype: str = "bfloat16"
     #: Explicit steering layers ("12-23" or "12,14,16"); empty: use the depth fractions.
     layers: str = ""
     #: Default steering layers as [start, end) fractions of the number of decoder blocks.
@@ -103,6 +108,13 @@ class LlmSteerSettings(BaseSettings):
     def _known_decoder(cls, value: str) -> str:
         if value not in ("int4", "float32"):
             raise ValueError("decoder must be int4 or float32")
+        return value
+
+    @field_validator("fast_kv_dtype")
+    @classmethod
+    def _known_kv_dtype(cls, value: str) -> str:
+        if value not in ("float32", "bfloat16"):
+            raise ValueError("fast_kv_dtype must be float32 or bfloat16")
         return value
 
     @field_validator("dtype")
