@@ -8,11 +8,14 @@ Decoding is our own loop over the model's forward (not ``model.generate``) so th
 the things steering must get right: per-row alphas, explicit position ids under left
 padding and prefix caches, stop sequences, the options trie, and logits processors.
 
-Prompts (prefill, the prefix cache), ``choose``, ``project`` and extraction run on the
-float32 transformers model. The token-by-token steps after the prompt run on
-:class:`services.llm_steer.fast_decode.FastDecoder` (4-bit weights, static KV cache) when
-``STEERPOSER_LLM_DECODER=int4`` (the default) and the model allows it, otherwise on the
-float32 model too; both take the same steering plan (docs/steering.md, "Fast decoding").
+The prefix cache, ``choose``, ``project``, conditions and extraction run on the float32
+transformers model. generate's tokens run on
+:class:`services.llm_steer.fast_decode.FastDecoder` (4-bit weights, bfloat16 ones on AMX
+for passes of many tokens, a static KV cache) when ``STEERPOSER_LLM_DECODER=int4`` (the
+default) and the model allows it: the steps after the prompt, and the prompt itself after
+the cached prefix (``STEERPOSER_LLM_FAST_PREFILL``, with bfloat16 passes only); otherwise
+they run on the float32 model too. Both take the same steering plan (docs/steering.md,
+"Fast decoding").
 """
 from __future__ import annotations
 

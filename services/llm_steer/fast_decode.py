@@ -1,10 +1,11 @@
-"""Fast decoding steps: the Llama forward for a few new tokens on the GGUF's own 4-bit weights.
+"""Fast decoding: the Llama forward for generate's tokens on the GGUF's own quantised weights.
 
 What it gives: :class:`FastDecoder` runs the decoder for ``T`` new tokens per row (one
-decode step, or a prompt-lookup draft) on top of a KV state the float32 model wrote
-(the prefill, the prefix cache), with the same steering offsets at the output of each
-block, and returns float32 logits. Prompts, ``choose``, ``project``, conditions and
-extraction stay on the float32 transformers model; only the token-by-token loop comes here.
+decode step, a prompt-lookup draft, or generate's prompt after the cached prefix) on top
+of a KV state (the float32 model's prefix cache, copied, or its own), with the same
+steering offsets at the output of each block, and returns float32 logits. ``choose``,
+``project``, conditions, extraction and the prefix cache stay on the float32
+transformers model; only ``generate`` comes here.
 
 Why it is faster. A decode step of the 135M model on CPU is bound by reading its weights
 (540 MB in float32) and by the Python overhead of transformers' generic forward (mask
@@ -18,18 +19,26 @@ building, ``torch.cat`` of the cache per layer). Here:
   nibble of q + 128), exact as well. ~80 MB are read per step instead of 540;
 - that kernel is fast only with bfloat16 activations (float32 ones took 14x as long as a
   float32 matmul here, float16 ones 34x), so activations, scales and outputs of these
-  products round to bfloat16 (2^-9 relative), and the best 16 logits are re-scored
+  products round to bfloat16 (2^-8 relative), and the best 16 logits are re-scored
   exactly in float32 so greedy picks compare float32 logits;
-- keys and values live in preallocated float32 buffers (no concatenation), and the
-  residual stream, norms, rotary embedding, attention and steering are float32.
+- its cost grows with the tokens of a pass (17 tokens: 42 ms for the block matrices), so
+  where the CPU has AMX tiles, passes of ``bf16_tokens`` (6) or more tokens use the same
+  weights rounded to bfloat16 and pre-packed for oneDNN (:class:`Bf16Linear`: 17 tokens
+  18 ms, 440 tokens 73 ms) and a bfloat16 LM head; single-token steps keep the int4
+  kernel (7 against 17 ms). Q4_1 levels need up to ~16 significant bits, bfloat16 has 8:
+  these weights round (``bf16_max_error``, relative to each matrix's largest weight);
+- keys and values live in preallocated buffers (no concatenation), bfloat16 by default
+  (half the bytes a pass reads; attention in bfloat16), and the residual stream, norms,
+  rotary embedding and steering are float32.
 
 What it guarantees: the steering convention is the project's (``h + alpha*s_L*v_L`` after
-block L, per row); a row's result does not depend on the other rows (left padding is
-masked); the agreement with the float32 model is measured by :func:`decoder_agreement`
-(docs/steering.md, "Fast decoding"; tests/llm_steer/test_fast_decode.py): not bit for bit,
-because bfloat16 rounding flips greedy picks where float32's top two are nearly tied.
-Llama-architecture float32 models on CPU only: :func:`build_fast_decoder` says why not
-otherwise, and the engine then decodes with the float32 model as before.
+block L, per row, at every position, the prompt's too); a row's result does not depend on
+the other rows (left padding is masked); the agreement with the float32 model is measured
+by :func:`decoder_agreement` (docs/steering.md, "Fast decoding";
+tests/llm_steer/test_fast_decode.py): not bit for bit, because bfloat16 rounding flips
+greedy picks where float32's top two are nearly tied. Llama-architecture float32 models
+on CPU only: :func:`build_fast_decoder` says why not otherwise, and the engine then
+decodes with the float32 model as before.
 """
 from __future__ import annotations
 

@@ -12,10 +12,12 @@ import torch
 from schemas.llm import ProjectItem, Steering
 from services.llm_steer.fast_decode import (
     GROUP,
+    Bf16Linear,
     FastKV,
     Int4Linear,
     Int8AsInt4Linear,
     _int4_groups,
+    amx_available,
     decoder_agreement,
 )
 from services.llm_steer.sweep import HELD_OUT, NEUTRAL
@@ -58,6 +60,21 @@ def test_lm_head_codes_reproduce_a_q8_0_grid_exactly():
     x = torch.randn(5, 64)
     ref = x @ w.t()
     assert (head(x) - ref).abs().max() <= 2e-2 * ref.abs().max()
+
+
+@pytest.mark.skipif(not amx_available()[0], reason=amx_available()[1])
+def test_bf16_weights_round_a_q4_1_grid_to_bfloat16_only():
+    w, _ = _q4_1_grid(64, 128)
+    lin = Bf16Linear(w)
+    # Q4_1 levels need more than bfloat16's 8 significant bits: most of them round, by at
+    # most half a unit in the last place, 2^-8 of the matrix's largest weight.
+    assert 0 < lin.max_error <= 2 ** -8
+    assert lin.exact_fraction < 1
+    x = torch.randn(3, 17, 128)
+    y = lin(x).float()
+    ref = x @ w.t()
+    assert y.shape == (3, 17, 64)
+    assert (y - ref).abs().max() <= 2e-2 * ref.abs().max()
 
 
 def test_fast_kv_checks_its_inputs():
@@ -107,6 +124,39 @@ def test_fast_decoding_agrees_with_float32_except_at_near_ties(engine):
     # unsteered ones, and the fast decoder still agrees with each.
     texts = engine.generate(prompts, rows, max_new_tokens=16, stop=[], use_prefix_cache=False)
     assert texts[0].text != texts[len(PROMPTS)].text != texts[2 * len(PROMPTS)].text
+
+
+@pytest.mark.skipif(not amx_available()[0], reason=amx_available()[1])
+def test_draft_passes_and_fast_prompts_agree_with_float32_except_at_near_ties(engine):
+    """The bfloat16 arithmetic (weights on AMX, the KV cache): the prompt through the fast
+    decoder and the whole float32 greedy path read in one pass, as generate's prompt and
+    a lookup draft's verification are. The same bounds as the one-token steps."""
+    assert engine.fast is not None and engine.fast.bf16_tokens > 0
+    rows = [Steering(alpha={H: a}) if a else None for a in (-1.5, 0.0, 1.5) for _ in PROMPTS]
+    result = decoder_agreement(engine, PROMPTS * 3, rows, new_tokens=16, one_pass=True,
+                               fast_prefill=True)
+    picks = sum(r.agreeing for r in result) / sum(r.new_tokens for r in result)
+    identical = sum(r.first_difference is None for r in result)
+    gaps = [g for r in result for g in r.gaps]
+    assert picks >= 0.97, picks
+    assert identical >= len(result) * 2 // 3, [r.first_difference for r in result]
+    assert max(gaps, default=0.0) < 0.25, gaps
+    assert max(r.max_tv for r in result) < 0.05
+    assert sum(r.mean_tv for r in result) / len(result) < 0.01
+
+
+@pytest.mark.skipif(not amx_available()[0], reason=amx_available()[1])
+def test_fast_prefill_switch(engine, monkeypatch):
+    """generate's prompt runs on the fast decoder; STEERPOSER_LLM_FAST_PREFILL=false puts
+    it back on the float32 model."""
+    calls = []
+    real = engine._prefill
+    monkeypatch.setattr(engine, "_prefill", lambda *a: calls.append(1) or real(*a))
+    engine.generate(["My favourite snack is"], max_new_tokens=2)
+    assert calls == []
+    monkeypatch.setattr(engine.settings, "fast_prefill", False)
+    engine.generate(["My favourite snack is"], max_new_tokens=2)
+    assert calls == [1]
 
 
 def test_choose_and_project_never_use_the_fast_decoder(engine, monkeypatch):
