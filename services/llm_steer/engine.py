@@ -617,6 +617,14 @@ class SteerEngine:
 
     def _prefill(self, prefix_ids, row_ids, plan, cache):
         """Forward each row's ids after the prefix, left-padded; returns last logits etc."""
+        ids, mask, positions, full_ids = self._padded_rows(prefix_ids, row_ids)
+        logits, cache = self._forward(ids, mask, positions, cache, plan)
+        next_pos = positions[:, -1] + 1
+        return logits[:, -1].float(), cache, mask, next_pos, full_ids
+
+    def _padded_rows(self, prefix_ids, row_ids):
+        """Each row's ids after the prefix, left-padded: (ids [n, width], attention mask
+        [n, prefix + width], positions [n, width], prefix + ids [n, prefix + width])."""
         pad = self.lm.tokenizer.pad_token_id
         n = len(row_ids)
         width = max(len(r) for r in row_ids)
@@ -630,10 +638,8 @@ class SteerEngine:
         # Positions count real tokens only, so a left-padded row sees the same positions as
         # it would alone (pads get a dummy position; they are masked anyway).
         positions = (mask.cumsum(-1) - 1).clamp(min=0)[:, p:]
-        logits, cache = self._forward(ids, mask, positions, cache, plan)
-        next_pos = positions[:, -1] + 1
         full_ids = torch.cat([torch.tensor([prefix_ids] * n, dtype=torch.long).reshape(n, p), ids], 1)
-        return logits[:, -1].float(), cache, mask, next_pos, full_ids
+        return ids, mask, positions, full_ids
 
     def _fast_prefill(self, prefix_ids, row_ids, plan, cache, new_tokens: int):
         """:meth:`_prefill` on the fast decoder (generate only), or None where it does
@@ -645,18 +651,9 @@ class SteerEngine:
             return None
         if self.stopping.is_set():
             raise LlmError("stopping", "llm_steer is stopping")
-        pad = self.lm.tokenizer.pad_token_id
-        n = len(row_ids)
-        width = max(len(r) for r in row_ids)
-        p = len(prefix_ids)
-        ids = torch.full((n, width), pad, dtype=torch.long)
-        suffix_mask = torch.zeros((n, width), dtype=torch.long)
-        for i, r in enumerate(row_ids):
-            ids[i, width - len(r):] = torch.tensor(r)
-            suffix_mask[i, width - len(r):] = 1
-        mask = torch.cat([torch.ones((n, p), dtype=torch.long), suffix_mask], dim=1)
-        positions = (mask.cumsum(-1) - 1).clamp(min=0)[:, p:]
-        capacity = p + width + new_tokens + 1
+        ids, mask, positions, full_ids = self._padded_rows(prefix_ids, row_ids)
+        n, p = ids.shape[0], len(prefix_ids)
+        capacity = mask.shape[1] + new_tokens + 1
         try:
             kv = fast.new_kv(n, capacity) if cache is None else \
                 fast.kv_from_cache(cache, mask[:, :p], capacity)
@@ -665,10 +662,8 @@ class SteerEngine:
             return None
         steps = self._steps(None, mask, plan, new_tokens, kv=kv)
         logits = fast.forward(ids, positions, kv, steps.offsets, last_only=True,
-                              valid=suffix_mask)
-        next_pos = positions[:, -1] + 1
-        full_ids = torch.cat([torch.tensor([prefix_ids] * n, dtype=torch.long).reshape(n, p), ids], 1)
-        return logits[:, -1], steps, next_pos, full_ids
+                              valid=mask[:, p:])
+        return logits[:, -1], steps, positions[:, -1] + 1, full_ids
 
     def _generate_locked(self, job: GenerationJob) -> list[Generation]:
         # the decoding below reads the job's fields by these names
