@@ -8,11 +8,14 @@ Decoding is our own loop over the model's forward (not ``model.generate``) so th
 the things steering must get right: per-row alphas, explicit position ids under left
 padding and prefix caches, stop sequences, the options trie, and logits processors.
 
-Prompts (prefill, the prefix cache), ``choose``, ``project`` and extraction run on the
-float32 transformers model. The token-by-token steps after the prompt run on
-:class:`services.llm_steer.fast_decode.FastDecoder` (4-bit weights, static KV cache) when
-``STEERPOSER_LLM_DECODER=int4`` (the default) and the model allows it, otherwise on the
-float32 model too; both take the same steering plan (docs/steering.md, "Fast decoding").
+The prefix cache, ``choose``, ``project``, conditions and extraction run on the float32
+transformers model. generate's tokens run on
+:class:`services.llm_steer.fast_decode.FastDecoder` (4-bit weights, bfloat16 ones on AMX
+for passes of many tokens, a static KV cache) when ``STEERPOSER_LLM_DECODER=int4`` (the
+default) and the model allows it: the steps after the prompt, and the prompt itself after
+the cached prefix (``STEERPOSER_LLM_FAST_PREFILL``, with bfloat16 passes only); otherwise
+they run on the float32 model too. Both take the same steering plan (docs/steering.md,
+"Fast decoding").
 """
 from __future__ import annotations
 
@@ -240,12 +243,14 @@ class _FloatSteps:
 
 
 class _FastSteps:
-    """Decode steps on the FastDecoder, from a copy of the prefill's KV state."""
+    """Decode steps on the FastDecoder, from a copy of the prefill's KV state (or from a
+    ready FastKV: ``kv``, when the fast decoder ran the prompt too)."""
 
     def __init__(self, engine: SteerEngine, fast: FastDecoder, cache, mask: torch.Tensor,
-                 plan: SteeringPlan, new_tokens: int):
+                 plan: SteeringPlan, new_tokens: int, kv: FastKV | None = None):
         self.engine, self.fast = engine, fast
-        self.kv = FastKV.from_cache(cache, mask, mask.shape[1] + new_tokens + 1)
+        self.kv = kv if kv is not None else fast.kv_from_cache(
+            cache, mask, mask.shape[1] + new_tokens + 1)
         self.offsets = {layer: t.float() for layer, t in plan.offsets.items()}
 
     def step(self, ids: torch.Tensor, positions: torch.Tensor, last_only: bool = True
@@ -292,7 +297,9 @@ class SteerEngine:
             if self.lm.dtype != torch.float32:
                 self.fast_reason = f"the model is loaded as {self.lm.dtype}, not float32"
             else:
-                self.fast, self.fast_reason = build_fast_decoder(self.lm.model)
+                self.fast, self.fast_reason = build_fast_decoder(
+                    self.lm.model, self.settings.bf16_tokens,
+                    getattr(torch, self.settings.fast_kv_dtype))
         if self.fast is None:
             log.info("decoding with the float32 model: %s", self.fast_reason)
         self.reload_vectors()
@@ -595,8 +602,12 @@ class SteerEngine:
         steered = [bool(k) for k in keys]
         return prefix_ids, row_ids, plan, cache, cached, steered
 
-    def _steps(self, cache, mask: torch.Tensor, plan: SteeringPlan, new_tokens: int):
-        """The decode-step runner for one request: fast when available, else float32."""
+    def _steps(self, cache, mask: torch.Tensor, plan: SteeringPlan, new_tokens: int,
+               kv: FastKV | None = None):
+        """The decode-step runner for one request: fast when available, else float32.
+        ``kv``: the fast decoder's own state after it ran the prompt (fast prefill)."""
+        if self.fast is not None and kv is not None:
+            return _FastSteps(self, self.fast, None, mask, plan, new_tokens, kv=kv)
         if self.fast is not None and cache is not None:
             try:
                 return _FastSteps(self, self.fast, cache, mask, plan, new_tokens)
@@ -606,6 +617,14 @@ class SteerEngine:
 
     def _prefill(self, prefix_ids, row_ids, plan, cache):
         """Forward each row's ids after the prefix, left-padded; returns last logits etc."""
+        ids, mask, positions, full_ids = self._padded_rows(prefix_ids, row_ids)
+        logits, cache = self._forward(ids, mask, positions, cache, plan)
+        next_pos = positions[:, -1] + 1
+        return logits[:, -1].float(), cache, mask, next_pos, full_ids
+
+    def _padded_rows(self, prefix_ids, row_ids):
+        """Each row's ids after the prefix, left-padded: (ids [n, width], attention mask
+        [n, prefix + width], positions [n, width], prefix + ids [n, prefix + width])."""
         pad = self.lm.tokenizer.pad_token_id
         n = len(row_ids)
         width = max(len(r) for r in row_ids)
@@ -619,10 +638,32 @@ class SteerEngine:
         # Positions count real tokens only, so a left-padded row sees the same positions as
         # it would alone (pads get a dummy position; they are masked anyway).
         positions = (mask.cumsum(-1) - 1).clamp(min=0)[:, p:]
-        logits, cache = self._forward(ids, mask, positions, cache, plan)
-        next_pos = positions[:, -1] + 1
         full_ids = torch.cat([torch.tensor([prefix_ids] * n, dtype=torch.long).reshape(n, p), ids], 1)
-        return logits[:, -1].float(), cache, mask, next_pos, full_ids
+        return ids, mask, positions, full_ids
+
+    def _fast_prefill(self, prefix_ids, row_ids, plan, cache, new_tokens: int):
+        """:meth:`_prefill` on the fast decoder (generate only), or None where it does
+        not serve: no bfloat16 passes (the int4 kernel is slower than float32 on a
+        prompt), or a prefix cache it cannot copy. Returns (last logits, steps, next
+        positions, full ids): the steps continue from the KV state the prompt left."""
+        fast = self.fast
+        if fast is None or not self.settings.fast_prefill or fast.bf16_tokens <= 0:
+            return None
+        if self.stopping.is_set():
+            raise LlmError("stopping", "llm_steer is stopping")
+        ids, mask, positions, full_ids = self._padded_rows(prefix_ids, row_ids)
+        n, p = ids.shape[0], len(prefix_ids)
+        capacity = mask.shape[1] + new_tokens + 1
+        try:
+            kv = fast.new_kv(n, capacity) if cache is None else \
+                fast.kv_from_cache(cache, mask[:, :p], capacity)
+        except (AttributeError, ValueError) as e:    # a cache type it cannot copy
+            log.warning("fast prefill unavailable for this request: %s", e)
+            return None
+        steps = self._steps(None, mask, plan, new_tokens, kv=kv)
+        logits = fast.forward(ids, positions, kv, steps.offsets, last_only=True,
+                              valid=mask[:, p:])
+        return logits[:, -1], steps, positions[:, -1] + 1, full_ids
 
     def _generate_locked(self, job: GenerationJob) -> list[Generation]:
         # the decoding below reads the job's fields by these names
@@ -636,8 +677,17 @@ class SteerEngine:
         tok = self.lm.tokenizer
         prefix_ids, row_ids, plan, cache, cached, steered = self._prepare(
             prompts, rows_steering, chat, system, history, prefix, use_prefix_cache, max_new_tokens)
-        logits, cache, mask, next_pos, all_ids = self._prefill(prefix_ids, row_ids, plan, cache)
         n = len(prompts)
+        lookup = (n == 1 and temperature <= 0 and options is None and not processors
+                  and self.settings.lookup_tokens > 0)
+        capacity = max_new_tokens + (self.settings.lookup_tokens if lookup else 0)
+        fast_prompt = self._fast_prefill(prefix_ids, row_ids, plan, cache, capacity)
+        if fast_prompt is not None:
+            logits, steps, next_pos, all_ids = fast_prompt
+        else:
+            logits, cache, mask, next_pos, all_ids = self._prefill(prefix_ids, row_ids, plan,
+                                                                    cache)
+            steps = self._steps(cache, mask, plan, capacity)
         generator = None
         if temperature > 0:
             generator = torch.Generator().manual_seed(seed if seed is not None
@@ -649,10 +699,6 @@ class SteerEngine:
         texts = [""] * n
         eos = self._eos_ids
         pad = tok.pad_token_id
-        lookup = (n == 1 and temperature <= 0 and options is None and not processors
-                  and self.settings.lookup_tokens > 0)
-        steps = self._steps(cache, mask, plan,
-                            max_new_tokens + (self.settings.lookup_tokens if lookup else 0))
         if lookup:
             # Greedy, one row, nothing rewriting the scores: verifying a draft gives the
             # same tokens as one step at a time (see _decode_with_lookup).
