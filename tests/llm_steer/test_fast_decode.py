@@ -106,12 +106,10 @@ def test_default_model_weights_are_reproduced_exactly(engine):
 PROMPTS = NEUTRAL + [p for p, _, _ in HELD_OUT[:3]]
 
 
-def test_fast_decoding_agrees_with_float32_except_at_near_ties(engine):
-    """Greedy steered decoding at alpha -1.5, 0, +1.5, all rows in one batch (per-row
-    alphas), the fast decoder teacher-forced along float32's greedy path."""
-    rows = [Steering(alpha={H: a}) if a else None for a in (-1.5, 0.0, 1.5) for _ in PROMPTS]
-    prompts = PROMPTS * 3
-    result = decoder_agreement(engine, prompts, rows, new_tokens=16)
+def assert_agrees_except_at_near_ties(result) -> None:
+    """The agreement bounds (docs/steering.md, "Fast decoding"): >= 97 % of greedy picks,
+    two thirds of the continuations identical, every flip where float32's top two are
+    within 0.25 logits, next-token total variation < 0.05 (mean < 0.01)."""
     picks = sum(r.agreeing for r in result) / sum(r.new_tokens for r in result)
     identical = sum(r.first_difference is None for r in result)
     gaps = [g for r in result for g in r.gaps]
@@ -120,6 +118,15 @@ def test_fast_decoding_agrees_with_float32_except_at_near_ties(engine):
     assert max(gaps, default=0.0) < 0.25, gaps
     assert max(r.max_tv for r in result) < 0.05
     assert sum(r.mean_tv for r in result) / len(result) < 0.01
+
+
+def test_fast_decoding_agrees_with_float32_except_at_near_ties(engine):
+    """Greedy steered decoding at alpha -1.5, 0, +1.5, all rows in one batch (per-row
+    alphas), the fast decoder teacher-forced along float32's greedy path."""
+    rows = [Steering(alpha={H: a}) if a else None for a in (-1.5, 0.0, 1.5) for _ in PROMPTS]
+    prompts = PROMPTS * 3
+    result = decoder_agreement(engine, prompts, rows, new_tokens=16)
+    assert_agrees_except_at_near_ties(result)
     # Steering acts in the fast decoder: the steered rows' float32 paths differ from the
     # unsteered ones, and the fast decoder still agrees with each.
     texts = engine.generate(prompts, rows, max_new_tokens=16, stop=[], use_prefix_cache=False)
@@ -135,14 +142,7 @@ def test_draft_passes_and_fast_prompts_agree_with_float32_except_at_near_ties(en
     rows = [Steering(alpha={H: a}) if a else None for a in (-1.5, 0.0, 1.5) for _ in PROMPTS]
     result = decoder_agreement(engine, PROMPTS * 3, rows, new_tokens=16, one_pass=True,
                                fast_prefill=True)
-    picks = sum(r.agreeing for r in result) / sum(r.new_tokens for r in result)
-    identical = sum(r.first_difference is None for r in result)
-    gaps = [g for r in result for g in r.gaps]
-    assert picks >= 0.97, picks
-    assert identical >= len(result) * 2 // 3, [r.first_difference for r in result]
-    assert max(gaps, default=0.0) < 0.25, gaps
-    assert max(r.max_tv for r in result) < 0.05
-    assert sum(r.mean_tv for r in result) / len(result) < 0.01
+    assert_agrees_except_at_near_ties(result)
 
 
 @pytest.mark.skipif(not amx_available()[0], reason=amx_available()[1])
