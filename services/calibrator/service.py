@@ -97,6 +97,8 @@ class CalibratorService:
         self._llm_retry_at = 0.0
         #: the same for the planner's decision curves
         self._planner_retry_at = 0.0
+        #: concepts whose recorded reference curve this process has checked with the planner
+        self._verified_refs: set[str] = set()
         #: ratings fully taken in: applied, and the alpha they changed published
         self._absorbed: set[str] = set()
         #: episode id -> [(deadline, rating)]: live ratings that came before their episode
@@ -364,7 +366,8 @@ class CalibratorService:
         for concept in concepts or sorted(self.state.references):
             with self.lock:
                 ref, vec = self.state.references.get(concept), self.state.vectors.get(concept)
-                if ref is None or vec is None or self.state.reference_curve(concept):
+                recorded = self.state.reference_curve(concept)
+                if ref is None or vec is None or (recorded and concept in self._verified_refs):
                     continue
             objects = list(ref.levels)
             got = self._ask_curve(ref.instruction, objects, concept,
@@ -372,6 +375,12 @@ class CalibratorService:
             if got is None:
                 return done
             prompt_id, alphas, probabilities = got
+            # once per start, a recorded curve is checked against the planner's decision as
+            # it is now (its prompt id names the prompt and the scoring's weights): a
+            # curve from before a change of either is another decision's
+            self._verified_refs.add(concept)
+            if recorded is not None and recorded.prompt_id == prompt_id:
+                continue
             ev = ReferenceCurveComputed(
                 source=SERVICE, concept=concept, vector_id=vec.vector_id, prompt_id=prompt_id,
                 reference_id=ref.reference_id, instruction=ref.instruction, objects=objects,

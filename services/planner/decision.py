@@ -39,6 +39,7 @@ calibrator's alpha search (``decision_curve``) for one per candidate alpha, all 
 """
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, field
 
@@ -116,6 +117,12 @@ class DecisionScorer:
     #: content-free baselines per set of objects (unsteered: no user, no alpha)
     _baselines: dict[tuple[str, ...], dict[str, float]] = field(default_factory=dict)
     calls: int = 0
+
+    @property
+    def scoring_id(self) -> str:
+        """``scoring@<digest of the weights>``: which decision function this is."""
+        digest = hashlib.sha256(repr(self.scoring).encode()).hexdigest()[:8]
+        return f"scoring@{digest}"
 
     def raw_scores(self, request: str, objects: list[str], steerings: list[Steering],
                    all_orders: bool = False, template: str | None = None

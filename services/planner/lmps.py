@@ -345,11 +345,14 @@ class LmpRuntime:
 
     def decision_template(self, movable: str | None = None) -> tuple[str, str]:
         """(template, prompt id) of the narrative decision: "brought the user the ..."
-        for a grasp, "dropped it into the ..." when ``movable`` goes into a receptacle."""
+        for a grasp, "dropped it into the ..." when ``movable`` goes into a receptacle. The
+        id names the scoring too (``decision@<prompt>+scoring@<weights>``): a curve recorded
+        under other weights is another decision."""
+        scoring = self.decision_scorer.scoring_id
         if movable is None:
-            return self.decision_scorer.template, load_prompt("decision")[1]
+            return self.decision_scorer.template, f"{load_prompt('decision')[1]}+{scoring}"
         text, prompt_id = load_prompt("decision_put")
-        return text.rstrip("\n").replace("{movable}", spoken(movable)), prompt_id
+        return text.rstrip("\n").replace("{movable}", spoken(movable)), f"{prompt_id}+{scoring}"
 
     def decide(self, instruction: str, objects: list[str], steering: Steering,
                movable: str | None = None) -> LmpCall:

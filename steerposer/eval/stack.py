@@ -97,7 +97,9 @@ def ensure_user_alpha(bus, user: str, concept: str, vector_id: str, timeout: flo
 
     path = history_file(user)
     pairs = load_rated_pairs(path)
-    want = 2 * len(pairs)
+    # a history about several concepts (nora: food and disposal) teaches each one only
+    # from the pairs about it (or about no concept in particular)
+    want = 2 * sum(1 for p in pairs if p.get("concept") in (None, concept))
     def learned(a, waited: float) -> bool:
         # relevant texts steer by the user's level once the concept's reference curve is
         # in (services/calibrator/reference.py); give the planner a while to compute it

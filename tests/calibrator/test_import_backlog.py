@@ -173,3 +173,72 @@ def test_running_episode_holds_the_backlog_and_a_live_rating_goes_first(stack, b
         time.sleep(0.1)
     assert alpha_reply(bus, "ivy").pending == 0
     assert sum(n for n, _ in llm.requests) == 121
+
+
+class StandInPlanner:
+    """The planner's decision_curve key: every object equally likely but the first one at
+    each alpha, under ``prompt_id`` (the decision's prompt and scoring)."""
+
+    def __init__(self, bus: Bus, prompt_id: str):
+        from schemas.planner import KEY_DECISION_CURVE, DecisionCurveReply, DecisionCurveRequest
+
+        self.prompt_id, self.asked = prompt_id, 0
+        self._reply = DecisionCurveReply
+        bus.serve(KEY_DECISION_CURVE, DecisionCurveRequest, self.curve)
+        bus.declare_alive("planner")
+
+    def curve(self, req):
+        self.asked += 1
+        return self._reply(alphas=req.alphas, prompt_id=self.prompt_id, seconds=0.0,
+                           probabilities=[{o: (0.6 if i == 0 else 0.4 / (len(req.objects) - 1))
+                                           for i, o in enumerate(req.objects)}
+                                          for _ in req.alphas])
+
+
+def test_a_recorded_reference_curve_is_recomputed_when_the_decision_changed(bus, service,
+                                                                            zenoh_router):
+    # the decision's prompt id names its prompt and its scoring: a curve recorded under
+    # other weights is another decision's, and a restart asks for the current one
+    service("event_log", alive="event_log", bus=bus)
+    llm_bus = Bus.open("stand-in-llm")
+    StandInLlm(llm_bus)
+
+    def curves() -> list[tuple[str, str]]:
+        return [tuple(r) for r in bus.request(QUERY_KEY, QueryRequest(sql=(
+            "select payload->>'$.concept', payload->>'$.prompt_id' from events where type = "
+            "'reference_curve_computed' order by seq")), QueryReply, timeout=10).rows]
+
+    def start_calibrator_with_planner(prompt_id: str):
+        planner_bus = Bus.open("stand-in-planner")
+        planner = StandInPlanner(planner_bus, prompt_id)
+        calib_bus = Bus.open("calibrator")
+        calib = CalibratorService(calib_bus, CalibratorSettings(
+            publish_interval=0.2, planner_wait_seconds=5, eager_curves=False)).start()
+        assert calib.ready.wait(60)
+        assert calib_bus.flush(10)
+        calib.stop()
+        calib_bus.close(flush_timeout=5)
+        planner_bus.close()
+        return planner
+
+    def wait_for_curves(n: int) -> list[tuple[str, str]]:
+        deadline = time.monotonic() + 20
+        while len(got := curves()) < n and time.monotonic() < deadline:
+            time.sleep(0.2)
+        return got
+
+    try:
+        first = start_calibrator_with_planner("decision@a+scoring@1")
+        assert first.asked == len(CONCEPTS)
+        assert sorted(wait_for_curves(3)) == [(c, "decision@a+scoring@1") for c in CONCEPTS]
+        # the same decision after a restart: checked, nothing new recorded
+        same = start_calibrator_with_planner("decision@a+scoring@1")
+        assert same.asked == len(CONCEPTS)
+        time.sleep(1.0)
+        assert len(curves()) == 3
+        # new weights: each concept's reference curve is asked for and recorded again
+        start_calibrator_with_planner("decision@a+scoring@2")
+        got = wait_for_curves(6)
+        assert sorted(got[3:]) == [(c, "decision@a+scoring@2") for c in CONCEPTS], got
+    finally:
+        llm_bus.close()
