@@ -114,10 +114,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from steerposer.eval.loop import LOOP_TASTES
 
     scene = args.scene
-    wrong = [f for f in args.loop_favourites or () if f not in LOOP_TASTES[scene]]
-    if wrong:
-        raise CliError(f"loop favourites of scene {scene!r} are "
-                       f"{', '.join(LOOP_TASTES[scene])}; not {', '.join(wrong)}", 2)
     elsewhere = [u for u in args.users or () if plan.REFERENCE_USERS[u].scene != scene]
     if elsewhere:
         raise CliError(f"{', '.join(elsewhere)}: not a reference user of scene {scene!r} "

@@ -15,7 +15,7 @@ from pathlib import Path
 from steerposer.cli_common import connect, require_alive
 from steerposer.cli_errors import CliError
 from steerposer.eval import failures, heldout, plan, report, stack, table2
-from steerposer.eval.loop import LOOP_TASTES, LOOP_USERS
+from steerposer.eval.loop import LOOP_TASTES, LOOP_USERS, check_favourites
 from steerposer.eval.runner import (
     EvalRunner,
     new_tag,
@@ -125,13 +125,13 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
     out = config.out or default_out(started)
     if out.exists() and any(out.iterdir()):
         raise CliError(f"{out} exists and is not empty; choose another --out", 2)
+    try:
+        # checked before anything runs (or a results folder is made): the loop comes last
+        check_favourites(config.scene, config.loop_favourites)
+    except ValueError as e:
+        raise CliError(str(e), 2) from None
     out.mkdir(parents=True, exist_ok=True)
 
-    wrong = [f for f in config.loop_favourites if f not in LOOP_TASTES.get(config.scene, {})]
-    if "loop" in config.experiments and wrong:
-        # checked before anything runs: the loop comes last
-        raise CliError(f"loop favourites of scene {config.scene!r} are "
-                       f"{', '.join(LOOP_TASTES.get(config.scene, {}))}; not {', '.join(wrong)}", 2)
     runs = QUICK_RUNS if config.quick else config.runs
     n_phrasings = QUICK_PHRASINGS if config.quick else config.n_phrasings
     specs: list[plan.RunSpec] = []

@@ -59,6 +59,15 @@ class LoopUser:
         return sum(s.chosen == self.favourite for s in test), len(test)
 
 
+def check_favourites(scene: str, favourites) -> None:
+    """ValueError unless every favourite is one of ``scene``'s loop favourites."""
+    tastes = LOOP_TASTES.get(scene, {})
+    unknown = [f for f in favourites if f not in tastes]
+    if unknown:
+        raise ValueError(f"loop favourites of scene {scene!r} are {', '.join(tastes)}; "
+                         f"not {', '.join(unknown)}")
+
+
 def _alpha(bus, user: str, concept: str, rating_id: str | None = None, timeout: float = 60.0):
     deadline = time.monotonic() + timeout
     while True:
@@ -73,11 +82,7 @@ def _alpha(bus, user: str, concept: str, rating_id: str | None = None, timeout: 
 def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, test: int = 10,
              seed: int = 0, episode_timeout: float = 900.0, progress: bool = True,
              say=print, scene: str = plan.SCENE) -> list[LoopUser]:
-    tastes = LOOP_TASTES[scene]
-    unknown = [f for f in favourites if f not in tastes]
-    if unknown:
-        raise ValueError(f"loop favourites of scene {scene!r} are {', '.join(tastes)}; "
-                         f"got {unknown}")
+    check_favourites(scene, favourites)
     concept = plan.eval_scene(scene).concept
     runner = EvalRunner(bus, f"{tag}-loop", episode_timeout=episode_timeout,
                         progress=False)
