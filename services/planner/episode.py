@@ -33,7 +33,7 @@ from schemas.events import (
 )
 from schemas.grasping import grasp_point, top_down_orientation  # pure functions
 from schemas.llm import Steering
-from schemas.sim import ExecuteReply, ObserveReply, ResetReply
+from schemas.sim import ExecuteReply, ObjectObservation, ObserveReply, ResetReply
 from services.planner.lmps import DECISION_LMP, LmpCall, LmpRuntime
 from services.planner.path_planning import PlannerWeights, PlanningError, plan, to_world_waypoints
 from services.planner.sandbox import Sandbox, SandboxLimits, SandboxResult
@@ -392,25 +392,26 @@ class _SceneState:
                       "gripper": {"position": list(ws.to_voxel(obs.gripper.position))},
                       "workspace": {"low": list(ws.low), "high": list(ws.high)}}
 
-    def top(self, name: str | None) -> float | None:
-        """The world z of an object's top (its bounding box), None when unknown."""
+    def _seen(self, name: str | None) -> ObjectObservation | None:
+        """The latest observation of object ``name``, or None."""
         for o in self.observation.objects if self.observation and name else ():
             if o.name == name:
-                return float(o.aabb_max[2])
+                return o
         return None
+
+    def top(self, name: str | None) -> float | None:
+        """The world z of an object's top (its bounding box), None when unknown."""
+        o = self._seen(name)
+        return float(o.aabb_max[2]) if o is not None else None
 
     def height(self, name: str | None) -> float:
         """How tall an object stands (metres, its bounding box); inf when unknown."""
-        for o in self.observation.objects if self.observation and name else ():
-            if o.name == name:
-                return float(o.aabb_max[2] - o.aabb_min[2])
-        return float("inf")
+        o = self._seen(name)
+        return float(o.aabb_max[2] - o.aabb_min[2]) if o is not None else float("inf")
 
     def yaw(self, name: str | None) -> float:
-        for o in self.observation.objects if self.observation and name else ():
-            if o.name == name and o.grasp_yaw is not None:
-                return float(o.grasp_yaw)
-        return 0.0
+        o = self._seen(name)
+        return float(o.grasp_yaw) if o is not None and o.grasp_yaw is not None else 0.0
 
 
 class _Host:
@@ -449,9 +450,10 @@ class _Host:
         waypoints = to_world_waypoints(result, state.workspace)
         closes = not waypoints[-1].gripper_open
         rotation = "rotation" in maps
-        if rotation and closes and held is None and state.height(target) < options.side_grasp_min_height:
+        tall = state.height(target)
+        if rotation and closes and held is None and tall < options.side_grasp_min_height:
             log.info("episode %s: %s is %.3f m tall, too flat to grasp sideways: pointing down",
-                     self.task.episode_id, target, state.height(target))
+                     self.task.episode_id, target, tall)
             rotation = False
         if not rotation:
             turn = top_down_orientation(state.yaw(target if held is None else held))
