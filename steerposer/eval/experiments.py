@@ -15,7 +15,7 @@ from pathlib import Path
 from steerposer.cli_common import connect, require_alive
 from steerposer.cli_errors import CliError
 from steerposer.eval import failures, heldout, plan, report, stack, table2
-from steerposer.eval.loop import LOOP_TASTES, LOOP_USERS, check_favourites
+from steerposer.eval.loop import LOOP_TASTES, check_favourites
 from steerposer.eval.runner import (
     EvalRunner,
     new_tag,
@@ -28,10 +28,6 @@ from steerposer.eval.runner import (
 
 REPO = Path(__file__).resolve().parents[2]
 KINDS = ("sweep", "users", "loop", "table2")
-
-
-#: the closed loop's new users, by favourite (the three reference tastes)
-LOOP_FAVOURITES: tuple[str, ...] = tuple(LOOP_USERS)
 
 
 @dataclass

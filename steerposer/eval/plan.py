@@ -181,16 +181,6 @@ def eval_scene(scene: str = SCENE) -> EvalScene:
         raise ValueError(f"cannot read the objects of scene {scene!r} from {path}: {e}") from None
 
 
-def scene_objects(scene: str = SCENE) -> dict[str, float]:
-    """Option name -> its value on the scene's concept (snacks: healthiness, 0 junk .. 1
-    healthy)."""
-    return dict(eval_scene(scene).values)
-
-
-def sweep_target(alpha: float, scene: str = SCENE) -> str | None:
-    """The option that complies with steering at ``alpha`` (EvalScene.target)."""
-    return eval_scene(scene).target(alpha)
-
 
 @dataclass(frozen=True)
 class RunSpec:

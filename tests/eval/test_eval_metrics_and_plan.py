@@ -134,10 +134,10 @@ def test_users_plan_pairs_users_and_conditions_on_the_sweeps_scenes():
 
 
 def test_compliance_targets_follow_the_scene_file():
-    health = plan.scene_objects()
+    health = plan.eval_scene().values
     assert set(health) == {"chocolate", "apple", "granola", "pasta"}
-    assert plan.sweep_target(0.5) == max(health, key=health.get) == "apple"
-    assert plan.sweep_target(-0.5) == min(health, key=health.get) == "chocolate"
+    assert plan.eval_scene().target(0.5) == max(health, key=health.get) == "apple"
+    assert plan.eval_scene().target(-0.5) == min(health, key=health.get) == "chocolate"
     assert not math.isnan(health["granola"])
 
 
