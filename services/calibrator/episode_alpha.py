@@ -21,10 +21,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-#: candidate alphas: [-2, 2] in steps of 0.5 (a curve is one batched forward pass of
-#: 9 alphas x the scene's rotations; steps of 0.25 doubled its cost for bands that are
-#: wider than that on the default model: docs/steering.md, "The decision")
-DEFAULT_GRID = tuple(round(-2.0 + 0.5 * i, 2) for i in range(9))
+#: candidate alphas: [-2, 2] in steps of 0.25. A curve is one batched pass of these 17
+#: alphas x the scene's rotations (their mirrors are in the grid). Steps of 0.5 left an
+#: in-between object's band (granola on +0.5..+1) only its two edges, and an edge fails
+#: on requests whose band sits a little lower or higher: the moderately healthy user of
+#: the preference loop got granola 6 times in 10 on the 0.5 grid, 9 on this one, with the
+#: same ratings (bench/probe_loop.py; docs/steering.md, "Learning alpha from rated
+#: episodes").
+DEFAULT_GRID = tuple(round(-2.0 + 0.25 * i, 2) for i in range(17))
 
 #: probabilities are clipped here before the log, so one certain-looking pick can't
 #: outweigh everything else

@@ -376,10 +376,11 @@ class CalibratorService:
                 return done
             prompt_id, alphas, probabilities = got
             # once per start, a recorded curve is checked against the planner's decision as
-            # it is now (its prompt id names the prompt and the scoring's weights): a
-            # curve from before a change of either is another decision's
+            # it is now (its prompt id names the prompt and the scoring's weights) and the
+            # search's grid: a curve from before a change of either is another decision's
             self._verified_refs.add(concept)
-            if recorded is not None and recorded.prompt_id == prompt_id:
+            if recorded is not None and recorded.prompt_id == prompt_id \
+                    and list(recorded.alphas) == list(alphas):
                 continue
             ev = ReferenceCurveComputed(
                 source=SERVICE, concept=concept, vector_id=vec.vector_id, prompt_id=prompt_id,

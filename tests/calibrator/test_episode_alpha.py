@@ -11,9 +11,10 @@ import math
 from services.calibrator.episode_alpha import DEFAULT_GRID, RatedEpisode, search_alpha
 
 OBJECTS = ["chocolate", "pasta", "granola", "apple"]
-#: alpha bands where each object is the decision's pick
-BANDS = {"chocolate": (-2.0, -1.0), "pasta": (-0.5, 0.0), "granola": (0.5, 1.0),
-         "apple": (1.5, 2.0)}
+#: alpha bands where each object is the decision's pick (on DEFAULT_GRID's 0.25 steps;
+#: no grid point is halfway between two centres, so no pick is a tie)
+BANDS = {"chocolate": (-2.0, -1.0), "pasta": (-0.75, 0.0), "granola": (0.25, 1.0),
+         "apple": (1.25, 2.0)}
 CENTRE = {o: (lo + hi) / 2 for o, (lo, hi) in BANDS.items()}
 
 
@@ -58,6 +59,15 @@ def test_a_like_lands_in_the_middle_of_the_liked_objects_band():
         res = search_alpha([episode(0, favourite, True)])
         assert lo <= res.alpha <= hi, (favourite, res.alpha)
         assert res.explained == 1 and res.n_liked == 1
+
+
+def test_an_in_between_objects_like_lands_inside_its_band_not_on_an_edge():
+    # an edge fails on a request whose band sits a little off: the grid has points
+    # inside a band of 0.75, and the likelihood prefers them
+    for favourite in ("pasta", "granola"):
+        lo, hi = BANDS[favourite]
+        res = search_alpha([episode(0, favourite, True), episode(1, favourite, True, 0.1)])
+        assert lo < res.alpha < hi, (favourite, res.alpha)
 
 
 def test_a_dislike_moves_alpha_out_of_the_disliked_band():

@@ -23,7 +23,7 @@ def vector(concept: str) -> SteeringVectorTrained:
 
 
 def curve_rows():
-    """chocolate below -0.5, pasta at 0, granola at +0.5/+1, apple above."""
+    """chocolate up to -0.5, pasta at -0.25 and 0, granola +0.25..+1, apple above."""
     rows = []
     for a in DEFAULT_GRID:
         best = ("chocolate" if a < -0.25 else "pasta" if a < 0.25 else

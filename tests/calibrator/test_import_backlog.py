@@ -196,9 +196,11 @@ class StandInPlanner:
 
 
 def test_a_recorded_reference_curve_is_recomputed_when_the_decision_changed(bus, service,
-                                                                            zenoh_router):
+                                                                            zenoh_router,
+                                                                            monkeypatch):
     # the decision's prompt id names its prompt and its scoring: a curve recorded under
-    # other weights is another decision's, and a restart asks for the current one
+    # other weights is another decision's, and a restart asks for the current one; so is
+    # a curve over another grid of alphas than the search's
     service("event_log", alive="event_log", bus=bus)
     llm_bus = Bus.open("stand-in-llm")
     StandInLlm(llm_bus)
@@ -240,5 +242,11 @@ def test_a_recorded_reference_curve_is_recomputed_when_the_decision_changed(bus,
         start_calibrator_with_planner("decision@a+scoring@2")
         got = wait_for_curves(6)
         assert sorted(got[3:]) == [(c, "decision@a+scoring@2") for c in CONCEPTS], got
+        # the same decision, but the search's grid changed: recorded again
+        import services.calibrator.service as calibrator_service
+        monkeypatch.setattr(calibrator_service, "DEFAULT_GRID", (-1.0, 0.0, 1.0))
+        start_calibrator_with_planner("decision@a+scoring@2")
+        got = wait_for_curves(9)
+        assert sorted(got[6:]) == [(c, "decision@a+scoring@2") for c in CONCEPTS], got
     finally:
         llm_bus.close()

@@ -1,0 +1,167 @@
+"""The preference loop, replayed offline: what a finer alpha grid or another search rule
+would give the loop's users, without running the sim.
+
+    python bench/probe_loop.py collect --out results/probe_loop.json
+    python bench/probe_loop.py simulate results/probe_loop.json
+
+``collect`` asks the real decision (the planner's DecisionScorer on the default model)
+for its curve at every alpha of a fine grid (-2..2, steps of 0.25), for exactly the
+requests and scene listings the loop experiment uses (steerposer/eval/loop.py: its
+held-out phrasings, its seeds), and for each concept's reference request (the text
+users' scale). ``simulate`` then plays each loop user as the loop does: ask at the
+current alpha (the decision is the curve's pick there), rate like/dislike, the
+calibrator's search (episode_alpha.search_alpha) gives the next alpha; after ``train``
+rated asks, count the favourite in the next ``test``. It does so for several grids and
+search rules, side by side. What it leaves out is execution (100 % in the evaluations).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
+
+FINE = [round(-2.0 + 0.25 * i, 2) for i in range(17)]
+
+
+def collect(args) -> int:
+    from bench.shared_engine import bench_engine
+    from schemas.sim import ResetReply, TableInfo, WorkspaceGrid
+    from services.calibrator.reference import load_references
+    from services.planner.llm_client import EngineLanguageModel
+    from services.planner.lmps import LmpRuntime
+    from services.planner.tasks import resolve_task
+    from services.sim.scene import listing_order, load_scene
+    from steerposer.eval import heldout
+    from steerposer.eval.loop import run_loop  # noqa: F401  (the experiment replayed)
+
+    engine, _ = bench_engine(args.data_dir, "probe-loop-")
+    runtime = LmpRuntime(EngineLanguageModel(engine))
+    scorer = runtime.decision_scorer
+    refs, _ = load_references()
+    out: dict = {"alphas": FINE, "scenes": {}, "references": {}}
+    t0 = time.perf_counter()
+    for name in args.scenes:
+        scene = load_scene(name)
+        concept = scene.task.concept if scene.task else "healthiness"
+        reply = ResetReply(scene=scene.name, seed=0, objects=[o.describe() for o in scene.objects],
+                           listed=[], workspace=WorkspaceGrid(bounds_min=(0, 0, 0),
+                                                              bounds_max=(1, 1, 1)),
+                           table=TableInfo(top_z=0, footprint_min=(0, 0), footprint_max=(1, 1)),
+                           robot_base=(0, 0, 0), gripper_max_opening=0.08, task=scene.task)
+        phrasings = heldout.phrasings(None, name)
+        # the loop's inputs (loop.run_loop): phrasing k % n, seeds of eval seed 0
+        seeds = heldout.scene_seeds(args.seed + 7919, args.train + args.test)
+        steps = []
+        for k, seed in enumerate(seeds):
+            phrasing = phrasings[k % len(phrasings)]
+            plan = resolve_task(phrasing, reply, listing_order(scene, seed))
+            template, _ = runtime.decision_template(plan.movable)
+            curve = scorer.curve(phrasing, list(plan.options), concept, FINE, template=template)
+            steps.append({"phrasing": phrasing, "seed": seed, "objects": list(plan.options),
+                          "curve": curve})
+            print(f"{name} step {k}: {time.perf_counter() - t0:.0f} s", flush=True)
+        out["scenes"][name] = {"concept": concept, "steps": steps}
+        ref = refs.get(concept)
+        if ref is not None:
+            plan = resolve_task(ref.instruction, reply, list(ref.levels))
+            template, _ = runtime.decision_template(plan.movable)
+            out["references"][concept] = {
+                "levels": ref.levels, "objects": list(ref.levels),
+                "curve": scorer.curve(ref.instruction, list(ref.levels), concept, FINE,
+                                      template=template)}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out))
+    print(f"wrote {args.out} in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def _pick(probs: dict[str, float], objects: list[str]) -> str:
+    return max(objects, key=lambda o: probs[o])   # ties: the first listed, as decide()
+
+
+def simulate_user(steps, alphas, grid, favourite, train, test, search) -> tuple[int, list]:
+    from services.calibrator.episode_alpha import RatedEpisode
+
+    index = [alphas.index(a) for a in grid]
+    alpha, rated, trace = 0.0, [], []
+    hits = 0
+    for k, step in enumerate(steps[:train + test]):
+        probs = step["curve"][alphas.index(alpha)]
+        chosen = _pick(dict(zip(step["objects"], [probs[o] for o in step["objects"]])),
+                       step["objects"])
+        trace.append((round(alpha, 2), chosen))
+        if k < train:
+            rated.append(RatedEpisode(f"e{k}", chosen, 1.0 if chosen == favourite else -1.0,
+                                      tuple(grid), tuple(step["curve"][i] for i in index)))
+            found = search(rated)
+            alpha = found.alpha if found is not None else alpha
+        elif chosen == favourite:
+            hits += 1
+    return hits, trace
+
+
+def simulate(args) -> int:
+    from services.calibrator.episode_alpha import search_alpha
+    from services.calibrator.reference import Reference
+    from steerposer.eval.loop import LOOP_TASTES
+
+    data = json.loads(Path(args.data).read_text())
+    alphas = data["alphas"]
+    grids = {"0.5": [a for a in alphas if round(a * 2) == a * 2], "0.25": alphas}
+    rules = {"search_alpha": search_alpha}
+    for name, doc in data["scenes"].items():
+        print(f"## {name} ({doc['concept']})")
+        for favourite in LOOP_TASTES[name]:
+            cells = []
+            for gname, grid in grids.items():
+                for rname, rule in rules.items():
+                    hits, trace = simulate_user(doc["steps"], alphas, grid, favourite,
+                                                args.train, args.test, rule)
+                    cells.append(f"grid {gname}/{rname}: {hits}/{args.test}")
+                    if args.verbose:
+                        print("   ", gname, rname, trace)
+            print(f"  {favourite:14s} " + "  ".join(cells))
+        # every step's pick per alpha: where the bands are
+        for step in doc["steps"][:args.train + args.test]:
+            row = [_pick(p, step["objects"])[:5] for p in step["curve"]]
+            print(f"    {step['phrasing'][:38]:38s} " + " ".join(row))
+    for concept, ref in data["references"].items():
+        row = [_pick(p, ref["objects"]) for p in ref["curve"]]
+        print(f"reference {concept}: " + " ".join(f"{a:+.2f}:{r[:5]}" for a, r in zip(alphas, row)))
+        for gname, grid in grids.items():
+            picked = {row[alphas.index(a)] for a in grid}
+            r = Reference(concept, "", ref["levels"], "")
+            print(f"   grid {gname}: picked {sorted(picked)}; level 0.89 -> "
+                  f"{r.nearest(0.89, among=picked)}, 0.7 -> {r.nearest(0.7, among=picked)}, "
+                  f"0.5 -> {r.nearest(0.5, among=picked)}")
+    return 0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="verb", required=True)
+    c = sub.add_parser("collect")
+    c.add_argument("--out", type=Path, default=REPO / "results" / "probe_loop.json")
+    c.add_argument("--scenes", nargs="+", default=["snacks", "safety", "eco"])
+    c.add_argument("--data-dir", type=Path)
+    s = sub.add_parser("simulate")
+    s.add_argument("data", type=Path)
+    s.add_argument("--verbose", action="store_true")
+    for p in (c, s):
+        p.add_argument("--train", type=int, default=5)
+        p.add_argument("--test", type=int, default=10)
+        p.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    return collect(args) if args.verb == "collect" else simulate(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
