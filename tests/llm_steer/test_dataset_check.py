@@ -17,7 +17,9 @@ STEERED = list(range(12, 24))
 #: where (docs/steering.md, "Can a concept dataset be trusted?"); strict, so a dataset
 #: that comes to pass fails here until it is taken off this list
 SHORT_AT_THE_STEERED_LAYERS: dict[str, str] = {
-    "eco": "held out 0.84-0.89 at layers 20-23 on the default model (16 December 2026)"}
+    "eco": "held out 0.77-0.89 at layers 12-23 on the default model since eco.decision.json "
+           "(16 December 2026, night: its pairs and the narrative ones share no one first "
+           "component)"}
 
 
 def test_kfold_holds_each_pair_out_once():
