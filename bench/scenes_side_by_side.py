@@ -69,7 +69,7 @@ def main(folders: list[Path]) -> int:
                           if s["alpha_after"] is not None), None)
             out.append(f"| {u.get('scene', meta.get('scene'))} | {u['favourite']} | "
                        f"{u['test_hits']}/{u['test_asks']} | {u['first_favourite_at'] or '—'} | "
-                       f"{'—' if after is None else f'{after:+.1f}'} | "
+                       f"{'—' if after is None else f'{after:+.2f}'} | "
                        f"{u['executed']}/{u['episodes']} |")
     print("\n".join(out))
     return 0

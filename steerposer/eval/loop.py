@@ -164,7 +164,7 @@ def section(doc: dict | None) -> str:
     for u in doc["users"]:
         train = [s for s in u["steps"] if s["phase"] == "train"]
         picks = ", ".join(f"{s['chosen']} ({s['rating']})" for s in train)
-        alphas = " → ".join(f"{s['alpha_after']:+.1f}" for s in train
+        alphas = " → ".join(f"{s['alpha_after']:+.2f}" for s in train
                             if s["alpha_after"] is not None)
         lines.append(f"| {u.get('scene', 'snacks')} | {u['taste']} | {u['favourite']} | "
                      f"{picks} | {alphas} | "
