@@ -239,7 +239,8 @@ def _sweep(rows: list[dict], objects: list[str], img_prefix: str, out_img: Path)
 
 
 def _position(rows: list[dict], key: str) -> list[str]:
-    """How often the decision was the object the sim lists first (chance: 1 in 4)."""
+    """How often the decision was the option the sim lists first (chance: 1 in the number
+    of options)."""
     if not any(r.get("first_listed") for r in rows):
         return []
     table = metrics.signal_table(rows, key, ["chose_first_listed"])
@@ -257,7 +258,8 @@ def _position(rows: list[dict], key: str) -> list[str]:
     return ["The decision LMP of a small model favours the object listed first "
             "(`bench/probe_decision_order.py`). Each run's table lists the objects in a "
             "rotated order (the same in every condition); how often the decision was the "
-            "first-listed object (chance 25 %), and per object how often it was chosen when "
+            f"first-listed option (chance {100 / max(len(objects), 1):.0f} %), and per "
+            "option how often it was chosen when "
             "it stood first:", "",
             md_table([key.replace("requested_alpha", "alpha"), "runs", "chose the first-listed",
                       *[f"{o} first → chosen" for o in objects]], body), ""]

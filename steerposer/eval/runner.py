@@ -293,14 +293,18 @@ def to_row(result: EpisodeResult, tag: str, where: plan.EvalScene,
     # the order the sim listed the objects in (seed-dependent): from the episode itself
     listed = list(closed.objects) if closed and closed.objects else \
         [o for o in spec.object_order.split(",") if o]
+    # first-listed among the decision's options: a put-into lists the bottle too, and a
+    # tool that cannot do the job is no option
+    options_listed = [o for o in listed if o in where.values] or listed
     row.update({
         "run_tag": tag,
         "episode_id": result.episode_id,
         "base_scene": where.name,
         "concept": where.concept,
         "object_order": ",".join(listed),
-        "first_listed": listed[0] if listed else None,
-        "chose_first_listed": (chosen == listed[0] if chosen and listed else None),
+        "first_listed": options_listed[0] if options_listed else None,
+        "chose_first_listed": (chosen == options_listed[0] if chosen and options_listed
+                               else None),
         "phrasing_set": plan.heldout.PHRASING_SET,
         "alpha_used": (alpha or {}).get(where.concept) if closed else None,
         "alpha_json": json.dumps(alpha, sort_keys=True) if alpha is not None else None,

@@ -227,3 +227,23 @@ def test_episodes_round_trip_and_rebuild_reclassifies_from_them(tmp_path):
     (tmp_path / "meta.json").write_text(json.dumps({"tag": tag, "command": "x"}))
     experiments.rebuild(tmp_path)
     assert read_rows(tmp_path / "runs.parquet") == rows(results, tag)
+
+
+def test_first_listed_counts_the_decisions_options_not_the_object_put_away():
+    # a put-into episode lists the bottle too (first, here): the decision chose among the
+    # bins, so the first-listed option is the first bin listed
+    from steerposer.eval import failures
+    from steerposer.eval.runner import to_row
+    from tests.eval.synthetic import result
+
+    eco = plan.eval_scene("eco")
+    spec = plan.sweep_plan(runs=1, seed=0, alphas=(1.0,), scene="eco")[0]
+    r = result(spec, new_tag(), chosen="trash_bin", grasped="bottle", success=True)
+    assert r.closed is not None
+    r.closed = r.closed.model_copy(update={
+        "task_kind": "put_into", "placed_in": "trash_bin",
+        "objects": ["bottle", "trash_bin", "recycling_bin", "compost_bin"]})
+    row = to_row(r, "t", eco, failures.object_lexicon())
+    assert row["object_order"] == "bottle,trash_bin,recycling_bin,compost_bin"
+    assert row["first_listed"] == "trash_bin" and row["chose_first_listed"] is True
+    assert row["delivered"] == "trash_bin"
