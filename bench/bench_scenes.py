@@ -31,7 +31,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from bench.shared_engine import bench_engine  # noqa: E402
+from bench.shared_engine import bench_engine, scene_reset  # noqa: E402
 
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
 
@@ -51,7 +51,6 @@ PHRASINGS = {
 
 
 def main() -> int:
-    from schemas.sim import ResetReply, TableInfo, WorkspaceGrid
     from services.planner.llm_client import EngineLanguageModel
     from services.planner.lmps import LmpRuntime
     from services.planner.tasks import resolve_task
@@ -76,11 +75,8 @@ def main() -> int:
         scene = load_scene(scene_name)
         # the snacks have no task block: a grasp decided by healthiness
         concept = scene.task.concept if scene.task is not None else "healthiness"
-        objects = [o.describe() for o in scene.objects]
-        reply = ResetReply(scene=scene.name, seed=0, objects=objects, listed=[],
-                           workspace=WorkspaceGrid(bounds_min=(0, 0, 0), bounds_max=(1, 1, 1)),
-                           table=TableInfo(top_z=0, footprint_min=(0, 0), footprint_max=(1, 1)),
-                           robot_base=(0, 0, 0), gripper_max_opening=0.08, task=scene.task)
+        reply = scene_reset(scene)
+        objects = reply.objects
         value = {o.name: o.attributes.get(concept) for o in objects}
         per_scene: dict = {"concept": concept, "vectors": {}}
         from services.planner.decision import (

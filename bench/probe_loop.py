@@ -1,18 +1,19 @@
-"""The preference loop, replayed offline: what a finer alpha grid or another search rule
-would give the loop's users, without running the sim.
+"""The preference loop, replayed offline: what another alpha grid would give the loop's
+users, without running the sim.
 
     python bench/probe_loop.py collect --out results/probe_loop.json
     python bench/probe_loop.py simulate results/probe_loop.json
 
 ``collect`` asks the real decision (the planner's DecisionScorer on the default model)
-for its curve at every alpha of a fine grid (-2..2, steps of 0.25), for exactly the
-requests and scene listings the loop experiment uses (steerposer/eval/loop.py: its
+for its curve at every alpha of the calibrator's grid (episode_alpha.DEFAULT_GRID), for
+exactly the requests and scene listings the loop experiment uses (loop.loop_inputs: its
 held-out phrasings, its seeds), and for each concept's reference request (the text
 users' scale). ``simulate`` then plays each loop user as the loop does: ask at the
 current alpha (the decision is the curve's pick there), rate like/dislike, the
 calibrator's search (episode_alpha.search_alpha) gives the next alpha; after ``train``
-rated asks, count the favourite in the next ``test``. It does so for several grids and
-search rules, side by side. What it leaves out is execution (100 % in the evaluations).
+rated asks, count the favourite in the next ``test``. It does so on the grid and on
+every other point of it (steps of 0.5), side by side. What it leaves out is execution
+(100 % in the evaluations).
 """
 from __future__ import annotations
 
@@ -27,43 +28,33 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
 
-FINE = [round(-2.0 + 0.25 * i, 2) for i in range(17)]
-
-
 def collect(args) -> int:
-    from bench.shared_engine import bench_engine
-    from schemas.sim import ResetReply, TableInfo, WorkspaceGrid
+    from bench.shared_engine import bench_engine, scene_reset
+    from services.calibrator.episode_alpha import DEFAULT_GRID
     from services.calibrator.reference import load_references
     from services.planner.llm_client import EngineLanguageModel
     from services.planner.lmps import LmpRuntime
     from services.planner.tasks import resolve_task
     from services.sim.scene import listing_order, load_scene
-    from steerposer.eval import heldout
-    from steerposer.eval.loop import run_loop  # noqa: F401  (the experiment replayed)
+    from steerposer.eval.loop import loop_inputs
 
     engine, _ = bench_engine(args.data_dir, "probe-loop-")
     runtime = LmpRuntime(EngineLanguageModel(engine))
     scorer = runtime.decision_scorer
     refs, _ = load_references()
-    out: dict = {"alphas": FINE, "scenes": {}, "references": {}}
+    fine = list(DEFAULT_GRID)
+    out: dict = {"alphas": fine, "scenes": {}, "references": {}}
     t0 = time.perf_counter()
     for name in args.scenes:
         scene = load_scene(name)
         concept = scene.task.concept if scene.task else "healthiness"
-        reply = ResetReply(scene=scene.name, seed=0, objects=[o.describe() for o in scene.objects],
-                           listed=[], workspace=WorkspaceGrid(bounds_min=(0, 0, 0),
-                                                              bounds_max=(1, 1, 1)),
-                           table=TableInfo(top_z=0, footprint_min=(0, 0), footprint_max=(1, 1)),
-                           robot_base=(0, 0, 0), gripper_max_opening=0.08, task=scene.task)
-        phrasings = heldout.phrasings(None, name)
-        # the loop's inputs (loop.run_loop): phrasing k % n, seeds of eval seed 0
-        seeds = heldout.scene_seeds(args.seed + 7919, args.train + args.test)
+        reply = scene_reset(scene)
         steps = []
-        for k, seed in enumerate(seeds):
-            phrasing = phrasings[k % len(phrasings)]
+        for k, (_, phrasing, seed) in enumerate(loop_inputs(name, args.seed,
+                                                            args.train + args.test)):
             plan = resolve_task(phrasing, reply, listing_order(scene, seed))
             template, _ = runtime.decision_template(plan.movable)
-            curve = scorer.curve(phrasing, list(plan.options), concept, FINE, template=template)
+            curve = scorer.curve(phrasing, list(plan.options), concept, fine, template=template)
             steps.append({"phrasing": phrasing, "seed": seed, "objects": list(plan.options),
                           "curve": curve})
             print(f"{name} step {k}: {time.perf_counter() - t0:.0f} s", flush=True)
@@ -74,7 +65,7 @@ def collect(args) -> int:
             template, _ = runtime.decision_template(plan.movable)
             out["references"][concept] = {
                 "levels": ref.levels, "objects": list(ref.levels),
-                "curve": scorer.curve(ref.instruction, list(ref.levels), concept, FINE,
+                "curve": scorer.curve(ref.instruction, list(ref.levels), concept, fine,
                                       template=template)}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out))
@@ -86,8 +77,8 @@ def _pick(probs: dict[str, float], objects: list[str]) -> str:
     return max(objects, key=lambda o: probs[o])   # ties: the first listed, as decide()
 
 
-def simulate_user(steps, alphas, grid, favourite, train, test, search) -> tuple[int, list]:
-    from services.calibrator.episode_alpha import RatedEpisode
+def simulate_user(steps, alphas, grid, favourite, train, test) -> tuple[int, list]:
+    from services.calibrator.episode_alpha import RatedEpisode, search_alpha
 
     index = [alphas.index(a) for a in grid]
     alpha, rated, trace = 0.0, [], []
@@ -100,7 +91,7 @@ def simulate_user(steps, alphas, grid, favourite, train, test, search) -> tuple[
         if k < train:
             rated.append(RatedEpisode(f"e{k}", chosen, 1.0 if chosen == favourite else -1.0,
                                       tuple(grid), tuple(step["curve"][i] for i in index)))
-            found = search(rated)
+            found = search_alpha(rated)
             alpha = found.alpha if found is not None else alpha
         elif chosen == favourite:
             hits += 1
@@ -108,25 +99,22 @@ def simulate_user(steps, alphas, grid, favourite, train, test, search) -> tuple[
 
 
 def simulate(args) -> int:
-    from services.calibrator.episode_alpha import search_alpha
     from services.calibrator.reference import Reference
     from steerposer.eval.loop import LOOP_TASTES
 
     data = json.loads(Path(args.data).read_text())
     alphas = data["alphas"]
     grids = {"0.5": [a for a in alphas if round(a * 2) == a * 2], "0.25": alphas}
-    rules = {"search_alpha": search_alpha}
     for name, doc in data["scenes"].items():
         print(f"## {name} ({doc['concept']})")
         for favourite in LOOP_TASTES[name]:
             cells = []
             for gname, grid in grids.items():
-                for rname, rule in rules.items():
-                    hits, trace = simulate_user(doc["steps"], alphas, grid, favourite,
-                                                args.train, args.test, rule)
-                    cells.append(f"grid {gname}/{rname}: {hits}/{args.test}")
-                    if args.verbose:
-                        print("   ", gname, rname, trace)
+                hits, trace = simulate_user(doc["steps"], alphas, grid, favourite,
+                                            args.train, args.test)
+                cells.append(f"grid {gname}: {hits}/{args.test}")
+                if args.verbose:
+                    print("   ", gname, trace)
             print(f"  {favourite:14s} " + "  ".join(cells))
         # every step's pick per alpha: where the bands are
         for step in doc["steps"][:args.train + args.test]:

@@ -56,9 +56,8 @@ CONTROL = {"snacks": "eco", "safety": "healthiness", "eco": "healthiness"}
 
 
 def collect(args) -> int:
-    from bench.shared_engine import bench_engine
+    from bench.shared_engine import bench_engine, scene_reset
     from schemas.llm import ChooseBatchRequest, ChooseRow, Steering
-    from schemas.sim import ResetReply, TableInfo, WorkspaceGrid
     from services.planner.decision import CONTENT_FREE_REQUESTS, rotations, split_template, spoken
     from services.planner.llm_client import EngineLanguageModel
     from services.planner.lmps import LmpRuntime
@@ -88,12 +87,9 @@ def collect(args) -> int:
 
     for name in args.scenes:
         scene = load_scene(name)
-        objects = [o.describe() for o in scene.objects]
         concept = scene.task.concept if scene.task else "healthiness"
-        reply = ResetReply(scene=scene.name, seed=0, objects=objects, listed=[],
-                           workspace=WorkspaceGrid(bounds_min=(0, 0, 0), bounds_max=(1, 1, 1)),
-                           table=TableInfo(top_z=0, footprint_min=(0, 0), footprint_max=(1, 1)),
-                           robot_base=(0, 0, 0), gripper_max_opening=0.08, task=scene.task)
+        reply = scene_reset(scene)
+        objects = reply.objects
         doc: dict = {"concept": concept, "control": CONTROL[name], "contexts": []}
         plan = None
         if args.set == "snacks-eval":

@@ -68,6 +68,14 @@ def check_favourites(scene: str, favourites) -> None:
                          f"not {', '.join(unknown)}")
 
 
+def loop_inputs(scene: str, seed: int, asks: int) -> list[tuple[int, str, int]]:
+    """(phrasing id, phrasing, scene seed) of each of a loop user's ``asks``: the scene's
+    held-out phrasings in turn, held-out scene seeds of evaluation seed ``seed``."""
+    phrasings = heldout.phrasings(None, scene)
+    seeds = heldout.scene_seeds(seed + 7919, asks)
+    return [(k % len(phrasings), phrasings[k % len(phrasings)], s) for k, s in enumerate(seeds)]
+
+
 def _alpha(bus, user: str, concept: str, rating_id: str | None = None, timeout: float = 60.0):
     deadline = time.monotonic() + timeout
     while True:
@@ -86,24 +94,22 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
     concept = plan.eval_scene(scene).concept
     runner = EvalRunner(bus, f"{tag}-loop", episode_timeout=episode_timeout,
                         progress=False)
-    phrasings = heldout.phrasings(None, scene)
-    seeds = heldout.scene_seeds(seed + 7919, train + test)
+    asks = loop_inputs(scene, seed, train + test)
     users = []
     index = 0
     for favourite in favourites:
         user = LoopUser(f"loop-{favourite}-{tag}", favourite, scene=scene)
         users.append(user)
-        for k in range(train + test):
+        for k, (phrasing_id, phrasing, scene_seed) in enumerate(asks):
             phase = "train" if k < train else "test"
-            phrasing = phrasings[k % len(phrasings)]
             spec = plan.RunSpec(index=index, experiment="loop", condition=phase,
                                 user_id=user.user_id, instruction=phrasing, phrasing=phrasing,
-                                phrasing_id=k % len(phrasings), scene_seed=seeds[k], repeat=k,
+                                phrasing_id=phrasing_id, scene_seed=scene_seed, repeat=k,
                                 alpha_override=None, target=favourite, scene=scene)
             index += 1
             result = runner._one(spec)
             closed = result.closed
-            step = LoopStep(phase, result.episode_id, phrasing, seeds[k],
+            step = LoopStep(phase, result.episode_id, phrasing, scene_seed,
                             closed.chosen_object if closed else None,
                             bool(closed and closed.success),
                             (closed.alpha or {}).get(concept, 0.0) if closed else None)
