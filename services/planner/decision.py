@@ -168,8 +168,9 @@ class DecisionScorer:
         """Per steering: (1 - contrast) s_0 + gain * change - calibration * content-free,
         where change is (1 - w) (s_alpha - s_0) + w (s_alpha - s_-alpha) / 2, w the
         ``antisymmetric`` weight.
-        Every distinct steering (its mirror, the unsteered one) is one set of rows of the
-        same ``choose_batch``: a curve over a symmetric grid of alphas needs no more."""
+        Every distinct steering (its mirror, the unsteered one; all-zero ones are the
+        unsteered one) is one set of rows of the same ``choose_batch``: a curve over a
+        symmetric grid of alphas needs no more."""
         sc = self.scoring
         needed = list(steerings)
         if sc.antisymmetric:
@@ -179,16 +180,15 @@ class DecisionScorer:
         keys: dict[str, int] = {}
         unique: list[Steering] = []
         for s in needed:
-            key = s.model_dump_json()
-            if key not in keys:
-                keys[key] = len(unique)
-                unique.append(s)
+            if steering_key(s) not in keys:
+                keys[steering_key(s)] = len(unique)
+                unique.append(Steering() if s.is_zero() else s)
         raw = self.raw_scores(request, objects, unique, template=template)
 
         def at(s: Steering) -> dict[str, float]:
-            return raw[keys[s.model_dump_json()]]
+            return raw[keys[steering_key(s)]]
 
-        unsteered = at(Steering()) if Steering().model_dump_json() in keys else None
+        unsteered = at(Steering()) if steering_key(Steering()) in keys else None
         lam = sc.calibration
         base = self.baseline(objects, template) if lam else dict.fromkeys(objects, 0.0)
         out = []
@@ -232,6 +232,13 @@ class DecisionScorer:
                 alpha[concept] = a
             steerings.append(Steering(alpha=alpha, layers=base.layers))
         return [self.probabilities(s) for s in self.scores(request, objects, steerings, template)]
+
+
+def steering_key(steering: Steering) -> str:
+    """What a steering is, for the rows a scoring needs: every steering whose alphas are
+    all zero is the unsteered one (a user's learned alpha of 0, and its mirror -0.0, would
+    otherwise be two more sets of rows with the unsteered scores)."""
+    return (Steering() if steering.is_zero() else steering).model_dump_json()
 
 
 def mirrored(steering: Steering) -> Steering:

@@ -141,3 +141,14 @@ def test_the_curve_moves_one_concept_and_keeps_the_others():
     decided = scorer.decide("a snack", OBJECTS, Steering(alpha={"eco": 0.5, "healthiness": 2.0}))
     assert max(decided[1], key=decided[1].get) == max(curve[2], key=curve[2].get)
     assert abs(decided[1]["apple"] - curve[2]["apple"]) < 1e-9
+
+
+def test_a_zero_alpha_is_scored_as_the_unsteered_decision_with_no_extra_rows():
+    # a user whose learned alpha is 0 (and its mirror, -0.0) asks for nothing the
+    # unsteered rows do not already give
+    plain, zero = model(first_bonus=0.0), model(first_bonus=0.0)
+    unsteered = DecisionScorer(plain, TEMPLATE).decide("a snack", OBJECTS, Steering())
+    learned_zero = DecisionScorer(zero, TEMPLATE).decide(
+        "a snack", OBJECTS, Steering(alpha={"healthiness": 0.0}))
+    assert learned_zero == unsteered
+    assert len(zero.requests) == len(plain.requests) == len(rotations(OBJECTS, True))
