@@ -42,25 +42,31 @@ class LanguageModel(Protocol):
 class BusLanguageModel:
     """llm_steer's ``steerposer/llm/{generate,choose}`` through :class:`spine.bus.Bus`."""
 
-    def __init__(self, bus, timeout: float = 120.0, requester: str | None = None):
+    def __init__(self, bus, timeout: float = 120.0, requester: str | None = None,
+                 retry_lost: float = 0.0):
         self.bus = bus
         self.timeout = timeout
         #: who asks (llm_steer forms its batches round-robin over requesters)
         self.requester = requester
+        #: seconds to send a call again whose route was lost (spine.bus ``retry_lost``):
+        #: the same request gives the same answer, so running it twice does no harm
+        self.retry_lost = retry_lost
 
     def generate(self, request: GenerateRequest) -> GenerateReply:
-        return self.bus.request(KEY_GENERATE, request, GenerateReply, timeout=self.timeout)
+        return self.bus.request(KEY_GENERATE, request, GenerateReply, timeout=self.timeout,
+                                retry_lost=self.retry_lost)
 
     def choose(self, request: ChooseRequest) -> ChooseReply:
         if self.requester and request.requester is None:
             request = request.model_copy(update={"requester": self.requester})
-        return self.bus.request(KEY_CHOOSE, request, ChooseReply, timeout=self.timeout)
+        return self.bus.request(KEY_CHOOSE, request, ChooseReply, timeout=self.timeout,
+                                retry_lost=self.retry_lost)
 
     def choose_batch(self, request: ChooseBatchRequest) -> ChooseBatchReply:
         if self.requester and request.requester is None:
             request = request.model_copy(update={"requester": self.requester})
         return self.bus.request(KEY_CHOOSE_BATCH, request, ChooseBatchReply,
-                                timeout=self.timeout)
+                                timeout=self.timeout, retry_lost=self.retry_lost)
 
 
 class ScriptedLanguageModel:

@@ -81,7 +81,8 @@ class PlannerService:
         self.robot_id = self.settings.common.robot_id
         self.alphas = AlphaBook()
         self.runtime = LmpRuntime(BusLanguageModel(bus, timeout=self.settings.llm_timeout,
-                                                   requester=f"planner-{self.robot_id}"),
+                                                   requester=f"planner-{self.robot_id}",
+                                                   retry_lost=self.settings.llm_retry_lost),
                                   lmp_cache=self.settings.lmp_cache,
                                   order_examples=self.settings.order_examples,
                                   decision_style=self.settings.decision_style,
@@ -95,7 +96,8 @@ class PlannerService:
         # the calibrator's curves wait their own turn in llm_steer's batches, not this robot's
         self.curve_scorer = dataclasses.replace(
             self.runtime.decision_scorer,
-            llm=BusLanguageModel(bus, timeout=self.settings.llm_timeout, requester="calibrator"))
+            llm=BusLanguageModel(bus, timeout=self.settings.llm_timeout, requester="calibrator",
+                                 retry_lost=self.settings.llm_retry_lost))
         self.world = BusWorld(bus, timeout=self.settings.sim_timeout, robot_id=self.robot_id)
         factory = (recorder_factory(self.settings.common.data_dir, serve_url, self.robot_id)
                    if self.settings.record else None)

@@ -54,6 +54,10 @@ class PlannerSettings(BaseSettings):
     sandbox_wall_seconds: float = Field(default=20.0, gt=0, le=600)
     #: Seconds to wait for one llm_steer / sim request.
     llm_timeout: float = Field(default=300.0, gt=0)
+    #: A model call that reached llm_steer but got no reply because the route was lost (a
+    #: cut link between routers, a restarted llm_steer) is sent again for up to this long
+    #: (spine.bus ``retry_lost``); a model call may run twice with no harm. 0: fail at once.
+    llm_retry_lost: float = Field(default=30.0, ge=0)
     sim_timeout: float = Field(default=120.0, gt=0)
     #: On SIGINT/SIGTERM, how long the episode in progress may take to end (its model
     #: calls are cancelled, so usually well under a second) before the planner closes it
