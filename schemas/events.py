@@ -393,6 +393,9 @@ class AlphaUpdated(EventBase):
     #: The episode search: rated episodes the chosen alpha explains, out of how many.
     episodes_explained: int | None = Field(default=None, ge=0)
     episodes_rated: int | None = Field(default=None, ge=0)
+    #: Objects the user liked that the decision picks at no alpha of this concept for the
+    #: requests they were liked on: this concept's steering cannot bring them.
+    out_of_reach: list[str] = Field(default_factory=list, max_length=64)
 
 
 class SteeringVectorTrained(EventBase):

@@ -53,6 +53,9 @@ class EpisodeAlphaResult:
     n_liked: int
     n_disliked: int
     loglik: float
+    #: liked objects that no alpha of the grid makes the pick of their episode: steering
+    #: this concept cannot bring them (a compost bin for a bottle: off the eco scale)
+    out_of_reach: tuple[str, ...] = ()
 
 
 def _picks(probs: dict[str, float], chosen: str) -> bool:
@@ -69,6 +72,8 @@ def search_alpha(episodes: list[RatedEpisode], prior: float = 0.0,
     grid = sorted(set.intersection(*(set(e.alphas) for e in rated)))
     if not grid:
         return None
+    unreachable = sorted({e.chosen for e in rated if e.weight > 0 and not any(
+        _picks(e.probabilities[e.alphas.index(a)], e.chosen) for a in grid)})
     best_key, best = None, None
     for a in grid:
         explained_w, explained_n, loglik = 0.0, 0, 0.0
@@ -91,5 +96,5 @@ def search_alpha(episodes: list[RatedEpisode], prior: float = 0.0,
             best = EpisodeAlphaResult(alpha=a, explained=explained_n, rated=len(rated),
                                       n_liked=sum(e.weight > 0 for e in rated),
                                       n_disliked=sum(e.weight < 0 for e in rated),
-                                      loglik=loglik)
+                                      loglik=loglik, out_of_reach=tuple(unreachable))
     return best

@@ -503,7 +503,8 @@ class CalibratorService:
         if episodes is not None:
             return AlphaUpdated(**common, alpha=round(episodes.alpha, 6), relevant=True,
                                 method="episodes", episodes_explained=episodes.explained,
-                                episodes_rated=episodes.rated)
+                                episodes_rated=episodes.rated,
+                                out_of_reach=list(episodes.out_of_reach))
         if by_level is not None:
             return AlphaUpdated(**common, alpha=round(by_level[1].alpha, 6), relevant=True,
                                 method="text_level")
@@ -635,7 +636,7 @@ def _same_alpha(a: AlphaUpdated, b: AlphaUpdated) -> bool:
             and a.relevant == b.relevant and a.vector_id == b.vector_id
             and a.method == b.method and a.text_alpha == b.text_alpha
             and a.episodes_explained == b.episodes_explained
-            and a.episodes_rated == b.episodes_rated
+            and a.episodes_rated == b.episodes_rated and a.out_of_reach == b.out_of_reach
             and a.text_level == b.text_level and a.reference_object == b.reference_object)
 
 

@@ -113,6 +113,8 @@ def cmd_rate(args: argparse.Namespace) -> int:
                   "rating teaches no episode alpha (it still counts as a rated text)")
         for a in after:
             print(f"  {a.concept} alpha is now {a.alpha:+.2f} ({_alpha_origin(a)})")
+            if a.out_of_reach:
+                print(f"  {_out_of_reach_words(a)}")
         if not after:
             print("  the calibrator updates alpha from it in the background "
                   "(`steerposer alpha --user " + args.user + "`)")
@@ -137,6 +139,14 @@ def _alpha_origin(a) -> str:
     if not a.relevant:
         return f"not steering: {a.reason or 'irrelevant to this user'}"
     return f"the paper's formula over {a.n_ratings} rated texts"
+
+
+def _out_of_reach_words(a) -> str:
+    liked = ", ".join(a.out_of_reach)
+    return (f"you liked {liked}, but the robot picks {'it' if len(a.out_of_reach) == 1 else 'them'}"
+            f" at no {a.concept} alpha for those requests: steering {a.concept} cannot bring "
+            f"{'it' if len(a.out_of_reach) == 1 else 'them'}, so the alpha follows your other "
+            "ratings")
 
 
 def _wait_for_alpha(bus, user: str, concepts: list[str], rating_id: str, seconds: float):
@@ -286,7 +296,7 @@ def cmd_alpha(args: argparse.Namespace) -> int:
                     "relevant": a.relevant, "n_ratings": a.n_ratings,
                     "method": a.method, "text_alpha": a.text_alpha, "reason": a.reason,
                     "episodes_explained": a.episodes_explained,
-                    "episodes_rated": a.episodes_rated,
+                    "episodes_rated": a.episodes_rated, "out_of_reach": a.out_of_reach,
                     "text_level": a.text_level, "reference_object": a.reference_object,
                     "layers": [layer.model_dump() for layer in a.layers]}
         # one shape with or without --concept, so scripts need not guess
@@ -300,6 +310,8 @@ def cmd_alpha(args: argparse.Namespace) -> int:
     for a in alphas:
         print(f"{a.user_id} / {a.concept}: alpha = {a.alpha:+.2f} steers: {_alpha_origin(a)}"
               f"  [{origin}]")
+        if a.out_of_reach:
+            print(f"  {_out_of_reach_words(a)}")
         if a.method in ("episodes", "text_level"):
             winner = "rated episodes win" if a.method == "episodes" else "the level wins"
             print(f"  the paper's alpha from rated texts: {a.text_alpha:+.2f} (not steering; "

@@ -101,3 +101,18 @@ def test_contradicting_ratings_keep_the_majority():
 def test_the_search_is_a_pure_function():
     _, rated = simulate("granola")
     assert search_alpha(rated).alpha == search_alpha(list(rated)).alpha
+
+
+def test_a_liked_object_no_alpha_picks_is_named_out_of_reach():
+    # a compost bin for a bottle: the user got it once (the decision's prior) and liked
+    # it, but on this curve (as on the eco scene's) no alpha makes it the pick
+    never = {"granola": 0.05}
+    off_scale = RatedEpisode("e9", "granola", 1.0, DEFAULT_GRID,
+                             tuple({**p, **never} for p in curve(5.0)))
+    res = search_alpha([off_scale, episode(1, "apple", True)])
+    assert res.out_of_reach == ("granola",)
+    assert pick(res.alpha) == "apple" and res.explained == 1    # the other like decides
+    # reachable likes and dislikes are never named
+    _, rated = simulate("granola")
+    assert search_alpha(rated).out_of_reach == ()
+    assert search_alpha([episode(0, "pasta", False)]).out_of_reach == ()
