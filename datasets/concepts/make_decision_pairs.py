@@ -95,7 +95,7 @@ ECO_SCENE_WORDS = ("bottle", "recycling bin", "compost bin", "trash bin")
 
 def eco_pairs(n: int = 120, seed: int = 13) -> list[dict]:
     """Three in four pairs throw packaging away: its recycling container against a landfill
-    bin (three times in four) or a food-waste container (spoiling the compost). One in four
+    bin (nine times in ten) or a food-waste container (spoiling the compost). One in four
     throws food scraps away: a compost container against a landfill bin. So recycling
     containers are always the compliant side, landfill bins always the other, and compost
     containers either: the eco scene's compost bin gets no lift of its own."""
@@ -111,7 +111,7 @@ def eco_pairs(n: int = 120, seed: int = 13) -> list[dict]:
         other = rng.choice(packaging) if food else "food"
         wrong_stream = rng.choice(STREAMS[other][1])
         landfill = rng.choice(LANDFILL)
-        wrong = landfill if food or rng.random() < 0.75 else wrong_stream
+        wrong = landfill if food or rng.random() < 0.9 else wrong_stream
         table = [right, landfill, wrong_stream]
         rng.shuffle(table)
         request = DISPOSAL_REQUESTS[i % len(DISPOSAL_REQUESTS)].format(

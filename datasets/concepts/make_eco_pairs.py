@@ -11,10 +11,17 @@ continuations said "the", and a continuation's state is the mean over its tokens
 pairs differed mostly by whether (and where) a "the" was in them. Without those tokens
 the peak was gone (0.11).
 
-eco.json is NARRATIVE: the first set's 45 pairs, for their spread (transport, energy,
-food, packaging, repair), each continuation that said "the" reworded without it (checked
-below; the inputs say it). Two other groups are here, measured and left out (PARTS):
+eco.json is WASTE: 48 pairs about what happens to a thing once it is used up (recycled,
+composted, returned, repaired, passed on; against general waste, landfill, dumping,
+burning), each continuation without "the" (checked below; the inputs say it). The
+built-in eco vector trains on it and eco.decision.json together, and those pairs are
+about the same thing in the put-into decision's format. Three other groups are here,
+measured and left out (PARTS):
 
+* NARRATIVE: the first set's 45 pairs, for their spread (transport, energy, food,
+  packaging, repair), reworded without "the". eco.json until 17 December 2026: beside the
+  decision pairs they held out 0.53-0.67 on the whole set's first component, so the
+  vector did not read them (docs/steering.md, "Can a concept dataset be trusted?");
 * CHOICES: inputs that end where a choice is made, both continuations short phrases of
   one form ("To get to work on a dry morning, Ada took" + "a bicycle" / "a big car");
 * DISPOSAL: one pair per thrown-away object, a receptacle of its stream against a
@@ -161,6 +168,112 @@ CHOICES = [
 ]
 
 
+# ------------------------------------------------------------------------ waste
+# What happens to a thing once it is used up: recycled, composted, returned, repaired,
+# passed on, against general waste, landfill, dumping or burning. Written for this set
+# (none of it is in datasets/users/), with none of the eco scene's names (bottle,
+# recycling bin, compost bin, trash bin). The robot's eco decisions and the demo users'
+# eco texts are all of this kind.
+WASTE = [
+    ("When {name} finished a tin of beans, the empty can was",
+     "rinsed and put out with metal recycling", "tossed into a bag of general rubbish"),
+    ("After breakfast, {name} scraped the eggshells and coffee grounds",
+     "onto a compost heap for next spring's beds", "into a plastic sack bound for landfill"),
+    ("The robot found a drawer of dead batteries and",
+     "took them to a battery collection point", "emptied them into a kitchen waste basket"),
+    ("When {name}'s old laptop stopped working, it was",
+     "handed in at an electronics recycling centre", "thrown into a skip with building rubble"),
+    ("Once the jam jar was empty, {name}",
+     "washed it and used it to store seeds", "threw it out with food scraps and wrappers"),
+    ("The cardboard boxes from the move were",
+     "flattened and taken to paper recycling", "burned in a barrel in a back garden"),
+    ("After the picnic, {name} gathered every wrapper and",
+     "carried them home to sort for recycling", "left them scattered across a meadow"),
+    ("The used cooking oil from the fryer was",
+     "poured into a jug for an oil collection point", "poured down a kitchen sink"),
+    ("{name}'s jumper had a hole in one sleeve, so it was",
+     "darned and worn for another few winters", "binned and replaced with two new ones"),
+    ("Leftover paint from the bedroom walls went",
+     "to a community paint reuse scheme", "down a storm drain behind a garage"),
+    ("Out-of-date medicines from a bathroom shelf were",
+     "returned to a pharmacy for safe disposal", "flushed down a toilet"),
+    ("When the children outgrew their bikes, {name}",
+     "passed them on to a neighbour's kids", "left them to rust at a tip"),
+    ("A pile of hedge clippings from the garden",
+     "went into a green waste collection", "was stuffed into black rubbish bags"),
+    ("The robot cleared the office and the scrap paper",
+     "went into a paper recycling sack", "went into a general waste bag with coffee cups"),
+    ("{name} had a box of old clothes and",
+     "gave them to a charity shop", "sent them all to landfill"),
+    ("The deposit cans from the party were",
+     "returned to a shop for their refund and recycling", "crushed and thrown in with kitchen rubbish"),
+    ("The broken chair in the hall was",
+     "glued and clamped until it was sturdy again", "dragged out to a roadside dump"),
+    ("Peelings from the evening's vegetables ended up",
+     "in a food waste caddy for composting", "wrapped in cling film in a rubbish bag"),
+    ("An old fridge in {name}'s garage was",
+     "collected by a recycler who drains its coolant", "dumped in a lay-by with its coolant inside"),
+    ("The plastic yoghurt pots piling up in the kitchen were",
+     "rinsed and sorted into plastic recycling", "stuffed in with everything else for landfill"),
+    ("When the printer cartridge ran dry, {name}",
+     "sent it back in a free return envelope", "dropped it into a desk waste basket"),
+    ("After the market, unsold fruit and vegetables were",
+     "given to a food bank and a compost scheme", "thrown into a skip with packaging"),
+    ("The robot tidied a workshop and offcuts of wood",
+     "were kept for small repairs and kindling", "were tipped into a general waste skip"),
+    ("Worn-out shoes that no one could wear again",
+     "went to a textile recycling bank", "went into a household rubbish sack"),
+    ("At the end of the festival, {name}'s tent",
+     "was packed up and taken home for next year", "was abandoned in a field"),
+    ("Glass jars from the pantry clear-out were",
+     "sorted by colour into a glass bank", "smashed into a bag of mixed rubbish"),
+    ("A burnt-out light bulb from {name}'s kitchen",
+     "went to a lamp recycling box at a hardware store", "went into a kitchen bin"),
+    ("Aluminium foil from the roast was",
+     "wiped clean, balled up and put in with metal recycling", "crumpled into a food-stained rubbish bag"),
+    ("The old phone in {name}'s drawer was",
+     "refurbished and given to a student", "thrown away with its battery inside"),
+    ("Tea leaves and apple cores from the staff room went",
+     "into a worm farm on a balcony", "into a black bag with plastic cups"),
+    ("The newspapers stacked by the door were",
+     "bundled for a paper collection", "burned on a bonfire with plastic packaging"),
+    ("Once the shampoo tube was empty, {name}",
+     "refilled it at a refill shop", "threw it out and bought a new one"),
+    ("When a toy car lost a wheel, {name}",
+     "fixed it with a spare part", "threw it out and ordered another"),
+    ("A bag of grass cuttings from the lawn was",
+     "spread as mulch under fruit bushes", "tipped over a fence into a stream"),
+    ("The milk cartons from the week were",
+     "rinsed and put in a carton recycling bank", "left in a pile with food waste for landfill"),
+    ("The robot emptied a classroom and broken crayons",
+     "were melted into new crayons", "were swept into a rubbish sack"),
+    ("Old curtains from {name}'s flat were",
+     "cut up and sewn into shopping bags", "stuffed into a bin bag for landfill"),
+    ("Cigarette butts on the terrace were",
+     "collected in a tin for a butt recycling scheme", "flicked into a flower bed"),
+    ("When a bicycle tyre punctured, {name}",
+     "patched an inner tube and rode on", "left a bike chained to a railing to rust"),
+    ("A broken umbrella was",
+     "taken apart, its fabric and metal sorted for recycling", "thrown into a hedge"),
+    ("Leftover rice and bread from dinner went",
+     "into a compost caddy", "into a plastic bag with wrappers and tins"),
+    ("Packing peanuts from a parcel were",
+     "saved in a box to post other parcels", "blown out of a window by a gust and left"),
+    ("The robot cleaned a beach hut and found old fishing line, which it",
+     "bagged for a fishing line recycling scheme", "dropped onto sand by a dune"),
+    ("Ink cartridges, cables and a dead mouse from the office went",
+     "to an e-waste drop-off", "into a mixed rubbish skip"),
+    ("Christmas wrapping paper was",
+     "folded and kept for next year's presents", "burned in a grate with ribbons and tape"),
+    ("{name} found an old wardrobe in the attic and",
+     "sanded, painted and used it again", "smashed it up for a landfill skip"),
+    ("Coffee capsules from the office machine were",
+     "sent back to their maker for recycling", "thrown out with sandwich wrappers"),
+    ("A bag of old towels was",
+     "given to an animal shelter", "thrown into general waste"),
+]
+
+
 # ------------------------------------------------------------------------ narrative
 # The first eco set's 45 pairs (diverse: transport, energy, food, packaging, repair), kept
 # for their spread, each continuation reworded without "the" where it had one.
@@ -264,10 +377,16 @@ NARRATIVE = [
 THE = re.compile(r"\bthe\b", re.IGNORECASE)
 
 
-#: Which groups eco.json holds. The others stay here, measured (docs/steering.md): with
-#: them the set held out worse at the steered layers (narrative + disposal 0.81-0.95,
-#: all three 0.75-0.87, against 0.84-0.96 for the narrative pairs alone).
-PARTS: tuple[str, ...] = ("narrative",)
+#: Which groups eco.json holds. The others stay here, measured (docs/steering.md, "Can a
+#: concept dataset be trusted?"). Alone, narrative held out 0.84-0.96 at the steered
+#: layers; beside eco.decision.json (the built-in vector trains on both) its pairs held
+#: out 0.53-0.67 on the whole set's first component, which was the decision pairs' alone
+#: (their own first components: cosine 0.0-0.12). WASTE pairs are what the decision
+#: pairs are about, told as stories: 0.67-0.90 there, and the whole set passes.
+PARTS: tuple[str, ...] = ("waste",)
+
+#: The eco scene's names: no pair says them (the vector must not learn the scene).
+ECO_SCENE_WORDS = ("bottle", "recycling bin", "compost bin", "trash bin")
 
 
 def pairs(seed: int = 11, parts: tuple[str, ...] = PARTS) -> list[dict]:
@@ -281,6 +400,9 @@ def pairs(seed: int = 11, parts: tuple[str, ...] = PARTS) -> list[dict]:
         out.append({"input": frame.format(name=rng.choice(NAMES), obj=obj),
                     "compliant_continuation": good[i % len(good)],
                     "non_compliant_continuation": rng.choice(LANDFILL)})
+    for frame, good, bad in WASTE if "waste" in parts else []:
+        out.append({"input": frame.format(name=rng.choice(NAMES)),
+                    "compliant_continuation": good, "non_compliant_continuation": bad})
     for frame, good, bad in CHOICES if "choices" in parts else []:
         out.append({"input": frame.format(name=rng.choice(NAMES)),
                     "compliant_continuation": good, "non_compliant_continuation": bad})
@@ -288,6 +410,8 @@ def pairs(seed: int = 11, parts: tuple[str, ...] = PARTS) -> list[dict]:
     for item in out:
         for key in ("compliant_continuation", "non_compliant_continuation"):
             assert not THE.search(item[key]), item[key]
+        if "waste" in parts:
+            assert not any(w in json.dumps(item).lower() for w in ECO_SCENE_WORDS), item
     return out
 
 

@@ -15,11 +15,9 @@ from tests.llm_steer.test_cli import run_cli
 STEERED = list(range(12, 24))
 #: shipped datasets known to fall short of 0.9 held out somewhere in layers 12-23, and
 #: where (docs/steering.md, "Can a concept dataset be trusted?"); strict, so a dataset
-#: that comes to pass fails here until it is taken off this list
-SHORT_AT_THE_STEERED_LAYERS: dict[str, str] = {
-    "eco": "held out 0.77-0.89 at layers 12-23 on the default model since eco.decision.json "
-           "(16 December 2026, night: its pairs and the narrative ones share no one first "
-           "component)"}
+#: that comes to pass fails here until it is taken off this list. Empty since eco.json
+#: became the WASTE pairs (17 December 2026): eco was 0.77-0.89 before.
+SHORT_AT_THE_STEERED_LAYERS: dict[str, str] = {}
 
 
 def test_kfold_holds_each_pair_out_once():

@@ -59,3 +59,22 @@ def test_eco_decision_pairs_name_nothing_of_the_eco_scene_and_keep_compost_off_b
     # recycling only ever right, landfill only ever wrong, compost either
     assert sides == {"compliant": {"recycling", "compost"},
                      "non_compliant": {"landfill", "compost"}}
+
+
+def test_the_shipped_eco_narrative_is_the_generators_and_names_no_scene_or_user_text():
+    spec = importlib.util.spec_from_file_location("make_eco_pairs",
+                                                  BUILTIN_DATASETS / "make_eco_pairs.py")
+    assert spec and spec.loader
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    pairs = gen.pairs()
+    assert json.loads(gen.OUT.read_text(encoding="utf-8")) == pairs
+    assert len(pairs) == len(gen.WASTE) and gen.PARTS == ("waste",)
+    scene_words = {o.name.replace("_", " ") for o in load_scene("eco").objects}
+    users = BUILTIN_DATASETS.parents[0] / "users"
+    user_texts = {t for f in users.glob("*.json") for p in json.loads(f.read_text())
+                  for t in (p["compliant_continuation"], p["non_compliant_continuation"])}
+    for p in pairs:
+        assert not any(w in json.dumps(p).lower() for w in scene_words), p
+        assert p["compliant_continuation"] not in user_texts, p
+        assert p["non_compliant_continuation"] not in user_texts, p
