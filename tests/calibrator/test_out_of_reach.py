@@ -40,7 +40,7 @@ def eco_rows():
 
 def rated_episode(bus, n: int, user: str, chosen: str, liked: bool) -> None:
     eid = f"ep-{n:04d}"
-    ask = "this bottle is empty, deal with it"
+    ask = "put this bottle somewhere sensible"
     for event in (
         TaskRequested(source="cli", episode_id=eid, user_id=user, instruction=ask),
         EpisodeClosed(source="planner", episode_id=eid, user_id=user, instruction=ask,
