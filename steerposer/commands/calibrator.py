@@ -142,11 +142,10 @@ def _alpha_origin(a) -> str:
 
 
 def _out_of_reach_words(a) -> str:
-    liked = ", ".join(a.out_of_reach)
-    return (f"you liked {liked}, but the robot picks {'it' if len(a.out_of_reach) == 1 else 'them'}"
-            f" at no {a.concept} alpha for those requests: steering {a.concept} cannot bring "
-            f"{'it' if len(a.out_of_reach) == 1 else 'them'}, so the alpha follows your other "
-            "ratings")
+    it = "it" if len(a.out_of_reach) == 1 else "them"
+    return (f"you liked {', '.join(a.out_of_reach)}, but the robot picks {it} at no "
+            f"{a.concept} alpha for those requests: steering {a.concept} cannot bring {it}, "
+            "so the alpha follows your other ratings")
 
 
 def _wait_for_alpha(bus, user: str, concepts: list[str], rating_id: str, seconds: float):
