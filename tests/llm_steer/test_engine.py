@@ -164,11 +164,25 @@ def decoder(request, engine, monkeypatch):
 
 
 def test_steered_decoding_with_kv_cache_equals_full_recompute(engine, decoder):
+    """generate's cached, steered decoding against the float32 model recomputing every
+    step from scratch. float32: token for token. int4: every token generate picked is
+    float32's pick after the tokens before it, or within a near tie of it (quantised
+    arithmetic may flip a near tie; test_fast_decode.py bounds how often), so a cache that
+    lost or misplaced a token fails either way."""
     s = Steering(alpha={H: 1.0})
     prompt = "My favourite snack is"
     g = engine.generate([prompt], s, max_new_tokens=10)[0]
     tok = engine.lm.tokenizer
     ids = tok(prompt)["input_ids"]
+    if decoder == "int4":
+        new = tok(prompt + g.text)["input_ids"][len(ids):]
+        assert tok.decode(new, skip_special_tokens=True) == g.text and len(new) >= 5
+        gaps = []     # float32's logit of its own pick minus that of generate's pick
+        for i, token in enumerate(new):
+            logits = _full_logits(engine, ids + new[:i], s)
+            gaps.append(float(logits.max() - logits[token]))
+        assert max(gaps) < 0.25 and sum(gap > 0 for gap in gaps) <= 2, (g.text, gaps)
+        return
     greedy = []
     for _ in range(g.new_tokens):
         # Recompute from scratch (no cache) on the ids so far, steered.
