@@ -18,15 +18,6 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATASETS = REPO.parent / "shared" / "datasets" / "steerposer"
 
 
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Files holding slow end-to-end tests run first. `make test` gives whole files to two
-    xdist workers in collection order, so a two-minute file handed out last keeps one
-    worker busy while the other idles; longest first keeps the tail short. The order is
-    the same in every worker (xdist requires it): a stable sort on a per-file key."""
-    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
-    items.sort(key=lambda item: item.path not in slow_files)
-
-
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
