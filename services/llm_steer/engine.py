@@ -324,23 +324,32 @@ class SteerEngine:
         return self.models_dir / "stats" / safe
 
     def _layer_scales(self) -> list[float]:
-        """s_L = scale_factor * mean |h_L|, the norms measured once per model and cached."""
+        """s_L = scale_factor * mean |h_L|, the norms measured once per model and cached.
+
+        The norms are measured on the built-in concept files, so the cache keeps their
+        digest and a changed file (eco.json rebuilt) measures them again: every data dir
+        of one version then steers with the same scales a fresh clone does."""
         path = self._model_cache_dir() / "layer_norms.json"
+        pairs = self._calibration_pairs()
+        digest = hashlib.sha256(json.dumps(
+            [[p.input, p.compliant, p.non_compliant] for p in pairs]).encode()).hexdigest()[:16]
         norms = None
         if path.is_file():
             try:
                 data = json.loads(path.read_text())
-                if data.get("model_id") == self.lm.model_id and len(data["norms"]) == self.lm.num_layers:
+                if (data.get("model_id") == self.lm.model_id
+                        and len(data["norms"]) == self.lm.num_layers
+                        and data.get("texts_digest") == digest):
                     norms = data["norms"]
             except (json.JSONDecodeError, KeyError, TypeError):
                 norms = None
         if norms is None:
             texts = [tokenize_pair(self.lm.tokenizer, p.input, c)
-                     for p in self._calibration_pairs() for c in (p.compliant, p.non_compliant)]
+                     for p in pairs for c in (p.compliant, p.non_compliant)]
             norms = mean_token_norms(self.lm, texts, batch_size=self.settings.extraction_batch_size)
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps({"model_id": self.lm.model_id, "norms": norms,
-                                        "texts": len(texts)}, indent=2))
+                                        "texts": len(texts), "texts_digest": digest}, indent=2))
         self.layer_norms = [float(n) for n in norms]
         return [self.settings.scale_factor * n for n in self.layer_norms]
 

@@ -1,6 +1,7 @@
 """llm_steer's core on the real default model (SmolLM2-135M-Instruct)."""
 from __future__ import annotations
 
+import json
 import os
 import time
 
@@ -411,3 +412,22 @@ def test_prompt_lookup_decoding_equals_one_token_at_a_time(engine, decoder, monk
     # The code cases copy most of each line from the examples: far fewer passes.
     assert all(r < 0.6 for r in ratios[:2] if r is not None), ratios
     assert any(r is not None for r in ratios[:2]), ratios   # at least one code case compared
+
+
+def test_layer_norms_are_measured_again_when_the_concept_files_change(engine):
+    """The scales' norms come from the built-in concept files: a cache written for other
+    files (an older eco.json) is measured again, one for these files is read back."""
+    path = engine._model_cache_dir() / "layer_norms.json"
+    saved_file, saved_norms = path.read_text(), list(engine.layer_norms)
+    data = json.loads(saved_file)
+    try:
+        path.write_text(json.dumps({**data, "norms": [1.0] * len(data["norms"])}))
+        assert engine._layer_scales() == [engine.settings.scale_factor] * len(data["norms"])
+        path.write_text(json.dumps({**data, "norms": [1.0] * len(data["norms"]),
+                                    "texts_digest": "0" * 16}))
+        scales = engine._layer_scales()
+        assert scales == pytest.approx(engine.scales, rel=1e-4)
+        assert json.loads(path.read_text())["texts_digest"] == data["texts_digest"]
+    finally:
+        path.write_text(saved_file)
+        engine.layer_norms = saved_norms
