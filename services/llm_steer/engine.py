@@ -330,9 +330,7 @@ class SteerEngine:
         digest and a changed file (eco.json rebuilt) measures them again: every data dir
         of one version then steers with the same scales a fresh clone does."""
         path = self._model_cache_dir() / "layer_norms.json"
-        pairs = self._calibration_pairs()
-        digest = hashlib.sha256(json.dumps(
-            [[p.input, p.compliant, p.non_compliant] for p in pairs]).encode()).hexdigest()[:16]
+        pairs, digest = self._calibration_pairs()
         norms = None
         if path.is_file():
             try:
@@ -354,15 +352,19 @@ class SteerEngine:
         return [self.settings.scale_factor * n for n in self.layer_norms]
 
     @staticmethod
-    def _calibration_pairs() -> list[ContrastPair]:
+    def _calibration_pairs() -> tuple[list[ContrastPair], str]:
+        """The built-in ``<concept>.json`` files' pairs, and one digest of their bytes."""
         pairs: list[ContrastPair] = []
+        digests: list[str] = []
         for concept in BUILTIN_CONCEPTS:
             path = BUILTIN_DATASETS / f"{concept}.json"
             if path.is_file():
-                pairs.extend(load_dataset(path)[0])
+                part, digest = load_dataset(path)
+                pairs.extend(part)
+                digests.append(digest)
         if not pairs:
             raise LlmError("no_calibration_data", f"no concept datasets under {BUILTIN_DATASETS}")
-        return pairs
+        return pairs, hashlib.sha256("+".join(digests).encode()).hexdigest()[:16]
 
     def reload_vectors(self) -> None:
         vectors, errors = load_all(self.vectors_dir)
