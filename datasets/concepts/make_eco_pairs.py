@@ -400,18 +400,16 @@ def pairs(seed: int = 11, parts: tuple[str, ...] = PARTS) -> list[dict]:
         out.append({"input": frame.format(name=rng.choice(NAMES), obj=obj),
                     "compliant_continuation": good[i % len(good)],
                     "non_compliant_continuation": rng.choice(LANDFILL)})
-    for frame, good, bad in WASTE if "waste" in parts else []:
-        out.append({"input": frame.format(name=rng.choice(NAMES)),
-                    "compliant_continuation": good, "non_compliant_continuation": bad})
-    for frame, good, bad in CHOICES if "choices" in parts else []:
+    waste = WASTE if "waste" in parts else []
+    for text in (t for row in waste for t in row):
+        assert not any(w in text.lower() for w in ECO_SCENE_WORDS), text
+    for frame, good, bad in waste + (CHOICES if "choices" in parts else []):
         out.append({"input": frame.format(name=rng.choice(NAMES)),
                     "compliant_continuation": good, "non_compliant_continuation": bad})
     rng.shuffle(out)
     for item in out:
         for key in ("compliant_continuation", "non_compliant_continuation"):
             assert not THE.search(item[key]), item[key]
-        if "waste" in parts:
-            assert not any(w in json.dumps(item).lower() for w in ECO_SCENE_WORDS), item
     return out
 
 

@@ -9,11 +9,6 @@ alpha` says so instead of leaving the user to wonder why their ratings do nothin
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 from schemas.events import (
     DecisionCurveComputed,
@@ -23,14 +18,10 @@ from schemas.events import (
     TaskRequested,
 )
 from services.calibrator.episode_alpha import DEFAULT_GRID
+from tests.calibrator.test_calibrator_service import cli
+from tests.helpers.waiting import wait_for
 
-STEERPOSER = str(Path(sys.executable).parent / "steerposer")
 BINS = ["trash_bin", "compost_bin", "recycling_bin"]
-
-
-def cli(*args):
-    return subprocess.run([STEERPOSER, *args], capture_output=True, text=True, timeout=60,
-                          env=dict(os.environ))
 
 
 def eco_rows():
@@ -73,15 +64,16 @@ def test_alpha_names_a_liked_object_that_no_alpha_picks(bus, service):
     service("services.calibrator", alive="calibrator", bus=bus,
             env={"STEERPOSER_CALIBRATOR_LLM_WAIT_SECONDS": "0"})
 
-    deadline = time.monotonic() + 60
-    while True:
+    eco: dict = {}
+
+    def episode_alpha_shown() -> bool:
         r = cli("alpha", "--user", "cleo", "--concept", "eco", "--json")
         got = json.loads(r.stdout)["concepts"] if r.returncode == 0 else []
-        if got and got[0]["method"] == "episodes" or time.monotonic() > deadline:
-            break
-        time.sleep(0.5)
-    assert got and got[0]["method"] == "episodes", (r.stdout, r.stderr)
-    eco = got[0]
+        if got and got[0]["method"] == "episodes":
+            eco.update(got[0])
+        return bool(eco)
+
+    assert wait_for(episode_alpha_shown, timeout=60, step=0.5), "no alpha from episodes"
     assert eco["out_of_reach"] == ["compost_bin"]
     assert eco["alpha"] >= 0          # the dislike of the trash bin still counts
     assert eco["episodes_explained"] == 1 and eco["episodes_rated"] == 3

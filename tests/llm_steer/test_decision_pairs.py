@@ -1,5 +1,6 @@
-"""The decision-format concept pairs (datasets/concepts/make_decision_pairs.py): the shipped
-files are the generator's, and they keep to what their docstring promises."""
+"""The decision-format concept pairs (datasets/concepts/make_decision_pairs.py) and eco's
+narrative pairs (make_eco_pairs.py): the shipped files are the generators', and they keep
+to what their docstrings promise."""
 from __future__ import annotations
 
 import importlib.util
@@ -9,11 +10,10 @@ from pathlib import Path
 from services.llm_steer.engine import BUILTIN_DATASETS, builtin_dataset
 from services.sim.scene import load_scene
 
-GENERATOR = BUILTIN_DATASETS / "make_decision_pairs.py"
 
-
-def _generator():
-    spec = importlib.util.spec_from_file_location("make_decision_pairs", GENERATOR)
+def _generator(name: str = "make_decision_pairs"):
+    """A dataset generator of datasets/concepts/, loaded from its file."""
+    spec = importlib.util.spec_from_file_location(name, BUILTIN_DATASETS / f"{name}.py")
     assert spec and spec.loader
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -62,16 +62,12 @@ def test_eco_decision_pairs_name_nothing_of_the_eco_scene_and_keep_compost_off_b
 
 
 def test_the_shipped_eco_narrative_is_the_generators_and_names_no_scene_or_user_text():
-    spec = importlib.util.spec_from_file_location("make_eco_pairs",
-                                                  BUILTIN_DATASETS / "make_eco_pairs.py")
-    assert spec and spec.loader
-    gen = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(gen)
+    gen = _generator("make_eco_pairs")
     pairs = gen.pairs()
     assert json.loads(gen.OUT.read_text(encoding="utf-8")) == pairs
     assert len(pairs) == len(gen.WASTE) and gen.PARTS == ("waste",)
     scene_words = {o.name.replace("_", " ") for o in load_scene("eco").objects}
-    users = BUILTIN_DATASETS.parents[0] / "users"
+    users = BUILTIN_DATASETS.parent / "users"
     user_texts = {t for f in users.glob("*.json") for p in json.loads(f.read_text())
                   for t in (p["compliant_continuation"], p["non_compliant_continuation"])}
     for p in pairs:
