@@ -42,8 +42,8 @@ def collect(args) -> int:
     runtime = LmpRuntime(EngineLanguageModel(engine))
     scorer = runtime.decision_scorer
     refs, _ = load_references()
-    fine = list(DEFAULT_GRID)
-    out: dict = {"alphas": fine, "scenes": {}, "references": {}}
+    alphas = list(DEFAULT_GRID)
+    out: dict = {"alphas": alphas, "scenes": {}, "references": {}}
     t0 = time.perf_counter()
     for name in args.scenes:
         scene = load_scene(name)
@@ -54,7 +54,7 @@ def collect(args) -> int:
                                                             args.train + args.test)):
             plan = resolve_task(phrasing, reply, listing_order(scene, seed))
             template, _ = runtime.decision_template(plan.movable)
-            curve = scorer.curve(phrasing, list(plan.options), concept, fine, template=template)
+            curve = scorer.curve(phrasing, list(plan.options), concept, alphas, template=template)
             steps.append({"phrasing": phrasing, "seed": seed, "objects": list(plan.options),
                           "curve": curve})
             print(f"{name} step {k}: {time.perf_counter() - t0:.0f} s", flush=True)
@@ -65,7 +65,7 @@ def collect(args) -> int:
             template, _ = runtime.decision_template(plan.movable)
             out["references"][concept] = {
                 "levels": ref.levels, "objects": list(ref.levels),
-                "curve": scorer.curve(ref.instruction, list(ref.levels), concept, fine,
+                "curve": scorer.curve(ref.instruction, list(ref.levels), concept, alphas,
                                       template=template)}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out))

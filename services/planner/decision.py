@@ -180,9 +180,10 @@ class DecisionScorer:
         keys: dict[str, int] = {}
         unique: list[Steering] = []
         for s in needed:
-            if steering_key(s) not in keys:
-                keys[steering_key(s)] = len(unique)
-                unique.append(Steering() if s.is_zero() else s)
+            key = steering_key(s)
+            if key not in keys:
+                keys[key] = len(unique)
+                unique.append(_canonical(s))
         raw = self.raw_scores(request, objects, unique, template=template)
 
         def at(s: Steering) -> dict[str, float]:
@@ -238,7 +239,11 @@ def steering_key(steering: Steering) -> str:
     """What a steering is, for the rows a scoring needs: every steering whose alphas are
     all zero is the unsteered one (a user's learned alpha of 0, and its mirror -0.0, would
     otherwise be two more sets of rows with the unsteered scores)."""
-    return (Steering() if steering.is_zero() else steering).model_dump_json()
+    return _canonical(steering).model_dump_json()
+
+
+def _canonical(steering: Steering) -> Steering:
+    return Steering() if steering.is_zero() else steering
 
 
 def mirrored(steering: Steering) -> Steering:
