@@ -155,6 +155,9 @@ class EpisodeRunner:
         #: Set when the planner stops: the running episode ends at its next step (model
         #: call, execute) as ``interrupted``; episodes run afterwards close at once.
         self.stopping = threading.Event()
+        #: Set while an episode is past its model calls and sandbox, writing its recordings
+        #: and its EpisodeClosed: a stop lets it finish rather than close it bare.
+        self.finishing = threading.Event()
         #: what each recent episode's decision was about, for its decision curve
         self.decision_contexts = DecisionContexts()
 
@@ -188,6 +191,12 @@ class EpisodeRunner:
     def run(self, task: TaskRequested, alpha: dict[str, float]) -> EpisodeReport:
         if self.stopping.is_set():
             return EpisodeReport(closed=self.interrupted(task, alpha), calls=[])
+        try:
+            return self._run(task, alpha)
+        finally:
+            self.finishing.clear()
+
+    def _run(self, task: TaskRequested, alpha: dict[str, float]) -> EpisodeReport:
         started = time.perf_counter()
         episode = task.episode_id
         take_lost = getattr(self.world, "take_lost", None)   # BusWorld: did the robot go away?
@@ -273,6 +282,7 @@ class EpisodeRunner:
             failure_mode = failure_mode or ("bad_request" if _bad_input(task, e) else "error")
             reason = f"{type(e).__name__}: {e}"[:4000]
 
+        self.finishing.set()   # cleared by run()
         executions = record.executions
         last = executions[-1] if executions else None
         placed_in = None

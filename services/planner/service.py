@@ -19,7 +19,8 @@ out. Each robot (``STEERPOSER_ROBOT_ID``) has its own planner and sim.
 Stopping (:meth:`PlannerService.stop`, on SIGINT/SIGTERM): no new episode starts (a task
 that arrives or waits is closed at once as ``interrupted``); the running one has its model
 calls cancelled and ends at its next step, closed as ``interrupted`` ("the planner is
-stopping"), or the planner closes it so itself after ``stop_seconds``. ``__main__`` then
+stopping"), or the planner closes it so itself after ``stop_seconds`` (an episode that is
+already finishing its recordings and its close gets up to ``FINISH_SECONDS`` more). ``__main__`` then
 flushes until the event log has acknowledged every EpisodeClosed, and closes the bus.
 """
 from __future__ import annotations
@@ -63,6 +64,9 @@ log = logging.getLogger("steerposer.planner")
 SERVICE = "planner"
 #: llm_steer's keys: the requests a stop cancels (a generation can take a minute)
 LLM_KEYS = "steerposer/llm/"
+#: How much longer a stop waits for an episode already past its model calls and sandbox
+#: (finishing its Rerun files and its EpisodeClosed) once ``stop_seconds`` are up.
+FINISH_SECONDS = 30.0
 
 
 def episode_options(settings: PlannerSettings) -> EpisodeOptions:
@@ -136,6 +140,10 @@ class PlannerService:
         self._tasks.put(None)
         if self._worker is not None:
             self._worker.join(timeout=timeout)
+            if self._worker.is_alive() and self.runner.finishing.is_set():
+                # past its model calls: it is finishing its recordings and its close, which
+                # a loaded machine can take seconds over; closing it bare would lose them
+                self._worker.join(timeout=FINISH_SECONDS)
         for task in [self._current, *self._drain()]:
             if task is not None:   # still running (a call that ignores cancelling) or queued
                 self._close_interrupted(task)

@@ -96,3 +96,42 @@ def test_sigint_during_an_episode_closes_it_in_the_log_and_exits_cleanly(
     out = planner.output()
     assert "interrupted" in out
     assert "terminate called" not in out and "Traceback" not in out, out[-3000:]
+
+
+def test_a_stop_lets_an_episode_that_is_finishing_keep_its_recordings(
+        bus, hanging_llm_and_sim, monkeypatch):
+    """On a loaded machine finishing the Rerun files can outlast ``stop_seconds``; the stop
+    must then wait for the episode's own close, not publish a bare one without them."""
+    from schemas.events import EpisodeClosed
+    from services.planner.service import PlannerService
+    from services.planner.settings import PlannerSettings
+    from services.sim.world import SimWorld
+
+    generating, _release = hanging_llm_and_sim
+    finish = SimWorld.close_episode
+
+    def slow_close_episode(world, episode):
+        time.sleep(1.5)           # three times stop_seconds
+        return finish(world, episode)
+
+    monkeypatch.setattr(SimWorld, "close_episode", slow_close_episode)
+    closed: list[EpisodeClosed] = []
+    bus.subscribe([EpisodeClosed], closed.append)
+    planner_bus = type(bus).open("planner")
+    service = PlannerService(planner_bus, PlannerSettings(stop_seconds=0.5))
+    service.start()
+    try:
+        task = TaskRequested(source="cli", user_id="sammy", instruction="grab me a snack",
+                             scene_seed=3)
+        bus.publish(task)
+        assert generating.wait(60), "the planner never asked for code"
+        service.stop()
+        deadline = time.monotonic() + 10
+        while not closed and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        planner_bus.close()
+    assert len(closed) == 1, closed
+    assert closed[0].failure_mode == "interrupted"
+    assert sorted(Path(f).name for f in closed[0].recordings) == [
+        f"{task.episode_id}.planner.rrd", f"{task.episode_id}.sim.rrd"]
