@@ -17,7 +17,12 @@ The test is per layer, then combined: ``separation`` is the mean over the layers
 each layer's Cohen's d (liked minus disliked, over the pooled within-group standard
 deviation of that layer; every liked or disliked interaction counts once, whatever its
 weight), and the concept is relevant when there are at least ``min_each`` liked and
-``min_each`` disliked ratings and |separation| >= ``min_separation``.
+``min_each`` disliked ratings and |separation| >= ``min_separation``, or when every rating
+names the concept (``declared``: an imported pair's ``concept``). The separation guards
+against ratings about something else moving a concept (food ratings and safety); ratings
+the user said are about this concept need no such guard, and a user in the middle of it
+(the safer side two times in three) separates weakly by the nature of their taste: their
+level (``concept_level``, about 0.5-0.6) says where they stand, not that they don't care.
 
 Why per layer and not the per-interaction mean projection over layers (what this did
 first): projections differ in scale and even in sign from layer to layer (on the default
@@ -81,7 +86,7 @@ class AlphaResult:
 
 def compute_alpha(projections: np.ndarray, weights: np.ndarray, layer_ids: list[int], *,
                   eps: float = 1e-6, min_separation: float = 0.3,
-                  min_each: int = 2) -> AlphaResult:
+                  min_each: int = 2, declared: bool = False) -> AlphaResult:
     """``projections``: [n_ratings, n_layers] (columns are ``layer_ids``);
     ``weights``: [n_ratings], > 0 liked, < 0 disliked, 0 ignored."""
     projections = np.asarray(projections, dtype=np.float64)
@@ -109,7 +114,7 @@ def compute_alpha(projections: np.ndarray, weights: np.ndarray, layer_ids: list[
 
     separation = layer_separation(projections[liked], projections[disliked])
     reason = _too_few(n_pos, n_neg, min_each)
-    if not reason and not abs(separation) >= min_separation:
+    if not reason and not declared and not abs(separation) >= min_separation:
         reason = f"no separation: d = {_fmt_d(separation, min_separation)} " \
                  f"(need {_num(min_separation if separation >= 0 else -min_separation)})"
     relevant = not reason

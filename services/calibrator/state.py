@@ -317,9 +317,12 @@ class CalibratorState:
             return None
         ratings = self.active_ratings(user) if ratings is None else ratings
         ratings = [r for r in ratings if self.about(r, concept)]
-        x, w, _ = self.matrix(ratings, concept)
+        x, w, used = self.matrix(ratings, concept)
+        # every rating says it is about this concept: relevant without the separation test
+        declared = bool(used) and all(r.concept == concept for r in used)
         return compute_alpha(x, w, self.layers_for(concept), eps=self.eps,
-                             min_separation=self.min_separation, min_each=self.min_each)
+                             min_separation=self.min_separation, min_each=self.min_each,
+                             declared=declared)
 
 
 def default_layers(num_layers: int) -> list[int]:

@@ -291,3 +291,25 @@ def test_alpha_updated_is_remembered_as_published():
     ev = AlphaUpdated(source="t", user_id="ann", concept="healthiness", alpha=0.5, n_ratings=2)
     s.apply(ev)
     assert s.published[("ann", "healthiness")] is ev
+
+
+def test_ratings_that_name_the_concept_are_relevant_without_the_separation_test():
+    # a middling user: liked the further-along side two times in three, so likes and
+    # dislikes overlap and d is small; the level still says where they stand
+    rng = np.random.default_rng(5)
+    along = rng.normal(0, 1, 30) + 2.0        # the compliant side of each pair
+    against = rng.normal(0, 1, 30)
+    liked = np.where(np.arange(30) % 3 != 2, along, against)
+    disliked = np.where(np.arange(30) % 3 != 2, against, along)
+    x = np.r_[liked, disliked][:, None] * np.ones(3)
+    w = np.r_[np.ones(30), -np.ones(30)]
+    plain = compute_alpha(x, w, [0, 1, 2], min_separation=0.8)
+    assert not plain.relevant and plain.reason.startswith("no separation")
+    named = compute_alpha(x, w, [0, 1, 2], min_separation=0.8, declared=True)
+    assert named.relevant and named.reason == ""
+    assert named.separation == plain.separation < 0.8
+    assert named.alpha == named.raw_alpha == plain.raw_alpha
+    assert 0.5 < named.level == plain.level < 0.8
+    # naming the concept does not make up for too few ratings
+    few = compute_alpha(x[[0, 30]], w[[0, 30]], [0, 1, 2], declared=True)
+    assert not few.relevant and "liked" in few.reason

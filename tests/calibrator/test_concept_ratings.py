@@ -93,6 +93,27 @@ def test_without_tags_the_other_concepts_ratings_move_the_alpha():
     assert got.alpha != pytest.approx(want.alpha)
 
 
+def test_a_middling_user_whose_ratings_name_the_concept_is_relevant_at_their_level():
+    """Liked the eco-friendly side two times in three: likes and dislikes overlap, so the
+    separation test alone calls eco irrelevant; the ratings say they are about eco, so the
+    concept is relevant and the level (between 0.5 and 1) says how far along it they are."""
+    def middling(concept):
+        out = []
+        for i, p in enumerate(pairs("disposal", 24, concept)):
+            if i % 3 == 2:   # the wasteful side liked
+                p = dict(p, compliant_continuation=p["non_compliant_continuation"],
+                         non_compliant_continuation=p["compliant_continuation"])
+            out.append(p)
+        return out
+    state = build({"named": middling("eco"), "unnamed": middling(None)})
+    state.min_separation = 1.0   # these projections separate more cleanly than the model's
+    named, unnamed = state.alpha("named", "eco"), state.alpha("unnamed", "eco")
+    assert summary(named)[2:] == pytest.approx(summary(unnamed)[2:])   # same evidence
+    assert abs(unnamed.separation) < state.min_separation and not unnamed.relevant
+    assert named.relevant and named.reason == "" and named.alpha > 0
+    assert 0.55 < named.level < 0.85
+
+
 def test_a_tagged_rating_is_projected_and_republished_for_its_concept_only():
     state = CalibratorState()
     state.apply(vector("healthiness"))
