@@ -396,6 +396,9 @@ class AlphaUpdated(EventBase):
     #: Objects the user liked that the decision picks at no alpha of this concept for the
     #: requests they were liked on: this concept's steering cannot bring them.
     out_of_reach: list[str] = Field(default_factory=list, max_length=64)
+    #: The user liked no rated episode, and disliked every object the decision picks at
+    #: some alpha for those requests: what they want is on no alpha of this concept.
+    all_disliked: list[str] = Field(default_factory=list, max_length=64)
 
 
 class SteeringVectorTrained(EventBase):

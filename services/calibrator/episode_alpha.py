@@ -56,6 +56,9 @@ class EpisodeAlphaResult:
     #: liked objects that no alpha of the grid makes the pick of their episode: steering
     #: this concept cannot bring them (a compost bin for a bottle: off the eco scale)
     out_of_reach: tuple[str, ...] = ()
+    #: with no likes: every object some alpha of the grid picks for the rated episodes,
+    #: when the user disliked each of them (what they want is on no alpha of this concept)
+    all_disliked: tuple[str, ...] = ()
 
 
 def _picks(probs: dict[str, float], chosen: str) -> bool:
@@ -74,6 +77,12 @@ def search_alpha(episodes: list[RatedEpisode], prior: float = 0.0,
         return None
     unreachable = sorted({e.chosen for e in rated if e.weight > 0 and not any(
         _picks(e.probabilities[e.alphas.index(a)], e.chosen) for a in grid)})
+    picked_somewhere = {max(p, key=p.__getitem__) for e in rated
+                        for p in (e.probabilities[e.alphas.index(a)] for a in grid) if p}
+    disliked = {e.chosen for e in rated if e.weight < 0}
+    exhausted = (tuple(sorted(picked_somewhere))
+                 if len(rated) >= 2 and not any(e.weight > 0 for e in rated)
+                 and picked_somewhere and picked_somewhere <= disliked else ())
     best_key, best = None, None
     for a in grid:
         explained_w, explained_n, loglik = 0.0, 0, 0.0
@@ -96,5 +105,6 @@ def search_alpha(episodes: list[RatedEpisode], prior: float = 0.0,
             best = EpisodeAlphaResult(alpha=a, explained=explained_n, rated=len(rated),
                                       n_liked=sum(e.weight > 0 for e in rated),
                                       n_disliked=sum(e.weight < 0 for e in rated),
-                                      loglik=loglik, out_of_reach=tuple(unreachable))
+                                      loglik=loglik, out_of_reach=tuple(unreachable),
+                                      all_disliked=exhausted)
     return best

@@ -504,7 +504,8 @@ class CalibratorService:
             return AlphaUpdated(**common, alpha=round(episodes.alpha, 6), relevant=True,
                                 method="episodes", episodes_explained=episodes.explained,
                                 episodes_rated=episodes.rated,
-                                out_of_reach=list(episodes.out_of_reach))
+                                out_of_reach=list(episodes.out_of_reach),
+                                all_disliked=list(episodes.all_disliked))
         if by_level is not None:
             return AlphaUpdated(**common, alpha=round(by_level[1].alpha, 6), relevant=True,
                                 method="text_level")
@@ -637,6 +638,7 @@ def _same_alpha(a: AlphaUpdated, b: AlphaUpdated) -> bool:
             and a.method == b.method and a.text_alpha == b.text_alpha
             and a.episodes_explained == b.episodes_explained
             and a.episodes_rated == b.episodes_rated and a.out_of_reach == b.out_of_reach
+            and a.all_disliked == b.all_disliked
             and a.text_level == b.text_level and a.reference_object == b.reference_object)
 
 

@@ -115,6 +115,8 @@ def cmd_rate(args: argparse.Namespace) -> int:
             print(f"  {a.concept} alpha is now {a.alpha:+.2f} ({_alpha_origin(a)})")
             if a.out_of_reach:
                 print(f"  {_out_of_reach_words(a)}")
+            if a.all_disliked:
+                print(f"  {_all_disliked_words(a)}")
         if not after:
             print("  the calibrator updates alpha from it in the background "
                   "(`steerposer alpha --user " + args.user + "`)")
@@ -139,6 +141,12 @@ def _alpha_origin(a) -> str:
     if not a.relevant:
         return f"not steering: {a.reason or 'irrelevant to this user'}"
     return f"the paper's formula over {a.n_ratings} rated texts"
+
+
+def _all_disliked_words(a) -> str:
+    return (f"you disliked every object the robot picks for those requests at any "
+            f"{a.concept} alpha ({', '.join(a.all_disliked)}): what you want is out of reach "
+            f"of {a.concept} steering, so the alpha stays as far from your dislikes as it goes")
 
 
 def _out_of_reach_words(a) -> str:
@@ -296,6 +304,7 @@ def cmd_alpha(args: argparse.Namespace) -> int:
                     "method": a.method, "text_alpha": a.text_alpha, "reason": a.reason,
                     "episodes_explained": a.episodes_explained,
                     "episodes_rated": a.episodes_rated, "out_of_reach": a.out_of_reach,
+                    "all_disliked": a.all_disliked,
                     "text_level": a.text_level, "reference_object": a.reference_object,
                     "layers": [layer.model_dump() for layer in a.layers]}
         # one shape with or without --concept, so scripts need not guess
@@ -311,6 +320,8 @@ def cmd_alpha(args: argparse.Namespace) -> int:
               f"  [{origin}]")
         if a.out_of_reach:
             print(f"  {_out_of_reach_words(a)}")
+        if a.all_disliked:
+            print(f"  {_all_disliked_words(a)}")
         if a.method in ("episodes", "text_level"):
             winner = "rated episodes win" if a.method == "episodes" else "the level wins"
             print(f"  the paper's alpha from rated texts: {a.text_alpha:+.2f} (not steering; "

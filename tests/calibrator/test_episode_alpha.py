@@ -116,3 +116,23 @@ def test_a_liked_object_no_alpha_picks_is_named_out_of_reach():
     _, rated = simulate("granola")
     assert search_alpha(rated).out_of_reach == ()
     assert search_alpha([episode(0, "pasta", False)]).out_of_reach == ()
+
+
+def test_a_user_who_disliked_every_object_any_alpha_picks_is_told_so():
+    # a scene whose decision picks only chocolate or apple, whatever the alpha: a
+    # granola-lover dislikes both and is never offered what they want
+    two = tuple({"chocolate": 0.5 + 0.2 * (p["chocolate"] - p["apple"]),
+                 "granola": 0.0, "apple": 0.5 - 0.2 * (p["chocolate"] - p["apple"])}
+                for p in curve())
+    def got(i, chosen):
+        return RatedEpisode(f"e{i}", chosen, -1.0, DEFAULT_GRID, two)
+    res = search_alpha([got(0, "chocolate"), got(1, "apple"), got(2, "apple")])
+    assert res.all_disliked == ("apple", "chocolate") and res.n_liked == 0
+    # one object left that some alpha picks and that was not disliked: not yet
+    assert search_alpha([got(0, "chocolate"), got(1, "chocolate")]).all_disliked == ()
+    # on the four-band curve, dislikes of three objects leave the fourth to find
+    rated = [episode(i, o, False) for i, o in enumerate(["pasta", "granola", "apple"])]
+    assert search_alpha(rated).all_disliked == ()
+    # a like: the user was given something they wanted
+    assert search_alpha([got(0, "chocolate"), got(1, "apple"),
+                         RatedEpisode("e3", "apple", 1.0, DEFAULT_GRID, two)]).all_disliked == ()

@@ -4,7 +4,9 @@ replay sees them, so no model is needed).
 
 The eco scene's compost-lover: a bottle goes into the trash bin below alpha 0 and the
 recycling bin from 0 up, so liking the compost bin teaches no eco alpha. `steerposer
-alpha` says so instead of leaving the user to wonder why their ratings do nothing.
+alpha` says so instead of leaving the user to wonder why their ratings do nothing; and a
+compost-lover who was never given the compost bin, and disliked both bins the robot does
+pick, is told that what they want is out of reach.
 """
 from __future__ import annotations
 
@@ -60,6 +62,9 @@ def test_alpha_names_a_liked_object_that_no_alpha_picks(bus, service):
     rated_episode(bus, 2, "cleo", "compost_bin", True)
     # and a user whose likes are all within reach
     rated_episode(bus, 3, "rae", "recycling_bin", True)
+    # and one who was never given the compost bin: disliked both bins the robot picks
+    rated_episode(bus, 4, "cato", "recycling_bin", False)
+    rated_episode(bus, 5, "cato", "trash_bin", False)
     assert bus.flush(20)
     service("services.calibrator", alive="calibrator", bus=bus,
             env={"STEERPOSER_CALIBRATOR_LLM_WAIT_SECONDS": "0"})
@@ -87,3 +92,12 @@ def test_alpha_names_a_liked_object_that_no_alpha_picks(bus, service):
     rae = json.loads(r.stdout)["concepts"][0]
     assert rae["method"] == "episodes" and rae["out_of_reach"] == [] and rae["alpha"] >= 0
     assert "you liked" not in cli("alpha", "--user", "rae", "--concept", "eco").stdout
+
+    r = cli("alpha", "--user", "cato", "--concept", "eco", "--json")
+    cato = json.loads(r.stdout)["concepts"][0]
+    assert cato["method"] == "episodes" and cato["out_of_reach"] == []
+    assert cato["all_disliked"] == ["recycling_bin", "trash_bin"]
+    assert rae["all_disliked"] == [] and eco["all_disliked"] == []
+    out = cli("alpha", "--user", "cato", "--concept", "eco").stdout
+    assert ("you disliked every object the robot picks for those requests at any eco alpha "
+            "(recycling_bin, trash_bin): what you want is out of reach of eco steering") in out
