@@ -45,6 +45,10 @@ class LoopStep:
     rating: str | None = None
     alpha_after: float | None = None
     rate_to_alpha_s: float | None = None
+    #: what `steerposer alpha` tells the user after this rating (AlphaUpdated): liked
+    #: objects no alpha picks, or every object some alpha picks, all disliked
+    out_of_reach: list[str] = field(default_factory=list)
+    all_disliked: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -128,6 +132,9 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
                 step.rating = "like" if liked else "dislike"
                 step.rate_to_alpha_s = time.monotonic() - started if done else None
                 step.alpha_after = after.alpha if after else None
+                if after is not None:
+                    step.out_of_reach = list(after.out_of_reach)
+                    step.all_disliked = list(after.all_disliked)
             if progress:
                 say(f"loop {scene} {favourite}-lover {phase} {k + 1}: chose {step.chosen} at alpha "
                     f"{step.alpha_before if step.alpha_before is not None else float('nan'):+.2f}"
@@ -175,6 +182,18 @@ def section(doc: dict | None) -> str:
         lines.append(f"| {u.get('scene', 'snacks')} | {u['taste']} | {u['favourite']} | "
                      f"{picks} | {alphas} | "
                      f"{u['test_hits']}/{u['test_asks']} | {u['executed']}/{u['episodes']} |")
+    told = []
+    for u in doc["users"]:
+        last = next((s for s in reversed(u["steps"]) if s["phase"] == "train"), None)
+        if last and last.get("all_disliked"):
+            told.append(f"the {u['taste']} user ({u['favourite']}) disliked every object "
+                        f"the robot picks at any alpha ({', '.join(last['all_disliked'])})")
+        elif last and last.get("out_of_reach"):
+            told.append(f"the {u['taste']} user liked {', '.join(last['out_of_reach'])}, "
+                        "which the robot picks at no alpha")
+    if told:
+        lines += ["", "Told by `steerposer alpha` after the last rating that what they want "
+                      "is out of reach of this concept's steering: " + "; ".join(told) + "."]
     times = [s["rate_to_alpha_s"] for u in doc["users"] for s in u["steps"]
              if s.get("rate_to_alpha_s") is not None]
     if times:

@@ -247,3 +247,24 @@ def test_first_listed_counts_the_decisions_options_not_the_object_put_away():
     assert row["object_order"] == "bottle,trash_bin,recycling_bin,compost_bin"
     assert row["first_listed"] == "trash_bin" and row["chose_first_listed"] is True
     assert row["delivered"] == "trash_bin"
+
+
+def test_the_loop_section_says_who_was_told_their_favourite_is_out_of_reach():
+    from steerposer.eval.loop import LoopStep, LoopUser, section, to_json
+
+    def user(favourite, picks, told):
+        u = LoopUser(f"loop-{favourite}", favourite, scene="eco")
+        for k, chosen in enumerate(picks):
+            u.steps.append(LoopStep("train", f"e{k}", "p", 1, chosen, True, 0.0,
+                                    rating="like" if chosen == favourite else "dislike",
+                                    alpha_after=0.25, all_disliked=told if k else []))
+        u.steps.append(LoopStep("test", "t", "p", 1, picks[-1], True, 0.25))
+        return u
+
+    doc = to_json([user("compost_bin", ["recycling_bin", "trash_bin"],
+                        ["recycling_bin", "trash_bin"]),
+                   user("trash_bin", ["recycling_bin", "trash_bin"], [])], train=2, test=1)
+    text = section(doc)
+    assert ("the composts everything user (compost_bin) disliked every object the robot "
+            "picks at any alpha (recycling_bin, trash_bin)") in text
+    assert "wasteful user" not in text.split("Told by")[1]
