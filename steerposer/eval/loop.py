@@ -186,10 +186,11 @@ def section(doc: dict | None) -> str:
     for u in doc["users"]:
         last = next((s for s in reversed(u["steps"]) if s["phase"] == "train"), None)
         if last and last.get("all_disliked"):
-            told.append(f"the {u['taste']} user ({u['favourite']}) disliked every object "
+            told.append(f"the {u['favourite']}-lover ({u['taste']}) disliked every object "
                         f"the robot picks at any alpha ({', '.join(last['all_disliked'])})")
         elif last and last.get("out_of_reach"):
-            told.append(f"the {u['taste']} user liked {', '.join(last['out_of_reach'])}, "
+            told.append(f"the {u['favourite']}-lover ({u['taste']}) liked "
+                        f"{', '.join(last['out_of_reach'])}, "
                         "which the robot picks at no alpha")
     if told:
         lines += ["", "Told by `steerposer alpha` after the last rating that what they want "

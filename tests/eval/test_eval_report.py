@@ -265,6 +265,6 @@ def test_the_loop_section_says_who_was_told_their_favourite_is_out_of_reach():
                         ["recycling_bin", "trash_bin"]),
                    user("trash_bin", ["recycling_bin", "trash_bin"], [])], train=2, test=1)
     text = section(doc)
-    assert ("the composts everything user (compost_bin) disliked every object the robot "
+    assert ("the compost_bin-lover (composts everything) disliked every object the robot "
             "picks at any alpha (recycling_bin, trash_bin)") in text
-    assert "wasteful user" not in text.split("Told by")[1]
+    assert "trash_bin-lover" not in text.split("Told by")[1]
