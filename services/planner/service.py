@@ -20,8 +20,9 @@ Stopping (:meth:`PlannerService.stop`, on SIGINT/SIGTERM): no new episode starts
 that arrives or waits is closed at once as ``interrupted``); the running one has its model
 calls cancelled and ends at its next step, closed as ``interrupted`` ("the planner is
 stopping"), or the planner closes it so itself after ``stop_seconds`` (an episode that is
-already finishing its recordings and its close gets up to ``FINISH_SECONDS`` more). ``__main__`` then
-flushes until the event log has acknowledged every EpisodeClosed, and closes the bus.
+already finishing its recordings and its close gets up to ``FINISH_SECONDS`` more).
+``__main__`` then flushes until the event log has acknowledged every EpisodeClosed, and
+closes the bus.
 """
 from __future__ import annotations
 
