@@ -2,7 +2,9 @@
 directory per test, and helpers to run services as real processes."""
 from __future__ import annotations
 
+import fcntl
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -139,6 +141,17 @@ def steer_engine(tmp_path_factory, model_cache_dir):
 
     data = tmp_path_factory.mktemp("engine_data")
     settings = LlmSteerSettings(model_cache_dir=str(model_cache_dir))
-    eng = SteerEngine(settings=settings, common=CommonSettings(data_dir=data))
-    eng.train_builtin(["healthiness"], progress=False)
+    # pytest-xdist workers share the parent of their basetemp: the first one to get here
+    # trains the vector and the others copy it (training is ~20 s of CPU per worker)
+    shared = tmp_path_factory.getbasetemp().parent / "session_vectors"
+    with (shared.parent / "session_vectors.lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if (shared / "done").exists():
+            shutil.copytree(shared / "vectors", data / "vectors")
+        eng = SteerEngine(settings=settings, common=CommonSettings(data_dir=data))
+        if "healthiness" in eng.missing_builtin_concepts():
+            eng.train_builtin(["healthiness"], progress=False)
+            shutil.rmtree(shared, ignore_errors=True)
+            shutil.copytree(eng.vectors_dir, shared / "vectors")
+            (shared / "done").touch()
     return eng

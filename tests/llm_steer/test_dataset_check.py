@@ -134,12 +134,13 @@ def test_vectors_check_bad_input_exits_2_before_a_model_load(llm_data_dir, tmp_p
 @pytest.mark.slow
 def test_vectors_check_verb_reports_json_and_a_plot(llm_data_dir, tmp_path):
     png = tmp_path / "check.png"
-    r = run_cli(["vectors", "check", "healthiness", "--layers", "2,12", "--json",
+    # safety: the smallest built-in set (45 pairs, against 166 for healthiness)
+    r = run_cli(["vectors", "check", "safety", "--layers", "2,12", "--json",
                  "--plot", str(png)], llm_data_dir)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["check"]["layers"] == [2, 12] and out["verdict"]["ok"] is True
-    assert out["check"]["n_pairs"] == len(builtin_dataset("healthiness")[0])
+    assert out["check"]["n_pairs"] == len(builtin_dataset("safety")[0])
     assert png.stat().st_size > 0
 
 
