@@ -132,6 +132,16 @@ class _RouteLost(Unavailable):
     """A server was there when the request went out, and no reply came back."""
 
 
+@dataclass(eq=False)
+class _InFlight:
+    """A request being waited for, until it returns (resends included): what
+    :meth:`Bus.cancel_requests` stops. ``cancelled`` is set before the token is, so a
+    reply stream that ends because of the cancel is never taken for a lost route."""
+    key: str
+    token: zenoh.CancellationToken
+    cancelled: threading.Event
+
+
 # --------------------------------------------------------------------------------------
 # The outbox: what makes publish durable
 # --------------------------------------------------------------------------------------
@@ -238,7 +248,7 @@ class Bus:
         self._queriers: dict[str, zenoh.Querier] = {}
         self._tokens: list[Any] = []
         #: requests in flight: (key, cancellation token), for cancel_requests
-        self._inflight: set[tuple[str, zenoh.CancellationToken]] = set()
+        self._inflight: set[_InFlight] = set()
         self._inflight_lock = threading.Lock()
         self._ack_sub = None
         #: Called with the ids of events the log has just acknowledged (tests use it).
@@ -464,11 +474,14 @@ class Bus:
             self._queriers[key] = q
         return q
 
-    def _matching(self, key: str, grace: float) -> bool:
-        """Whether a queryable serves ``key``; waits up to ``grace`` for routes to settle."""
+    def _matching(self, key: str, grace: float, cancel: _InFlight | None = None) -> bool:
+        """Whether a queryable serves ``key``; waits up to ``grace`` for routes to settle
+        (not after ``cancel`` is cancelled)."""
         q = self._querier(key, self.settings.request_timeout)
         deadline = time.monotonic() + grace
         while True:
+            if cancel is not None and cancel.cancelled.is_set():
+                return False
             # zenoh 1.10's stub types matching_status as bool; it is a MatchingStatus
             if q.matching_status.matching:  # type: ignore[attr-defined]
                 return True
@@ -491,55 +504,67 @@ class Bus:
         :class:`Unavailable` at once.
         """
         give_up = time.monotonic() + retry_lost
-        while True:
-            try:
-                yield from self._request_once(key, request, reply_model, timeout, grace, one)
-                return
-            except _RouteLost:
-                remaining = give_up - time.monotonic()
-                if remaining <= 0 or self._closing.is_set():
-                    raise
-                log.warning("%s: no reply, the route was lost; sending again when a "
-                            "server is reachable (%.0f s left)", key, remaining)
-                time.sleep(min(0.2, remaining))  # routes take a moment to update
-                grace = max(0.0, give_up - time.monotonic())
-
-    def _request_once(self, key: str, request: BaseModel, reply_model: type[M],
-                      timeout: float | None, grace: float, one: bool) -> Iterator[M]:
-        timeout = timeout or self.settings.request_timeout
-        if not self._matching(key, grace):
-            raise Unavailable(f"nobody serves {key} (is the service running? "
-                              "`steerposer status`)")
-        cancel = (key, zenoh.CancellationToken())
+        # one token for the request and its resends: a cancel_requests() that comes while
+        # it waits to be sent again (or as its reply stream ends) stops it too
+        cancel = _InFlight(key, zenoh.CancellationToken(), threading.Event())
         with self._inflight_lock:
             self._inflight.add(cancel)
+        try:
+            while True:
+                try:
+                    yield from self._request_once(key, request, reply_model, timeout, grace,
+                                                  one, cancel)
+                    return
+                except _RouteLost:
+                    remaining = give_up - time.monotonic()
+                    if remaining <= 0 or self._closing.is_set():
+                        raise
+                    log.warning("%s: no reply, the route was lost; sending again when a "
+                                "server is reachable (%.0f s left)", key, remaining)
+                    time.sleep(min(0.2, remaining))  # routes take a moment to update
+                    grace = max(0.0, give_up - time.monotonic())
+        finally:
+            with self._inflight_lock:
+                self._inflight.discard(cancel)
+
+    def _request_once(self, key: str, request: BaseModel, reply_model: type[M],
+                      timeout: float | None, grace: float, one: bool,
+                      cancel: _InFlight) -> Iterator[M]:
+        timeout = timeout or self.settings.request_timeout
+        cancelled = Cancelled(f"{key}: request cancelled ({self.service} is stopping)")
+        if not self._matching(key, grace, cancel):
+            if cancel.cancelled.is_set():
+                raise cancelled
+            raise Unavailable(f"nobody serves {key} (is the service running? "
+                              "`steerposer status`)")
         try:
             replies = self.session.get(key, payload=request.model_dump_json().encode(),
                                        target=(zenoh.QueryTarget.BEST_MATCHING if one
                                                else zenoh.QueryTarget.ALL),
                                        consolidation=zenoh.ConsolidationMode.NONE,
-                                       timeout=timeout, cancellation_token=cancel[1])
-            start = time.monotonic()
-            got = 0
-            for reply in replies:
-                if reply.ok is not None:
-                    got += 1
-                    raw = reply.ok.payload.to_bytes()
-                    try:
-                        yield reply_model.model_validate_json(raw)
-                    except ValidationError as e:
-                        raise RequestFailed("bad_reply", describe_validation_error(e)) from None
-                else:
-                    assert reply.err is not None  # a reply is either ok or err
-                    err = reply.err.payload.to_bytes()
-                    if b"Timeout" in err[:200] and not err.startswith(b"{"):
-                        raise TimeoutError(f"{key} did not answer within {timeout}s")
-                    raise _decode_error(err)
-            if cancel[1].is_cancelled:
-                raise Cancelled(f"{key}: request cancelled ({self.service} is stopping)")
-        finally:
-            with self._inflight_lock:
-                self._inflight.discard(cancel)
+                                       timeout=timeout, cancellation_token=cancel.token)
+        except Exception:
+            if cancel.cancelled.is_set():   # cancelled just before it went out
+                raise cancelled from None
+            raise
+        start = time.monotonic()
+        got = 0
+        for reply in replies:
+            if reply.ok is not None:
+                got += 1
+                raw = reply.ok.payload.to_bytes()
+                try:
+                    yield reply_model.model_validate_json(raw)
+                except ValidationError as e:
+                    raise RequestFailed("bad_reply", describe_validation_error(e)) from None
+            else:
+                assert reply.err is not None  # a reply is either ok or err
+                err = reply.err.payload.to_bytes()
+                if b"Timeout" in err[:200] and not err.startswith(b"{"):
+                    raise TimeoutError(f"{key} did not answer within {timeout}s")
+                raise _decode_error(err)
+        if cancel.cancelled.is_set():
+            raise cancelled
         if got == 0:
             if time.monotonic() - start >= timeout * 0.9:
                 raise TimeoutError(f"{key} did not answer within {timeout}s")
@@ -559,9 +584,10 @@ class Bus:
         :class:`Cancelled` at once (requests sent later are not affected). How a stopping
         service stops waiting for a slow peer (a model generating for a minute)."""
         with self._inflight_lock:
-            chosen = [c for c in self._inflight if c[0].startswith(prefix)]
-        for _, token in chosen:
-            token.cancel()
+            chosen = [c for c in self._inflight if c.key.startswith(prefix)]
+        for c in chosen:
+            c.cancelled.set()
+            c.token.cancel()
         return len(chosen)
 
     # -- liveliness ----------------------------------------------------------------------

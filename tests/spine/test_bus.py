@@ -118,3 +118,48 @@ def test_publish_without_a_log_stays_pending(bus):
     assert bus.pending == 1
     with pytest.raises(TimeoutError):
         bus.publish(RatingSubmitted(source="test", user_id="u", score=1), wait=0.5)
+
+
+def test_a_cancel_also_stops_a_request_waiting_to_be_sent_again(zenoh_router):
+    """A request whose server went away (no reply: the route was lost) waits, with
+    ``retry_lost``, for a server to send it again; a cancel_requests() then must end it
+    at once with Cancelled, not leave it to wait out its retry time (a stopping planner
+    closed its episode without its recordings so: the resent model call hung on)."""
+    from spine.errors import Cancelled
+
+    server, client = Bus.open("server", durable=False), Bus.open("client", durable=False)
+    arrived, release = threading.Event(), threading.Event()
+
+    def hang(req):
+        arrived.set()
+        release.wait(30)
+        return Doubled(y=0)
+
+    outcome: dict = {}
+
+    def ask():
+        t = time.monotonic()
+        try:
+            client.request("test/hang", Double(x=1), Doubled, timeout=60, retry_lost=30)
+        except Exception as e:   # noqa: BLE001 - the test looks at what it was
+            outcome["error"] = e
+        outcome["took"] = time.monotonic() - t
+
+    try:
+        server.serve("test/hang", Double, hang)
+        asking = threading.Thread(target=ask)
+        asking.start()
+        assert arrived.wait(10), "the request never reached the server"
+        server.close()              # the route is lost: no reply will come
+        time.sleep(1.0)             # the client is now waiting to send it again
+        assert asking.is_alive(), outcome
+        cancelled_at = time.monotonic()
+        assert client.cancel_requests("test/") == 1
+        asking.join(10)
+        assert not asking.is_alive(), "the cancel did not stop the request"
+        assert isinstance(outcome.get("error"), Cancelled), outcome
+        assert time.monotonic() - cancelled_at < 2.0
+    finally:
+        release.set()
+        server.close()
+        client.close()
