@@ -29,9 +29,11 @@ class CommonSettings(BaseSettings):
     #: router; the routers forward between their clients, and a router re-connects by
     #: itself when the link between them comes back (docs/architecture.md, "Zenoh").
     zenoh_router_peers: Annotated[list[str], NoDecode] = Field(default_factory=list)
-    #: Endpoints this process listens on. Loopback only by default: a peer with no
-    #: listen setting would listen on every interface.
-    zenoh_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"])
+    #: Endpoints this process listens on (JSON list or comma-separated, as above).
+    #: Loopback only by default: a peer with no listen setting would listen on every
+    #: interface.
+    zenoh_listen: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:0"])
     #: "client" (default) or "peer". Client of the router by default: on zenoh 1.10.2,
     #: peers connected only through a router (gossip and multicast off) never saw each
     #: other's queryables or subscribers here, while clients route through it at ~0.3 ms.
@@ -65,7 +67,7 @@ class CommonSettings(BaseSettings):
     import_max_pairs: int = Field(default=10_000, ge=1)
     import_max_text_chars: int = Field(default=4_000, ge=1, le=8_000)
 
-    @field_validator("zenoh_router_peers", mode="before")
+    @field_validator("zenoh_router_peers", "zenoh_listen", mode="before")
     @classmethod
     def _endpoint_list(cls, v: object) -> object:
         # An environment variable: a JSON list, or endpoints separated by commas.

@@ -62,7 +62,10 @@ from steerposer.supervisor import Supervisor
 # up / status
 # --------------------------------------------------------------------------------------
 def cmd_up(args: argparse.Namespace) -> int:
-    settings = CommonSettings()
+    try:
+        settings = CommonSettings()
+    except ValidationError as e:   # a malformed STEERPOSER_* variable: before any start
+        raise CliError(f"bad settings (STEERPOSER_*): {describe_validation_error(e)}", 2) from None
     wanted = args.only or [s for s in SERVICES if s not in (args.without or [])]
     unknown = [s for s in wanted if s not in SERVICES]
     if unknown:

@@ -14,6 +14,9 @@ import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+from pydantic import ValidationError
+
+from schemas.events import describe_validation_error
 from spine.bus import Bus
 from spine.errors import RequestFailed, Unavailable
 from spine.settings import CommonSettings
@@ -41,6 +44,8 @@ def open_bus(service: str = "cli", durable: bool = True) -> Bus:
     try:  # a CLI call must not wait for ever for a router that is down or refuses it
         return Bus.open(service, durable=durable,
                         connect_timeout=CommonSettings().cli_connect_timeout)
+    except ValidationError as e:   # a malformed STEERPOSER_* variable
+        raise CliError(f"bad settings (STEERPOSER_*): {describe_validation_error(e)}", 2) from None
     except (Unavailable, ValueError) as e:  # ValueError: an unreadable password file
         raise CliError(str(e), 1) from None
 

@@ -26,6 +26,16 @@ def test_bad_arguments_exit_2_with_a_message(zenoh_router, argv):
     assert r.stderr.strip()
 
 
+@pytest.mark.parametrize("verb", [["up"], ["status"]])
+def test_a_malformed_setting_is_one_line_and_exit_2(data_dir, monkeypatch, verb):
+    monkeypatch.setenv("STEERPOSER_ZENOH_LISTEN", "[")          # not JSON, not endpoints
+    r = steerposer(*verb)
+    assert r.returncode == 2, r
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "bad settings (STEERPOSER_*): zenoh_listen" in r.stderr
+    assert not (data_dir / "log").exists()         # `up` started nothing
+
+
 def test_query_without_the_log_says_so(zenoh_router):
     r = steerposer("query", "select 1")
     assert r.returncode == 1

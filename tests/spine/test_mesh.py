@@ -58,6 +58,13 @@ def test_router_peers_setting_takes_a_list_or_commas(monkeypatch):
     assert CommonSettings().zenoh_router_peers == ["tcp/h:1"]
     monkeypatch.delenv("STEERPOSER_ZENOH_ROUTER_PEERS")
     assert CommonSettings().zenoh_router_peers == []
+    # the listen endpoints the same way: one endpoint given plainly was a traceback
+    monkeypatch.setenv("STEERPOSER_ZENOH_LISTEN", "tcp/127.0.0.1:7611")
+    assert CommonSettings().zenoh_listen == ["tcp/127.0.0.1:7611"]
+    monkeypatch.setenv("STEERPOSER_ZENOH_LISTEN", '["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]')
+    assert CommonSettings().zenoh_listen == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
+    monkeypatch.delenv("STEERPOSER_ZENOH_LISTEN")
+    assert CommonSettings().zenoh_listen == ["tcp/127.0.0.1:0"]
 
 
 def test_a_router_process_joins_another_and_a_bad_peer_is_refused(zenoh_router, tmp_path):
