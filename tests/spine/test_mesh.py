@@ -198,6 +198,11 @@ def test_an_episode_across_two_routers_survives_a_cut_link(
         proxy.restore()
         one = closed(first.episode_id, timeout=900)
         assert one is not None, "the episode running at the cut never closed"
+        # routes to the other side settle a moment after the link is back: an ask before
+        # that fails at once ("nobody serves steerposer/llm/choose_batch"), as any call to
+        # a service not there yet does; the planner is a client of A, as the driver is
+        assert driver._matching("steerposer/llm/choose_batch", grace=60), \
+            "llm_steer never became reachable from A again"
 
         second = TaskRequested(source="driver", user_id="mesh-user",
                                instruction="grab me a snack", scene_seed=0)
