@@ -38,12 +38,12 @@ from schemas.log import (
 from schemas.supervisor import KEY_UP_STATUS, UpStatusReply, UpStatusRequest
 from spine.errors import BusError, RequestFailed, Unavailable
 from spine.router import router_answers
-from spine.settings import CommonSettings
 from steerposer.cli_args import between, name, non_empty, positive_seconds
 from steerposer.cli_common import (
     ROBOT_SERVICES,
     SERVICES,
     call,
+    common_settings,
     connect,
     open_bus,
     print_json,
@@ -62,10 +62,7 @@ from steerposer.supervisor import Supervisor
 # up / status
 # --------------------------------------------------------------------------------------
 def cmd_up(args: argparse.Namespace) -> int:
-    try:
-        settings = CommonSettings()
-    except ValidationError as e:   # a malformed STEERPOSER_* variable: before any start
-        raise CliError(f"bad settings (STEERPOSER_*): {describe_validation_error(e)}", 2) from None
+    settings = common_settings()   # a malformed STEERPOSER_* variable: before any start
     wanted = args.only or [s for s in SERVICES if s not in (args.without or [])]
     unknown = [s for s in wanted if s not in SERVICES]
     if unknown:

@@ -39,13 +39,20 @@ def service_exists(name: str) -> bool:
         return False
 
 
+def common_settings() -> CommonSettings:
+    """The STEERPOSER_* settings, or CliError (exit 2) naming the one that does not parse."""
+    try:
+        return CommonSettings()
+    except ValidationError as e:
+        raise CliError(f"bad settings (STEERPOSER_*): {describe_validation_error(e)}", 2) from None
+
+
 def open_bus(service: str = "cli", durable: bool = True) -> Bus:
     """A bus for a CLI call, or CliError (exit 1) within the connect timeout."""
+    settings = common_settings()
     try:  # a CLI call must not wait for ever for a router that is down or refuses it
-        return Bus.open(service, durable=durable,
-                        connect_timeout=CommonSettings().cli_connect_timeout)
-    except ValidationError as e:   # a malformed STEERPOSER_* variable
-        raise CliError(f"bad settings (STEERPOSER_*): {describe_validation_error(e)}", 2) from None
+        return Bus.open(service, settings, durable=durable,
+                        connect_timeout=settings.cli_connect_timeout)
     except (Unavailable, ValueError) as e:  # ValueError: an unreadable password file
         raise CliError(str(e), 1) from None
 
