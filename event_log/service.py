@@ -30,6 +30,7 @@ from schemas.log import (
 )
 from spine.bus import Bus
 from spine.errors import ServiceError
+from spine.settings import CommonSettings, settings_or_exit
 
 log = logging.getLogger("steerposer.event_log")
 
@@ -161,7 +162,9 @@ class EventLogService:
 
 def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    service = EventLogService().start()
+    settings_or_exit("event_log", CommonSettings)
+    settings_or_exit("event_log", EventLogSettings)
+    service = EventLogService(EventLogSettings.load()).start()
     print(f"event_log: storing under {service.store.root / 'log'}; "
           f"{service.store.status().events} events", flush=True)
     stop = threading.Event()

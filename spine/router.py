@@ -29,7 +29,7 @@ import threading
 from pathlib import Path
 
 from spine.bus import linger_while_stopping, open_router
-from spine.settings import CommonSettings
+from spine.settings import CommonSettings, settings_or_exit
 
 #: The users of zenoh/router.json5: services and the operator's CLI, and read-only viewers.
 ROLES = ("steerposer", "viewer")
@@ -82,7 +82,7 @@ def _write_private(path: Path, text: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    settings = CommonSettings()
+    settings = settings_or_exit("router", CommonSettings)
     ap = argparse.ArgumentParser(prog="python -m spine.router", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--listen", action="append",

@@ -6,10 +6,11 @@ All settings come from environment variables with defaults (pydantic-settings), 
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, TypeVar
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from schemas.events import DEFAULT_ROBOT, ROBOT_ID_PATTERN
@@ -94,3 +95,30 @@ class CommonSettings(BaseSettings):
         p = self.data_dir.joinpath(*parts)
         p.parent.mkdir(parents=True, exist_ok=True)
         return p
+
+
+SettingsT = TypeVar("SettingsT", bound=BaseSettings)
+
+
+def describe_settings_error(cls: type[BaseSettings], err: ValidationError) -> str:
+    """``bad settings: STEERPOSER_LOG_COMPACT_INTERVAL: Input should be greater than 0``:
+    each failing field by the environment variable that sets it."""
+    prefix = str(cls.model_config.get("env_prefix", ""))
+    parts = []
+    for e in err.errors()[:5]:
+        loc = e.get("loc", ())
+        name = f"{prefix}{str(loc[0]).upper()}" if loc else f"{prefix}*"
+        parts.append(f"{name}: {e.get('msg')}")
+    more = "" if err.error_count() <= 5 else f" (+{err.error_count() - 5} more)"
+    return "bad settings: " + "; ".join(parts) + more
+
+
+def settings_or_exit(process: str, cls: type[SettingsT], **overrides: Any) -> SettingsT:
+    """``cls(**overrides)`` for a process's ``__main__``, or one line on stderr naming the
+    setting that does not parse and exit 2: a bad environment variable is the user's
+    mistake to mend, not a traceback."""
+    try:
+        return cls(**overrides)
+    except ValidationError as e:
+        print(f"{process}: {describe_settings_error(cls, e)}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None

@@ -16,10 +16,9 @@ from contextlib import contextmanager
 
 from pydantic import ValidationError
 
-from schemas.events import describe_validation_error
 from spine.bus import Bus
 from spine.errors import RequestFailed, Unavailable
-from spine.settings import CommonSettings
+from spine.settings import CommonSettings, describe_settings_error
 from steerposer.cli_errors import CliError
 
 #: What `steerposer up` starts, in order (the event log first: others publish to it).
@@ -44,7 +43,7 @@ def common_settings() -> CommonSettings:
     try:
         return CommonSettings()
     except ValidationError as e:
-        raise CliError(f"bad settings (STEERPOSER_*): {describe_validation_error(e)}", 2) from None
+        raise CliError(describe_settings_error(CommonSettings, e), 2) from None
 
 
 def open_bus(service: str = "cli", durable: bool = True) -> Bus:

@@ -13,6 +13,12 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from services.llm_steer.settings import LlmSteerSettings
+    from spine.settings import CommonSettings, settings_or_exit
+
+    # Before torch loads (seconds): a bad setting is told at once.
+    common = settings_or_exit("llm_steer", CommonSettings)
+    settings = settings_or_exit("llm_steer", LlmSteerSettings)
     from services.llm_steer.engine import SteerEngine
     from services.llm_steer.errors import LlmError
     from services.llm_steer.model_loading import ModelLoadError
@@ -20,7 +26,7 @@ def main() -> int:
     from spine.bus import Bus
 
     try:
-        engine = SteerEngine()
+        engine = SteerEngine(settings, common)
     except (ModelLoadError, LlmError, ValueError) as e:
         print(f"llm_steer: {e}", file=sys.stderr)
         return 1
@@ -28,7 +34,7 @@ def main() -> int:
         "loaded %s in %.1fs: %d layers, hidden %d, steering layers %s",
         engine.lm.model_id, engine.lm.load_seconds, engine.lm.num_layers, engine.lm.hidden_size,
         engine.layers)
-    bus = Bus.open(SERVICE)
+    bus = Bus.open(SERVICE, common)
     service = LlmSteerService(engine, bus)
     # Train before serving: a planner that finds llm_steer alive can then steer at once.
     service.train_missing_builtin()

@@ -15,15 +15,13 @@ import logging
 import os
 import sys
 
-from pydantic import ValidationError
-
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
 
-from schemas.events import describe_validation_error  # noqa: E402
 from services.planner.service import SERVICE, PlannerService  # noqa: E402
 from services.planner.settings import PlannerSettings  # noqa: E402
 from spine.bus import Bus  # noqa: E402
 from spine.errors import Conflict  # noqa: E402
+from spine.settings import CommonSettings, settings_or_exit  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,14 +41,9 @@ def main(argv: list[str] | None = None) -> int:
         overrides["steering_mode"] = args.steering_mode
     if args.no_record:
         overrides["record"] = False
-    try:
-        settings = PlannerSettings(**overrides)
-        robot = settings.common.robot_id
-    except ValidationError as e:
-        print(f"planner: bad settings (STEERPOSER_PLANNER_*, STEERPOSER_ROBOT_ID): "
-              f"{describe_validation_error(e)}",
-              file=sys.stderr)
-        return 2
+    common = settings_or_exit("planner", CommonSettings)
+    settings = settings_or_exit("planner", PlannerSettings, **overrides)
+    robot = common.robot_id
     viewer = None
     if args.serve:
         # The sim's viewer process: the Rerun CLI bound to 127.0.0.1 (the SDK's own
@@ -59,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         viewer = WebViewer(settings.web_port)
         print(f"planner: Rerun web viewer at {viewer.web_url}", flush=True)
     try:
-        bus = Bus.open(SERVICE)
+        bus = Bus.open(SERVICE, common)
         try:  # before taking tasks: two planners of one robot would run its episodes twice
             bus.claim_robot(robot, SERVICE)
         except Conflict as e:

@@ -11,9 +11,6 @@ import logging
 import sys
 from typing import Any
 
-from pydantic import ValidationError
-
-from schemas.events import describe_validation_error
 from services.sim.recording import Recordings
 from services.sim.service import SERVICE, SimService
 from services.sim.settings import SimSettings
@@ -21,6 +18,7 @@ from services.sim.world import SimError, SimWorld
 from spine.bus import Bus
 from spine.errors import Conflict
 from spine.recordings import WebViewer
+from spine.settings import CommonSettings, settings_or_exit
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,14 +47,9 @@ def main(argv: list[str] | None = None) -> int:
         overrides["default_scene"] = args.scene
     if args.no_record:
         overrides["record"] = False
-    try:
-        settings = SimSettings(**overrides)
-        robot = settings.common.robot_id
-    except ValidationError as e:
-        print(f"sim: bad settings (STEERPOSER_SIM_*, STEERPOSER_ROBOT_ID): "
-              f"{describe_validation_error(e)}",
-              file=sys.stderr)
-        return 2
+    common = settings_or_exit("sim", CommonSettings)
+    settings = settings_or_exit("sim", SimSettings, **overrides)
+    robot = common.robot_id
 
     # --serve implies recording: the viewer shows the per-episode streams.
     viewer = WebViewer(settings.web_port) if settings.serve else None
@@ -73,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         except SimError as e:
             print(f"sim: {e}", file=sys.stderr)
             return 2
-        bus = Bus.open(SERVICE)
+        bus = Bus.open(SERVICE, common)
         try:  # before serving: a second sim of one robot id must not answer its requests
             bus.claim_robot(robot, SERVICE)
         except Conflict as e:

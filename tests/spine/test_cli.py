@@ -32,7 +32,7 @@ def test_a_malformed_setting_is_one_line_and_exit_2(data_dir, monkeypatch, verb)
     r = steerposer(*verb)
     assert r.returncode == 2, r
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    assert "bad settings (STEERPOSER_*): zenoh_listen" in r.stderr
+    assert "bad settings: STEERPOSER_ZENOH_LISTEN:" in r.stderr
     assert not (data_dir / "log").exists()         # `up` started nothing
 
 
