@@ -57,7 +57,7 @@ from services.llm_steer.extraction import (
 from services.llm_steer.fast_decode import FastDecoder, FastKV, build_fast_decoder
 from services.llm_steer.generation_job import GenerationJob
 from services.llm_steer.model_loading import LoadedModel, load_model
-from services.llm_steer.settings import LlmSteerSettings
+from services.llm_steer.settings import BUILTIN_CONCEPTS, BUILTIN_DATASETS, LlmSteerSettings
 from services.llm_steer.steering import (
     SteeringPlan,
     steering_key,
@@ -77,9 +77,6 @@ from spine.settings import CommonSettings
 
 log = logging.getLogger("steerposer.llm_steer.engine")
 
-#: The project's concept datasets (trained on first start; also the scale calibration text).
-BUILTIN_DATASETS = Path(__file__).resolve().parents[2] / "datasets" / "concepts"
-BUILTIN_CONCEPTS = ("healthiness", "eco", "safety")
 #: Temperatures below this decode greedily: that is sampling's limit as the temperature
 #: goes to 0, and logits divided by 1e-308 overflow to inf (softmax gives NaN).
 GREEDY_BELOW_TEMPERATURE = 1e-3

@@ -14,6 +14,11 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from schemas.events import ALPHA_LIMIT
 from spine.settings import CommonSettings
 
+#: The project's concept datasets (trained on first start; also the scale calibration
+#: text). Here, not in engine.py, so that a caller can name them without importing torch.
+BUILTIN_DATASETS = Path(__file__).resolve().parents[2] / "datasets" / "concepts"
+BUILTIN_CONCEPTS = ("healthiness", "eco", "safety")
+
 
 class LlmSteerSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="STEERPOSER_LLM_", extra="ignore")

@@ -53,7 +53,7 @@ def parse_alpha(items: list[str] | None) -> dict[str, float]:
 def local_concepts() -> set[str]:
     """Concepts an in-process engine can steer: the built-in ones (trained on first use)
     and the vectors saved under <data_dir>/vectors/."""
-    from services.llm_steer.engine import BUILTIN_CONCEPTS
+    from services.llm_steer.settings import BUILTIN_CONCEPTS
     from spine.settings import CommonSettings
 
     saved = {p.stem for p in (CommonSettings().data_dir / "vectors").glob("*.safetensors")}

@@ -2,15 +2,28 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from steerposer.eval.failures import FAILURE_CLASSES, LABELS
+from steerposer.eval.metrics import Rate
 
-from steerposer.eval.failures import FAILURE_CLASSES, LABELS  # noqa: E402
-from steerposer.eval.metrics import Rate  # noqa: E402
+
+class _Pyplot:
+    """matplotlib.pyplot on first use: importing it takes ~1 s, and every `steerposer eval`
+    verb imports this module, also to fail fast on a bus that is down."""
+
+    def __getattr__(self, name: str) -> Any:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot
+
+        return getattr(matplotlib.pyplot, name)
+
+
+plt = _Pyplot()
 
 OBJECT_COLOURS = {"apple": "#c0392b", "granola": "#d4a24c", "pasta": "#f1c40f",
                   "chocolate": "#5d3a1a", "letter_opener": "#c8a232", "scissors": "#d62728",
