@@ -50,6 +50,13 @@ def new_id() -> str:
     return uuid.uuid4().hex
 
 
+def derived_id(*parts: str) -> str:
+    """An event id that is a function of ``parts``: an event a service derives again from
+    the same input (a replay, a restart) is then stored once, as ids are the log's
+    idempotency key."""
+    return uuid.uuid5(uuid.NAMESPACE_URL, "steerposer:" + "\x1f".join(parts)).hex
+
+
 def new_episode_id() -> str:
     return "ep-" + uuid.uuid4().hex[:12]
 

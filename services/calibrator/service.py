@@ -42,6 +42,7 @@ from schemas.events import (
     ReferenceCurveComputed,
     SteeringVectorTrained,
     TaskRequested,
+    derived_id,
     parse_event,
 )
 from schemas.llm import (
@@ -456,7 +457,10 @@ class CalibratorService:
                         return None
                     out.extend(one)
                 return out
+            # Its id follows from the rating: a restart that tries the rating again and
+            # fails the same way reports it once.
             self.bus.publish(ErrorRaised(
+                event_id=derived_id(SERVICE, "projection_failed", ratings[0].event_id),
                 source=SERVICE, code="projection_failed",
                 message=f"llm_steer cannot project this rating: {e.code}: {e.message}",
                 user_id=ratings[0].user_id, episode_id=ratings[0].episode_id,
@@ -545,6 +549,7 @@ class CalibratorService:
                 with self.lock:
                     self.state.seen.add(event.event_id)
                 self.bus.publish(ErrorRaised(
+                    event_id=derived_id(SERVICE, rejected.code, event.event_id),
                     source=SERVICE, code=rejected.code, message=rejected.message,
                     user_id=event.user_id, episode_id=event.episode_id,
                     offending_event_id=event.event_id))

@@ -250,3 +250,77 @@ def test_a_recorded_reference_curve_is_recomputed_when_the_decision_changed(bus,
         assert sorted(got[6:]) == [(c, "decision@a+scoring@2") for c in CONCEPTS], got
     finally:
         llm_bus.close()
+
+
+class RefusingLlm(StandInLlm):
+    """Refuses to project any text with "REFUSE" in it, as llm_steer refuses one too long."""
+
+    refused = 0         # requests of the refused rating alone (the calibrator's last try)
+
+    def project(self, req: ProjectRequest) -> ProjectReply:
+        from spine.errors import ServiceError
+
+        if any("REFUSE" in item.continuation for item in req.items):
+            with self.lock:
+                self.requests.append((len(req.items), tuple(req.concepts)))
+                if len(req.items) == 1:
+                    self.refused += 1
+            raise ServiceError("too_long", "the text is over the model's context")
+        return super().project(req)
+
+
+def test_a_rating_llm_steer_refuses_is_reported_once_across_restarts(bus, service,
+                                                                     zenoh_router):
+    service("event_log", alive="event_log", bus=bus)
+    llm_bus = Bus.open("stand-in-llm")
+    llm = RefusingLlm(llm_bus)
+    rated = pairs(3)
+    rated[1]["non_compliant_continuation"] = "a greasy treat REFUSE"
+    events = import_events("rita", rated)
+    refused = next(ev for ev in events if "REFUSE" in ev.continuation)
+    for ev in events:
+        bus.publish(ev)
+    assert bus.flush(10)
+
+    def errors() -> list[list]:
+        return bus.request(QUERY_KEY, QueryRequest(sql=(
+            "select payload->>'$.code', payload->>'$.offending_event_id' from events "
+            "where type = 'error_raised'")), QueryReply, timeout=10).rows
+
+    def run_calibrator() -> AlphaReply:
+        refused = llm.refused
+        calib_bus = Bus.open("calibrator")
+        calib = CalibratorService(calib_bus, CalibratorSettings(
+            publish_interval=0.2, planner_wait_seconds=0, eager_curves=False)).start()
+        try:
+            assert calib.ready.wait(30)
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:
+                reply = alpha_reply(bus, "rita")
+                if (llm.refused > refused and not reply.pending and reply.alphas
+                        and reply.alphas[0].n_ratings == 5):
+                    break
+                time.sleep(0.1)
+            time.sleep(0.5)             # the refusal's reply reaches the calibrator
+            assert calib_bus.flush(10)
+            return reply
+        finally:
+            calib.stop()
+            calib_bus.close(flush_timeout=5)
+
+    try:
+        first = run_calibrator()
+        # the other five ratings are projected and count; the refused one is skipped
+        assert first.pending == 0 and {a.n_ratings for a in first.alphas} == {5}, first
+        deadline = time.monotonic() + 10
+        while not errors() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert errors() == [["projection_failed", refused.event_id]], errors()
+        # a restart tries the refused rating again (it has no projections in the log:
+        # run_calibrator waits for that) and is refused again: the same report, stored once
+        again = run_calibrator()
+        assert again.pending == 0 and {a.n_ratings for a in again.alphas} == {5}, again
+        time.sleep(1.0)
+        assert errors() == [["projection_failed", refused.event_id]], errors()
+    finally:
+        llm_bus.close()
