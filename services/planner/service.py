@@ -34,15 +34,17 @@ import time
 from collections import OrderedDict
 
 from schemas.events import (
+    DEFAULT_ROBOT,
     AlphaUpdated,
     EpisodeClosed,
     ErrorRaised,
     EventBase,
     TaskRequested,
+    derived_id,
     parse_event,
 )
 from schemas.llm import Steering
-from schemas.log import REPLAY_KEY, ReplayChunk, ReplayRequest
+from schemas.log import QUERY_KEY, REPLAY_KEY, QueryReply, QueryRequest, ReplayChunk, ReplayRequest
 from schemas.planner import (
     KEY_DECISION_CURVE,
     DecisionCurveReply,
@@ -68,6 +70,8 @@ LLM_KEYS = "steerposer/llm/"
 #: How much longer a stop waits for an episode already past its model calls and sandbox
 #: (finishing its Rerun files and its EpisodeClosed) once ``stop_seconds`` are up.
 FINISH_SECONDS = 30.0
+#: The reason of an episode a planner before this one left open (:meth:`close_orphans`).
+ORPHAN_REASON = "the planner stopped before this episode ended (closed when it started again)"
 
 
 def episode_options(settings: PlannerSettings) -> EpisodeOptions:
@@ -128,6 +132,7 @@ class PlannerService:
                        complete=True)
         self.bus.serve(planner_state_key(self.robot_id), PlannerStateRequest, self.state)
         self.replay_alphas()
+        self.close_orphans()
         self._worker = threading.Thread(target=self._work, name="planner-episodes", daemon=True)
         self._worker.start()
 
@@ -207,6 +212,46 @@ class PlannerService:
         except Exception as e:  # no log yet: live updates still arrive
             log.warning("no alpha replay from the event log (%s); using live updates only", e)
         return count
+
+    def close_orphans(self) -> int:
+        """Close this robot's episodes that the log holds a TaskRequested of and no
+        EpisodeClosed: a planner that died (killed, out of memory, the machine lost power)
+        left them open. They are closed as ``interrupted``, not run: whoever asked has had
+        their answer (`ask` said the planner went away) and does not expect the robot to
+        move now. Runs after subscribing to tasks, so a task that arrives meanwhile is
+        already ours (``_seen``) and is not taken for an orphan. 0 if the log is not
+        running."""
+        robot = self.robot_id   # ROBOT_ID_PATTERN: letters, digits, '-', '_' only
+        sql = ("select t.payload from events t where t.type = 'task_requested' "
+               f"and coalesce(t.payload->>'$.robot_id', '{DEFAULT_ROBOT}') = '{robot}' "
+               "and not exists (select 1 from events c where c.type = 'episode_closed' "
+               "and c.episode_id = t.episode_id) order by t.seq")
+        try:
+            reply = self.bus.request(QUERY_KEY, QueryRequest(sql=sql, max_rows=10_000),
+                                     QueryReply, timeout=30.0)
+        except Exception as e:  # no log yet: nothing to close from it
+            log.warning("no check for episodes left open (%s)", e)
+            return 0
+        closed = 0
+        for (payload,) in reply.rows:
+            task = parse_event(payload)
+            if not isinstance(task, TaskRequested) or task.episode_id in self._seen:
+                continue
+            self._seen[task.episode_id] = None
+            with self._close_lock:
+                if task.episode_id in self._closed:
+                    continue
+                self._mark_closed(task.episode_id)
+            event = self.runner.interrupted(task, self.alpha_for(task), reason=ORPHAN_REASON,
+                                            publish=False)
+            # one id per episode: two starts that both find it store one close
+            self.bus.publish(event.model_copy(update={
+                "event_id": derived_id(SERVICE, "orphan", task.episode_id)}))
+            closed += 1
+        if closed:
+            log.warning("closed %d episode(s) of robot %s that a planner before this one "
+                        "left open (%s)", closed, robot, ORPHAN_REASON)
+        return closed
 
     def decision_curve(self, req: DecisionCurveRequest) -> DecisionCurveReply:
         """What the decision LMP gives this request in this scene at each alpha."""

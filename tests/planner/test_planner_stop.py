@@ -135,3 +135,39 @@ def test_a_stop_lets_an_episode_that_is_finishing_keep_its_recordings(
     assert closed[0].failure_mode == "interrupted"
     assert sorted(Path(f).name for f in closed[0].recordings) == [
         f"{task.episode_id}.planner.rrd", f"{task.episode_id}.sim.rrd"]
+
+
+def test_a_planner_that_died_mid_episode_has_it_closed_by_the_next_one(
+        bus, service, hanging_llm_and_sim):
+    """SIGKILL leaves a TaskRequested with no EpisodeClosed; the robot's next planner
+    closes it at start as interrupted (not run), and leaves other robots' episodes alone."""
+    from services.planner.service import ORPHAN_REASON
+
+    generating, release = hanging_llm_and_sim
+    service("event_log", alive="event_log", bus=bus)
+    planner = service("services.planner", alive="planner", bus=bus, timeout=60)
+    task = TaskRequested(source="cli", user_id="sammy", instruction="grab me a snack",
+                         scene_seed=3)
+    other_robot = TaskRequested(source="cli", user_id="sammy", robot_id="r2",
+                                instruction="grab me a snack")
+    bus.publish(task)
+    bus.publish(other_robot)
+    assert bus.flush(10)
+    assert generating.wait(60), "the planner never asked for code"
+    planner.proc.kill()
+    planner.proc.wait(10)
+    release.set()
+
+    def closes() -> dict[str, tuple]:
+        rows = bus.request(QUERY_KEY, QueryRequest(sql=(
+            "select episode_id, payload->>'$.failure_mode', payload->>'$.reason' "
+            "from events where type = 'episode_closed'")), QueryReply, timeout=30).rows
+        return {r[0]: tuple(r[1:]) for r in rows}
+
+    assert closes() == {}, "a killed planner closed its episode"
+    again = service("services.planner", alive="planner", bus=bus, timeout=60)
+    deadline = time.monotonic() + 20
+    while not closes() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert closes() == {task.episode_id: ("interrupted", ORPHAN_REASON)}
+    assert "closed 1 episode(s) of robot r1" in again.output()
