@@ -63,6 +63,9 @@ ALIVE_PREFIX = "steerposer/alive"
 STOPPING_PREFIX = "steerposer/stopping"
 #: A robot's sim and planner each hold ``<ROBOTS_ALIVE>/<robot>/<role>/<claim>``.
 ROBOTS_ALIVE = f"{ALIVE_PREFIX}/robots"
+#: An `ask` that picked a free robot holds ``<ROBOTS_RESERVED>/<robot>/<claim>`` until it
+#: ends, so that a second `ask` at the same moment picks another robot.
+ROBOTS_RESERVED = "steerposer/reserved/robots"
 MAX_REQUEST_BYTES = 4_000_000
 
 M = TypeVar("M", bound=BaseModel)
@@ -630,6 +633,32 @@ class Bus:
                 f"since {time.strftime('%H:%M:%S', time.localtime(since))}; give this one "
                 f"another id (STEERPOSER_ROBOT_ID)")
         self._tokens.append(token)
+
+    def reserve_robot(self, robot_id: str, settle: float = 0.2) -> bool:
+        """Hold ``<ROBOTS_RESERVED>/<robot_id>/<claim>`` while this bus is open, unless an
+        earlier reservation of that robot exists (then False, and nothing is held).
+
+        Two callers that reserve one robot at once: the earlier claim (time, then
+        instance) keeps it, the later one gives way, as in :meth:`claim_robot`."""
+        claim = f"{time.time_ns():020d}-{self.instance_id}"
+        key = f"{ROBOTS_RESERVED}/{robot_id}"
+        token = self.session.liveliness().declare_token(f"{key}/{claim}")
+        time.sleep(settle)
+        for reply in self.session.liveliness().get(f"{key}/*", timeout=max(1.0, settle)):
+            if reply.ok is not None and str(reply.ok.key_expr).rsplit("/", 1)[-1] < claim:
+                token.undeclare()
+                return False
+        self._tokens.append(token)
+        return True
+
+    def robot_reservations(self, timeout: float = 1.0) -> dict[str, int]:
+        """Robot id -> how many reservations (:meth:`reserve_robot`) are held on it."""
+        out: dict[str, int] = {}
+        for reply in self.session.liveliness().get(f"{ROBOTS_RESERVED}/**", timeout=timeout):
+            if reply.ok is not None:
+                robot = str(reply.ok.key_expr)[len(ROBOTS_RESERVED) + 1:].split("/")[0]
+                out[robot] = out.get(robot, 0) + 1
+        return out
 
     def robots(self, timeout: float = 1.0) -> dict[str, set[str]]:
         """The robots on the bus: robot id -> the roles alive for it ({"sim", "planner"})."""

@@ -117,8 +117,13 @@ def cmd_ask(args: argparse.Namespace) -> int:
 
 
 def pick_robot(bus) -> str:
-    """The first free robot (by id: no episode running on it, none waiting), else the one
-    with the fewest tasks running and waiting; CliError when no robot's planner runs."""
+    """The first free robot (by id: no episode running on it, none waiting, and no other
+    `ask` holding it), else the one with the fewest tasks running, waiting and reserved;
+    CliError when no robot's planner runs.
+
+    A free robot is reserved for this call (:meth:`Bus.reserve_robot`, held until the
+    call's bus closes): two `ask`s at the same moment would both see robot r1 free, and
+    the second would wait in r1's queue while r2 idles."""
     robots = [r for r, roles in bus.robots(timeout=1.0).items() if "planner" in roles]
     if not robots:
         raise CliError("the planner is not running: no robot is on the bus (start them: "
@@ -127,10 +132,14 @@ def pick_robot(bus) -> str:
     answering = {r: s for r, s in states.items() if s is not None}
     if not answering:
         return robots[0]
-    free = [r for r, s in answering.items() if s.free]
-    if free:
-        return free[0]
-    return min(answering, key=lambda r: (answering[r].queued, r))
+    reserved = bus.robot_reservations()
+    for robot in (r for r, s in answering.items() if s.free and not reserved.get(r)):
+        if bus.reserve_robot(robot):
+            return robot
+        reserved[robot] = reserved.get(robot, 0) + 1    # another ask took it meanwhile
+    return min(answering, key=lambda r: (answering[r].queued + (answering[r].episode_id
+                                                                 is not None)
+                                         + reserved.get(r, 0), r))
 
 
 def wait_for_episode(bus, results: queue.Queue, episode_id: str, timeout: float,

@@ -79,8 +79,8 @@ def test_ask_picks_the_first_free_robot_else_the_least_busy():
     from steerposer.commands.planner import pick_robot
 
     class Fleet:
-        def __init__(self, states):
-            self.states = states
+        def __init__(self, states, reserved=None):
+            self.states, self.reserved = states, dict(reserved or {})
 
         def robots(self, timeout=1.0):
             return {r: {"sim", "planner"} for r in self.states}
@@ -88,13 +88,65 @@ def test_ask_picks_the_first_free_robot_else_the_least_busy():
         def request(self, key, request, model, **kw):
             return self.states[key.split("/")[2]]
 
+        def robot_reservations(self, timeout=1.0):
+            return dict(self.reserved)
+
+        def reserve_robot(self, robot):
+            self.reserved[robot] = self.reserved.get(robot, 0) + 1
+            return True
+
     busy = PlannerState(robot_id="r1", episode_id="ep-a", user_id="u", queued=0)
     free = PlannerState(robot_id="r2")
-    assert pick_robot(Fleet({"r1": busy, "r2": free, "r3": PlannerState(robot_id="r3")})) == "r2"
+    fleet = Fleet({"r1": busy, "r2": free, "r3": PlannerState(robot_id="r3")})
+    assert pick_robot(fleet) == "r2"
+    assert pick_robot(fleet) == "r3"            # r2 is reserved by the first call now
+    assert pick_robot(fleet) == "r1"   # one task on or coming to each: the first by id
     assert pick_robot(Fleet({"r1": busy.model_copy(update={"queued": 2}),
                              "r2": busy.model_copy(update={"robot_id": "r2"})})) == "r2"
     with pytest.raises(CliError, match="planner is not running"):
         pick_robot(Fleet({}))
+
+
+def test_two_asks_at_the_same_moment_pick_two_free_robots(zenoh_router):
+    """Real sessions: two stand-in planners, both free; two `ask`s pick at once, in
+    threads, each on its own bus, and get a robot each (both got r1 before)."""
+    import threading
+
+    from schemas.planner import PlannerState, PlannerStateRequest, planner_state_key
+    from spine.bus import Bus
+    from steerposer.commands.planner import pick_robot
+
+    planners = []
+    for robot in ("r1", "r2"):
+        pb = Bus.open(f"planner-{robot}", durable=False)
+        pb.claim_robot(robot, "planner", settle=0.2)
+        pb.serve(planner_state_key(robot), PlannerStateRequest,
+                 lambda _req, robot=robot: PlannerState(robot_id=robot))
+        planners.append(pb)
+    try:
+        for _round in range(3):
+            asks = [Bus.open("cli", durable=False) for _ in range(2)]
+            picked: list[str] = []
+            start = threading.Barrier(2)
+
+            def ask(bus):
+                start.wait()
+                picked.append(pick_robot(bus))
+
+            threads = [threading.Thread(target=ask, args=(b,)) for b in asks]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(30)
+            assert sorted(picked) == ["r1", "r2"], picked
+            for b in asks:   # the asks end: their reservations go with their sessions
+                b.close()
+        with Bus.open("cli", durable=False) as later:
+            _wait(lambda: later.robot_reservations() == {}, 10, "reservations outlived asks")
+            assert pick_robot(later) == "r1"
+    finally:
+        for pb in planners:
+            pb.close()
 
 
 # --------------------------------------------------------------------------------------
