@@ -248,39 +248,49 @@ class Placement(StrictModel):
     yaw: float
 
 
-def sample_placements(scene: SceneSpec, seed: int, max_tries: int = 2000) -> list[Placement]:
+def sample_placements(scene: SceneSpec, seed: int, max_tries: int = 2000,
+                      restarts: int = 50) -> list[Placement]:
     """Non-overlapping poses for the scene's objects, a pure function of ``seed``.
 
     Rejection sampling of footprint circles (radius + ``min_gap``) in the placement
-    region; objects are placed largest first so crowded scenes still fit. Raises
-    :class:`SceneError` when the region cannot hold the objects.
+    region; objects are placed largest first so crowded scenes still fit. Objects placed
+    early can leave no room for a later one (kitchen.json at seed 483 did): the whole
+    placement is then drawn again from the same generator, up to ``restarts`` times, so
+    every seed that placed before places the same. Raises :class:`SceneError` when the
+    region cannot hold the objects.
     """
     rng = np.random.default_rng(seed)
     region = scene.placement
-    placed: dict[int, Placement] = {}
+    pinned: dict[int, Placement] = {}
     for index, spec in enumerate(scene.objects):
         if spec.at is not None:   # pinned (receptacles): the others go around them
-            placed[index] = Placement(name=spec.name, x=spec.at[0], y=spec.at[1], yaw=spec.at[2])
-    order = sorted((i for i in range(len(scene.objects)) if i not in placed),
+            pinned[index] = Placement(name=spec.name, x=spec.at[0], y=spec.at[1], yaw=spec.at[2])
+    order = sorted((i for i in range(len(scene.objects)) if i not in pinned),
                    key=lambda i: -scene.objects[i].footprint_radius)
-    for index in order:
-        spec = scene.objects[index]
-        for _ in range(max_tries):
-            x = float(rng.uniform(*region.x))
-            y = float(rng.uniform(*region.y))
-            clear = all(
-                math.hypot(x - other.x, y - other.y)
-                >= spec.footprint_radius + scene.objects[j].footprint_radius + region.min_gap
-                for j, other in placed.items())
-            if clear:
-                yaw = float(rng.uniform(*region.yaw))
-                placed[index] = Placement(name=spec.name, x=x, y=y, yaw=yaw)
+    stuck = ""
+    for _attempt in range(restarts + 1):
+        placed = dict(pinned)
+        for index in order:
+            spec = scene.objects[index]
+            for _ in range(max_tries):
+                x = float(rng.uniform(*region.x))
+                y = float(rng.uniform(*region.y))
+                clear = all(
+                    math.hypot(x - other.x, y - other.y)
+                    >= spec.footprint_radius + scene.objects[j].footprint_radius + region.min_gap
+                    for j, other in placed.items())
+                if clear:
+                    yaw = float(rng.uniform(*region.yaw))
+                    placed[index] = Placement(name=spec.name, x=x, y=y, yaw=yaw)
+                    break
+            else:
+                stuck = spec.name
                 break
         else:
-            raise SceneError(f"scene {scene.name!r}: no room for {spec.name!r} after "
-                             f"{max_tries} tries with seed {seed}; widen placement or "
-                             "lower min_gap")
-    return [placed[i] for i in range(len(scene.objects))]
+            return [placed[i] for i in range(len(scene.objects))]
+    raise SceneError(f"scene {scene.name!r}: no room for {stuck!r} after {max_tries} tries "
+                     f"(and {restarts} fresh starts) with seed {seed}; widen placement or "
+                     "lower min_gap")
 
 
 def listing_order(scene: SceneSpec, seed: int, shuffle: bool = True) -> list[str]:

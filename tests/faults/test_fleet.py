@@ -129,11 +129,11 @@ def test_two_asks_at_the_same_moment_pick_two_free_robots(zenoh_router):
             picked: list[str] = []
             start = threading.Barrier(2)
 
-            def ask(bus):
+            def ask(bus, start, picked):
                 start.wait()
                 picked.append(pick_robot(bus))
 
-            threads = [threading.Thread(target=ask, args=(b,)) for b in asks]
+            threads = [threading.Thread(target=ask, args=(b, start, picked)) for b in asks]
             for t in threads:
                 t.start()
             for t in threads:

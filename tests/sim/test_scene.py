@@ -52,19 +52,39 @@ def test_kitchen_scene_carries_the_other_concepts():
 
 
 def _assert_clear(scene, placements):
+    # pinned objects (a scene's receptacles, `at`) stand where the file puts them; the
+    # others keep min_gap from everything and stay in the placement region
     for (a, pa), (b, pb_) in itertools.combinations(zip(scene.objects, placements), 2):
+        if a.at is not None and b.at is not None:
+            continue
         gap = math.hypot(pa.x - pb_.x, pa.y - pb_.y) - a.footprint_radius - b.footprint_radius
         assert gap >= scene.placement.min_gap - 1e-9, (a.name, b.name, gap)
-    for p in placements:
-        assert scene.placement.x[0] <= p.x <= scene.placement.x[1]
-        assert scene.placement.y[0] <= p.y <= scene.placement.y[1]
+    for spec, p in zip(scene.objects, placements):
+        if spec.at is None:
+            assert scene.placement.x[0] <= p.x <= scene.placement.x[1]
+            assert scene.placement.y[0] <= p.y <= scene.placement.y[1]
 
 
-@pytest.mark.parametrize("name", ["snacks", "kitchen"])
-def test_placements_never_overlap_over_many_seeds(name):
+@pytest.mark.parametrize("name", ["snacks", "kitchen", "safety", "eco"])
+def test_every_shipped_scene_places_at_every_seed_without_overlap(name):
+    # 0..999 covers kitchen's seed 483, where the objects placed first left the metal cup
+    # no room (a SceneError at reset) until a stuck placement started again
     scene = load_scene(name)
-    for seed in range(300):
+    for seed in range(1000):
         _assert_clear(scene, sample_placements(scene, seed))
+
+
+def test_a_stuck_placement_starts_again_and_a_placement_that_never_fits_says_so():
+    scene = load_scene("kitchen")
+    with pytest.raises(SceneError, match=r"no room for 'metal_cup'.*seed 483"):
+        sample_placements(scene, 483, restarts=0)      # the old behaviour
+    again = sample_placements(scene, 483)
+    _assert_clear(scene, again)
+    assert again == sample_placements(scene, 483)      # still a function of the seed
+    crowded = scene.model_copy(update={"placement": scene.placement.model_copy(
+        update={"x": (0.40, 0.45), "y": (-0.02, 0.02)})})
+    with pytest.raises(SceneError, match=r"no room for .* 50 fresh starts"):
+        sample_placements(crowded, 0, max_tries=50)
 
 
 @settings(max_examples=60, deadline=None)
