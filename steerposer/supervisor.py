@@ -4,7 +4,9 @@ Like compose's ``restart: unless-stopped`` (what compose.yaml uses): a service t
 exits while ``up`` runs is started again after a back-off that doubles from
 ``base_delay`` to ``max_delay`` and resets once it has stayed up ``stable_seconds``.
 A service that exits ``max_quick_restarts`` times in a row within ``stable_seconds``
-of starting is left down (state "failed") and the others keep running. Every exit and
+of starting is left down (state "failed") and the others keep running; so is one that
+exits with code 2 (``CONFIG_EXIT``: a setting or argument it refused, which a restart
+cannot mend). Every exit and
 restart is printed; ``steerposer status`` shows restarts through the
 ``steerposer/up/status`` queryable.
 """
@@ -18,6 +20,11 @@ import time
 from dataclasses import dataclass, field
 
 from schemas.supervisor import SupervisedProcess, UpStatusReply
+
+#: Every ``python -m`` exits with this code when a setting or argument does not parse
+#: (spine.settings.settings_or_exit) or names what is not there (a scene): it says why
+#: in one line, and starting it again gives the same answer.
+CONFIG_EXIT = 2
 
 
 @dataclass
@@ -87,6 +94,13 @@ class Supervisor:
                 continue
             item.last_exit = code
             ran = now - item.started_at
+            if code == CONFIG_EXIT:
+                item.failed_at = now
+                self.say(f"{item.name} exited with {code}: it refused its settings or "
+                         "arguments (the reason is in its output above); leaving it down, "
+                         "since a restart would give the same answer (the other services "
+                         "keep running)")
+                continue
             item.quick_exits = item.quick_exits + 1 if ran < self.stable_seconds else 1
             if item.quick_exits > self.max_quick_restarts:
                 item.failed_at = now

@@ -150,6 +150,28 @@ def test_up_restarts_a_service_that_dies_and_status_says_so(data_dir):
     assert "event_log exited with -9" in out and "restarted event_log" in out, out
 
 
+def test_supervisor_does_not_restart_a_service_that_refused_its_settings():
+    import io
+    import os
+    import sys
+
+    from steerposer.supervisor import Supervisor
+
+    out = io.StringIO()
+    sup = Supervisor(base_delay=0.01, max_delay=0.05, max_quick_restarts=5, out=out)
+    bad = sup.start("calibrator", [sys.executable, "-m", "services.calibrator"],
+                    env={**os.environ, "STEERPOSER_CALIBRATOR_EPS": "-1"})
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and bad.state != "failed":
+        sup.poll()
+        time.sleep(0.02)
+    st = {p.name: p for p in sup.status().processes}
+    assert st["calibrator"].state == "failed" and st["calibrator"].restarts == 0
+    assert st["calibrator"].last_exit == 2
+    assert "refused its settings or arguments" in out.getvalue(), out.getvalue()
+    sup.stop()
+
+
 def test_supervisor_leaves_a_service_down_that_keeps_exiting_at_once():
     import io
     import sys
