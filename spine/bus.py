@@ -606,50 +606,44 @@ class Bus:
         # robots' claims are listed by robots(), not as services
         return sorted(n for n in names if not n.startswith("robots/"))
 
-    def claim_robot(self, robot_id: str, role: str, settle: float = 0.5) -> None:
-        """Hold ``steerposer/alive/robots/<robot_id>/<role>/<claim>`` while this bus is open,
-        or raise :class:`Conflict` when an earlier process holds that robot id and role.
-
-        The claim names its time and this instance, so of two processes starting at once
-        the later one gives way, and the earlier keeps serving: call this before serving
-        the robot's keys. ``settle``: time for the token to reach the other processes."""
+    def _claim_first(self, key: str, settle: float) -> str | None:
+        """Hold ``<key>/<claim>`` while this bus is open, unless an earlier claim of ``key``
+        exists after ``settle`` (time for tokens to reach the other processes): then the
+        token is withdrawn and the earliest claim is returned. A claim names its time and
+        this instance, so of two processes claiming at once the later one gives way."""
         claim = f"{time.time_ns():020d}-{self.instance_id}"
-        key = f"{ROBOTS_ALIVE}/{robot_id}/{role}"
         token = self.session.liveliness().declare_token(f"{key}/{claim}")
         time.sleep(settle)
-        others = []
+        earlier = []
         for reply in self.session.liveliness().get(f"{key}/*", timeout=max(1.0, settle)):
             if reply.ok is not None:
                 held = str(reply.ok.key_expr).rsplit("/", 1)[-1]
-                if held != claim:
-                    others.append(held)
-        earlier = sorted(o for o in others if o < claim)
+                if held < claim:
+                    earlier.append(held)
         if earlier:
             token.undeclare()
-            since = int(earlier[0].split("-", 1)[0]) / 1e9
-            holder = earlier[0].split("-", 1)[1]
+            return min(earlier)
+        self._tokens.append(token)
+        return None
+
+    def claim_robot(self, robot_id: str, role: str, settle: float = 0.5) -> None:
+        """Hold ``steerposer/alive/robots/<robot_id>/<role>/<claim>`` while this bus is open,
+        or raise :class:`Conflict` when an earlier process holds that robot id and role:
+        call this before serving the robot's keys, so the earlier process keeps serving."""
+        earlier = self._claim_first(f"{ROBOTS_ALIVE}/{robot_id}/{role}", settle)
+        if earlier is not None:
+            since = int(earlier.split("-", 1)[0]) / 1e9
+            holder = earlier.split("-", 1)[1]
             raise Conflict(
                 f"robot id {robot_id!r} is taken: a {role} of that id ({holder}) has served "
                 f"since {time.strftime('%H:%M:%S', time.localtime(since))}; give this one "
                 f"another id (STEERPOSER_ROBOT_ID)")
-        self._tokens.append(token)
 
     def reserve_robot(self, robot_id: str, settle: float = 0.2) -> bool:
         """Hold ``<ROBOTS_RESERVED>/<robot_id>/<claim>`` while this bus is open, unless an
-        earlier reservation of that robot exists (then False, and nothing is held).
-
-        Two callers that reserve one robot at once: the earlier claim (time, then
-        instance) keeps it, the later one gives way, as in :meth:`claim_robot`."""
-        claim = f"{time.time_ns():020d}-{self.instance_id}"
-        key = f"{ROBOTS_RESERVED}/{robot_id}"
-        token = self.session.liveliness().declare_token(f"{key}/{claim}")
-        time.sleep(settle)
-        for reply in self.session.liveliness().get(f"{key}/*", timeout=max(1.0, settle)):
-            if reply.ok is not None and str(reply.ok.key_expr).rsplit("/", 1)[-1] < claim:
-                token.undeclare()
-                return False
-        self._tokens.append(token)
-        return True
+        earlier reservation of that robot exists (then False, and nothing is held): of two
+        callers reserving one robot at once, the earlier keeps it."""
+        return self._claim_first(f"{ROBOTS_RESERVED}/{robot_id}", settle) is None
 
     def robot_reservations(self, timeout: float = 1.0) -> dict[str, int]:
         """Robot id -> how many reservations (:meth:`reserve_robot`) are held on it."""
