@@ -190,13 +190,31 @@ class PlannerService:
         while len(self._closed) > 1000:
             self._closed.popitem(last=False)
 
-    def _close_interrupted(self, task: TaskRequested) -> None:
+    def _close_interrupted(self, task: TaskRequested, reason: str = STOPPING_REASON,
+                           event_id: str | None = None) -> bool:
+        """Publish the task's ``interrupted`` EpisodeClosed (``event_id``: a fixed id
+        instead of a fresh one) unless it is closed already; whether it was published."""
         with self._close_lock:
             if task.episode_id in self._closed:
-                return
+                return False
             self._mark_closed(task.episode_id)
-        self.bus.publish(self.runner.interrupted(task, self.alpha_for(task), publish=False))
-        log.info("episode %s: interrupted (%s)", task.episode_id, STOPPING_REASON)
+        closed = self.runner.interrupted(task, self.alpha_for(task), reason=reason,
+                                         publish=False)
+        if event_id is not None:
+            closed = closed.model_copy(update={"event_id": event_id})
+        self.bus.publish(closed)
+        log.info("episode %s: interrupted (%s)", task.episode_id, reason)
+        return True
+
+    def _mark_seen(self, episode: str) -> bool:
+        """Remember a task's episode (a durable publisher may deliver it twice); False if
+        it was seen already."""
+        if episode in self._seen:
+            return False
+        self._seen[episode] = None
+        while len(self._seen) > 10_000:
+            self._seen.popitem(last=False)
+        return True
 
     def replay_alphas(self) -> int:
         """Read past AlphaUpdated events from the log; 0 if the log is not running."""
@@ -235,19 +253,11 @@ class PlannerService:
         closed = 0
         for (payload,) in reply.rows:
             task = parse_event(payload)
-            if not isinstance(task, TaskRequested) or task.episode_id in self._seen:
-                continue
-            self._seen[task.episode_id] = None
-            with self._close_lock:
-                if task.episode_id in self._closed:
-                    continue
-                self._mark_closed(task.episode_id)
-            event = self.runner.interrupted(task, self.alpha_for(task), reason=ORPHAN_REASON,
-                                            publish=False)
             # one id per episode: two starts that both find it store one close
-            self.bus.publish(event.model_copy(update={
-                "event_id": derived_id(SERVICE, "orphan", task.episode_id)}))
-            closed += 1
+            if (isinstance(task, TaskRequested) and self._mark_seen(task.episode_id)
+                    and self._close_interrupted(task, ORPHAN_REASON,
+                                                derived_id(SERVICE, "orphan", task.episode_id))):
+                closed += 1
         if closed:
             log.warning("closed %d episode(s) of robot %s that a planner before this one "
                         "left open (%s)", closed, robot, ORPHAN_REASON)
@@ -272,11 +282,8 @@ class PlannerService:
     def _enqueue(self, task: TaskRequested) -> None:
         if task.robot_id != self.robot_id:   # another robot's (every planner hears every task)
             return
-        if task.episode_id in self._seen:
+        if not self._mark_seen(task.episode_id):
             return
-        self._seen[task.episode_id] = None
-        while len(self._seen) > 10_000:
-            self._seen.popitem(last=False)
         if self._stopping.is_set():  # `ask` gets an answer rather than a timeout
             self._close_interrupted(task)
             return
