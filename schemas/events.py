@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import uuid
+from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
@@ -479,11 +480,15 @@ def _named(event: EventBase) -> EventBase:
     return event
 
 
-def describe_validation_error(err: ValidationError) -> str:
+def describe_validation_error(err: ValidationError,
+                              name: Callable[[tuple], str] | None = None) -> str:
+    """The first five errors as ``field: message``; ``name`` turns an error's location
+    into what the reader knows it by (default: the dotted path)."""
     parts = []
     for e in err.errors()[:5]:
-        loc = ".".join(str(x) for x in e.get("loc", ())) or "<root>"
-        parts.append(f"{loc}: {e.get('msg')}")
+        loc = tuple(e.get("loc", ()))
+        where = name(loc) if name else ".".join(str(x) for x in loc) or "<root>"
+        parts.append(f"{where}: {e.get('msg')}")
     more = "" if err.error_count() <= 5 else f" (+{err.error_count() - 5} more)"
     return "; ".join(parts) + more
 

@@ -13,7 +13,7 @@ from typing import Annotated, Any, TypeVar
 from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from schemas.events import DEFAULT_ROBOT, ROBOT_ID_PATTERN
+from schemas.events import DEFAULT_ROBOT, ROBOT_ID_PATTERN, describe_validation_error
 
 
 class CommonSettings(BaseSettings):
@@ -98,19 +98,17 @@ class CommonSettings(BaseSettings):
 
 
 SettingsT = TypeVar("SettingsT", bound=BaseSettings)
+#: The exit code of a process that refused its settings or arguments (argparse uses it
+#: too): `steerposer up` does not restart such a process, since it would refuse again.
+CONFIG_EXIT = 2
 
 
 def describe_settings_error(cls: type[BaseSettings], err: ValidationError) -> str:
     """``bad settings: STEERPOSER_LOG_COMPACT_INTERVAL: Input should be greater than 0``:
     each failing field by the environment variable that sets it."""
     prefix = str(cls.model_config.get("env_prefix", ""))
-    parts = []
-    for e in err.errors()[:5]:
-        loc = e.get("loc", ())
-        name = f"{prefix}{str(loc[0]).upper()}" if loc else f"{prefix}*"
-        parts.append(f"{name}: {e.get('msg')}")
-    more = "" if err.error_count() <= 5 else f" (+{err.error_count() - 5} more)"
-    return "bad settings: " + "; ".join(parts) + more
+    return "bad settings: " + describe_validation_error(
+        err, lambda loc: f"{prefix}{str(loc[0]).upper()}" if loc else f"{prefix}*")
 
 
 def settings_or_exit(process: str, cls: type[SettingsT], **overrides: Any) -> SettingsT:
@@ -121,4 +119,4 @@ def settings_or_exit(process: str, cls: type[SettingsT], **overrides: Any) -> Se
         return cls(**overrides)
     except ValidationError as e:
         print(f"{process}: {describe_settings_error(cls, e)}", file=sys.stderr, flush=True)
-        raise SystemExit(2) from None
+        raise SystemExit(CONFIG_EXIT) from None

@@ -20,11 +20,7 @@ import time
 from dataclasses import dataclass, field
 
 from schemas.supervisor import SupervisedProcess, UpStatusReply
-
-#: Every ``python -m`` exits with this code when a setting or argument does not parse
-#: (spine.settings.settings_or_exit) or names what is not there (a scene): it says why
-#: in one line, and starting it again gives the same answer.
-CONFIG_EXIT = 2
+from spine.settings import CONFIG_EXIT
 
 
 @dataclass
