@@ -137,9 +137,12 @@ def pick_robot(bus) -> str:
         if bus.reserve_robot(robot):
             return robot
         reserved[robot] = reserved.get(robot, 0) + 1    # another ask took it meanwhile
-    return min(answering, key=lambda r: (answering[r].queued + (answering[r].episode_id
-                                                                 is not None)
-                                         + reserved.get(r, 0), r))
+
+    def load(robot: str) -> tuple[int, str]:   # tasks running, waiting and on their way
+        state = answering[robot]
+        return state.queued + (state.episode_id is not None) + reserved.get(robot, 0), robot
+
+    return min(answering, key=load)
 
 
 def wait_for_episode(bus, results: queue.Queue, episode_id: str, timeout: float,
