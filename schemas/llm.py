@@ -123,6 +123,9 @@ class GenerateReply(StrictModel):
     layers: list[int]
     seconds: float
     vector_ids: dict[str, str] = Field(default_factory=dict)
+    #: What decoded the tokens (llm_steer's ``SteerEngine.decoder_id``): with the model id,
+    #: it says whether another call would write the same greedy tokens. "": not told.
+    decoder: str = Field(default="", max_length=200)
 
 
 class ChooseRequest(StrictModel):
@@ -275,3 +278,5 @@ class VectorsReply(StrictModel):
     errors: dict[str, str] = Field(default_factory=dict)
     trained: VectorInfo | None = None
     model_id: str
+    #: As in :class:`GenerateReply` (a cheap way to ask which model and decoder serve).
+    decoder: str = Field(default="", max_length=200)

@@ -301,6 +301,19 @@ class SteerEngine:
             log.info("decoding with the float32 model: %s", self.fast_reason)
         self.reload_vectors()
 
+    @property
+    def decoder_id(self) -> str:
+        """What decodes generate's tokens, as far as it changes their arithmetic (prompt
+        lookup does not: it is exact). Two engines with the same model and this id write
+        the same greedy tokens for the same prompt and steering; the planner keys its
+        saved programs on it."""
+        fast = self.fast
+        if fast is None:
+            return "float32"
+        prompt = "fast" if self.settings.fast_prefill and fast.bf16_tokens > 0 else "float32"
+        return (f"int4/bf16-from-{fast.bf16_tokens}/kv-{str(fast.kv_dtype).removeprefix('torch.')}"
+                f"/prompt-{prompt}")
+
     # ------------------------------------------------------------------ setup
     def _eos_token_ids(self) -> set[int]:
         ids: set[int] = set()

@@ -137,7 +137,8 @@ class LlmSteerService:
         layers = (first.layers if first is not None and first.layers else self.engine.layers)
         return GenerateReply(generations=gens, model_id=self.engine.lm.model_id, layers=layers,
                              seconds=time.perf_counter() - t0,
-                             vector_ids=self.engine.vector_ids(steering))
+                             vector_ids=self.engine.vector_ids(steering),
+                             decoder=self.engine.decoder_id)
 
     def choose(self, req: ChooseRequest) -> ChooseReply:
         t0 = time.perf_counter()
@@ -184,7 +185,8 @@ class LlmSteerService:
             self.bus.publish(trained_event(self.engine, vector))
             trained = self.engine.vector_info(vector)
         return VectorsReply(vectors=self.engine.list_vectors(), errors=dict(self.engine.vector_errors),
-                            trained=trained, model_id=self.engine.lm.model_id)
+                            trained=trained, model_id=self.engine.lm.model_id,
+                            decoder=self.engine.decoder_id)
 
     def train(self, req: VectorsRequest):
         if not req.concept:

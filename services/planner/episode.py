@@ -246,6 +246,7 @@ class EpisodeRunner:
 
             decision = None
             self.check_stopping()
+            self.runtime.refresh_identity()
             if plan_of_task.receptacle is not None:   # the request named it: nothing to decide
                 decision = chosen = plan_of_task.receptacle
                 options = [chosen]

@@ -20,6 +20,7 @@ from schemas.llm import (
     KEY_CHOOSE,
     KEY_CHOOSE_BATCH,
     KEY_GENERATE,
+    KEY_VECTORS,
     ChooseBatchReply,
     ChooseBatchRequest,
     ChooseReply,
@@ -28,11 +29,23 @@ from schemas.llm import (
     GenerateRequest,
     Generation,
     OptionScore,
+    VectorsReply,
+    VectorsRequest,
 )
+from spine.errors import BusError
+
+#: Seconds to wait for llm_steer to say which model serves (a vectors list; it waits
+#: behind a training run, and then the episode goes without its saved programs).
+IDENTITY_TIMEOUT = 3.0
 
 
 class LanguageModel(Protocol):
     def generate(self, request: GenerateRequest) -> GenerateReply: ...
+
+    def identity(self) -> str | None:
+        """Which model and decoder answer ``generate`` now ("<model id>|<decoder>"), or
+        None when that is not known: the planner's saved programs are keyed on it."""
+        ...
 
     def choose(self, request: ChooseRequest) -> ChooseReply: ...
 
@@ -55,6 +68,14 @@ class BusLanguageModel:
     def generate(self, request: GenerateRequest) -> GenerateReply:
         return self.bus.request(KEY_GENERATE, request, GenerateReply, timeout=self.timeout,
                                 retry_lost=self.retry_lost)
+
+    def identity(self) -> str | None:
+        try:
+            reply = self.bus.request(KEY_VECTORS, VectorsRequest(), VectorsReply,
+                                     timeout=min(self.timeout, IDENTITY_TIMEOUT))
+        except (BusError, TimeoutError):       # away, busy or refusing: no saved programs
+            return None
+        return f"{reply.model_id}|{reply.decoder}" if reply.decoder else None
 
     def choose(self, request: ChooseRequest) -> ChooseReply:
         if self.requester and request.requester is None:
@@ -83,6 +104,9 @@ class ScriptedLanguageModel:
         self.complete = complete
         self.score = score or (lambda prompt, option, request: 0.0)
         self.requests: list[GenerateRequest | ChooseRequest] = []
+
+    def identity(self) -> str | None:
+        return None      # a script may answer differently in every test: never saved
 
     def generate(self, request: GenerateRequest) -> GenerateReply:
         self.requests.append(request)
@@ -139,6 +163,9 @@ class EngineLanguageModel:
     def __init__(self, engine):
         self.engine = engine
 
+    def identity(self) -> str | None:
+        return f"{self.engine.lm.model_id}|{self.engine.decoder_id}"
+
     def generate(self, request: GenerateRequest) -> GenerateReply:
         started = time.perf_counter()
         generations = self.engine.generate(
@@ -149,7 +176,8 @@ class EngineLanguageModel:
             prefix=request.prefix, options=request.options,
             use_prefix_cache=request.use_prefix_cache)
         return GenerateReply(generations=generations, model_id=str(self.engine.settings.model),
-                             layers=list(self.engine.layers), seconds=time.perf_counter() - started)
+                             layers=list(self.engine.layers), seconds=time.perf_counter() - started,
+                             decoder=self.engine.decoder_id)
 
     def choose(self, request: ChooseRequest) -> ChooseReply:
         started = time.perf_counter()

@@ -34,6 +34,7 @@ from services.planner.code_check import CheckPolicy, parse_checked
 from services.planner.decision import DEFAULT_SCORING, DecisionScorer, DecisionScoring, spoken
 from services.planner.decoding import ConstrainedDecoder, Decoded, DecoderLimits
 from services.planner.llm_client import LanguageModel
+from services.planner.program_store import ProgramStore
 from services.planner.value_maps import MAP_KINDS
 
 PROMPTS_DIR = Path(__file__).with_name("prompts")
@@ -272,7 +273,8 @@ class LmpRuntime:
     def __init__(self, llm: LanguageModel, *, decoder_limits: DecoderLimits | None = None,
                  lmp_cache: bool = True, planner_object_slots: bool = True,
                  order_examples: bool = True, decision_style: str = "narrative",
-                 decision_scoring: DecisionScoring | None = None):
+                 decision_scoring: DecisionScoring | None = None,
+                 store: ProgramStore | None = None):
         self.llm = llm
         self.policies = lmp_policies()
         self.decoder = ConstrainedDecoder(llm, object_lexicon(), decoder_limits)
@@ -285,6 +287,24 @@ class LmpRuntime:
         self.decision_scorer = DecisionScorer(llm, load_prompt("decision")[0].rstrip("\n"),
                                               decision_scoring or DEFAULT_SCORING)
         self._cache: dict[tuple, LmpCall] = {}
+        #: Unsteered programs on disk, for a planner started again (``lmp_cache`` on).
+        self.store = store if lmp_cache else None
+        #: "<model id>|<decoder>" of the model that answers now (:meth:`refresh_identity`);
+        #: None: unknown, and the store is neither read nor written.
+        self.identity: str | None = None
+
+    def refresh_identity(self) -> None:
+        """Ask which model and decoder serve (once per episode: llm_steer may have been
+        restarted with another model since the last one)."""
+        if self.store is not None:
+            ask = getattr(self.llm, "identity", None)
+            self.identity = ask() if ask is not None else None
+
+    def _saved(self, key: tuple, steering: Steering) -> tuple[ProgramStore, str] | None:
+        """The store and identity a call of this key may use, or None."""
+        if self.store is None or self.identity is None or not steering.is_zero():
+            return None      # a steered program also depends on the vector: memory only
+        return self.store, self.identity
 
     def code(self, lmp: str, query: str, objects: list[str], steering: Steering,
              decision: str | None = None, slot_sequence: list[str] | None = None) -> LmpCall:
@@ -303,6 +323,15 @@ class LmpRuntime:
         key = (lmp, prefix, query, tuple(objects), decision, tuple(slot_sequence or ()),
                steering.model_dump_json())
         cacheable = self.lmp_cache
+        saved = self._saved(key, steering) if cacheable else None
+        if cacheable and key not in self._cache and saved is not None:
+            entry = saved[0].get(saved[1], key)
+            if entry is not None:
+                self._cache[key] = LmpCall(
+                    lmp=lmp, prompt_id=prompt_id, query=query, code=entry["code"],
+                    steering=dict(steering.alpha), layers=list(steering.layers or []),
+                    end_reason=str(entry.get("end_reason", "")),
+                    slot_choices=[str(c) for c in entry.get("slot_choices", [])])
         if cacheable and key in self._cache:
             hit = self._cache[key]
             return LmpCall(lmp=lmp, prompt_id=prompt_id, query=query, code=hit.code,
@@ -341,6 +370,9 @@ class LmpRuntime:
                        end_reason=decoded.end_reason, slot_choices=decoded.slot_choices)
         if cacheable and decoded.code:
             self._cache[key] = call
+            if saved is not None:
+                saved[0].put(saved[1], key, code=call.code, end_reason=call.end_reason,
+                             slot_choices=call.slot_choices, lmp=lmp, query=query)
         return call
 
     def decision_template(self, movable: str | None = None) -> tuple[str, str]:

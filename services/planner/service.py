@@ -58,6 +58,7 @@ from services.planner.decision import DecisionScoring
 from services.planner.episode import STOPPING_REASON, EpisodeOptions, EpisodeRunner
 from services.planner.llm_client import BusLanguageModel
 from services.planner.lmps import LmpRuntime
+from services.planner.program_store import ProgramStore
 from services.planner.recording import recorder_factory
 from services.planner.sandbox import SandboxLimits
 from services.planner.settings import PlannerSettings
@@ -101,7 +102,9 @@ class PlannerService:
                                       calibration=self.settings.decision_calibration,
                                       contrast=self.settings.decision_contrast,
                                       antisymmetric=self.settings.decision_antisymmetric,
-                                      gain=self.settings.decision_gain))
+                                      gain=self.settings.decision_gain),
+                                  store=(ProgramStore(self.settings.program_store_dir())
+                                         if self.settings.lmp_cache_persist else None))
         # the calibrator's curves wait their own turn in llm_steer's batches, not this robot's
         self.curve_scorer = dataclasses.replace(
             self.runtime.decision_scorer,

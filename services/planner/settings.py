@@ -1,6 +1,7 @@
 """Planner settings: environment variables STEERPOSER_PLANNER_* with defaults that work."""
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field
@@ -44,6 +45,12 @@ class PlannerSettings(BaseSettings):
     #: VoxPoser does. Decoding is greedy, so the cached code is what the model would
     #: write again; off, every call goes to the model (the benchmark's cold numbers).
     lmp_cache: bool = True
+    #: Keep those programs on disk too (the unsteered ones: in decision mode every code
+    #: LMP), so a planner started again answers a repeated call at once. Keyed on
+    #: llm_steer's model and decoder as well: another model never gets an old program.
+    lmp_cache_persist: bool = True
+    #: Their folder; None: <data_dir>/lmp_cache. Planners may share one.
+    lmp_cache_dir: str | None = None
     #: Order few-shot examples so the one most like the query stands last.
     order_examples: bool = True
     #: Scene for tasks that name none (None: the sim's default).
@@ -72,3 +79,7 @@ class PlannerSettings(BaseSettings):
     @property
     def common(self) -> CommonSettings:
         return CommonSettings()
+
+    def program_store_dir(self) -> Path:
+        return Path(self.lmp_cache_dir) if self.lmp_cache_dir else \
+            self.common.data_dir / "lmp_cache"
