@@ -267,6 +267,20 @@ class LmpCall:
     error: str | None = None
 
 
+def _program_logic_id() -> str:
+    """Digest of the planner code that turns the model's output into a program (this
+    module, constrained decoding and the checks): part of a saved program's key, so a
+    planner whose decoding changed never answers from programs the old one made."""
+    here = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for name in ("lmps.py", "decoding.py", "code_check.py"):
+        digest.update((here / name).read_bytes())
+    return digest.hexdigest()[:16]
+
+
+PROGRAM_LOGIC_ID = _program_logic_id()
+
+
 class LmpRuntime:
     """Calls LMPs: prompt + scene objects -> model (constrained) -> code (or a decision)."""
 
@@ -304,7 +318,7 @@ class LmpRuntime:
         """The store and identity a call of this key may use, or None."""
         if self.store is None or self.identity is None or not steering.is_zero():
             return None      # a steered program also depends on the vector: memory only
-        return self.store, self.identity
+        return self.store, f"{self.identity}|{PROGRAM_LOGIC_ID}"
 
     def code(self, lmp: str, query: str, objects: list[str], steering: Steering,
              decision: str | None = None, slot_sequence: list[str] | None = None) -> LmpCall:

@@ -117,3 +117,15 @@ def test_the_store_prunes_its_oldest_files(tmp_path):
     assert store.prune() == 12          # down to 18: 20 less a tenth of 20
     assert len(store) == 18
     assert store.get("m|d", ("lmp", "29")) is not None
+
+
+def test_a_planner_whose_decoding_changed_never_gets_an_old_program(tmp_path, monkeypatch):
+    import services.planner.lmps as lmps
+
+    runtime(NamedModel("ret_val = detect('apple')\n# done"), tmp_path).code(
+        "parse_query_obj", "the fruit", OBJECTS, Steering())
+    # what a release that edits lmps.py, decoding.py or code_check.py looks like
+    monkeypatch.setattr(lmps, "PROGRAM_LOGIC_ID", "another-release")
+    model = NamedModel("ret_val = detect('pasta')\n# done")
+    call = runtime(model, tmp_path).code("parse_query_obj", "the fruit", OBJECTS, Steering())
+    assert not call.from_cache and model.calls >= 1
