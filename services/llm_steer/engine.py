@@ -132,19 +132,22 @@ def _stopped_text(tok, generated: list[int], stop: list[str]) -> str | None:
     return text[:cut] if cut >= 0 else None
 
 
-def _lookup_draft(context: list[int], max_ngram: int, max_tokens: int) -> list[int]:
+def _lookup_draft(context: list[int], max_ngram: int, max_tokens: int,
+                  by_match: bool = False) -> list[int]:
     """Tokens that followed the latest earlier occurrence of the context's last n-gram.
 
-    Tries the longest n-gram first; [] when none recurs (or no budget is left).
+    Tries the longest n-gram first; [] when none recurs (or no budget is left). With
+    ``by_match``, a match of n tokens proposes at most 2^(n-1) of them.
     """
     if max_tokens <= 0:
         return []
     end = len(context)
     for n in range(min(max_ngram, end - 1), 0, -1):
         tail = context[end - n:]
+        take = min(max_tokens, 2 ** (n - 1)) if by_match else max_tokens
         for start in range(end - n - 1, -1, -1):     # latest occurrence first
             if context[start:start + n] == tail:
-                follow = context[start + n:start + n + max_tokens]
+                follow = context[start + n:start + n + take]
                 if follow:
                     return follow
     return []
@@ -300,6 +303,16 @@ class SteerEngine:
         if self.fast is None:
             log.info("decoding with the float32 model: %s", self.fast_reason)
         self.reload_vectors()
+
+    @property
+    def draft_by_match(self) -> bool:
+        """Whether lookup drafts are as long as their match (``lookup_draft``): by
+        default where they run in the int4 kernel, whose cost grows with the tokens of a
+        pass (no bfloat16 passes), so a long draft that is cut short costs its length."""
+        mode = self.settings.lookup_draft
+        if mode != "auto":
+            return mode == "by_match"
+        return self.fast is not None and self.fast.bf16_tokens <= 0
 
     @property
     def decoder_id(self) -> str:
@@ -782,6 +795,7 @@ class SteerEngine:
         tok = self.lm.tokenizer
         eos = self._eos_ids
         k_max, n_max = self.settings.lookup_tokens, self.settings.lookup_ngram
+        by_match = self.draft_by_match
         generated: list[int] = []
         pos = int(next_pos.view(-1)[0])
         next_logits = logits[0]
@@ -803,7 +817,8 @@ class SteerEngine:
             reason, text = accept(chosen)
             if reason is not None:
                 break
-            draft = _lookup_draft(context, n_max, min(k_max, max_new_tokens - len(generated)))
+            draft = _lookup_draft(context, n_max, min(k_max, max_new_tokens - len(generated)),
+                                  by_match)
             step = torch.tensor([[chosen] + draft], dtype=torch.long)
             positions = torch.arange(pos, pos + step.shape[1]).unsqueeze(0)
             out = steps.step(step, positions, last_only=not draft)[0]

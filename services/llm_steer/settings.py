@@ -7,6 +7,7 @@ of the depth so the same default means "mid-to-late layers" on any model.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -100,6 +101,13 @@ class LlmSteerSettings(BaseSettings):
     lookup_tokens: int = Field(default=16, ge=0, le=64)
     #: Longest n-gram matched against the prompt for a lookup draft (tries n..1).
     lookup_ngram: int = Field(default=5, ge=1, le=8)
+    #: How long a draft is. ``fixed``: ``lookup_tokens`` whenever an n-gram recurs.
+    #: ``by_match``: 2^(n-1) tokens for a recurring n-gram of n tokens, at most
+    #: ``lookup_tokens`` (a longer match is likelier to go on being copied), for passes
+    #: whose cost grows with their tokens. ``auto``: ``by_match`` where drafts run in the
+    #: int4 kernel (no bfloat16 passes: a CPU without AMX), ``fixed`` elsewhere.
+    #: Exact either way: only the number of passes changes (docs/benchmarks.md).
+    lookup_draft: Literal["auto", "fixed", "by_match"] = "auto"
 
     @field_validator("builtin_token_position")
     @classmethod

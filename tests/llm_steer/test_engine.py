@@ -390,28 +390,34 @@ def test_prompt_lookup_decoding_equals_one_token_at_a_time(engine, decoder, monk
         kw = dict(case, max_new_tokens=40)
         prompts, steering = kw.pop("prompts"), kw.pop("steering", None)
         results = {}
-        for lookup in (0, 16):
+        # one token a pass; drafts of lookup_tokens; drafts as long as their match
+        for lookup, draft in ((0, "fixed"), (16, "fixed"), (16, "by_match")):
             monkeypatch.setattr(engine.settings, "lookup_tokens", lookup)
+            monkeypatch.setattr(engine.settings, "lookup_draft", draft)
             passes.append(0)
             g = engine.generate(prompts, steering, use_prefix_cache=False, **kw)[0]
-            results[lookup] = (g, passes[-1])
-        (plain, plain_passes), (fast, fast_passes) = results[0], results[16]
-        if decoder == "int4" and fast.text != plain.text:
-            # The int4 kernel verifies a draft in one multi-token pass and steps one token
-            # at a time otherwise: different arithmetic. The two may part only where the
-            # model is torn between two next tokens (float32 choose: a near tie).
-            _assert_parted_at_a_near_tie(engine, case, plain.text, fast.text)
+            results[lookup, draft] = (g, passes[-1])
+        plain, plain_passes = results[0, "fixed"]
+        for draft in ("fixed", "by_match"):
+            fast, fast_passes = results[16, draft]
+            if decoder == "int4" and fast.text != plain.text:
+                # The int4 kernel verifies a draft in one multi-token pass and steps one
+                # token at a time otherwise: different arithmetic. The two may part only
+                # where the model is torn between two next tokens (float32 choose: a near
+                # tie).
+                _assert_parted_at_a_near_tie(engine, case, plain.text, fast.text)
+                assert fast_passes <= plain_passes
+                ratios.append(None)   # after the parting its drafts copy another line
+                continue
+            assert (fast.text, fast.finish_reason, fast.new_tokens) == \
+                (plain.text, plain.finish_reason, plain.new_tokens), (case, draft)
+            assert plain.new_tokens >= 5
             assert fast_passes <= plain_passes
-            ratios.append(None)   # after the parting its drafts copy another line
-            continue
-        assert (fast.text, fast.finish_reason, fast.new_tokens) == \
-            (plain.text, plain.finish_reason, plain.new_tokens), case
-        assert plain.new_tokens >= 5
-        assert fast_passes <= plain_passes
-        ratios.append(fast_passes / plain_passes)
-    # The code cases copy most of each line from the examples: far fewer passes.
-    assert all(r < 0.6 for r in ratios[:2] if r is not None), ratios
-    assert any(r is not None for r in ratios[:2]), ratios   # at least one code case compared
+            ratios.append(fast_passes / plain_passes)
+    # The code cases (the first two, each with both kinds of draft) copy most of each line
+    # from the examples: far fewer passes.
+    assert all(r < 0.6 for r in ratios[:4] if r is not None), ratios
+    assert any(r is not None for r in ratios[:4]), ratios   # at least one code case compared
 
 
 def test_layer_norms_are_measured_again_when_the_concept_files_change(engine):
