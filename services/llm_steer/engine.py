@@ -226,9 +226,10 @@ class _FloatSteps:
     def __init__(self, engine: SteerEngine, cache, mask: torch.Tensor, plan: SteeringPlan):
         self.engine, self.cache, self.mask, self.plan = engine, cache, mask, plan
 
-    def step(self, ids: torch.Tensor, positions: torch.Tensor, last_only: bool = True
-             ) -> torch.Tensor:
-        """Logits [B, T or 1, V] (float32) of ``ids`` [B, T] at ``positions``."""
+    def step(self, ids: torch.Tensor, positions: torch.Tensor, last_only: bool = True,
+             picks_only: bool = False) -> torch.Tensor:
+        """Logits [B, T or 1, V] (float32) of ``ids`` [B, T] at ``positions``.
+        (``picks_only``: the caller takes only argmaxes; nothing changes here.)"""
         n, t = ids.shape
         self.mask = torch.cat([self.mask, torch.ones((n, t), dtype=torch.long)], 1)
         logits, self.cache = self.engine._forward(ids, self.mask, positions, self.cache,
@@ -253,11 +254,12 @@ class _FastSteps:
             cache, mask, mask.shape[1] + new_tokens + 1)
         self.offsets = {layer: t.float() for layer, t in plan.offsets.items()}
 
-    def step(self, ids: torch.Tensor, positions: torch.Tensor, last_only: bool = True
-             ) -> torch.Tensor:
+    def step(self, ids: torch.Tensor, positions: torch.Tensor, last_only: bool = True,
+             picks_only: bool = False) -> torch.Tensor:
         if self.engine.stopping.is_set():
             raise LlmError("stopping", "llm_steer is stopping")
-        return self.fast.forward(ids, positions, self.kv, self.offsets, last_only=last_only)
+        return self.fast.forward(ids, positions, self.kv, self.offsets, last_only=last_only,
+                                 picks_only=picks_only)
 
     def crop(self, drop: int) -> None:
         self.kv.crop(self.kv.length - drop)
@@ -821,7 +823,7 @@ class SteerEngine:
                                   by_match)
             step = torch.tensor([[chosen] + draft], dtype=torch.long)
             positions = torch.arange(pos, pos + step.shape[1]).unsqueeze(0)
-            out = steps.step(step, positions, last_only=not draft)[0]
+            out = steps.step(step, positions, last_only=not draft, picks_only=True)[0]
             picks = torch.argmax(out, dim=-1).tolist()
             kept = 0
             for d, p in zip(draft, picks):

@@ -141,6 +141,31 @@ class Int8AsInt4Linear:
         return self.hi(x).float() + self.lo(x).float()
 
 
+class Int8RowLinear:
+    """An approximate LM head for greedy draft verification on a CPU without AMX: int8
+    weights with one bfloat16 scale per row, in torch's weight-only int8 kernel (bfloat16
+    activations). At 2 threads here, 17 rows cost 31 ms against 49 ms for the two exact
+    4-bit products (:class:`Int8AsInt4Linear`), 1 row 5 against 7 ms. Q8_0 has a scale
+    per group of 32, so one per row rounds (``max_error``); the best ``RESCORE_TOP``
+    logits are re-scored exactly in float32 after it, as after every head."""
+
+    def __init__(self, weight: torch.Tensor):
+        w = weight.detach().float()
+        # the scale as bfloat16 holds it, so only the codes round
+        scale = (w.abs().amax(1).clamp_min(1e-30) / 127).to(torch.bfloat16)
+        codes = torch.round(w / scale.float().unsqueeze(1)).clamp(-127, 127)
+        self.max_error = float((codes * scale.float().unsqueeze(1) - w).abs().max())
+        self.codes = codes.to(torch.int8).contiguous()
+        self.scales = scale
+        self.out_features = w.shape[0]
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        shape = x.shape
+        y = torch.ops.aten._weight_int8pack_mm(x.reshape(-1, shape[-1]).to(torch.bfloat16),
+                                               self.codes, self.scales)
+        return y.reshape(*shape[:-1], self.out_features).float()
+
+
 class Bf16Linear:
     """y = x @ W^T with W rounded to bfloat16, pre-packed for oneDNN (AMX tiles).
 
@@ -283,6 +308,11 @@ class FastDecoder:
         self.lm_head = Int8AsInt4Linear(self.lm_head_weight)
         self.lm_head_error = self.lm_head.max_error
         self.lm_head_bf16 = Bf16Linear(self.lm_head_weight) if bf16_tokens > 0 else None
+        #: Without bfloat16 passes, a greedy draft's verification (``picks_only``) takes
+        #: this cheaper approximate int8 head; everything else keeps the exact one.
+        self.lm_head_rows = (Int8RowLinear(self.lm_head_weight)
+                             if bf16_tokens <= 0 and hasattr(torch.ops.aten, "_weight_int8pack_mm")
+                             else None)
         if exact:
             self.bf16_exact_fraction = sum(exact) / len(exact)
         self.scaling = self.head_dim ** -0.5
@@ -299,10 +329,14 @@ class FastDecoder:
     @torch.inference_mode()
     def forward(self, ids: torch.Tensor, positions: torch.Tensor, kv: FastKV,
                 offsets: dict[int, torch.Tensor] | None = None,
-                last_only: bool = True, valid: torch.Tensor | None = None) -> torch.Tensor:
+                last_only: bool = True, valid: torch.Tensor | None = None,
+                picks_only: bool = False) -> torch.Tensor:
         """Logits [B, T or 1, V] (float32) for ``ids`` [B, T] at ``positions`` [B, T];
         extends ``kv`` by T tokens. ``offsets``: {layer: [B, hidden]}. ``valid`` [B, T]:
-        which new tokens are real (a left-padded prompt); None: all of them."""
+        which new tokens are real (a left-padded prompt); None: all of them.
+        ``picks_only``: the caller takes only each position's argmax (a greedy draft's
+        verification), so a pass of several positions may use the approximate int8 head
+        (``lm_head_rows``): the re-scored best logits are exact, the others are not."""
         b, t = ids.shape
         start = kv.length
         end = start + t
@@ -356,8 +390,11 @@ class FastDecoder:
         if last_only:
             h = h[:, -1:]
         h = torch.nn.functional.rms_norm(h, (self.hidden,), self.final_norm, self.final_eps)
-        if self.lm_head_bf16 is not None and h.shape[0] * h.shape[1] >= BF16_HEAD_ROWS:
+        rows = h.shape[0] * h.shape[1]
+        if self.lm_head_bf16 is not None and rows >= BF16_HEAD_ROWS:
             logits = self.lm_head_bf16(h).float()
+        elif picks_only and self.lm_head_rows is not None and rows > 1:
+            logits = self.lm_head_rows(h)
         else:
             logits = self.lm_head(h)
         # Exact float32 logits for the best candidates: greedy picks are float32 argmaxes.

@@ -16,6 +16,7 @@ from services.llm_steer.fast_decode import (
     FastKV,
     Int4Linear,
     Int8AsInt4Linear,
+    Int8RowLinear,
     _int4_groups,
     amx_available,
     decoder_agreement,
@@ -157,6 +158,37 @@ def test_fast_prefill_switch(engine, monkeypatch):
     monkeypatch.setattr(engine.settings, "fast_prefill", False)
     engine.generate(["My favourite snack is"], max_new_tokens=2)
     assert calls == [1]
+
+
+def test_greedy_draft_passes_pick_the_same_tokens_with_the_int8_head(engine, monkeypatch):
+    """A greedy draft's verification (``picks_only``) may take the approximate int8 head
+    (a CPU without AMX); after the exact re-score, every position picks what the exact
+    head picks. Forced on here, so the check runs on every CPU."""
+    fast = engine.fast
+    assert fast is not None
+    monkeypatch.setattr(fast, "lm_head_rows",
+                        fast.lm_head_rows or Int8RowLinear(fast.lm_head_weight))
+    monkeypatch.setattr(fast, "lm_head_bf16", None)
+    tok = engine.lm.tokenizer
+    compared = 0
+    for prompt, alpha in zip(PROMPTS, (-1.5, 0.0, 1.5) * len(PROMPTS)):
+        steering = Steering(alpha={H: alpha}) if alpha else None
+        path = engine.generate([prompt], steering, max_new_tokens=16, stop=[],
+                               use_prefix_cache=False)[0].text
+        ids = torch.tensor([tok(prompt + path, add_special_tokens=False)["input_ids"]])
+        positions = torch.arange(ids.shape[1]).unsqueeze(0)
+        plan = engine._prepare([prompt], engine._row_steering(steering, 1), False, None, [],
+                               None, False, 0)[2]
+        offsets = {layer: t.float() for layer, t in plan.offsets.items()}
+        picks = {}
+        for picks_only in (False, True):
+            kv = fast.new_kv(1, ids.shape[1] + 1)
+            logits = fast.forward(ids, positions, kv, offsets, last_only=False,
+                                  picks_only=picks_only)
+            picks[picks_only] = logits.argmax(-1)
+        assert torch.equal(picks[True], picks[False]), prompt
+        compared += ids.shape[1]
+    assert compared > 100
 
 
 def test_choose_and_project_never_use_the_fast_decoder(engine, monkeypatch):
