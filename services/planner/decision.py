@@ -117,6 +117,10 @@ class DecisionScorer:
     #: content-free baselines per set of objects (unsteered: no user, no alpha)
     _baselines: dict[tuple[str, ...], dict[str, float]] = field(default_factory=dict)
     calls: int = 0
+    #: Rows per ``choose_batch`` request (None: all in one). llm_steer takes requests in
+    #: turn per requester, so a long curve sent in pieces lets a robot's decision in
+    #: between: it waits one piece, not the whole curve.
+    max_rows: int | None = None
 
     @property
     def scoring_id(self) -> str:
@@ -136,14 +140,19 @@ class DecisionScorer:
         rows = [ChooseRow(prompt=tail.format(objects=", ".join(map(spoken, order))),
                           options=[" " + spoken(o) for o in order], steering=steering)
                 for steering in steerings for order in orders]
-        reply = self.llm.choose_batch(ChooseBatchRequest(rows=rows, prefix=head))
+        step = self.max_rows or len(rows)
+        results = []
+        for start in range(0, len(rows), step):
+            reply = self.llm.choose_batch(ChooseBatchRequest(rows=rows[start:start + step],
+                                                             prefix=head))
+            results.extend(reply.results)
         self.calls += 1
         by_spoken = {" " + spoken(o): o for o in objects}
         out = []
         for s in range(len(steerings)):
             total = dict.fromkeys(objects, 0.0)
             for r in range(len(orders)):
-                for score in reply.results[s * len(orders) + r].scores:
+                for score in results[s * len(orders) + r].scores:
                     value = (score.logprob_sum if self.scoring.per_name == "sum"
                              else score.mean_logprob)
                     total[by_spoken[score.option]] += value / len(orders)

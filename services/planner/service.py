@@ -72,6 +72,10 @@ LLM_KEYS = "steerposer/llm/"
 #: (finishing its Rerun files and its EpisodeClosed) once ``stop_seconds`` are up.
 FINISH_SECONDS = 30.0
 #: The reason of an episode a planner before this one left open (:meth:`close_orphans`).
+#: Rows per llm_steer request of a calibrator's decision curve: one decision's worth
+#: (3 steerings x 4 orders). A curve of 17 alphas was one request of ~70 rows, which
+#: kept a robot's decision waiting ~10 s on a 2-core CPU without AMX.
+CURVE_ROWS_PER_REQUEST = 12
 ORPHAN_REASON = "the planner stopped before this episode ended (closed when it started again)"
 
 
@@ -105,9 +109,10 @@ class PlannerService:
                                       gain=self.settings.decision_gain),
                                   store=(ProgramStore(self.settings.program_store_dir())
                                          if self.settings.lmp_cache_persist else None))
-        # the calibrator's curves wait their own turn in llm_steer's batches, not this robot's
+        # the calibrator's curves wait their own turn in llm_steer's batches, not this
+        # robot's, and go in pieces, so this robot's decision waits one piece at most
         self.curve_scorer = dataclasses.replace(
-            self.runtime.decision_scorer,
+            self.runtime.decision_scorer, max_rows=CURVE_ROWS_PER_REQUEST,
             llm=BusLanguageModel(bus, timeout=self.settings.llm_timeout, requester="calibrator",
                                  retry_lost=self.settings.llm_retry_lost))
         self.world = BusWorld(bus, timeout=self.settings.sim_timeout, robot_id=self.robot_id)

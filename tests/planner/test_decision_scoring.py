@@ -152,3 +152,23 @@ def test_a_zero_alpha_is_scored_as_the_unsteered_decision_with_no_extra_rows():
         "a snack", OBJECTS, Steering(alpha={"healthiness": 0.0}))
     assert learned_zero == unsteered
     assert len(zero.requests) == len(plain.requests) == len(rotations(OBJECTS, True))
+
+
+def test_a_curve_in_pieces_is_the_same_curve():
+    """The calibrator's curves go to llm_steer in pieces of ``max_rows`` (so a robot's
+    decision waits one piece, not the whole curve); the pieces give the same numbers."""
+    whole_lm, pieces_lm = model(first_bonus=0.0), model(first_bonus=0.0)
+    batches: list[int] = []
+    real = pieces_lm.choose_batch
+
+    def counting(request):
+        batches.append(len(request.rows))
+        return real(request)
+    pieces_lm.choose_batch = counting
+    alphas = [-2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0]
+    whole = DecisionScorer(whole_lm, TEMPLATE).curve("a snack", OBJECTS, "healthiness", alphas)
+    pieces = DecisionScorer(pieces_lm, TEMPLATE, max_rows=12).curve(
+        "a snack", OBJECTS, "healthiness", alphas)
+    assert pieces == whole
+    # 7 steerings (a symmetric grid is its own mirror; 0 is the unsteered one) x 4 orders
+    assert batches == [12, 12, 4]
