@@ -446,6 +446,16 @@ class Bus:
                     query.reply(key, item.model_dump_json().encode())
             except ServiceError as e:
                 query.reply_err(_error_payload(e.code, e.message))
+            except (RequestFailed, Unavailable, TimeoutError) as e:
+                # a request the handler made failed (refused, nobody there, no answer in
+                # time): not a bug here, so no traceback; the caller gets the reason
+                if isinstance(e, RequestFailed):
+                    code, message = e.code, e.message
+                else:
+                    code = "unavailable" if isinstance(e, Unavailable) else "timeout"
+                    message = str(e)
+                log.warning("%s: %s could not be answered: %s", self.service, key, e)
+                query.reply_err(_error_payload(code, message))
             except Exception as e:  # never let a handler kill the service
                 log.error("%s: handler for %s failed:\n%s", self.service, key,
                           traceback.format_exc())

@@ -55,6 +55,32 @@ def test_request_reply_and_error_replies(zenoh_router):
         client.close()
 
 
+def test_a_handler_whose_own_request_fails_passes_the_reason_on_without_a_traceback(
+        zenoh_router, caplog):
+    """A planner's curve handler asking a stopping llm_steer: the caller gets the
+    downstream code, and the service logs one line, not a traceback of an 'internal'."""
+    far, near, client = (Bus.open(n, durable=False) for n in ("far", "near", "client"))
+    try:
+        def refuse(req):
+            raise ServiceError("stopping", "far is stopping")
+        far.serve("test/far", Double, refuse)
+        near.serve("test/near", Double, lambda req: near.request("test/far", req, Doubled))
+        near.serve("test/nowhere", Double,
+                   lambda req: near.request("test/nobody", req, Doubled, grace=0.3))
+        with caplog.at_level("WARNING", logger="steerposer.bus"):
+            with pytest.raises(RequestFailed) as e:
+                client.request("test/near", Double(x=1), Doubled)
+            assert (e.value.code, e.value.message) == ("stopping", "far is stopping")
+            with pytest.raises(RequestFailed) as e:
+                client.request("test/nowhere", Double(x=1), Doubled)
+            assert e.value.code == "unavailable" and "test/nobody" in e.value.message
+        assert "Traceback" not in caplog.text
+        assert "test/near could not be answered" in caplog.text
+    finally:
+        for b in (far, near, client):
+            b.close()
+
+
 def test_nobody_serving_is_unavailable_not_a_hang(bus):
     t = time.monotonic()
     with pytest.raises(Unavailable):
