@@ -306,13 +306,22 @@ class LmpRuntime:
         #: "<model id>|<decoder>" of the model that answers now (:meth:`refresh_identity`);
         #: None: unknown, and the store is neither read nor written.
         self.identity: str | None = None
+        #: The last identity llm_steer told (what the in-memory cache's programs are of).
+        self._served_by: str | None = None
 
     def refresh_identity(self) -> None:
         """Ask which model and decoder serve (once per episode: llm_steer may have been
-        restarted with another model since the last one)."""
-        if self.store is not None:
-            ask = getattr(self.llm, "identity", None)
-            self.identity = ask() if ask is not None else None
+        restarted with another model since the last one). A different one than before
+        empties the in-memory cache too: its programs were another model's."""
+        if not self.lmp_cache:
+            return
+        ask = getattr(self.llm, "identity", None)
+        identity = ask() if ask is not None else None
+        if identity is not None and self._served_by not in (None, identity):
+            self._cache.clear()
+        if identity is not None:
+            self._served_by = identity
+        self.identity = identity
 
     def _saved(self, key: tuple, steering: Steering) -> tuple[ProgramStore, str] | None:
         """The store and identity a call of this key may use, or None."""

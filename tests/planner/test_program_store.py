@@ -129,3 +129,21 @@ def test_a_planner_whose_decoding_changed_never_gets_an_old_program(tmp_path, mo
     model = NamedModel("ret_val = detect('pasta')\n# done")
     call = runtime(model, tmp_path).code("parse_query_obj", "the fruit", OBJECTS, Steering())
     assert not call.from_cache and model.calls >= 1
+
+
+def test_a_model_swap_under_a_running_planner_empties_its_memory_too(tmp_path):
+    model = NamedModel("ret_val = detect('apple')\n# done", "m@1|int4")
+    rt = LmpRuntime(model)                       # no store: memory only
+    rt.refresh_identity()
+    rt.code("parse_query_obj", "the fruit", OBJECTS, Steering())
+    assert rt.code("parse_query_obj", "the fruit", OBJECTS, Steering()).from_cache
+    rt.refresh_identity()                        # the same model: the memory stays
+    assert rt.code("parse_query_obj", "the fruit", OBJECTS, Steering()).from_cache
+    model.name = None                            # llm_steer did not answer: nothing known
+    rt.refresh_identity()
+    assert rt.code("parse_query_obj", "the fruit", OBJECTS, Steering()).from_cache
+    # llm_steer restarted with another model: its own programs, not the old ones
+    model.name, model.complete = "m@2|int4", (lambda prompt, request: "ret_val = detect('pasta')\n")
+    rt.refresh_identity()
+    call = rt.code("parse_query_obj", "the fruit", OBJECTS, Steering())
+    assert not call.from_cache and call.code == "ret_val = detect('pasta')\n"
