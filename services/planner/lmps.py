@@ -315,16 +315,16 @@ class LmpRuntime:
         empties the in-memory cache too: its programs were another model's."""
         if not self.lmp_cache:
             return
-        ask = getattr(self.llm, "identity", None)
-        identity = ask() if ask is not None else None
+        identity = self.llm.identity()
         if identity is not None and self._served_by not in (None, identity):
             self._cache.clear()
         if identity is not None:
             self._served_by = identity
         self.identity = identity
 
-    def _saved(self, key: tuple, steering: Steering) -> tuple[ProgramStore, str] | None:
-        """The store and identity a call of this key may use, or None."""
+    def _saved(self, steering: Steering) -> tuple[ProgramStore, str] | None:
+        """The store, and the identity its entries are saved under, for a call with this
+        steering; None: memory only (no store, the model unknown, or steered)."""
         if self.store is None or self.identity is None or not steering.is_zero():
             return None      # a steered program also depends on the vector: memory only
         return self.store, f"{self.identity}|{PROGRAM_LOGIC_ID}"
@@ -346,9 +346,10 @@ class LmpRuntime:
         key = (lmp, prefix, query, tuple(objects), decision, tuple(slot_sequence or ()),
                steering.model_dump_json())
         cacheable = self.lmp_cache
-        saved = self._saved(key, steering) if cacheable else None
-        if cacheable and key not in self._cache and saved is not None:
-            entry = saved[0].get(saved[1], key)
+        saved = self._saved(steering)
+        if saved is not None and key not in self._cache:
+            store, saved_as = saved
+            entry = store.get(saved_as, key)
             if entry is not None:
                 self._cache[key] = LmpCall(
                     lmp=lmp, prompt_id=prompt_id, query=query, code=entry["code"],
@@ -394,8 +395,9 @@ class LmpRuntime:
         if cacheable and decoded.code:
             self._cache[key] = call
             if saved is not None:
-                saved[0].put(saved[1], key, code=call.code, end_reason=call.end_reason,
-                             slot_choices=call.slot_choices, lmp=lmp, query=query)
+                store, saved_as = saved
+                store.put(saved_as, key, code=call.code, end_reason=call.end_reason,
+                          slot_choices=call.slot_choices, lmp=lmp, query=query)
         return call
 
     def decision_template(self, movable: str | None = None) -> tuple[str, str]:
