@@ -140,7 +140,7 @@ class DecisionScorer:
         rows = [ChooseRow(prompt=tail.format(objects=", ".join(map(spoken, order))),
                           options=[" " + spoken(o) for o in order], steering=steering)
                 for steering in steerings for order in orders]
-        step = self.max_rows or len(rows)
+        step = self.max_rows or len(rows) or 1     # (no rows: no request, rather than range step 0)
         results = []
         for start in range(0, len(rows), step):
             reply = self.llm.choose_batch(ChooseBatchRequest(rows=rows[start:start + step],
