@@ -19,6 +19,7 @@ they run on the float32 model too. Both take the same steering plan (docs/steeri
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import inspect
@@ -27,7 +28,7 @@ import logging
 import math
 import threading
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -180,6 +181,85 @@ def _private_copy(cache):
         new.layers = [copy.copy(layer) for layer in layers]
         return new
     return copy.deepcopy(cache)
+
+
+class _SharedBelow:
+    """Rows that are the same below the first steered block, run there once each.
+
+    ``rows``: the distinct rows (indices into the batch); ``spread``: per row of the
+    batch, its distinct row's place in ``rows``. Blocks below ``first`` see the distinct
+    rows only, and their KV layers hold them only during the pass; the first steered block
+    widens its input (and the mask and positions the model hands every block) to the
+    whole batch, and the KV layers below are widened after the pass.
+    """
+
+    def __init__(self, first: int, rows: list[int], spread: list[int]):
+        self.first = first
+        self.rows = torch.tensor(rows)
+        self.spread = torch.tensor(spread)
+        self.n = len(spread)
+
+    @classmethod
+    def of(cls, row_keys: Sequence[Hashable], plan: SteeringPlan, cache) -> _SharedBelow | None:
+        if not plan.offsets:
+            return None
+        rows, spread = _distinct_rows(row_keys)
+        if len(rows) == len(spread):
+            return None
+        if cache is not None and not _layered(cache):
+            return None                  # a cache whose layers cannot be narrowed one by one
+        return cls(min(plan.offsets), rows, spread)
+
+    def narrow(self, cache) -> None:
+        if cache is not None:
+            for layer in cache.layers[:self.first]:
+                layer.batch_select_indices(self.rows)
+
+    def widen(self, cache) -> None:
+        if cache is not None:
+            for layer in cache.layers[:self.first]:
+                layer.batch_select_indices(self.spread)
+
+    def _wide(self, value):
+        if isinstance(value, torch.Tensor) and value.dim() > 0 and value.shape[0] == len(self.rows) \
+                and value.shape[0] != self.n:
+            return value.index_select(0, self.spread)
+        if isinstance(value, tuple):
+            return tuple(self._wide(v) for v in value)
+        return value
+
+    @contextlib.contextmanager
+    def applied(self, blocks: torch.nn.ModuleList) -> Iterator[None]:
+        def widen_inputs(_module, args, kwargs):
+            return (tuple(self._wide(a) for a in args),
+                    {k: self._wide(v) if k in ("hidden_states", "attention_mask",
+                                               "position_embeddings", "position_ids") else v
+                     for k, v in kwargs.items()})
+        handles = [block.register_forward_pre_hook(widen_inputs, with_kwargs=True)
+                   for block in blocks[self.first:]]
+        try:
+            yield
+        finally:
+            for h in handles:
+                h.remove()
+
+
+def _distinct_rows(keys: Sequence[Hashable]) -> tuple[list[int], list[int]]:
+    """(the first row of each distinct key, in order; per row, its key's place there)."""
+    place: dict[Hashable, int] = {}
+    firsts: list[int] = []
+    spread = []
+    for i, key in enumerate(keys):
+        if key not in place:
+            place[key] = len(firsts)
+            firsts.append(i)
+        spread.append(place[key])
+    return firsts, spread
+
+
+def _layered(cache) -> bool:
+    layers = getattr(cache, "layers", None)
+    return layers is not None and all(hasattr(layer, "batch_select_indices") for layer in layers)
 
 
 class PrefixCache:
@@ -515,18 +595,34 @@ class SteerEngine:
 
     # ------------------------------------------------------------------ forward helpers
     def _forward(self, ids: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor,
-                 cache, plan: SteeringPlan, logits_last_only: bool = True):
+                 cache, plan: SteeringPlan, logits_last_only: bool = True,
+                 same_below: Sequence[Hashable] | None = None):
+        """One forward pass of the float32 model under ``plan``.
+
+        ``same_below``: per row, a key that is equal for rows whose ids, mask, positions
+        and past are the same. Below the first steered block such rows have the same
+        states whatever their steering, so those blocks run once per distinct key (a
+        curve's orders at every alpha) and the rows part at the first steered block
+        (``share_rows``)."""
         if self.stopping.is_set():
             raise LlmError("stopping", "llm_steer is stopping")
         self.forward_passes += 1
+        split = (_SharedBelow.of(same_below, plan, cache)
+                 if same_below is not None and self.settings.share_rows else None)
+        if split is not None:
+            ids, mask, positions = (t.index_select(0, split.rows) for t in (ids, mask, positions))
+            split.narrow(cache)
         kwargs = {self._cache_kw: cache}
-        with plan.applied(self.lm.layers):
+        with plan.applied(self.lm.layers), (split.applied(self.lm.layers) if split
+                                            else contextlib.nullcontext()):
             out = self.lm.model(input_ids=ids, attention_mask=mask, position_ids=positions,
                                 use_cache=True, logits_to_keep=1 if logits_last_only else 0,
                                 **kwargs)
         new_cache = getattr(out, self._cache_kw, None)
         if new_cache is None:
             new_cache = getattr(out, "past_key_values", None)
+        if split is not None:
+            split.widen(new_cache)
         return out.logits, new_cache
 
     def _prefix_state(self, prefix_ids: list[int], row_keys: list[tuple], plan: SteeringPlan,
@@ -539,12 +635,16 @@ class SteerEngine:
         key = (tuple(prefix_ids), row_keys[0] if uniform else tuple(row_keys))
         cache = self.prefix_cache.get(key) if use_cache else None
         if cache is None:
-            rows = 1 if uniform else n
-            ids = torch.tensor([prefix_ids] * rows)
+            # One prefix row per distinct steering: rows that share one (a decision's
+            # orders, a curve's orders at each alpha) share its keys and values.
+            firsts, spread = _distinct_rows(row_keys)
+            ids = torch.tensor([prefix_ids] * len(firsts))
             mask = torch.ones_like(ids)
-            pos = torch.arange(len(prefix_ids)).unsqueeze(0).expand(rows, -1)
-            sub_plan = plan.select([0]) if uniform else plan
-            _, cache = self._forward(ids, mask, pos, None, sub_plan)
+            pos = torch.arange(len(prefix_ids)).unsqueeze(0).expand(len(firsts), -1)
+            _, cache = self._forward(ids, mask, pos, None, plan.select(firsts),
+                                     same_below=[0] * len(firsts))   # one prefix text
+            if not uniform:
+                cache.batch_select_indices(torch.tensor(spread))
             if use_cache:
                 self.prefix_cache.put(key, cache)
             cached = 0
@@ -651,10 +751,12 @@ class SteerEngine:
                 log.warning("fast decoding unavailable for this request: %s", e)
         return _FloatSteps(self, cache, mask, plan)
 
-    def _prefill(self, prefix_ids, row_ids, plan, cache):
-        """Forward each row's ids after the prefix, left-padded; returns last logits etc."""
+    def _prefill(self, prefix_ids, row_ids, plan, cache, share_rows: bool = False):
+        """Forward each row's ids after the prefix, left-padded; returns last logits etc.
+        ``share_rows``: rows with the same ids run once below the first steered block."""
         ids, mask, positions, full_ids = self._padded_rows(prefix_ids, row_ids)
-        logits, cache = self._forward(ids, mask, positions, cache, plan)
+        same_below = [tuple(r) for r in row_ids] if share_rows else None
+        logits, cache = self._forward(ids, mask, positions, cache, plan, same_below=same_below)
         next_pos = positions[:, -1] + 1
         return logits[:, -1].float(), cache, mask, next_pos, full_ids
 
@@ -943,33 +1045,40 @@ class SteerEngine:
             prefix_ids, row_ids, plan, cache, _, steered = self._prepare(
                 [prompt for prompt, _, _ in rows], steerings, chat, system, list(history),
                 prefix, use_prefix_cache, longest, row_prefixes)
-            last_logits, cache, mask, next_pos, _ = self._prefill(prefix_ids, row_ids, plan, cache)
+            last_logits, cache, mask, next_pos, _ = self._prefill(prefix_ids, row_ids, plan, cache,
+                                                                  share_rows=True)
             first_lp = torch.log_softmax(last_logits, -1)          # [n, V]
-            width = longest
+            # Token t of an option is read from the logits after its tokens before t, so a
+            # second pass feeds only the options of two or more tokens, without their last.
+            multi = [(r, j) for r in range(n) for j, o in enumerate(opt_ids[r]) if len(o) > 1]
             lp = None
-            if width > 1:
+            if multi:
+                width = longest - 1
                 pad = tok.pad_token_id
-                ids = torch.full((n * k, width), pad, dtype=torch.long)
-                omask = torch.zeros((n * k, width), dtype=torch.long)
-                for r in range(n):
-                    for j, o in enumerate(opt_ids[r]):
-                        ids[r * k + j, :len(o)] = torch.tensor(o)
-                        omask[r * k + j, :len(o)] = 1
-                cache.batch_repeat_interleave(k)
-                interleave = torch.arange(n).repeat_interleave(k)
-                full_mask = torch.cat([mask.index_select(0, interleave), omask], 1)
-                positions = (next_pos.index_select(0, interleave).view(-1, 1)
+                ids = torch.full((len(multi), width), pad, dtype=torch.long)
+                omask = torch.zeros((len(multi), width), dtype=torch.long)
+                for m, (r, j) in enumerate(multi):
+                    o = opt_ids[r][j][:-1]
+                    ids[m, :len(o)] = torch.tensor(o)
+                    omask[m, :len(o)] = 1
+                of_row = torch.tensor([r for r, _ in multi])
+                cache.batch_select_indices(of_row)
+                full_mask = torch.cat([mask.index_select(0, of_row), omask], 1)
+                positions = (next_pos.index_select(0, of_row).view(-1, 1)
                              + torch.arange(width).view(1, -1))
                 logits, _ = self._forward(ids, full_mask, positions, cache,
-                                          plan.select(interleave), logits_last_only=False)
+                                          plan.select(of_row), logits_last_only=False,
+                                          same_below=[(tuple(row_ids[r]), tuple(opt_ids[r][j][:-1]))
+                                                      for r, j in multi])
                 lp = torch.log_softmax(logits.float(), -1)
+            row_of = {rj: m for m, rj in enumerate(multi)}
         results = []
         for r in range(n):
             totals = []
             for j, o in enumerate(opt_ids[r]):
                 total = float(first_lp[r, o[0]])
                 for t in range(1, len(o)):
-                    total += float(lp[r * k + j, t - 1, o[t]])
+                    total += float(lp[row_of[(r, j)], t - 1, o[t]])
                 totals.append(total)
             means = torch.tensor([t / len(o) for t, o in zip(totals, opt_ids[r])],
                                  dtype=torch.float64)

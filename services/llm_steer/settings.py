@@ -108,6 +108,10 @@ class LlmSteerSettings(BaseSettings):
     #: int4 kernel (no bfloat16 passes: a CPU without AMX), ``fixed`` elsewhere.
     #: Exact either way: only the number of passes changes (docs/benchmarks.md).
     lookup_draft: Literal["auto", "fixed", "by_match"] = "auto"
+    #: choose_batch: rows with the same ids run once below the first steered block (a
+    #: decision curve's orders at every alpha). Exact up to float rounding; off only to
+    #: measure it (bench/bench_choose_rows.py).
+    share_rows: bool = True
 
     @field_validator("builtin_token_position")
     @classmethod

@@ -153,6 +153,30 @@ def test_batch_rows_equal_their_single_row_results(engine):
     plain = engine.next_token_logits([prompts[0]])[0]
     assert (batch_logits[0] - plain).abs().max() > 0.1
 
+def test_a_curves_rows_equal_each_row_alone(engine):
+    """A decision curve's batch: rows repeat their steerings (every order at each alpha)
+    and share a prefix, whose keys and values are computed once per steering; options of
+    one to three tokens, of which only the longer ones need the second pass."""
+    engine.prefix_cache.clear()
+    prefix = "User: could you bring me something?\nThe robot picked up one of the objects ("
+    names = [" apple", " kitchen knife", " granola bar"]
+    orders = [names, names[1:] + names[:1]]
+    steerings = [Steering(alpha={H: -1.5}), None, Steering(alpha={H: 1.5})]
+    rows = [(", ".join(o).strip() + ") and brought the user the", o, s)
+            for s in steerings for o in orders]
+    assert len({len(engine.lm.tokenizer(n, add_special_tokens=False)["input_ids"])
+                for n in names}) == 3                     # one, two and three tokens
+    for attempt in ("cold", "warm"):                      # the second from the prefix cache
+        batch = engine.choose_batch(rows, prefix=prefix)
+        for (prompt, options, steering), got in zip(rows, batch):
+            alone = engine.choose(prefix + prompt, options, steering, use_prefix_cache=False)
+            for a, b in zip(alone.scores, got.scores):
+                assert a.option == b.option
+                assert a.logprob_sum == pytest.approx(b.logprob_sum, abs=2e-3), (attempt, a, b)
+    # the steerings did something (the rows differ), so agreeing is not trivial
+    low, high = (batch[i].scores[0].logprob_sum for i in (0, 4))
+    assert abs(low - high) > 0.1
+
 
 @pytest.fixture(params=["int4", "float32"])
 def decoder(request, engine, monkeypatch):
