@@ -36,6 +36,7 @@ token position training uses, so the numbers describe the vector ``vectors train
 """
 from __future__ import annotations
 
+import contextlib
 import random
 import re
 from collections.abc import Sequence
@@ -45,7 +46,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.llm_steer.extraction import PieceIds, base_model, extract_hidden_at, tokenize_pair
+from services.llm_steer.extraction import (
+    PieceIds,
+    StopForward,
+    base_model,
+    extract_hidden_at,
+    stop_after,
+    tokenize_pair,
+)
 from services.llm_steer.model_loading import LoadedModel
 from services.llm_steer.vectors import ContrastPair, DatasetError, fit_directions
 
@@ -175,6 +183,7 @@ def continuation_states(lm: LoadedModel, texts: Sequence[PieceIds], layers: Sequ
 
     handles = [lm.layers[layer].register_forward_hook(make_hook(slot))
                for slot, layer in enumerate(layers)]
+    handles.append(stop_after(lm.layers[max(layers)]))   # the blocks after it are not read
     model = base_model(lm.model)
     order = sorted(range(len(texts)), key=lambda i: len(texts[i].ids))
     try:
@@ -187,7 +196,8 @@ def continuation_states(lm: LoadedModel, texts: Sequence[PieceIds], layers: Sequ
                 ids[r, :len(texts[i].ids)] = torch.tensor(texts[i].ids)
                 mask[r, :len(texts[i].ids)] = 1
             captured.clear()
-            model(input_ids=ids, attention_mask=mask, use_cache=False)
+            with contextlib.suppress(StopForward):
+                model(input_ids=ids, attention_mask=mask, use_cache=False)
             stacked = torch.stack([captured[slot] for slot in range(len(layers))], dim=2)
             for r, i in enumerate(rows):
                 k, n = len(texts[i].input_ids), len(texts[i].ids)

@@ -130,12 +130,7 @@ def extract_hidden_at(lm: LoadedModel, texts: Sequence[PieceIds], positions: Seq
                for slot, layer in enumerate(layer_list)]
     # Stop the forward pass after the deepest layer we need: the rest is wasted work.
     deepest = max(layer_list)
-    stop = _StopForward()
-
-    def stop_hook(_module, _args, _output):
-        raise stop
-
-    handles.append(lm.layers[deepest].register_forward_hook(stop_hook))
+    handles.append(stop_after(lm.layers[deepest]))
     model = base_model(lm.model)
     bar = tqdm(total=len(texts), desc=progress if isinstance(progress, str) else "extracting",
                unit="text", disable=not progress, leave=False)
@@ -163,7 +158,7 @@ def extract_hidden_at(lm: LoadedModel, texts: Sequence[PieceIds], positions: Seq
                         weights[row, slot, k:n] = 1.0 / (n - k)
             selector["w"] = weights
             captured.clear()
-            with contextlib.suppress(_StopForward):
+            with contextlib.suppress(StopForward):
                 model(input_ids=ids, attention_mask=mask, use_cache=False)
             index = torch.tensor(rows)
             for slot in range(len(layer_list)):
@@ -177,8 +172,16 @@ def extract_hidden_at(lm: LoadedModel, texts: Sequence[PieceIds], positions: Seq
     return out
 
 
-class _StopForward(Exception):
+class StopForward(Exception):
     """Raised by a hook to end a forward pass early (everything needed is captured)."""
+
+
+def stop_after(block: torch.nn.Module):
+    """A hook on ``block`` that ends the forward pass there (raises :class:`StopForward`:
+    run the model under ``contextlib.suppress(StopForward)``); returns its handle."""
+    def hook(_module, _args, _output):
+        raise StopForward
+    return block.register_forward_hook(hook)
 
 
 # Bounds of the shared-prefix path: prefix tokens whose KV is held at once (~46 KB per
@@ -228,7 +231,7 @@ def _extract_shared_prefix(model: torch.nn.Module, texts: Sequence[PieceIds],
             p_mask[row, :len(prefix)] = 1
         prefix_cache = DynamicCache()
         selector["w"] = None
-        with contextlib.suppress(_StopForward):
+        with contextlib.suppress(StopForward):
             model(input_ids=p_ids, attention_mask=p_mask, use_cache=True,
                   **{cache_kw: prefix_cache})
         # DynamicLayer tensors [rows, kv heads, width, head dim], blocks 0..deepest
@@ -263,7 +266,7 @@ def _extract_shared_prefix(model: torch.nn.Module, texts: Sequence[PieceIds],
             pos = p_len.index_select(0, g_index)[:, None] + torch.arange(width)[None, :]
             selector["w"] = weights
             captured.clear()
-            with contextlib.suppress(_StopForward):
+            with contextlib.suppress(StopForward):
                 model(input_ids=ids, attention_mask=mask, position_ids=pos, use_cache=True,
                       **{cache_kw: cache})
             index = torch.tensor([i for _, i in chunk])
