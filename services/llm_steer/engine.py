@@ -45,6 +45,7 @@ from schemas.llm import (
     Steering,
     VectorInfo,
 )
+from services.llm_steer.compute_thread import computes
 from services.llm_steer.errors import LlmError
 from services.llm_steer.extraction import (
     TOKEN_POSITIONS,
@@ -346,6 +347,7 @@ class _FastSteps:
 
 
 class SteerEngine:
+    @computes
     def __init__(self, settings: LlmSteerSettings | None = None,
                  common: CommonSettings | None = None, lm: LoadedModel | None = None):
         self.settings = settings or LlmSteerSettings()
@@ -471,6 +473,7 @@ class SteerEngine:
             raise LlmError("no_calibration_data", f"no concept datasets under {BUILTIN_DATASETS}")
         return pairs, hashlib.sha256("+".join(digests).encode()).hexdigest()[:16]
 
+    @computes
     def reload_vectors(self) -> None:
         vectors, errors = load_all(self.vectors_dir)
         for concept, v in list(vectors.items()):
@@ -497,6 +500,7 @@ class SteerEngine:
     def list_vectors(self) -> list[VectorInfo]:
         return [self.vector_info(v) for _, v in sorted(self.vectors.items())]
 
+    @computes
     def train(self, concept: str, pairs: Sequence[ContrastPair], *, method: str = "pca",
               position: str = "last", pairing: str = "matched", dataset_hash: str | None = None,
               dataset_path: str | None = None, progress: bool = False) -> SteeringVector:
@@ -678,6 +682,7 @@ class SteerEngine:
         return extract_hidden(self.lm, [text], position="mean_continuation", layers=[layer])[0, 0]
 
     # ------------------------------------------------------------------ generation
+    @computes
     def generate(self, prompts: Sequence[str], steering: Steering | Sequence[Steering] | None = None,
                  *, max_new_tokens: int = 64, temperature: float = 0.0, top_p: float = 1.0,
                  top_k: int = 0, seed: int | None = None, stop: Sequence[str] = (),
@@ -977,6 +982,7 @@ class SteerEngine:
         return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
 
     # ------------------------------------------------------------------ scoring
+    @computes
     def next_token_logits(self, prompts: Sequence[str], steering=None, *, chat: bool = False,
                           system: str | None = None, prefix: str | None = None,
                           use_prefix_cache: bool = False) -> torch.Tensor:
@@ -996,6 +1002,7 @@ class SteerEngine:
                                  history=history, prefix=prefix,
                                  use_prefix_cache=use_prefix_cache)[0]
 
+    @computes
     def choose_batch(self, rows: Sequence[tuple[str, Sequence[str], Steering | None]], *,
                      chat: bool = False, system: str | None = None,
                      history: Sequence[ChatMessage] = (), prefix: str | None = None,
@@ -1091,12 +1098,14 @@ class SteerEngine:
                                         steered[r]))
         return results
 
+    @computes
     def loglik(self, query: str, continuation: str, steering: Steering | None = None) -> float:
         """log p(continuation | query) under a steering setting (the calibrator's check)."""
         result = self.choose(query, [joiner(query, continuation)], steering, use_prefix_cache=False)
         return result.scores[0].logprob_sum
 
     # ------------------------------------------------------------------ projections
+    @computes
     def project(self, items: Sequence[ProjectItem], concepts: Sequence[str],
                 token_position: str | None = None, layers: Sequence[int] | None = None
                 ) -> list[ProjectedItem]:

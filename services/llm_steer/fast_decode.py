@@ -48,6 +48,8 @@ from typing import Any, Protocol
 
 import torch
 
+from services.llm_steer.compute_thread import computes
+
 log = logging.getLogger("steerposer.llm_steer.fast_decode")
 
 GROUP = 32
@@ -451,6 +453,7 @@ class RowAgreement:
     gaps: list[float]
 
 
+@computes
 @torch.inference_mode()
 def decoder_agreement(engine, prompts, steerings, new_tokens: int, *, one_pass: bool = False,
                       fast_prefill: bool = False) -> list[RowAgreement]:
