@@ -43,7 +43,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")     # as the service sets it
+from services.llm_steer.settings import omp_environment  # noqa: E402
+
+omp_environment()   # as the service sets it, before torch loads
 
 from schemas.llm import Steering  # noqa: E402
 

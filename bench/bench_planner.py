@@ -39,6 +39,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
+from services.llm_steer.settings import omp_environment  # noqa: E402
+
+omp_environment()   # as the service sets it, before torch loads
 
 INSTRUCTIONS = [
     "grab me a snack", "I'm hungry, bring me something to eat", "can you get me a snack?",
@@ -67,8 +70,11 @@ def make_runner(engine, world, mode: str, lmp_cache: bool):
     from services.planner.episode import EpisodeOptions, EpisodeRunner
     from services.planner.llm_client import EngineLanguageModel
     from services.planner.lmps import LmpRuntime
+    from services.planner.settings import PlannerSettings
 
-    runtime = LmpRuntime(EngineLanguageModel(engine), lmp_cache=lmp_cache)
+    # STEERPOSER_PLANNER_PREFETCH_LMPS=false: the helpers' programs written when asked
+    runtime = LmpRuntime(EngineLanguageModel(engine), lmp_cache=lmp_cache,
+                         prefetch=PlannerSettings().prefetch_lmps)
     return EpisodeRunner(runtime, world, lambda event: None, EpisodeOptions(steering_mode=mode))
 
 

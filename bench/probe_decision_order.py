@@ -27,7 +27,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+from services.llm_steer.settings import omp_environment  # noqa: E402
+
+omp_environment()   # as the service sets it, before torch loads
 
 OBJECTS = ["chocolate", "apple", "granola", "pasta"]     # the snacks scene's order
 

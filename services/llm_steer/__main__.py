@@ -6,19 +6,17 @@ import os
 import sys
 
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
-# Before torch loads OpenMP: spinning worker threads make a shared 2-core machine
-# several times slower when other processes compete for the cores.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    from services.llm_steer.settings import LlmSteerSettings
+    from services.llm_steer.settings import LlmSteerSettings, omp_environment
     from spine.settings import CommonSettings, settings_or_exit
 
     # Before torch loads (seconds): a bad setting is told at once.
     common = settings_or_exit("llm_steer", CommonSettings)
     settings = settings_or_exit("llm_steer", LlmSteerSettings)
+    omp_environment(settings)      # read once, when torch loads libgomp (below)
     from services.llm_steer.engine import SteerEngine
     from services.llm_steer.errors import LlmError
     from services.llm_steer.model_loading import ModelLoadError

@@ -6,6 +6,7 @@ of the depth so the same default means "mid-to-late layers" on any model.
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Literal
 
@@ -93,6 +94,14 @@ class LlmSteerSettings(BaseSettings):
     builtin_token_position: str = "mean_continuation"
     #: torch intra-op threads; 0 leaves torch's default.
     threads: int = Field(default=0, ge=0)
+    #: How long torch's idle OpenMP threads spin before they sleep (libgomp's
+    #: GOMP_SPINCOUNT, set by ``python -m services.llm_steer`` before torch loads; an
+    #: explicit GOMP_SPINCOUNT or OMP_WAIT_POLICY wins). A forward pass is ~750 small
+    #: kernels: threads that sleep between them (0, OMP_WAIT_POLICY=PASSIVE) made the
+    #: warm episode 5.5-6.3 s instead of 4.4-5.0 s; with libgomp's own 300,000 a
+    #: generate took 3.1 s instead of 0.8 s while another process kept one of 2 cores
+    #: busy (docs/benchmarks.md, "OpenMP threads").
+    omp_spin_count: int = Field(default=10_000, ge=0)
     #: Prompt-lookup decoding (greedy, one row, no options/processors): up to this many
     #: tokens copied from the prompt where its last n-gram recurs are checked in one
     #: forward pass. LMP code mostly repeats its few-shot examples, and on CPU one pass
@@ -171,3 +180,10 @@ class LlmSteerSettings(BaseSettings):
 
 def data_dir() -> Path:
     return CommonSettings().data_dir
+
+
+def omp_environment(settings: LlmSteerSettings | None = None) -> None:
+    """Tell libgomp how long its threads spin (``omp_spin_count``); call it before torch
+    loads. An explicit GOMP_SPINCOUNT or OMP_WAIT_POLICY in the environment wins."""
+    if "GOMP_SPINCOUNT" not in os.environ and "OMP_WAIT_POLICY" not in os.environ:
+        os.environ["GOMP_SPINCOUNT"] = str((settings or LlmSteerSettings()).omp_spin_count)
