@@ -70,11 +70,8 @@ def make_runner(engine, world, mode: str, lmp_cache: bool):
     from services.planner.episode import EpisodeOptions, EpisodeRunner
     from services.planner.llm_client import EngineLanguageModel
     from services.planner.lmps import LmpRuntime
-    from services.planner.settings import PlannerSettings
 
-    # STEERPOSER_PLANNER_PREFETCH_LMPS=false: the helpers' programs written when asked
-    runtime = LmpRuntime(EngineLanguageModel(engine), lmp_cache=lmp_cache,
-                         prefetch=PlannerSettings().prefetch_lmps)
+    runtime = LmpRuntime(EngineLanguageModel(engine), lmp_cache=lmp_cache)
     return EpisodeRunner(runtime, world, lambda event: None, EpisodeOptions(steering_mode=mode))
 
 
