@@ -194,7 +194,6 @@ class EpisodeRunner:
         try:
             return self._run(task, alpha)
         finally:
-            self.runtime.drop_prefetches()
             self.finishing.clear()
 
     def _run(self, task: TaskRequested, alpha: dict[str, float]) -> EpisodeReport:
@@ -436,16 +435,11 @@ class _Host:
 
     def lmp_code(self, lmp: str, query: str) -> str:
         self.runner.check_stopping()
-        runtime = self.runner.runtime
-        call = runtime.code(lmp, query, self.state.objects,
-                            self.runner.steering_for(lmp, self.alpha))
+        call = self.runner.runtime.code(lmp, query, self.state.objects,
+                                        self.runner.steering_for(lmp, self.alpha))
         self.record.add_call(call)
         if not call.code.strip():
             raise ValueError(f"the model wrote no usable code ({call.end_reason})")
-        if lmp == "composer":
-            # its helpers' programs are written while its first motions run
-            runtime.prefetch(call.code, self.state.objects,
-                             lambda helper: self.runner.steering_for(helper, self.alpha))
         return call.code
 
     def execute(self, movable: str, maps: dict[str, np.ndarray]) -> dict:

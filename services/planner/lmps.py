@@ -21,13 +21,10 @@ planner, the decision.
 """
 from __future__ import annotations
 
-import ast
 import hashlib
 import json
 import re
-import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
@@ -284,25 +281,6 @@ def _program_logic_id() -> str:
 PROGRAM_LOGIC_ID = _program_logic_id()
 
 
-def helper_calls(program: str) -> list[tuple[str, str]]:
-    """The value-map LMP calls with a literal query in ``program``, in source order:
-    ``get_affordance_map('the center of the apple')`` -> ("get_affordance_map", "the
-    center of the apple"). Code that does not parse has none. (``parse_query_obj`` is
-    left out: the sandbox answers a scene object's own name without the model.)"""
-    try:
-        tree = ast.parse(program)
-    except (SyntaxError, ValueError):
-        return []
-    calls = []
-    for node in ast.walk(tree):
-        if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
-                and node.func.id in MAP_LMPS
-                and len(node.args) == 1 and not node.keywords
-                and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
-            calls.append((node.lineno, node.col_offset, node.func.id, node.args[0].value))
-    return [(lmp, query) for _, _, lmp, query in sorted(calls)]
-
-
 class LmpRuntime:
     """Calls LMPs: prompt + scene objects -> model (constrained) -> code (or a decision)."""
 
@@ -310,7 +288,7 @@ class LmpRuntime:
                  lmp_cache: bool = True, planner_object_slots: bool = True,
                  order_examples: bool = True, decision_style: str = "narrative",
                  decision_scoring: DecisionScoring | None = None,
-                 store: ProgramStore | None = None, prefetch: bool = False):
+                 store: ProgramStore | None = None):
         self.llm = llm
         self.policies = lmp_policies()
         self.decoder = ConstrainedDecoder(llm, object_lexicon(), decoder_limits)
@@ -330,11 +308,6 @@ class LmpRuntime:
         self.identity: str | None = None
         #: The last identity llm_steer told (what the in-memory cache's programs are of).
         self._served_by: str | None = None
-        #: Write helper-LMP programs ahead of their call (:meth:`prefetch`).
-        self.prefetch_enabled = prefetch
-        self._prefetched: dict[tuple, Future] = {}
-        self._prefetch_lock = threading.Lock()
-        self._prefetcher: ThreadPoolExecutor | None = None
 
     def refresh_identity(self) -> None:
         """Ask which model and decoder serve (once per episode: llm_steer may have been
@@ -356,17 +329,6 @@ class LmpRuntime:
             return None      # a steered program also depends on the vector: memory only
         return self.store, f"{self.identity}|{PROGRAM_LOGIC_ID}"
 
-    def _key(self, lmp: str, query: str, objects: list[str], steering: Steering,
-             decision: str | None, slot_sequence: list[str] | None) -> tuple[str, tuple]:
-        """(few-shot prefix, the call's key): greedy decoding is a function of (prompt,
-        steering), so the same key gives the same code."""
-        # The planner's prompt stays fixed: its requests vary with every user, so a fixed
-        # prefix keeps llm_steer's prefix cache warm; its object comes from slots anyway.
-        ordered = self.order_examples and lmp != "planner"
-        prefix = ordered_prefix(lmp, query) if ordered else load_prompt(lmp)[0]
-        return prefix, (lmp, prefix, query, tuple(objects), decision,
-                        tuple(slot_sequence or ()), steering.model_dump_json())
-
     def code(self, lmp: str, query: str, objects: list[str], steering: Steering,
              decision: str | None = None, slot_sequence: list[str] | None = None) -> LmpCall:
         """One code LMP's program. ``slot_sequence`` (the planner of a put-into task: the
@@ -374,55 +336,15 @@ class LmpRuntime:
         <object>")`` slot in turn, as a decision fixes the one object of a grasp."""
         if lmp not in CODE_LMPS:
             raise ValueError(f"unknown code LMP {lmp!r}; expected one of {CODE_LMPS}")
-        _, key = self._key(lmp, query, objects, steering, decision, slot_sequence)
-        with self._prefetch_lock:
-            ahead = self._prefetched.pop(key, None)
-        if ahead is not None:
-            try:
-                # the same call, written while the program ran: what this call would write
-                return ahead.result()
-            except Exception:   # noqa: BLE001 - a failed prefetch: this call tries itself
-                pass
-        return self._code(lmp, query, objects, steering, decision, slot_sequence)
-
-    def prefetch(self, program: str, objects: list[str], steering_for) -> int:
-        """Start writing the helper-LMP programs that ``program`` (a composer's code)
-        will ask for, in its order, while it runs: a helper's code depends only on its
-        query, the objects and the steering, not on the world, so the call that comes
-        later (after an ``execute``) finds it written or being written, and the model's
-        time overlaps the motion's. Only calls with a literal query are taken. A stale
-        or failed prefetch is harmless: :meth:`code` then writes the program itself.
-        ``steering_for(lmp)``: each call's steering, as the episode gives it. Returns
-        how many calls were started."""
-        if not self.prefetch_enabled:
-            return 0
-        started = 0
-        for lmp, query in helper_calls(program):
-            steering = steering_for(lmp)
-            _, key = self._key(lmp, query, objects, steering, None, None)
-            with self._prefetch_lock:
-                if key in self._prefetched or (self.lmp_cache and key in self._cache):
-                    continue
-                if self._prefetcher is None:
-                    # one thread: llm_steer answers one request at a time anyway
-                    self._prefetcher = ThreadPoolExecutor(1, thread_name_prefix="lmp-prefetch")
-                self._prefetched[key] = self._prefetcher.submit(
-                    self._code, lmp, query, list(objects), steering, None, None)
-            started += 1
-        return started
-
-    def drop_prefetches(self) -> None:
-        """Forget the prefetches nobody asked for (the episode ended): the ones not
-        started yet are cancelled, a running one finishes into the cache."""
-        with self._prefetch_lock:
-            pending, self._prefetched = self._prefetched, {}
-        for future in pending.values():
-            future.cancel()
-
-    def _code(self, lmp: str, query: str, objects: list[str], steering: Steering,
-              decision: str | None = None, slot_sequence: list[str] | None = None) -> LmpCall:
         _, prompt_id = load_prompt(lmp)
-        prefix, key = self._key(lmp, query, objects, steering, decision, slot_sequence)
+        # The planner's prompt stays fixed: its requests vary with every user, so a fixed
+        # prefix keeps llm_steer's prefix cache warm; its object comes from slots anyway.
+        ordered = self.order_examples and lmp != "planner"
+        prefix = ordered_prefix(lmp, query) if ordered else load_prompt(lmp)[0]
+        # Greedy decoding is a function of (prompt, steering): the same call gives the same
+        # code, so a repeat is answered from the cache (VoxPoser caches LMP calls too).
+        key = (lmp, prefix, query, tuple(objects), decision, tuple(slot_sequence or ()),
+               steering.model_dump_json())
         cacheable = self.lmp_cache
         saved = self._saved(steering)
         if saved is not None and key not in self._cache:

@@ -98,7 +98,6 @@ class PlannerService:
                                                    requester=f"planner-{self.robot_id}",
                                                    retry_lost=self.settings.llm_retry_lost),
                                   lmp_cache=self.settings.lmp_cache,
-                                  prefetch=self.settings.prefetch_lmps,
                                   order_examples=self.settings.order_examples,
                                   decision_style=self.settings.decision_style,
                                   decision_scoring=DecisionScoring(

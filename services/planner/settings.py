@@ -51,9 +51,6 @@ class PlannerSettings(BaseSettings):
     lmp_cache_persist: bool = True
     #: Their folder; None: <data_dir>/lmp_cache. Planners may share one.
     lmp_cache_dir: str | None = None
-    #: Write a composer's helper-LMP programs while its first motions run (their code
-    #: depends on the query, not on the world): the model's time overlaps the motion's.
-    prefetch_lmps: bool = True
     #: Order few-shot examples so the one most like the query stands last.
     order_examples: bool = True
     #: Scene for tasks that name none (None: the sim's default).
