@@ -61,6 +61,19 @@ from steerposer.supervisor import Supervisor
 # --------------------------------------------------------------------------------------
 # up / status
 # --------------------------------------------------------------------------------------
+def fleet_environment(service: str, robots: int, environ) -> dict[str, str] | None:
+    """The environment llm_steer starts with beside several robots, None: the caller's.
+
+    One robot's sim and planner wait while the model computes, so torch's threads spin
+    between kernels (llm_steer's ``omp_spin_count``). Beside a fleet they compete with
+    the other robots' sims and planners, and spinning threads then lose the cores to
+    them: a generate took 2x as long as with sleeping threads while one core was busy
+    (docs/benchmarks.md, "OpenMP threads"). A value the user set stays."""
+    if service != "llm_steer" or robots <= 1 or "STEERPOSER_LLM_OMP_SPIN_COUNT" in environ:
+        return None
+    return {**environ, "STEERPOSER_LLM_OMP_SPIN_COUNT": "0"}
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     settings = common_settings()   # a malformed STEERPOSER_* variable: before any start
     wanted = args.only or [s for s in SERVICES if s not in (args.without or [])]
@@ -88,7 +101,12 @@ def cmd_up(args: argparse.Namespace) -> int:
         argv = [sys.executable, "-m", service_module(service)]
         if service not in ROBOT_SERVICES:
             print(f"up: starting {service} (python -m {service_module(service)})", flush=True)
-            sup.start(service, argv)
+            env = fleet_environment(service, len(robots), os.environ)
+            if env is not None:
+                print(f"up: {service} of a fleet: torch's threads sleep between kernels "
+                      "(STEERPOSER_LLM_OMP_SPIN_COUNT=0: the robots' sims and planners share "
+                      "the cores)", flush=True)
+            sup.start(service, argv, env=env)
             continue
         for robot in robots:   # each robot: its own sim and planner
             label = service if len(robots) == 1 else f"{service}-{robot}"

@@ -16,6 +16,10 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
+# The suite's two workers compete for the cores, as a fleet's processes do: the llm_steer
+# processes it starts let torch's threads sleep between kernels (steerposer up --robots N
+# does the same; tests/llm_steer/test_omp_settings.py tests the default's path).
+os.environ.setdefault("STEERPOSER_LLM_OMP_SPIN_COUNT", "0")
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATASETS = REPO.parent / "shared" / "datasets" / "steerposer"
 

@@ -14,6 +14,8 @@ OWN = [
      "calibrator: bad settings: STEERPOSER_CALIBRATOR_EPS: Input should be greater than 0"),
     ("services.llm_steer", "STEERPOSER_LLM_THREADS", "abc",
      "llm_steer: bad settings: STEERPOSER_LLM_THREADS: Input should be a valid integer"),
+    ("services.llm_steer", "STEERPOSER_LLM_OMP_SPIN_COUNT", "-5",
+     "llm_steer: bad settings: STEERPOSER_LLM_OMP_SPIN_COUNT: Input should be greater than or equal to 0"),
     ("services.planner", "STEERPOSER_PLANNER_RECORD", "maybe",
      "planner: bad settings: STEERPOSER_PLANNER_RECORD: Input should be a valid boolean"),
     ("services.sim", "STEERPOSER_SIM_WEB_PORT", "x",
@@ -34,7 +36,7 @@ def assert_one_line(r: subprocess.CompletedProcess, line: str) -> None:
     assert len(told) == 1 and told[0].startswith(line), r.stderr
 
 
-@pytest.mark.parametrize("module,var,value,line", OWN, ids=[m for m, *_ in OWN])
+@pytest.mark.parametrize("module,var,value,line", OWN, ids=[f"{m}-{v}" for m, v, *_ in OWN])
 def test_a_bad_setting_of_its_own_is_one_line_and_exit_2(data_dir, module, var, value, line):
     r = run(module, {var: value})
     assert_one_line(r, line)
