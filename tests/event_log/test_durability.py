@@ -12,9 +12,9 @@ from tests.helpers.waiting import wait_for
 PRODUCER = str(REPO / "tests" / "helpers" / "producer.py")
 
 
-def run_producer(source, n, acked_file, **kw):
-    return subprocess.Popen([sys.executable, PRODUCER, source, str(n), str(acked_file)],
-                            cwd=REPO, **kw)
+def run_producer(source, n, acked_file, *options, **kw):
+    return subprocess.Popen([sys.executable, PRODUCER, source, str(n), str(acked_file),
+                             *options], cwd=REPO, **kw)
 
 
 def sql(bus, q):
@@ -59,7 +59,9 @@ def test_kill9_mid_burst_loses_no_acknowledged_event_and_duplicates_none(
         bus, service, tmp_path):
     acked_file = tmp_path / "acked.txt"
     log = service("event_log", alive="event_log", bus=bus)
-    producer = run_producer("burst", 10_000, acked_file)
+    # Paced (>= 5 s for the burst): unpaced, a fast machine acknowledged all 10,000
+    # between two polls, and the kill landed after the burst.
+    producer = run_producer("burst", 10_000, acked_file, "--every", "0.0005")
     assert wait_for(lambda: acked_file.exists() and
                     len(acked_file.read_text().splitlines()) >= 2000, timeout=60)
     log.kill9()
