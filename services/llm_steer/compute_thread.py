@@ -7,10 +7,10 @@ parallel regions (its "throttled" wait: 100 spins instead of ~300,000), so each 
 80-token ``generate`` took 0.22 s from the one thread that had always computed, and
 0.39 s from the same thread once a second thread had called torch a single time.
 
-llm_steer's bus handlers run on several threads (generate, the choose workers, vectors),
-and a planner in the same process may prefetch from another. So the engine sends every
-torch call through :func:`on_compute_thread`, which runs it on one long-lived thread and
-waits for it: one OpenMP team per process, whichever thread asks.
+llm_steer's bus handlers run on several threads (generate, the choose workers, vectors).
+So the engine sends every torch call through :func:`on_compute_thread`, which runs it on
+one long-lived thread and waits for it: one OpenMP team per process, whichever thread
+asks.
 """
 from __future__ import annotations
 

@@ -98,9 +98,9 @@ class LlmSteerSettings(BaseSettings):
     #: GOMP_SPINCOUNT, set by ``python -m services.llm_steer`` before torch loads; an
     #: explicit GOMP_SPINCOUNT or OMP_WAIT_POLICY wins). A forward pass is ~750 small
     #: kernels: threads that sleep between them (0, OMP_WAIT_POLICY=PASSIVE) made the
-    #: warm episode 5.5-6.3 s instead of 4.4-5.0 s; with libgomp's own 300,000 a
-    #: generate took 3.1 s instead of 0.8 s while another process kept one of 2 cores
-    #: busy (docs/benchmarks.md, "OpenMP threads").
+    #: warm episode 5.8-6.3 s instead of 4.5-5.0 s; libgomp's own 300,000 made a
+    #: generate 3.4x as slow as this while another process kept one of 2 cores busy
+    #: (docs/benchmarks.md, "OpenMP threads").
     omp_spin_count: int = Field(default=10_000, ge=0)
     #: Prompt-lookup decoding (greedy, one row, no options/processors): up to this many
     #: tokens copied from the prompt where its last n-gram recurs are checked in one
