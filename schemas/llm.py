@@ -99,6 +99,10 @@ class GenerateRequest(StrictModel):
     top_k: int = Field(default=0, ge=0)
     seed: int | None = Field(default=None, ge=0, le=2**63 - 1)
     stop: list[str] = Field(default_factory=list, max_length=32)
+    #: A stop sequence may also begin at the end of the prompt and end in the output:
+    #: with stop "\n#" after a prompt that ends in a newline, an output that begins with
+    #: "#" ends at once, with no text (an LMP program's end marker as its first line).
+    stop_from_prompt: bool = False
     options: list[str] | None = Field(default=None, max_length=256)
     use_prefix_cache: bool = True
 

@@ -127,11 +127,17 @@ LogitsProcessor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 _CHAT_SENTINEL = "\u2063STEERPOSER_USER_CONTENT\u2063"
 
 
-def _stopped_text(tok, generated: list[int], stop: list[str]) -> str | None:
-    """The decoded text up to the earliest stop sequence in it, or None if none occurs."""
-    text = tok.decode(generated, skip_special_tokens=True)
-    cut = min((text.find(s) for s in stop if s in text), default=-1)
-    return text[:cut] if cut >= 0 else None
+def _stopped_text(tok, generated: list[int], stop: list[str], lead: str = "") -> str | None:
+    """The decoded text up to the earliest stop sequence in it, or None if none occurs.
+
+    ``lead``: the prompt's last characters; a stop sequence may begin in them and end in
+    the text (then the text is cut at its start: nothing of it is kept)."""
+    text = lead + tok.decode(generated, skip_special_tokens=True)
+    # only matches that end after the lead: a stop wholly inside the prompt is not one
+    found = [i for s in stop if (i := text.find(s, max(0, len(lead) - len(s) + 1))) >= 0]
+    if not found:
+        return None
+    return text[len(lead):max(min(found), len(lead))]
 
 
 def _lookup_draft(context: list[int], max_ngram: int, max_tokens: int,
@@ -139,14 +145,15 @@ def _lookup_draft(context: list[int], max_ngram: int, max_tokens: int,
     """Tokens that followed the latest earlier occurrence of the context's last n-gram.
 
     Tries the longest n-gram first; [] when none recurs (or no budget is left). With
-    ``by_match``, a match of n tokens proposes at most 2^(n-1) of them.
+    ``by_match``, a match of n tokens proposes at most max(2, 2^(n-1)) of them (a pass
+    of 3 tokens costs what one of 2 does, on either kernel).
     """
     if max_tokens <= 0:
         return []
     end = len(context)
     for n in range(min(max_ngram, end - 1), 0, -1):
         tail = context[end - n:]
-        take = min(max_tokens, 2 ** (n - 1)) if by_match else max_tokens
+        take = min(max_tokens, max(2, 2 ** (n - 1))) if by_match else max_tokens
         for start in range(end - n - 1, -1, -1):     # latest occurrence first
             if context[start:start + n] == tail:
                 follow = context[start + n:start + n + take]
@@ -391,25 +398,36 @@ class SteerEngine:
     @property
     def draft_by_match(self) -> bool:
         """Whether lookup drafts are as long as their match (``lookup_draft``): by
-        default where they run in the int4 kernel, whose cost grows with the tokens of a
-        pass (no bfloat16 passes), so a long draft that is cut short costs its length."""
+        default wherever the fast decoder serves. Its passes cost more with more tokens
+        (the int4 kernel's grow with every token; with bfloat16 passes a 6-token one
+        costs 2.2x a 1-token one), so a long draft cut short pays for its length. The
+        float32 decoder's passes cost about the same at 1 and 17 tokens: fixed drafts."""
         mode = self.settings.lookup_draft
         if mode != "auto":
             return mode == "by_match"
-        return self.fast is not None and self.fast.bf16_tokens <= 0
+        return self.fast is not None
 
     @property
     def decoder_id(self) -> str:
-        """What decodes generate's tokens, as far as it changes their arithmetic (prompt
-        lookup does not: it is exact). Two engines with the same model and this id write
-        the same greedy tokens for the same prompt and steering; the planner keys its
-        saved programs on it."""
+        """What decodes generate's tokens, as far as it changes their arithmetic. Two
+        engines with the same model and this id write the same greedy tokens for the same
+        prompt and steering; the planner keys its saved programs on it.
+
+        On the fast decoder the draft rule is part of it: a lookup draft's verification
+        pass runs in the int4 kernel below ``bf16_tokens`` tokens and in bfloat16 from
+        there, so which pass computed a token can flip a near-tie (1 of 78 recorded LMP
+        calls wrote other code with fixed drafts than with drafts by match;
+        bench/bench_lookup_drafts.py). On the float32 decoder lookup is exact."""
         fast = self.fast
         if fast is None:
             return "float32"
         prompt = "fast" if self.settings.fast_prefill and fast.bf16_tokens > 0 else "float32"
+        lookup = self.settings.lookup_tokens
+        drafts = ("none" if lookup <= 0 else
+                  f"{'by-match' if self.draft_by_match else 'fixed'}-{lookup}"
+                  f"-ngram{self.settings.lookup_ngram}")
         return (f"int4/bf16-from-{fast.bf16_tokens}/kv-{str(fast.kv_dtype).removeprefix('torch.')}"
-                f"/prompt-{prompt}")
+                f"/prompt-{prompt}/drafts-{drafts}")
 
     # ------------------------------------------------------------------ setup
     def _eos_token_ids(self) -> set[int]:
@@ -690,7 +708,8 @@ class SteerEngine:
                  history: Sequence[ChatMessage] = (), prefix: str | None = None,
                  options: Sequence[str] | None = None,
                  logits_processors: Sequence[LogitsProcessor] = (),
-                 use_prefix_cache: bool = True) -> list[Generation]:
+                 use_prefix_cache: bool = True,
+                 stop_from_prompt: bool = False) -> list[Generation]:
         """Steered generation for a batch of prompts (see schemas.llm.GenerateRequest)."""
         prompts = list(prompts)
         if not prompts:
@@ -707,7 +726,8 @@ class SteerEngine:
                 prompts=prompts, rows_steering=rows_steering, max_new_tokens=max_new_tokens,
                 temperature=temperature, top_p=top_p, top_k=top_k, seed=seed, stop=list(stop),
                 chat=chat, system=system, history=list(history), prefix=prefix, options=options,
-                processors=list(logits_processors), use_prefix_cache=use_prefix_cache))
+                processors=list(logits_processors), use_prefix_cache=use_prefix_cache,
+                stop_from_prompt=stop_from_prompt))
 
     def _row_steering(self, steering, n: int) -> list[Steering | None]:
         if steering is None or isinstance(steering, Steering):
@@ -842,11 +862,15 @@ class SteerEngine:
         texts = [""] * n
         eos = self._eos_ids
         pad = tok.pad_token_id
+        # the prompt's last characters, where a stop sequence may begin (stop_from_prompt)
+        reach = max((len(s) for s in stop), default=1) - 1
+        leads = [tok.decode(all_ids[i, -8:].tolist(), skip_special_tokens=True)[-reach:]
+                 if job.stop_from_prompt and reach > 0 else "" for i in range(n)]
         if lookup:
             # Greedy, one row, nothing rewriting the scores: verifying a draft gives the
             # same tokens as one step at a time (see _decode_with_lookup).
             generated[0], finish[0], texts[0] = self._decode_with_lookup(
-                logits, steps, next_pos, all_ids[0].tolist(), max_new_tokens, stop)
+                logits, steps, next_pos, all_ids[0].tolist(), max_new_tokens, stop, leads[0])
             max_new_tokens = 0
         for step in range(max_new_tokens):
             scores = logits
@@ -868,7 +892,7 @@ class SteerEngine:
                         len(o) > len(generated[i]) and o[:len(generated[i])] == tuple(generated[i])
                         for o in option_ids):
                     finish[i] = "option"
-                if stop and (stopped := _stopped_text(tok, generated[i], stop)) is not None:
+                if stop and (stopped := _stopped_text(tok, generated[i], stop, leads[i])) is not None:
                     texts[i] = stopped
                     finish[i] = "stop"
             if all(f is not None for f in finish) or step == max_new_tokens - 1:
@@ -888,7 +912,7 @@ class SteerEngine:
         return out
 
     def _decode_with_lookup(self, logits, steps, next_pos, context: list[int],
-                            max_new_tokens: int, stop: list[str]
+                            max_new_tokens: int, stop: list[str], lead: str = ""
                             ) -> tuple[list[int], str, str]:
         """Greedy decoding of one row with prompt-lookup drafts (exact, not sampled).
 
@@ -915,7 +939,7 @@ class SteerEngine:
                 return "eos", ""
             generated.append(t)
             context.append(t)
-            if stop and (stopped := _stopped_text(tok, generated, stop)) is not None:
+            if stop and (stopped := _stopped_text(tok, generated, stop, lead)) is not None:
                 return "stop", stopped
             if len(generated) >= max_new_tokens:
                 return "length", ""

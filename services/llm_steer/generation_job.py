@@ -37,3 +37,5 @@ class GenerationJob:
     processors: list[Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = field(
         default_factory=list)
     use_prefix_cache: bool = True
+    #: a stop sequence may begin in the prompt's last characters (see GenerateRequest)
+    stop_from_prompt: bool = False

@@ -132,7 +132,7 @@ class LlmSteerService:
             prompts, steering, max_new_tokens=req.max_new_tokens, temperature=req.temperature,
             top_p=req.top_p, top_k=req.top_k, seed=req.seed, stop=req.stop, chat=req.chat,
             system=req.system, history=req.history, prefix=req.prefix, options=req.options,
-            use_prefix_cache=req.use_prefix_cache)
+            use_prefix_cache=req.use_prefix_cache, stop_from_prompt=req.stop_from_prompt)
         first = steering if not isinstance(steering, list) else (steering[0] if steering else None)
         layers = (first.layers if first is not None and first.layers else self.engine.layers)
         return GenerateReply(generations=gens, model_id=self.engine.lm.model_id, layers=layers,

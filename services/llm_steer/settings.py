@@ -111,11 +111,13 @@ class LlmSteerSettings(BaseSettings):
     #: Longest n-gram matched against the prompt for a lookup draft (tries n..1).
     lookup_ngram: int = Field(default=5, ge=1, le=8)
     #: How long a draft is. ``fixed``: ``lookup_tokens`` whenever an n-gram recurs.
-    #: ``by_match``: 2^(n-1) tokens for a recurring n-gram of n tokens, at most
+    #: ``by_match``: max(2, 2^(n-1)) tokens for a recurring n-gram of n tokens, at most
     #: ``lookup_tokens`` (a longer match is likelier to go on being copied), for passes
-    #: whose cost grows with their tokens. ``auto``: ``by_match`` where drafts run in the
-    #: int4 kernel (no bfloat16 passes: a CPU without AMX), ``fixed`` elsewhere.
-    #: Exact either way: only the number of passes changes (docs/benchmarks.md).
+    #: whose cost grows with their tokens. ``auto``: ``by_match`` where the fast decoder
+    #: serves (int4 or bfloat16 passes), ``fixed`` on the float32 decoder (chosen by
+    #: replaying recorded token streams: ``bench/bench_lookup_drafts.py``,
+    #: docs/benchmarks.md). Exact on the float32 decoder; on the fast one a near-tie can
+    #: flip with the pass that computed it, so the rule is part of ``decoder_id``.
     lookup_draft: Literal["auto", "fixed", "by_match"] = "auto"
     #: choose_batch: rows with the same ids run once below the first steered block (a
     #: decision curve's orders at every alpha). Exact up to float rounding; off only to

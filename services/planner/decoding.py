@@ -209,6 +209,9 @@ class ConstrainedDecoder:
         repairs_made = 0
         forced = 0
         aliases: dict[str, str] = {}   # a misnamed map variable -> its canonical name
+        #: text to read again without a model call, and whether the model had finished
+        carry: tuple[str, bool] | None = None
+        carried = 0
 
         def program() -> str:
             return "".join(line + "\n" for line in lines)
@@ -230,18 +233,28 @@ class ConstrainedDecoder:
             return ("end", "end")
 
         while True:
-            if out.calls >= limits.max_calls:
-                out.end_reason = "calls"
-                break
-            if tokens_left <= 0:
-                out.end_reason = "tokens"
-                break
-            reply = self._generate(out, prefix, prompt + program() + pending, steering,
-                                   stop=PROGRAM_STOPS, max_new_tokens=tokens_left)
-            tokens_left -= reply.new_tokens
-            text = pending + reply.text
+            if carry is not None:
+                # the model's own text after an object it picked itself: no new call
+                text, finished = carry
+                carry = None
+            else:
+                if out.calls >= limits.max_calls:
+                    out.end_reason = "calls"
+                    break
+                if tokens_left <= 0:
+                    out.end_reason = "tokens"
+                    break
+                # A line that starts with "#" ends the program (save the planner's own
+                # decision line), the first one too: the stop may begin at the prompt's end.
+                ends_at_comment = not decision_lines or any(
+                    x.startswith(DECISION_LINE) for x in lines)
+                reply = self._generate(out, prefix, prompt + program() + pending, steering,
+                                       stop=PROGRAM_STOPS, max_new_tokens=tokens_left,
+                                       stop_from_prompt=ends_at_comment)
+                tokens_left -= reply.new_tokens
+                text = pending + reply.text
+                finished = reply.finish_reason in ("stop", "eos")
             pending = ""
-            finished = reply.finish_reason in ("stop", "eos")
             raw_lines = text.split("\n")
             action: tuple[str, ...] | None = None
             for i, line in enumerate(raw_lines):
@@ -348,6 +361,17 @@ class ConstrainedDecoder:
                 # copied the example of the object it named, not of the query)
                 head = re.sub(rf"^(\s*){re.escape(replaced)}(\s*=)", rf"\g<1>{choice}\g<2>", head)
             decided_slots.add(len(head))
+            # The model wrote this very object at the slot and went on: what it wrote after
+            # it is its own greedy continuation of the same text, so it is kept and read
+            # again instead of asking for it anew (the planner's "pick up the <object>").
+            written = "\n".join(raw_lines[i:])
+            after = written[len(head) + len(choice):]
+            # (the object ends where its line or its string does; once per slot)
+            if (kind in ("slot", "task") and written.startswith(head + choice)
+                    and after[:1] in ("\n", '"', "'") and carried < limits.max_calls):
+                carried += 1
+                carry = (written, finished)
+                continue
             pending = head + choice
         out.code = program()
         out.seconds = time.perf_counter() - started

@@ -119,11 +119,15 @@ class ScriptedLanguageModel:
                 text = request.options[0]
             finish = "option"
         else:
-            for stop in request.stop:
-                cut = text.find(stop)
-                if cut >= 0:
-                    text, finish = text[:cut], "stop"
-                    break
+            # as llm_steer does: the earliest stop; with stop_from_prompt one may begin in
+            # the prompt's last characters
+            reach = max((len(s) for s in request.stop), default=1) - 1
+            lead = prompt[len(prompt) - reach:] if request.stop_from_prompt and reach > 0 else ""
+            joined = lead + text
+            cuts = [i for s in request.stop
+                    if (i := joined.find(s, max(0, len(lead) - len(s) + 1))) >= 0]
+            if cuts:
+                text, finish = joined[len(lead):max(min(cuts), len(lead))], "stop"
         return GenerateReply(
             generations=[Generation(text=text, finish_reason=finish,
                                     prompt_tokens=len(prompt.split()),
@@ -174,7 +178,7 @@ class EngineLanguageModel:
             top_p=request.top_p, top_k=request.top_k, seed=request.seed, stop=request.stop,
             chat=request.chat, system=request.system, history=request.history,
             prefix=request.prefix, options=request.options,
-            use_prefix_cache=request.use_prefix_cache)
+            use_prefix_cache=request.use_prefix_cache, stop_from_prompt=request.stop_from_prompt)
         return GenerateReply(generations=generations, model_id=str(self.engine.settings.model),
                              layers=list(self.engine.layers), seconds=time.perf_counter() - started,
                              decoder=self.engine.decoder_id)

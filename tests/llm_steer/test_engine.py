@@ -261,6 +261,39 @@ def test_stop_sequences_and_logits_processor(engine):
     assert engine.lm.tokenizer(banned.text, add_special_tokens=False)["input_ids"][0] != first
 
 
+def test_a_stop_may_begin_at_the_prompts_end(engine, decoder):
+    """stop_from_prompt: "\n#" after a prompt that ends in a newline stops an output that
+    begins with "#" at its first token, with lookup (one row) and without (two rows)."""
+    prompt = "# a\n# b\n# c\n# d\n# e\n"
+    for rows in ([prompt], [prompt, prompt]):
+        free = engine.generate(rows, None, max_new_tokens=12, stop=["\n#"])
+        # the premise: the model goes on with a comment line, cut at the next one
+        assert all(g.text.startswith("#") and g.finish_reason == "stop" for g in free), free
+        cut = engine.generate(rows, None, max_new_tokens=12, stop=["\n#"], stop_from_prompt=True)
+        assert all(g.text == "" and g.finish_reason == "stop" and g.new_tokens == 1
+                   for g in cut), cut
+    # a prompt that does not end in a newline: the same output as without the flag
+    mid = engine.generate(["# a\n# b\n# c"], None, max_new_tokens=12, stop=["\n#"])[0]
+    same = engine.generate(["# a\n# b\n# c"], None, max_new_tokens=12, stop=["\n#"],
+                           stop_from_prompt=True)[0]
+    assert same.text == mid.text
+
+
+def test_stopped_text_reads_a_stop_across_the_prompts_end():
+    from services.llm_steer.engine import _stopped_text
+
+    class Chars:     # a tokenizer whose ids are characters
+        def decode(self, ids, skip_special_tokens=True):
+            return "".join(chr(i) for i in ids)
+
+    ids = [ord(c) for c in "# x\ny"]
+    assert _stopped_text(Chars(), ids, ["\n#"]) is None                 # not in the output
+    assert _stopped_text(Chars(), ids, ["\n#"], lead="\n") == ""        # begins at the end
+    assert _stopped_text(Chars(), ids, ["\ny"], lead="\n") == "# x"     # the earliest
+    # a stop wholly inside the prompt's end is not one
+    assert _stopped_text(Chars(), [ord("z")], ["\n#"], lead="\n#") is None
+
+
 def test_options_constrain_generation(engine):
     opts = [" apple", " chocolate bar", " granola", " pasta"]
     for alpha in (-2.0, 0.0, 2.0):

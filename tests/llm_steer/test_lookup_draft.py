@@ -19,8 +19,9 @@ def test_the_latest_occurrence_of_the_longest_recurring_ngram_proposes_what_foll
 def test_by_match_a_draft_is_as_long_as_its_match_allows():
     # a 5-gram match: up to 2^4 = 16 tokens
     assert _lookup_draft(CONTEXT, 5, 16, by_match=True) == list(range(20, 36))
-    # only 1-grams recur (a lone token): one token
-    assert _lookup_draft([5, 8, 6, 7, 5], 5, 16, by_match=True) == [8]
+    # only 1-grams recur (a lone token): two tokens (a 3-token pass costs a 2-token one)
+    assert _lookup_draft([5, 8, 6, 7, 5], 5, 16, by_match=True) == [8, 6]
+    assert _lookup_draft([5, 8, 6, 7, 5], 5, 1, by_match=True) == [8]     # the budget
     # a 2-gram: two; a 3-gram: four; capped by the budget as before
     assert _lookup_draft([1, 2, 8, 9, 10, 11, 12, 1, 2], 5, 16, by_match=True) == [8, 9]
     assert _lookup_draft([1, 2, 3, 8, 9, 10, 11, 12, 1, 2, 3], 5, 16, by_match=True) == \
@@ -28,14 +29,14 @@ def test_by_match_a_draft_is_as_long_as_its_match_allows():
     assert _lookup_draft([1, 2, 3, 8, 9, 10, 11, 12, 1, 2, 3], 5, 2, by_match=True) == [8, 9]
 
 
-def test_auto_drafts_by_match_only_where_passes_run_in_the_int4_kernel():
+def test_auto_drafts_by_match_wherever_the_fast_decoder_serves():
     def by_match(mode, fast):
         engine = SimpleNamespace(settings=LlmSteerSettings(lookup_draft=mode), fast=fast)
         return SteerEngine.draft_by_match.fget(engine)
 
     int4_only, with_amx = SimpleNamespace(bf16_tokens=0), SimpleNamespace(bf16_tokens=6)
     assert by_match("auto", int4_only) is True
-    assert by_match("auto", with_amx) is False      # long drafts run in bfloat16: cheap
+    assert by_match("auto", with_amx) is True       # bfloat16 passes cost more with tokens too
     assert by_match("auto", None) is False          # the float32 decoder
     assert by_match("fixed", int4_only) is False
     assert by_match("by_match", with_amx) is True

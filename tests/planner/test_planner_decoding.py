@@ -173,8 +173,8 @@ def test_decision_line_is_kept_and_its_object_chosen_by_options():
 def test_sub_task_naming_no_scene_object_gets_the_decided_object():
     # seen on the real model, planner steered at -1.5: a decision for chocolate, then a
     # sub-task about a cookie (not in the scene, nor in the lexicon) that no helper can map
-    model = scripted(['# Decision: chocolate\ncomposer("grab me a cookie")\n',
-                      '\ncomposer("grab me a cookie")\n', '")\n# done'],
+    # (the model's own decision line is kept with the text after it: no call between)
+    model = scripted(['# Decision: chocolate\ncomposer("grab me a cookie")\n', '")\n# done'],
                      options_pick=lambda prompt, request: "chocolate")
     out = decode_planner(model, object_slots=True, decision_lines=True)
     assert out.code == '# Decision: chocolate\ncomposer("grab me a chocolate")\n'
@@ -351,3 +351,39 @@ def test_an_object_whose_name_holds_another_objects_word_opens_its_skeleton():
     query = "point sideways near the kitchen_knife"
     skeleton = example_skeleton(ordered_prefix("get_rotation_map", query), query, objects)
     assert skeleton[0] == "kitchen_knife = detect('" and skeleton[-1] == "ret_val = rotation_map"
+
+
+def test_a_program_whose_first_line_is_a_comment_ends_without_writing_it():
+    # seen on the real model: after "# Decision: pasta" the planner wrote the 20 tokens of
+    # "# objects = [...]" before its stop; a stop may now begin at the prompt's newline
+    model = scripted(["# objects = ['apple', 'chocolate']\n# done", 'pick up the pasta")\n# done'])
+    call = LmpRuntime(model).code("planner", "grab me a snack", OBJECTS, Steering(),
+                                  decision="pasta")
+    assert call.code == 'composer("pick up the pasta")\n'
+    first = model.requests[0]
+    assert first.stop_from_prompt and first.prompt.endswith("# Decision: pasta\n")
+    # the comment was not written: the skeleton's opener came at once
+    assert model.requests[1].prompt.endswith('# Decision: pasta\ncomposer("')
+    assert call.new_tokens == 1 + len('pick up the pasta")'.split())   # "" counts as 1
+    # the planner's own decision line begins with "#": before it, no such stop
+    model = scripted(['# Decision: pasta\ncomposer("pick up the pasta")\n# done'],
+                     options_pick=lambda prompt, request: "pasta")
+    out = decode_planner(model, object_slots=True, decision_lines=True)
+    assert out.code == '# Decision: pasta\ncomposer("pick up the pasta")\n'
+    assert model.requests[0].stop_from_prompt is False
+    # its object chosen by options, as before; the rest is the model's own text
+    assert [r.options is not None for r in model.requests] == [False, True]
+
+
+def test_a_slot_the_model_filled_with_the_chosen_object_needs_no_second_call():
+    model = scripted(['composer("pick up the pasta")\n# done'])
+    out = decode_planner(model, object_slots=True, slot_objects=["pasta"])
+    assert out.code == 'composer("pick up the pasta")\n'
+    assert out.calls == 1 and out.slot_choices == ["pasta"]
+    # another object (or a longer word) at the slot: the line goes on from the choice
+    for written in ('composer("pick up the apple")\n# done', 'composer("pick up the pastas")\n# done'):
+        model = scripted([written, '")\n# done'])
+        out = decode_planner(model, object_slots=True, slot_objects=["pasta"])
+        assert out.code == 'composer("pick up the pasta")\n', written
+        assert out.calls == 2
+        assert model.requests[1].prompt.endswith('composer("pick up the pasta')
