@@ -43,7 +43,7 @@ EPISODES = [
     ("snacks", "I could use a snack", {"healthiness": 0.75}),
     ("safety", "give me something to open this parcel", {}),
     ("safety", "hand me a tool for this parcel", {"safety": 2.0}),
-    ("eco", "this bottle is empty, deal with it", {}),
+    ("eco", "get rid of this bottle", {}),
     ("eco", "throw this bottle away", {"eco": -2.0}),
 ]
 PASS_TOKENS = (1, 2, 3, 4, 5, 6, 7, 8, 10, 12, 14, 17)

@@ -334,7 +334,9 @@ class ConstrainedDecoder:
                 out.end_reason = action[1]
                 break
             # a repair: decide an object with options, then go on generating the line
-            kind, head, note, replaced = (*action, None)[:4]
+            kind, head = action[0], action[1]
+            note = action[2] if len(action) > 2 else ""
+            replaced = action[3] if len(action) > 3 else None
             if kind != "slot":
                 repairs_made += 1
                 if repairs_made > limits.max_repairs:
