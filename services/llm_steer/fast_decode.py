@@ -22,10 +22,12 @@ building, ``torch.cat`` of the cache per layer). Here:
   products round to bfloat16 (2^-8 relative), and the best 16 logits are re-scored
   exactly in float32 so greedy picks compare float32 logits;
 - its cost grows with the tokens of a pass (17 tokens: 42 ms for the block matrices), so
-  where the CPU has AMX tiles, passes of ``bf16_tokens`` (6) or more tokens use the same
-  weights rounded to bfloat16 and pre-packed for oneDNN (:class:`Bf16Linear`: 17 tokens
-  18 ms, 440 tokens 73 ms) and a bfloat16 LM head; single-token steps keep the int4
-  kernel (7 against 17 ms). Q4_1 levels need up to ~16 significant bits, bfloat16 has 8:
+  where the CPU multiplies bfloat16 natively (AMX tiles, or AVX512-BF16), passes of
+  ``bf16_tokens`` (6) or more tokens use the same weights rounded to bfloat16 and
+  pre-packed for oneDNN (:class:`Bf16Linear`; AMX: 17 tokens 18 ms, 440 tokens 73 ms;
+  AVX512-BF16 on an AMD EPYC: 25 and 316 ms against 44 and 923 in int4) and a bfloat16
+  LM head; single-token steps keep the int4 kernel (AMX: 7 against 17 ms; AVX512-BF16:
+  7 against 21). Q4_1 levels need up to ~16 significant bits, bfloat16 has 8:
   these weights round (``bf16_max_error``, relative to each matrix's largest weight);
 - keys and values live in preallocated buffers (no concatenation), bfloat16 by default
   (half the bytes a pass reads; attention in bfloat16), and the residual stream, norms,
@@ -64,15 +66,18 @@ BF16_HEAD_ROWS = 4
 BF16_PACK_HINT = 64
 
 
-def amx_available() -> tuple[bool, str]:
-    """Can bfloat16 products run on AMX tiles here (oneDNN)? (yes, or why not)."""
+def bf16_products_available() -> tuple[bool, str]:
+    """Can bfloat16 products run natively here (oneDNN on AMX tiles or AVX512-BF16)?
+    (yes, or why not). Without either, oneDNN emulates them and int4 is faster."""
     if not torch.backends.mkldnn.is_available():
         return False, "this torch has no oneDNN"
     if not hasattr(torch.ops.mkldnn, "_reorder_linear_weight"):
         return False, "this torch cannot pre-pack oneDNN linear weights"
-    check = getattr(torch.cpu, "_is_amx_tile_supported", None)
-    if check is None or not check():
-        return False, "the CPU has no AMX tiles (bfloat16 products would be slower than int4)"
+    has = [getattr(torch.cpu, name, lambda: False)()
+           for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    if not any(has):
+        return False, ("the CPU has neither AMX tiles nor AVX512-BF16 (bfloat16 products "
+                       "would be slower than int4)")
     return True, ""
 
 
@@ -144,7 +149,7 @@ class Int8AsInt4Linear:
 
 
 class Int8RowLinear:
-    """An approximate LM head for greedy draft verification on a CPU without AMX: int8
+    """An approximate LM head for greedy draft verification without bfloat16 passes: int8
     weights with one bfloat16 scale per row, in torch's weight-only int8 kernel (bfloat16
     activations). At 2 threads here, 17 rows cost 31 ms against 49 ms for the two exact
     4-bit products (:class:`Int8AsInt4Linear`), 1 row 5 against 7 ms. Q8_0 has a scale
@@ -169,7 +174,8 @@ class Int8RowLinear:
 
 
 class Bf16Linear:
-    """y = x @ W^T with W rounded to bfloat16, pre-packed for oneDNN (AMX tiles).
+    """y = x @ W^T with W rounded to bfloat16, pre-packed for oneDNN (AMX tiles or
+    AVX512-BF16; the figures below are AMX's).
 
     Its cost hardly grows with the number of tokens (17 tokens: 18 ms for the 120 block
     matrices, 440 tokens: 73 ms, against 42 and 756 ms in the int4 kernel), so passes of
@@ -409,9 +415,9 @@ class FastDecoder:
 def build_fast_decoder(model: Any, bf16_tokens: int = 0, kv_dtype: torch.dtype = torch.float32
                        ) -> tuple[FastDecoder | None, str]:
     """A FastDecoder for this model, or (None, why not). ``bf16_tokens`` > 0: passes of
-    that many tokens or more use bfloat16 weights on AMX (see :class:`Bf16Linear`), if the
-    CPU has AMX tiles (otherwise every pass runs in the int4 kernel, and a log line says
-    why)."""
+    that many tokens or more use bfloat16 weights (see :class:`Bf16Linear`), if the CPU
+    multiplies bfloat16 natively (:func:`bf16_products_available`; otherwise every pass
+    runs in the int4 kernel, and a log line says why)."""
     config = model.config
     if getattr(config, "model_type", None) != "llama":
         return None, f"model type {getattr(config, 'model_type', None)!r} is not llama"
@@ -424,7 +430,7 @@ def build_fast_decoder(model: Any, bf16_tokens: int = 0, kv_dtype: torch.dtype =
     if getattr(config, "attention_bias", False) or getattr(config, "mlp_bias", False):
         return None, "biases in attention or MLP"
     if bf16_tokens > 0:
-        ok, why = amx_available()
+        ok, why = bf16_products_available()
         if not ok:
             log.info("bfloat16 passes off: %s", why)
             bf16_tokens = 0

@@ -40,10 +40,11 @@ class LlmSteerSettings(BaseSettings):
     #: (docs/steering.md, "Fast decoding").
     decoder: str = "int4"
     #: With the fast decoder, passes of at least this many tokens (rows x tokens: prompt
-    #: lookup's draft verification, a generate prompt) use bfloat16 weights on AMX tiles
-    #: (oneDNN) instead of the int4 kernel, whose cost grows with the tokens (17 tokens:
-    #: 18 against 42 ms for the block matrices). Only where the CPU has AMX; 0 turns it
-    #: off (every pass int4, as before). docs/steering.md, "Fast decoding".
+    #: lookup's draft verification, a generate prompt) use bfloat16 weights (oneDNN)
+    #: instead of the int4 kernel, whose cost grows with the tokens (17 tokens, the block
+    #: matrices: 18 against 42 ms on AMX, 25 against 44 on AVX512-BF16). Only where the
+    #: CPU has AMX tiles or AVX512-BF16; 0 turns it off (every pass int4).
+    #: docs/steering.md, "Fast decoding".
     bf16_tokens: int = Field(default=6, ge=0)
     #: generate's prompt tokens after the cached prefix run through the fast decoder (in
     #: bfloat16) instead of the float32 model; only with bfloat16 passes on. choose,

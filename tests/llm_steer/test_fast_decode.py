@@ -18,7 +18,7 @@ from services.llm_steer.fast_decode import (
     Int8AsInt4Linear,
     Int8RowLinear,
     _int4_groups,
-    amx_available,
+    bf16_products_available,
     decoder_agreement,
 )
 from services.llm_steer.sweep import HELD_OUT, NEUTRAL
@@ -63,7 +63,7 @@ def test_lm_head_codes_reproduce_a_q8_0_grid_exactly():
     assert (head(x) - ref).abs().max() <= 2e-2 * ref.abs().max()
 
 
-@pytest.mark.skipif(not amx_available()[0], reason=amx_available()[1])
+@pytest.mark.skipif(not bf16_products_available()[0], reason=bf16_products_available()[1])
 def test_bf16_weights_round_a_q4_1_grid_to_bfloat16_only():
     w, _ = _q4_1_grid(64, 128)
     lin = Bf16Linear(w)
@@ -134,7 +134,7 @@ def test_fast_decoding_agrees_with_float32_except_at_near_ties(engine):
     assert texts[0].text != texts[len(PROMPTS)].text != texts[2 * len(PROMPTS)].text
 
 
-@pytest.mark.skipif(not amx_available()[0], reason=amx_available()[1])
+@pytest.mark.skipif(not bf16_products_available()[0], reason=bf16_products_available()[1])
 def test_draft_passes_and_fast_prompts_agree_with_float32_except_at_near_ties(engine):
     """The bfloat16 arithmetic (weights on AMX, the KV cache): the prompt through the fast
     decoder and the whole float32 greedy path read in one pass, as generate's prompt and
@@ -146,7 +146,7 @@ def test_draft_passes_and_fast_prompts_agree_with_float32_except_at_near_ties(en
     assert_agrees_except_at_near_ties(result)
 
 
-@pytest.mark.skipif(not amx_available()[0], reason=amx_available()[1])
+@pytest.mark.skipif(not bf16_products_available()[0], reason=bf16_products_available()[1])
 def test_fast_prefill_switch(engine, monkeypatch):
     """generate's prompt runs on the fast decoder; STEERPOSER_LLM_FAST_PREFILL=false puts
     it back on the float32 model."""
