@@ -12,8 +12,8 @@ The prefix cache, ``choose``, ``project``, conditions and extraction run on the 
 transformers model. generate's tokens run on
 :class:`services.llm_steer.fast_decode.FastDecoder` (4-bit weights, bfloat16 ones for
 passes of many tokens where the CPU has AMX or AVX512-BF16, a static KV cache) when
-``STEERPOSER_LLM_DECODER=int4`` (the default) and the model allows it: the steps after the prompt, and the prompt itself after
-the cached prefix (``STEERPOSER_LLM_FAST_PREFILL``, with bfloat16 passes only); otherwise
+``STEERPOSER_LLM_DECODER=int4`` (the default) and the model allows it: the steps after
+the prompt, and the prompt itself after the cached prefix (``STEERPOSER_LLM_FAST_PREFILL``, with bfloat16 passes only); otherwise
 they run on the float32 model too. Both take the same steering plan (docs/steering.md,
 "Fast decoding").
 """

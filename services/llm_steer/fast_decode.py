@@ -73,9 +73,8 @@ def bf16_products_available() -> tuple[bool, str]:
         return False, "this torch has no oneDNN"
     if not hasattr(torch.ops.mkldnn, "_reorder_linear_weight"):
         return False, "this torch cannot pre-pack oneDNN linear weights"
-    has = [getattr(torch.cpu, name, lambda: False)()
-           for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
-    if not any(has):
+    if not any(getattr(torch.cpu, name, lambda: False)()
+               for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")):
         return False, ("the CPU has neither AMX tiles nor AVX512-BF16 (bfloat16 products "
                        "would be slower than int4)")
     return True, ""

@@ -24,6 +24,9 @@ from services.llm_steer.fast_decode import (
 from services.llm_steer.sweep import HELD_OUT, NEUTRAL
 
 H = "healthiness"
+_BF16_OK, _BF16_WHY = bf16_products_available()
+#: the bfloat16 passes' tests: only where the CPU multiplies bfloat16 natively
+needs_bf16_products = pytest.mark.skipif(not _BF16_OK, reason=_BF16_WHY)
 
 
 def _q4_1_grid(n: int, k: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -63,7 +66,7 @@ def test_lm_head_codes_reproduce_a_q8_0_grid_exactly():
     assert (head(x) - ref).abs().max() <= 2e-2 * ref.abs().max()
 
 
-@pytest.mark.skipif(not bf16_products_available()[0], reason=bf16_products_available()[1])
+@needs_bf16_products
 def test_bf16_weights_round_a_q4_1_grid_to_bfloat16_only():
     w, _ = _q4_1_grid(64, 128)
     lin = Bf16Linear(w)
@@ -134,9 +137,9 @@ def test_fast_decoding_agrees_with_float32_except_at_near_ties(engine):
     assert texts[0].text != texts[len(PROMPTS)].text != texts[2 * len(PROMPTS)].text
 
 
-@pytest.mark.skipif(not bf16_products_available()[0], reason=bf16_products_available()[1])
+@needs_bf16_products
 def test_draft_passes_and_fast_prompts_agree_with_float32_except_at_near_ties(engine):
-    """The bfloat16 arithmetic (weights on AMX, the KV cache): the prompt through the fast
+    """The bfloat16 arithmetic (bfloat16 weights, the KV cache): the prompt through the fast
     decoder and the whole float32 greedy path read in one pass, as generate's prompt and
     a lookup draft's verification are. The same bounds as the one-token steps."""
     assert engine.fast is not None and engine.fast.bf16_tokens > 0
@@ -146,7 +149,7 @@ def test_draft_passes_and_fast_prompts_agree_with_float32_except_at_near_ties(en
     assert_agrees_except_at_near_ties(result)
 
 
-@pytest.mark.skipif(not bf16_products_available()[0], reason=bf16_products_available()[1])
+@needs_bf16_products
 def test_fast_prefill_switch(engine, monkeypatch):
     """generate's prompt runs on the fast decoder; STEERPOSER_LLM_FAST_PREFILL=false puts
     it back on the float32 model."""
