@@ -46,7 +46,7 @@ EPISODES = [
     ("eco", "get rid of this bottle", {}),
     ("eco", "throw this bottle away", {"eco": -2.0}),
 ]
-PASS_TOKENS = (1, 2, 3, 4, 5, 6, 7, 8, 10, 12, 14, 17)
+PASS_TOKENS = (1, 2, 3, 4, 5, 6, 7, 8, 10, 12, 14, 17, 24, 33, 48, 65)
 
 
 def record(data_dir: Path) -> tuple[list[dict], dict[int, float]]:
@@ -63,10 +63,14 @@ def record(data_dir: Path) -> tuple[list[dict], dict[int, float]]:
     scene_now = [""]
     decode = SteerEngine._decode_with_lookup
 
-    def recording(self, logits, steps, next_pos, context, max_new_tokens, stop):
+    def recording(self, logits, steps, next_pos, context, max_new_tokens, stop, lead="",
+                  reference=None, split=0):
         before = list(context)
-        out = decode(self, logits, steps, next_pos, context, max_new_tokens, stop)
-        streams.append({"scene": scene_now[0], "context": before, "output": list(out[0])})
+        out = decode(self, logits, steps, next_pos, context, max_new_tokens, stop, lead,
+                     reference, split)
+        streams.append({"scene": scene_now[0], "context": before, "output": list(out[0]),
+                        "max_new_tokens": max_new_tokens, "split": split,
+                        "reference": reference.ids if reference else None})
         return out
 
     SteerEngine._decode_with_lookup = recording    # type: ignore[method-assign]
@@ -92,7 +96,7 @@ def record(data_dir: Path) -> tuple[list[dict], dict[int, float]]:
     length = int(statistics.median(len(s["context"]) for s in streams))
 
     def curve() -> dict[int, float]:
-        kv = fast.new_kv(1, length + 64)
+        kv = fast.new_kv(1, length + max(PASS_TOKENS) + 1)
         fast.forward(torch.randint(0, 40000, (1, length)), torch.arange(length).view(1, -1), kv)
         cost: dict[int, list[float]] = {t: [] for t in PASS_TOKENS}
         for _ in range(8):                   # interleaved, so drift hits every size alike
@@ -109,13 +113,13 @@ def record(data_dir: Path) -> tuple[list[dict], dict[int, float]]:
 
 
 def rules():
-    from services.llm_steer.engine import _lookup_draft
+    from services.llm_steer.drafts import lookup_draft
 
     def fixed(n: int):
-        return lambda ctx, budget: _lookup_draft(ctx, 5, min(n, budget))
+        return lambda ctx, budget, s: lookup_draft(ctx, 5, min(n, budget))
 
     def pow2(floor: int):
-        def draft(ctx, budget):
+        def draft(ctx, budget, s):
             end = len(ctx)
             for n in range(min(5, end - 1), 0, -1):
                 tail = ctx[end - n:]
@@ -132,9 +136,18 @@ def rules():
         "fixed 8": fixed(8),
         "fixed 4": fixed(4),
         "2^(n-1) tokens for an n-gram": pow2(1),
-        "max(2, 2^(n-1)) (by_match, the default)": lambda ctx, budget: _lookup_draft(
+        "max(2, 2^(n-1)) (by_match)": lambda ctx, budget, s: lookup_draft(
             ctx, 5, min(16, budget), by_match=True),
+        "by_match + the examples renamed (the default)": lambda ctx, budget, s: lookup_draft(
+            ctx, 5, min(16, budget), True, s["ref"], s["split"], budget),
     }
+
+
+def _with_references(streams: list[dict]) -> list[dict]:
+    """The streams with each recorded reference indexed once (``ref``)."""
+    from services.llm_steer.drafts import Reference
+    return [dict(s, ref=Reference(s["reference"]) if s.get("reference") else None)
+            for s in streams]
 
 
 def replay(streams: list[dict], draft, cost) -> tuple[int, int, float]:
@@ -148,7 +161,8 @@ def replay(streams: list[dict], draft, cost) -> tuple[int, int, float]:
             context.append(out[i])        # the pick of the previous pass (or the prompt's)
             if i == len(out) - 1:
                 break                     # the stream ended at this token
-            d = draft(context, 16)     # the engine caps it by what max_new_tokens leaves
+            # the engine caps a draft by what max_new_tokens leaves
+            d = draft(context, s.get("max_new_tokens", 10**6) - (i + 1), s)
             passes += 1
             tokens += 1 + len(d)
             ms += cost(1 + len(d))
@@ -176,6 +190,7 @@ def main() -> int:
         if args.save:
             Path(args.save).write_text(json.dumps({"streams": streams, "curve_ms": curve}))
     sizes = sorted(curve)
+    streams = _with_references(streams)
 
     def cost(t: int) -> float:
         import numpy as np

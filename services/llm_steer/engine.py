@@ -46,6 +46,8 @@ from schemas.llm import (
     VectorInfo,
 )
 from services.llm_steer.compute_thread import computes
+from services.llm_steer.drafts import Reference, renamed_reference
+from services.llm_steer.drafts import lookup_draft as _lookup_draft
 from services.llm_steer.errors import LlmError
 from services.llm_steer.extraction import (
     TOKEN_POSITIONS,
@@ -138,28 +140,6 @@ def _stopped_text(tok, generated: list[int], stop: list[str], lead: str = "") ->
     if not found:
         return None
     return text[len(lead):max(min(found), len(lead))]
-
-
-def _lookup_draft(context: list[int], max_ngram: int, max_tokens: int,
-                  by_match: bool = False) -> list[int]:
-    """Tokens that followed the latest earlier occurrence of the context's last n-gram.
-
-    Tries the longest n-gram first; [] when none recurs (or no budget is left). With
-    ``by_match``, a match of n tokens proposes at most max(2, 2^(n-1)) of them (a pass
-    of 3 tokens costs what one of 2 does, on either kernel).
-    """
-    if max_tokens <= 0:
-        return []
-    end = len(context)
-    for n in range(min(max_ngram, end - 1), 0, -1):
-        tail = context[end - n:]
-        take = min(max_tokens, max(2, 2 ** (n - 1))) if by_match else max_tokens
-        for start in range(end - n - 1, -1, -1):     # latest occurrence first
-            if context[start:start + n] == tail:
-                follow = context[start + n:start + n + take]
-                if follow:
-                    return follow
-    return []
 
 
 @dataclass
@@ -425,7 +405,8 @@ class SteerEngine:
         lookup = self.settings.lookup_tokens
         drafts = ("none" if lookup <= 0 else
                   f"{'by-match' if self.draft_by_match else 'fixed'}-{lookup}"
-                  f"-ngram{self.settings.lookup_ngram}")
+                  f"-ngram{self.settings.lookup_ngram}"
+                  f"{'-renamed' if self.settings.lookup_rename else ''}")
         return (f"int4/bf16-from-{fast.bf16_tokens}/kv-{str(fast.kv_dtype).removeprefix('torch.')}"
                 f"/prompt-{prompt}/drafts-{drafts}")
 
@@ -870,7 +851,8 @@ class SteerEngine:
             # Greedy, one row, nothing rewriting the scores: verifying a draft gives the
             # same tokens as one step at a time (see _decode_with_lookup).
             generated[0], finish[0], texts[0] = self._decode_with_lookup(
-                logits, steps, next_pos, all_ids[0].tolist(), max_new_tokens, stop, leads[0])
+                logits, steps, next_pos, all_ids[0].tolist(), max_new_tokens, stop, leads[0],
+                self._reference(job), len(prefix_ids))
             max_new_tokens = 0
         for step in range(max_new_tokens):
             scores = logits
@@ -911,8 +893,24 @@ class SteerEngine:
                                   steered=steered[i]))
         return out
 
+    def _reference(self, job: GenerationJob) -> Reference | None:
+        """The renamed copy of a raw prompt's few-shot part that lookup drafts from too
+        (``lookup_rename``; services/llm_steer/drafts.py), or None. The few-shot part is
+        the cached ``prefix`` and the request the prompt; without a prefix, the prompt's
+        last line is the request."""
+        if not self.settings.lookup_rename or job.chat:
+            return None
+        if job.prefix:
+            examples, request = job.prefix, job.prompts[0]
+        else:
+            examples, _, request = job.prompts[0].rstrip("\n").rpartition("\n")
+        tok = self.lm.tokenizer
+        return renamed_reference(examples, request,
+                                 lambda text: tok(text, add_special_tokens=False)["input_ids"])
+
     def _decode_with_lookup(self, logits, steps, next_pos, context: list[int],
-                            max_new_tokens: int, stop: list[str], lead: str = ""
+                            max_new_tokens: int, stop: list[str], lead: str = "",
+                            reference: Reference | None = None, split: int = 0
                             ) -> tuple[list[int], str, str]:
         """Greedy decoding of one row with prompt-lookup drafts (exact, not sampled).
 
@@ -922,8 +920,10 @@ class SteerEngine:
         of them; the draft is kept up to its first disagreement, plus the model's token
         there, and the KV cache is cropped back to what was kept. Every kept token is the
         argmax given the tokens before it, as in one-at-a-time decoding; only the number
-        of forward passes changes. Returns (token ids, finish reason, text cut at the stop
-        sequence; "" unless the reason is "stop": the caller decodes the rest).
+        of forward passes changes. ``reference``: a renamed copy of the prompt's few-shot
+        part (before ``split``) that drafts too (services/llm_steer/drafts.py). Returns
+        (token ids, finish reason, text cut at the stop sequence; "" unless the reason is
+        "stop": the caller decodes the rest).
         """
         tok = self.lm.tokenizer
         eos = self._eos_ids
@@ -950,8 +950,9 @@ class SteerEngine:
             reason, text = accept(chosen)
             if reason is not None:
                 break
-            draft = _lookup_draft(context, n_max, min(k_max, max_new_tokens - len(generated)),
-                                  by_match)
+            budget = max_new_tokens - len(generated)
+            draft = _lookup_draft(context, n_max, min(k_max, budget), by_match,
+                                  reference, split, budget)
             step = torch.tensor([[chosen] + draft], dtype=torch.long)
             positions = torch.arange(pos, pos + step.shape[1]).unsqueeze(0)
             out = steps.step(step, positions, last_only=not draft, picks_only=True)[0]

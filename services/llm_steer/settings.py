@@ -120,6 +120,11 @@ class LlmSteerSettings(BaseSettings):
     #: docs/benchmarks.md). Exact on the float32 decoder; on the fast one a near-tie can
     #: flip with the pass that computed it, so the rule is part of ``decoder_id``.
     lookup_draft: Literal["auto", "fixed", "by_match"] = "auto"
+    #: Lookup also drafts from the prompt's few-shot part with the names that the request
+    #: renames replaced ("the center of the mug" -> "... the pasta": the example's code
+    #: with ``pasta`` for ``mug``; services/llm_steer/drafts.py). It depends on the
+    #: prompt alone; like the draft rule it is part of ``decoder_id``. False: plain lookup.
+    lookup_rename: bool = True
     #: choose_batch: rows with the same ids run once below the first steered block (a
     #: decision curve's orders at every alpha). Exact up to float rounding; off only to
     #: measure it (bench/bench_choose_rows.py).

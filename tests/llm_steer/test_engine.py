@@ -420,7 +420,8 @@ def _assert_parted_at_a_near_tie(engine, case, a: str, b: str) -> None:
 
 def test_prompt_lookup_decoding_equals_one_token_at_a_time(engine, decoder, monkeypatch):
     """Greedy output with lookup drafts is token for token the stepwise output, in fewer
-    forward passes on code that repeats its examples (the planner's LMP prompts)."""
+    forward passes on code that repeats its examples (the planner's LMP prompts), and in
+    fewer still when the drafts also come from the examples renamed for the request."""
     prefix = "".join(f"# pick up the {o}\nmovable = parse_query_obj('{o}')\n"
                      f"affordance_map = get_affordance_map('a point at the center of {o}')\n"
                      f"execute(movable, affordance_map=affordance_map)\n# done\n\n"
@@ -429,6 +430,7 @@ def test_prompt_lookup_decoding_equals_one_token_at_a_time(engine, decoder, monk
              dict(prompts=["# pick up the pasta\n"], prefix=prefix, steering=Steering(alpha={H: 1.5})),
              dict(prompts=["Count: one, two, three, four,"], stop=["ten"])]
     passes, ratios = [], []
+    renamed_passes: list[tuple[int, int]] = []
     real_steps = engine._steps
 
     def counting_steps(*a, **kw):
@@ -447,15 +449,20 @@ def test_prompt_lookup_decoding_equals_one_token_at_a_time(engine, decoder, monk
         kw = dict(case, max_new_tokens=40)
         prompts, steering = kw.pop("prompts"), kw.pop("steering", None)
         results = {}
-        # one token a pass; drafts of lookup_tokens; drafts as long as their match
-        for lookup, draft in ((0, "fixed"), (16, "fixed"), (16, "by_match")):
+        # one token a pass; drafts of lookup_tokens; drafts as long as their match; those
+        # and drafts from the examples renamed ("apple" -> "granola")
+        for lookup, draft in ((0, "fixed"), (16, "fixed"), (16, "by_match"), (16, "renamed")):
             monkeypatch.setattr(engine.settings, "lookup_tokens", lookup)
-            monkeypatch.setattr(engine.settings, "lookup_draft", draft)
+            monkeypatch.setattr(engine.settings, "lookup_draft",
+                                "by_match" if draft == "renamed" else draft)
+            monkeypatch.setattr(engine.settings, "lookup_rename", draft == "renamed")
             passes.append(0)
             g = engine.generate(prompts, steering, use_prefix_cache=False, **kw)[0]
             results[lookup, draft] = (g, passes[-1])
         plain, plain_passes = results[0, "fixed"]
-        for draft in ("fixed", "by_match"):
+        if "prefix" in case:
+            renamed_passes.append((results[16, "renamed"][1], results[16, "by_match"][1]))
+        for draft in ("fixed", "by_match", "renamed"):
             fast, fast_passes = results[16, draft]
             if decoder == "int4" and fast.text != plain.text:
                 # The int4 kernel verifies a draft in one multi-token pass and steps one
@@ -471,10 +478,12 @@ def test_prompt_lookup_decoding_equals_one_token_at_a_time(engine, decoder, monk
             assert plain.new_tokens >= 5
             assert fast_passes <= plain_passes
             ratios.append(fast_passes / plain_passes)
-    # The code cases (the first two, each with both kinds of draft) copy most of each line
-    # from the examples: far fewer passes.
-    assert all(r < 0.6 for r in ratios[:4] if r is not None), ratios
-    assert any(r is not None for r in ratios[:4]), ratios   # at least one code case compared
+    # The code cases (the first two, each with three kinds of draft) copy most of each
+    # line from the examples: far fewer passes.
+    assert all(r < 0.6 for r in ratios[:6] if r is not None), ratios
+    assert any(r is not None for r in ratios[:6]), ratios   # at least one code case compared
+    # Plain lookup breaks its drafts at each new name; the renamed examples carry them on.
+    assert all(renamed < by_match for renamed, by_match in renamed_passes), renamed_passes
 
 
 def test_layer_norms_are_measured_again_when_the_concept_files_change(engine):
