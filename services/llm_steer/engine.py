@@ -250,6 +250,40 @@ def _layered(cache) -> bool:
     return layers is not None and all(hasattr(layer, "batch_select_indices") for layer in layers)
 
 
+class ChoiceCache:
+    """LRU of choose rows' results, keyed on everything that decides them (see
+    ``LlmSteerSettings.choose_cache_rows``). Results are immutable once made."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self._entries: OrderedDict[tuple, ChoiceResult] = OrderedDict()
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, key: tuple) -> ChoiceResult | None:
+        entry = self._entries.get(key) if self.capacity > 0 else None
+        if entry is None:
+            self.misses += 1
+            return None
+        self._entries.move_to_end(key)
+        self.hits += 1
+        return entry
+
+    def put(self, key: tuple, result: ChoiceResult) -> None:
+        if self.capacity <= 0:
+            return
+        self._entries[key] = result
+        self._entries.move_to_end(key)
+        while len(self._entries) > self.capacity:
+            self._entries.popitem(last=False)
+
+    def clear(self) -> None:
+        self._entries.clear()
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+
 class PrefixCache:
     """LRU of prefix KV states keyed on (prefix token ids, steering of each row).
 
@@ -353,6 +387,7 @@ class SteerEngine:
         #: so a generation in progress ends within one step (llm_steer's stop waits for it).
         self.stopping = threading.Event()
         self.prefix_cache = PrefixCache(self.settings.prefix_cache_entries)
+        self.choice_cache = ChoiceCache(self.settings.choose_cache_rows)
         #: forward passes of the float32 model so far (prefill, options, prefix): what
         #: the fleet's batching saves is counted here (tests, bench/bench_fleet.py)
         self.forward_passes = 0
@@ -483,6 +518,7 @@ class SteerEngine:
         with self.lock:
             self.vectors, self.vector_errors = vectors, errors
             self.prefix_cache.clear()
+            self.choice_cache.clear()
 
     # ------------------------------------------------------------------ vectors
     def vector_info(self, vector: SteeringVector) -> VectorInfo:
@@ -512,6 +548,7 @@ class SteerEngine:
             self.vectors[concept] = vector
             self.vector_errors.pop(concept, None)
             self.prefix_cache.clear()
+            self.choice_cache.clear()
         return vector
 
     def missing_builtin_concepts(self) -> list[str]:
@@ -1068,6 +1105,33 @@ class SteerEngine:
                                          or len(row_prefixes) != len(rows)):
             raise LlmError("bad_request", "row_prefixes: one per row, raw prompts only "
                                               "(no chat, no shared prefix)")
+        # a row folded with its own prefix (the fleet's batches) is the row with that
+        # prefix shared: one entry
+        frame = (chat, system, tuple(m.model_dump_json() for m in history))
+        with self.lock:
+            keys = [(frame, row_prefixes[r] if row_prefixes is not None else prefix, prompt,
+                     tuple(option_lists[r]),
+                     steering.model_dump_json() if steering is not None else "",
+                     steering_key(steering, self.layers, self.vectors))
+                    for r, (prompt, _, steering) in enumerate(rows)]
+            known = [self.choice_cache.get(key) for key in keys]
+            todo = [r for r, result in enumerate(known) if result is None]
+            if todo:
+                fresh = self._choose_rows(
+                    [rows[r] for r in todo], [option_lists[r] for r in todo], chat, system,
+                    history, prefix, use_prefix_cache,
+                    [row_prefixes[r] for r in todo] if row_prefixes is not None else None)
+                for r, result in zip(todo, fresh):
+                    known[r] = result
+                    self.choice_cache.put(keys[r], result)
+        # copies: a caller may change what it gets, never what the cache holds
+        return [ChoiceResult(dict(r.options), list(r.scores), r.steered)
+                for r in known if r is not None]
+
+    def _choose_rows(self, rows, option_lists, chat, system, history, prefix,
+                     use_prefix_cache, row_prefixes) -> list[ChoiceResult]:
+        """:meth:`choose_batch`'s computation, for the rows the choice cache lacks."""
+        steerings = [steering for _, _, steering in rows]
         tok = self.lm.tokenizer
         opt_ids = [[tok(o, add_special_tokens=False)["input_ids"] for o in options]
                    for options in option_lists]

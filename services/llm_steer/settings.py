@@ -129,6 +129,13 @@ class LlmSteerSettings(BaseSettings):
     #: decision curve's orders at every alpha). Exact up to float rounding; off only to
     #: measure it (bench/bench_choose_rows.py).
     share_rows: bool = True
+    #: choose_batch keeps each row's result (prompt, options, steering, frame, vectors)
+    #: in an LRU of this many rows and computes only the rows it has not seen: a
+    #: decision curve is the same for every episode of one request and table whatever
+    #: the episode's alpha, and an episode's decision rows are rows of such a curve. The
+    #: float32 model is deterministic, so a hit is the row's result (up to the 1e-5 that
+    #: ``share_rows`` already allows between batches). 0 turns it off.
+    choose_cache_rows: int = Field(default=4096, ge=0)
 
     @field_validator("builtin_token_position")
     @classmethod

@@ -135,7 +135,10 @@ def _request(user: str):
              [" " + o for o in objects[i:] + objects[:i]]) for i in (0, 2)]
 
 
-def test_concurrent_requests_get_their_sequential_answers_from_one_forward_pass(engine):
+def test_concurrent_requests_get_their_sequential_answers_from_one_forward_pass(engine,
+                                                                              monkeypatch):
+    # the passes are counted: no row may come from the engine's choice cache
+    monkeypatch.setattr(engine.choice_cache, "capacity", 0)
     # three robots: their own request (prefix), alpha and concept
     asks = {"planner-r1": ("User: grab me a snack\n", Steering(alpha={"healthiness": 1.5})),
             "planner-r2": ("User: I want something to eat\n",

@@ -153,11 +153,12 @@ def test_batch_rows_equal_their_single_row_results(engine):
     plain = engine.next_token_logits([prompts[0]])[0]
     assert (batch_logits[0] - plain).abs().max() > 0.1
 
-def test_a_curves_rows_equal_each_row_alone(engine):
+def test_a_curves_rows_equal_each_row_alone(engine, monkeypatch):
     """A decision curve's batch: rows repeat their steerings (every order at each alpha)
     and share a prefix, whose keys and values are computed once per steering; options of
     one to three tokens, of which only the longer ones need the second pass."""
     engine.prefix_cache.clear()
+    monkeypatch.setattr(engine.choice_cache, "capacity", 0)   # every attempt computes
     prefix = "User: could you bring me something?\nThe robot picked up one of the objects ("
     names = [" apple", " kitchen knife", " granola bar"]
     orders = [names, names[1:] + names[:1]]
@@ -312,6 +313,44 @@ def test_choose_probabilities_and_loglik(engine):
     two = engine.choose("I like", [" ice cream", " cake"])
     for s in two.scores:
         assert s.mean_logprob == pytest.approx(s.logprob_sum / s.tokens)
+
+
+def test_choose_rows_seen_before_come_from_the_choice_cache(engine, monkeypatch):
+    """A row's result is kept: a batch computes only the rows it has not seen (no forward
+    pass at all when it has seen them all), and gives what computing them would."""
+    engine.choice_cache.clear()
+    prefix = "User: I need a snack for the road.\nThe robot picked up one of the objects ("
+    names = [" apple", " chocolate", " granola"]
+    rows = [(", ".join(names).strip() + ") and brought the user the", names, s)
+            for s in (Steering(alpha={H: -1.0}), None, Steering(alpha={H: 1.0}))]
+    first = engine.choose_batch(rows[:2], prefix=prefix)
+    passes = engine.forward_passes
+    again = engine.choose_batch(rows[:2], prefix=prefix)
+    assert engine.forward_passes == passes                  # nothing computed
+    assert [a.options for a in again] == [f.options for f in first]
+    # a batch of a seen and an unseen row computes the unseen one only, as alone
+    mixed = engine.choose_batch([rows[1], rows[2]], prefix=prefix)
+    assert engine.forward_passes > passes
+    assert mixed[0].options == first[1].options
+    with monkeypatch.context() as patch:                  # the same row, computed again
+        patch.setattr(engine.choice_cache, "capacity", 0)
+        fresh = engine.choose_batch([rows[2]], prefix=prefix)[0]
+    for a, b in zip(fresh.scores, mixed[1].scores):
+        assert a.logprob_sum == pytest.approx(b.logprob_sum, abs=2e-3)
+    # another alpha, other options, another frame: other rows
+    other = [(rows[2][0], names, Steering(alpha={H: 1.5})),
+             (rows[2][0], names[::-1], rows[2][2])]
+    passes = engine.forward_passes
+    engine.choose_batch(other, prefix=prefix)
+    engine.choose_batch([rows[2]], prefix="User: something else.\n")
+    assert engine.forward_passes >= passes + 4
+    # what a caller does to its result is not what the next caller gets
+    got = engine.choose_batch([rows[0]], prefix=prefix)[0]
+    got.options.clear()
+    assert engine.choose_batch([rows[0]], prefix=prefix)[0].options == first[0].options
+    # new vectors: nothing is kept
+    engine.reload_vectors()
+    assert len(engine.choice_cache) == 0
 
 
 def test_prefix_cache_reuses_and_keys_on_steering(engine):
