@@ -606,6 +606,11 @@ class CalibratorService:
             raise ServiceError("starting", "the calibrator is still replaying the log")
         with self.lock:
             if not self.state.known_user(req.user_id):
+                if req.rating_event_id is not None:
+                    # the asker's own rating (a new user's first) has not reached us yet:
+                    # not applied, rather than an unknown user
+                    return AlphaReply(user_id=req.user_id, alphas=[], rating_applied=False,
+                                      pending=0)
                 raise ServiceError("unknown_user", f"no ratings or episodes for user "
                                    f"{req.user_id!r}")
             concepts = sorted(self.state.vectors)

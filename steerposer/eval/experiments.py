@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+from spine.errors import RequestFailed, Unavailable
 from steerposer.cli_common import connect, require_alive
 from steerposer.cli_errors import CliError
 from steerposer.eval import failures, heldout, plan, report, stack, table2
@@ -172,6 +173,7 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
     doc = None
     runner = None
     loop_doc = None
+    loop_failed = None
 
     if specs and config.scene_order == "rotate":
         # the rotated copies of the scene, where the sim finds user scenes
@@ -206,18 +208,23 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
             favourites = config.loop_favourites or tuple(LOOP_TASTES[config.scene])
             stack.say(f"loop: {len(favourites)} new users x ({train} rated + "
                       f"{test} counted) episodes")
-            loop_doc = closed_loop.to_json(
-                closed_loop.run_loop(bus, tag, favourites=favourites, train=train, test=test,
-                                     seed=config.seed,
-                                     episode_timeout=config.episode_timeout,
-                                     progress=config.progress, say=stack.say,
-                                     scene=config.scene),
-                train, test)
+            try:
+                loop_doc = closed_loop.to_json(
+                    closed_loop.run_loop(bus, tag, favourites=favourites, train=train,
+                                         test=test, seed=config.seed,
+                                         episode_timeout=config.episode_timeout,
+                                         progress=config.progress, say=stack.say,
+                                         scene=config.scene),
+                    train, test)
+            except (RequestFailed, Unavailable, TimeoutError) as e:
+                # the sweep's and users' episodes are kept: the report says what stopped
+                loop_failed = f"the loop experiment stopped: {e}"
+                stack.say(loop_failed)
         if "table2" in config.experiments:
             stack.say("Table II / Fig. 7 / Fig. 8: reading the calibrator, the vectors "
                       "and the projections in the log")
             doc = table2.to_json(table2.collect(bus, list(config.users), concept))
-    meta["aborted"] = runner.aborted if runner else None
+    meta["aborted"] = (runner.aborted if runner else None) or loop_failed
     meta["finished"] = datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S")
     meta["wall_seconds"] = time.monotonic() - t0
 

@@ -81,10 +81,21 @@ def loop_inputs(scene: str, seed: int, asks: int) -> list[tuple[int, str, int]]:
 
 
 def _alpha(bus, user: str, concept: str, rating_id: str | None = None, timeout: float = 60.0):
+    """(the user's alpha event for ``concept`` or None, whether ``rating_id`` is in it),
+    waiting up to ``timeout`` for the rating; a calibrator that fails to answer once
+    (busy, restarting) is asked again, as `steerposer rate` does."""
+    from spine.errors import RequestFailed, Unavailable
+
     deadline = time.monotonic() + timeout
     while True:
-        reply = bus.request(KEY_ALPHA, AlphaRequest(user_id=user, rating_event_id=rating_id),
-                            AlphaReply, timeout=10)
+        try:
+            reply = bus.request(KEY_ALPHA, AlphaRequest(user_id=user, rating_event_id=rating_id),
+                                AlphaReply, timeout=10)
+        except (RequestFailed, Unavailable, TimeoutError):
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+            continue
         done = rating_id is None or reply.rating_applied
         if done or time.monotonic() > deadline:
             return next((a for a in reply.alphas if a.concept == concept), None), done

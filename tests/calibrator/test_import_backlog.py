@@ -324,3 +324,16 @@ def test_a_rating_llm_steer_refuses_is_reported_once_across_restarts(bus, servic
         assert errors() == [["projection_failed", refused.event_id]], errors()
     finally:
         llm_bus.close()
+
+
+def test_a_rating_not_arrived_yet_is_not_applied_rather_than_an_unknown_user(stack, bus):
+    """A client that publishes a new user's first rating and asks at once whether it is
+    applied may ask before the calibrator has seen the user (the eval's loop did): it is
+    told "not applied yet"; a plain alpha request for that user is still unknown_user."""
+    from spine.errors import RequestFailed
+
+    reply = alpha_reply(bus, "not-here-yet", rating="some-rating-event-id")
+    assert reply.rating_applied is False and reply.alphas == []
+    with pytest.raises(RequestFailed) as e:
+        alpha_reply(bus, "not-here-yet")
+    assert e.value.code == "unknown_user"
