@@ -93,25 +93,24 @@ def apply_substitutions(text: str, pairs: dict[str, str]) -> str:
 
 @dataclass
 class Reference:
-    """Token ids to draft from besides the context, with an index of their n-grams."""
+    """Token ids to draft from besides the context, indexed by token."""
 
     ids: list[int]
     pairs: dict[str, str] = field(default_factory=dict)
-    #: n-gram -> the latest start at which it is followed by at least one token
-    _latest: dict[tuple[int, ...], int] = field(default_factory=dict, repr=False)
+    #: token -> the positions where it occurs, followed by at least one token
+    _ends: dict[int, list[int]] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
-        ids = self.ids
-        for n in range(1, REFERENCE_NGRAM + 1):
-            for start in range(len(ids) - n):
-                self._latest[tuple(ids[start:start + n])] = start
+        for at, token in enumerate(self.ids[:-1]):
+            self._ends.setdefault(token, []).append(at)
 
     def follow(self, tail: list[int], take: int) -> list[int]:
-        start = self._latest.get(tuple(tail))
-        if start is None:
-            return []
+        """What followed the latest occurrence of ``tail``, up to ``take`` tokens."""
         n = len(tail)
-        return self.ids[start + n:start + n + take]
+        for end in reversed(self._ends.get(tail[-1], ())):
+            if end + 1 >= n and self.ids[end + 1 - n:end + 1] == tail:
+                return self.ids[end + 1:end + 1 + take]
+        return []
 
 
 def renamed_reference(examples: str, request: str, encode) -> Reference | None:
