@@ -112,6 +112,11 @@ class CalibratorService:
         #: waits while one runs, so an import does not slow the robot down
         self._running: dict[str, float] = {}
         self._planner_check_at = 0.0
+        #: closed episodes whose curves are still to be computed ahead of a rating, the
+        #: newest last: computed one at a time while no episode runs and nothing is
+        #: queued, newest first (the likeliest to be rated next). A rating computes its
+        #: own episode's curve at once, so it never waits behind these.
+        self._eager: list[EpisodeClosed] = []
         #: alphas and ratings that backlog batches changed, published at most every
         #: ``publish_interval`` seconds (each alpha is a pass over the user's ratings)
         self._dirty: set[tuple[str, str]] = set()
@@ -154,8 +159,9 @@ class CalibratorService:
         handled = 0
         while handled < 10_000:     # a flood still lets the backlog and publishing run
             try:
+                pending = self._backlog_due() or self._eager_due()
                 event = self.inbox.get_nowait() if handled else self.inbox.get(
-                    timeout=0.0 if self._backlog_due() else 0.2)
+                    timeout=0.0 if pending else 0.2)
             except queue.Empty:
                 break
             handled += 1
@@ -169,6 +175,12 @@ class CalibratorService:
                 self.drain_backlog(self.settings.project_batch)
             except Exception:
                 log.exception("calibrator: a backlog batch failed")
+        elif not handled and self._eager_due():
+            event = self._eager.pop()
+            try:
+                self.precompute_curves(event)
+            except Exception:
+                log.exception("calibrator: the curve of %s failed", event.episode_id)
         elif not handled:
             self._retry_missing_curves()
         self._publish_dirty(force=not self._backlog)
@@ -227,6 +239,19 @@ class CalibratorService:
         while llm_steer is being waited for."""
         if not self._backlog or time.monotonic() < self._llm_retry_at:
             return False
+        return not self._episode_running()
+
+    def _eager_due(self) -> bool:
+        """Compute a closed episode's curve ahead of its rating now? Not while an episode
+        runs (its decision would wait for the curve), nor while the planner does not
+        answer."""
+        if not self._eager or time.monotonic() < self._planner_retry_at:
+            return False
+        return not self._episode_running()
+
+    def _episode_running(self) -> bool:
+        """Does an episode run (asked for, not closed, for under ``episode_pause_seconds``,
+        and a planner alive to run it)?"""
         now = time.monotonic()
         for episode, started in list(self._running.items()):
             if now - started > self.settings.episode_pause_seconds:
@@ -236,7 +261,7 @@ class CalibratorService:
             self._planner_check_at = now + 5.0
             if not self.bus.is_alive("planner", timeout=0.5):
                 self._running.clear()
-        return not self._running
+        return bool(self._running)
 
     def drain_backlog(self, batch: int) -> int:
         """Project the next ``batch`` ratings of the backlog for every concept that
@@ -571,7 +596,8 @@ class CalibratorService:
             self._running[event.episode_id] = time.monotonic()
         if isinstance(event, EpisodeClosed):
             self._running.pop(event.episode_id, None)
-            self.precompute_curves(event)
+            if self.settings.eager_curves:
+                self._eager.append(event)
         if isinstance(event, (TaskRequested, EpisodeClosed)):
             # after a TaskRequested a rating may still wait for its EpisodeClosed
             for _, waiting in self._parked.pop(event.episode_id, []):

@@ -6,8 +6,8 @@ what it writes on the float32 decoder (on the fast one, which pass computed a to
 flip a near-tie: the draft rule is part of ``SteerEngine.decoder_id``).
 
 Few-shot LMP prompts are mostly renamings of their own examples: the query "the center of
-the pasta." follows an example "the center of the mug." whose code is the answer with
-``mug`` for ``pasta``. Plain lookup copies that code until the first name, then each
+the pasta." follows an example "the center of the mug." whose code, with ``pasta`` put
+for ``mug``, is the answer. Plain lookup copies that code until the first name, then each
 n-gram that holds "pasta" recurs nowhere and drafts break into 2-token pieces. So the
 engine also searches a *renamed reference*: the prompt's few-shot part with every name
 that a line of the request renames (``substitutions``) replaced by the request's name.

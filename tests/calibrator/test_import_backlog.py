@@ -337,3 +337,74 @@ def test_a_rating_not_arrived_yet_is_not_applied_rather_than_an_unknown_user(sta
     with pytest.raises(RequestFailed) as e:
         alpha_reply(bus, "not-here-yet")
     assert e.value.code == "unknown_user"
+
+
+class SlowPlanner(StandInPlanner):
+    """StandInPlanner whose curves take ``delay`` seconds; records what it was asked."""
+
+    def __init__(self, bus: Bus, delay: float):
+        super().__init__(bus, "decision@slow")
+        self.delay, self.instructions = delay, []
+
+    def curve(self, req):
+        self.instructions.append(req.instruction)
+        time.sleep(self.delay)
+        return super().curve(req)
+
+
+def test_a_rating_does_not_wait_behind_the_curves_of_episodes_nobody_rated(bus, service,
+                                                                          zenoh_router):
+    """Each closed episode's curve is computed ahead of its rating, but one at a time
+    and newest first: a rating computes its own episode's curve at once, instead of
+    waiting for those of every episode that closed before it (the eval's loop waited
+    26 s behind ten of them)."""
+    service("event_log", alive="event_log", bus=bus)
+    llm_bus, planner_bus = Bus.open("stand-in-llm"), Bus.open("stand-in-planner")
+    StandInLlm(llm_bus)
+    planner = SlowPlanner(planner_bus, delay=1.0)
+    calib_bus = Bus.open("calibrator")
+    calib = CalibratorService(calib_bus, CalibratorSettings(
+        publish_interval=0.2, planner_wait_seconds=0)).start()
+    try:
+        assert calib.ready.wait(30)
+        closed = []
+        for i in range(6):
+            ask = TaskRequested(source="test", user_id="una", instruction=f"a snack, take {i}")
+            bus.publish(ask)
+            closed.append(EpisodeClosed(
+                source="test", episode_id=ask.episode_id, user_id="una",
+                instruction=ask.instruction, chosen_object="apple", grasped_object="apple",
+                success=True, seconds=1.0, objects=["apple", "chocolate"],
+                attributes=["healthiness"]))
+            bus.publish(closed[-1])
+        assert bus.flush(10)
+        time.sleep(0.5)
+        first = closed[0]
+        rating = RatingSubmitted(source="test", user_id="una", episode_id=first.episode_id,
+                                 score=1.0, query=first.instruction,
+                                 continuation="The robot brought the apple. healthy",
+                                 origin="episode")
+        t0 = time.monotonic()
+        bus.publish(rating)
+        while not alpha_reply(bus, "una", rating.event_id).rating_applied:
+            assert time.monotonic() - t0 < 20
+            time.sleep(0.05)
+        waited = time.monotonic() - t0
+
+        def episode_curves() -> list[str]:   # (the references' curves come first)
+            return [i for i in planner.instructions if i.startswith("a snack, take")]
+
+        # at most the curve in progress, then its own: not the six before it
+        assert waited < 3.5, (waited, planner.instructions)
+        assert episode_curves().index(first.instruction) <= 1, planner.instructions
+        # and the others are computed after it, the newer first
+        deadline = time.monotonic() + 20
+        while len(episode_curves()) < 6 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert sorted(episode_curves()) == sorted(c.instruction for c in closed)
+        assert episode_curves()[-1] != closed[-1].instruction, planner.instructions
+    finally:
+        calib.stop()
+        calib_bus.close(flush_timeout=5)
+        planner_bus.close()
+        llm_bus.close()
