@@ -250,17 +250,16 @@ def _layered(cache) -> bool:
     return layers is not None and all(hasattr(layer, "batch_select_indices") for layer in layers)
 
 
-class ChoiceCache:
-    """LRU of choose rows' results, keyed on everything that decides them (see
-    ``LlmSteerSettings.choose_cache_rows``). Results are immutable once made."""
+class _Lru:
+    """An LRU of at most ``capacity`` entries (0: keeps nothing) that counts its hits."""
 
     def __init__(self, capacity: int):
         self.capacity = capacity
-        self._entries: OrderedDict[tuple, ChoiceResult] = OrderedDict()
+        self._entries: OrderedDict[tuple, object] = OrderedDict()
         self.hits = 0
         self.misses = 0
 
-    def get(self, key: tuple) -> ChoiceResult | None:
+    def _get(self, key: tuple):
         entry = self._entries.get(key) if self.capacity > 0 else None
         if entry is None:
             self.misses += 1
@@ -269,10 +268,10 @@ class ChoiceCache:
         self.hits += 1
         return entry
 
-    def put(self, key: tuple, result: ChoiceResult) -> None:
+    def _put(self, key: tuple, value) -> None:
         if self.capacity <= 0:
             return
-        self._entries[key] = result
+        self._entries[key] = value
         self._entries.move_to_end(key)
         while len(self._entries) > self.capacity:
             self._entries.popitem(last=False)
@@ -284,42 +283,32 @@ class ChoiceCache:
         return len(self._entries)
 
 
-class PrefixCache:
-    """LRU of prefix KV states keyed on (prefix token ids, steering of each row).
+class ChoiceCache(_Lru):
+    """choose rows' results, keyed on everything that decides them (see
+    ``LlmSteerSettings.choose_cache_rows``). Results are immutable once made."""
+
+    def get(self, key: tuple) -> ChoiceResult | None:
+        return self._get(key)
+
+    def put(self, key: tuple, result: ChoiceResult) -> None:
+        self._put(key, result)
+
+
+class PrefixCache(_Lru):
+    """Prefix KV states keyed on (prefix token ids, steering of each row).
 
     Steering changes the keys and values a prefix leaves in the cache, so the same text
     under another alpha is another entry. Entries are never handed out: callers get a
     private copy (:func:`_private_copy`), because decoding extends a cache.
     """
 
-    def __init__(self, capacity: int):
-        self.capacity = capacity
-        self._entries: OrderedDict[tuple, object] = OrderedDict()
-        self.hits = 0
-        self.misses = 0
-
     def get(self, key: tuple):
-        entry = self._entries.get(key)
-        if entry is None:
-            self.misses += 1
-            return None
-        self._entries.move_to_end(key)
-        self.hits += 1
-        return _private_copy(entry)
+        entry = self._get(key)
+        return None if entry is None else _private_copy(entry)
 
     def put(self, key: tuple, cache) -> None:
-        if self.capacity <= 0:
-            return
-        self._entries[key] = _private_copy(cache)
-        self._entries.move_to_end(key)
-        while len(self._entries) > self.capacity:
-            self._entries.popitem(last=False)
-
-    def clear(self) -> None:
-        self._entries.clear()
-
-    def __len__(self) -> int:
-        return len(self._entries)
+        if self.capacity > 0:
+            self._put(key, _private_copy(cache))
 
 
 class _FloatSteps:
