@@ -159,9 +159,8 @@ class CalibratorService:
         handled = 0
         while handled < 10_000:     # a flood still lets the backlog and publishing run
             try:
-                pending = self._backlog_due() or self._eager_due()
                 event = self.inbox.get_nowait() if handled else self.inbox.get(
-                    timeout=0.0 if pending else 0.2)
+                    timeout=0.0 if self._backlog_due() or self._eager_due() else 0.2)
             except queue.Empty:
                 break
             handled += 1
