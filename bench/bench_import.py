@@ -171,7 +171,7 @@ def main() -> int:
                             scene_seed=seeds[k], repeat=k, alpha_override=None,
                             target="apple")
         started = time.monotonic()
-        result = runner._one(spec)
+        result = runner.run_one(spec)
         if result.closed is None:
             raise RuntimeError(f"episode {result.episode_id} did not close: {result.error}")
         return result, time.monotonic() - started

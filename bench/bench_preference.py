@@ -54,7 +54,7 @@ def main() -> int:
                             instruction=phrasings[k % len(phrasings)],
                             phrasing=phrasings[k % len(phrasings)], phrasing_id=k,
                             scene_seed=seeds[k], repeat=k, alpha_override=None, target="apple")
-        result = runner._one(spec)
+        result = runner.run_one(spec)
         if result.closed is None:
             print(f"episode {result.episode_id} did not close: {result.error}", file=sys.stderr)
             return 1

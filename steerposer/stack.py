@@ -29,7 +29,7 @@ class ServiceStack:
     def __init__(self, needed: list[str], *, start: bool = True, steering_mode: str | None = None,
                  log_path: Path | None = None, startup_timeout: float = 1800.0,
                  keep: bool = False, label: str = "steerposer",
-                 console: Console | None = None):
+                 console: Console | None = None, robots: int = 1):
         self.needed = list(dict.fromkeys(needed))
         self.start = start
         self.steering_mode = steering_mode
@@ -38,6 +38,8 @@ class ServiceStack:
         self.keep = keep
         self.label = label
         self.console = console or Console(stderr=True)
+        #: robots (a sim and a planner each) to start when the sim or planner is missing
+        self.robots = robots
         self.started: list[str] = []
         self.proc: subprocess.Popen | None = None
 
@@ -73,10 +75,11 @@ class ServiceStack:
         if self.steering_mode:
             env["STEERPOSER_PLANNER_STEERING_MODE"] = self.steering_mode
         out = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL
-        self.say(f"starting {', '.join(missing)} (`steerposer up --only {' '.join(missing)}`; "
-                 f"output in {self.log_path or '/dev/null'})")
-        self.proc = subprocess.Popen([sys.executable, "-m", "steerposer.cli", "up", "--only",
-                                      *missing], env=env, stdout=out, stderr=subprocess.STDOUT,
+        fleet = ["--robots", str(self.robots)] if self._fleet_started(missing) else []
+        self.say(f"starting {', '.join(missing)} (`steerposer up {' '.join(fleet + ['--only'])} "
+                 f"{' '.join(missing)}`; output in {self.log_path or '/dev/null'})")
+        self.proc = subprocess.Popen([sys.executable, "-m", "steerposer.cli", "up", *fleet,
+                                      "--only", *missing], env=env, stdout=out, stderr=subprocess.STDOUT,
                                      start_new_session=True, cwd=REPO)
         self.started = missing
         try:
@@ -101,6 +104,12 @@ class ServiceStack:
             while True:
                 alive = set(bus.alive_services())
                 waiting = [s for s in services if s not in alive]
+                if not waiting and self._fleet_started(services):
+                    # every robot started, not only the first to come up
+                    ready = [r for r, roles in bus.robots().items()
+                             if {"sim", "planner"} <= roles]
+                    if len(ready) < self.robots:
+                        waiting = [f"robots ({len(ready)} of {self.robots} ready)"]
                 if not waiting:
                     return
                 self._check_up(f"{', '.join(waiting)} came up")
@@ -110,6 +119,9 @@ class ServiceStack:
                 status.update(f"waiting for {', '.join(waiting)} (a first start de-quantizes "
                               "the model and trains the concept vectors)")
                 time.sleep(1.0)
+
+    def _fleet_started(self, services: list[str]) -> bool:
+        return self.robots > 1 and {"sim", "planner"} <= set(services)
 
     def _check_up(self, before: str) -> None:
         if self.proc is not None and self.proc.poll() is not None:

@@ -21,7 +21,7 @@ import json
 import re
 from pathlib import Path
 
-from steerposer.cli_args import positive_seconds
+from steerposer.cli_args import between, positive_seconds
 from steerposer.cli_errors import CliError
 
 DOCS = Path(__file__).resolve().parents[2] / "docs"
@@ -129,7 +129,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         scene_order=args.scene_order, loop_train=args.loop_train, loop_test=args.loop_test,
         loop_favourites=args.loop_favourites or tuple(LOOP_TASTES[scene]),
         episode_timeout=args.episode_timeout, startup_timeout=args.startup_timeout,
-        progress=not args.no_progress)
+        progress=not args.no_progress,
+        robots=args.robots if args.robots is not None else experiments.default_robots())
     out, summary = experiments.run(config)
     return _finish(args, out, summary)
 
@@ -248,6 +249,10 @@ def register(subparsers) -> None:
                         "three of the scene's, e.g. apple,granola,chocolate)")
     p.add_argument("--no-start", action="store_true",
                    help="do not start missing services; fail instead")
+    p.add_argument("--robots", type=between(1, 8, kind=int), default=None, metavar="N",
+                   help="robots to start when the eval starts the sim and planner; their "
+                        "episodes run side by side (default: 2 on a machine of 2 cores or "
+                        "more, else 1). A running stack is used with the robots it has")
     p.add_argument("--episode-timeout", type=positive_seconds, default=900.0,
                    help="seconds one episode may take (default 900: the first ones are cold)")
     p.add_argument("--startup-timeout", type=positive_seconds, default=1800.0)

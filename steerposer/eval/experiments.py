@@ -54,6 +54,9 @@ class EvalConfig:
     episode_timeout: float = 900.0
     startup_timeout: float = 1800.0
     progress: bool = True
+    #: robots the eval starts when it starts the sim and planner (episodes run side by
+    #: side, one per robot); a stack already running is used with the robots it has
+    robots: int = field(default_factory=lambda: default_robots())
 
     def command(self) -> str:
         """The command that reproduces this run (its results go to a new folder)."""
@@ -82,6 +85,19 @@ class EvalConfig:
         if self.scene_order != "fixed":
             parts += ["--scene-order", self.scene_order]
         return " ".join(shlex.quote(p) for p in parts)
+
+
+def default_robots() -> int:
+    """Two robots where there are two cores or more: an episode that needs no model call
+    keeps one core busy (the sim, the planner and its sandbox take turns), so a second
+    robot nearly doubles what the eval gets done (docs/benchmarks.md, "eval on two
+    robots")."""
+    return 2 if (os.cpu_count() or 1) >= 2 else 1
+
+
+def robots_on(bus) -> list[str]:
+    """The robots whose sim and planner both run, by id."""
+    return [r for r, roles in bus.robots(timeout=2.0).items() if {"sim", "planner"} <= roles]
 
 
 QUICK_RUNS = 2          # 7 alphas x 2 + 3 users x 3 conditions x 2 = 32 episodes
@@ -180,8 +196,16 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
         from spine.settings import CommonSettings
         plan.write_scene_variants(CommonSettings().data_dir, config.scene)
     with stack.ServiceStack(needed, start=config.start, steering_mode=config.steering_mode,
-                            log_path=out / "services.log",
+                            log_path=out / "services.log", robots=config.robots,
                             startup_timeout=config.startup_timeout), connect("eval") as bus:
+        robots = robots_on(bus) if "planner" in needed else []
+        if "planner" in needed:
+            if not robots:
+                raise CliError("no robot has both its sim and its planner running "
+                               "(`steerposer status` lists them)", 1)
+            stack.say(f"episodes run on {len(robots)} robot{'s' if len(robots) > 1 else ''} "
+                      f"({', '.join(robots)})")
+        meta["robots"] = robots
         vreply, vector = stack.ensure_vector(bus, concept)
         meta.update(model_id=vreply.model_id, vector_id=vector.vector_id,
                     steering_layers=list(vector.steering_layers))
@@ -194,7 +218,7 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
                 for u in config.users}
         if specs:
             runner = EvalRunner(bus, tag, episode_timeout=config.episode_timeout,
-                                progress=config.progress)
+                                progress=config.progress, robots=robots)
             for kind in ("sweep", "users"):
                 batch = [s for s in specs if s.experiment == kind]
                 if batch and not runner.aborted:
@@ -209,13 +233,11 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
             stack.say(f"loop: {len(favourites)} new users x ({train} rated + "
                       f"{test} counted) episodes")
             try:
-                loop_doc = closed_loop.to_json(
-                    closed_loop.run_loop(bus, tag, favourites=favourites, train=train,
-                                         test=test, seed=config.seed,
-                                         episode_timeout=config.episode_timeout,
-                                         progress=config.progress, say=stack.say,
-                                         scene=config.scene),
-                    train, test)
+                loop_users, loop_failed = closed_loop.run_loop(
+                    bus, tag, favourites=favourites, train=train, test=test, seed=config.seed,
+                    episode_timeout=config.episode_timeout, progress=config.progress,
+                    say=stack.say, scene=config.scene, robots=robots)
+                loop_doc = closed_loop.to_json(loop_users, train, test)
             except (RequestFailed, Unavailable, TimeoutError) as e:
                 # the sweep's and users' episodes are kept: the report says what stopped
                 loop_failed = f"the loop experiment stopped: {e}"

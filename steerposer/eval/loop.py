@@ -12,13 +12,14 @@ to the log, the calibrator's alpha (the episode search) back to the planner.
 """
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 
 from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
 from schemas.events import RatingSubmitted
 from steerposer.eval import heldout, plan
-from steerposer.eval.runner import EvalRunner
+from steerposer.eval.runner import EvalRunner, RunStopped
 
 #: per scene: favourite -> the simulated user's taste
 LOOP_TASTES: dict[str, dict[str, str]] = {
@@ -104,25 +105,33 @@ def _alpha(bus, user: str, concept: str, rating_id: str | None = None, timeout: 
 
 def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, test: int = 10,
              seed: int = 0, episode_timeout: float = 900.0, progress: bool = True,
-             say=print, scene: str = plan.SCENE) -> list[LoopUser]:
+             say=print, scene: str = plan.SCENE, robots: list[str] | None = None
+             ) -> tuple[list[LoopUser], str | None]:
+    """(the loop users in ``favourites``' order, why the loop stopped early or None).
+
+    Each user asks on one robot, one ask after the other (a rating must be in before the
+    next ask); with several ``robots`` the users run side by side, one per robot at a
+    time. A Ctrl-C keeps what ran."""
     check_favourites(scene, favourites)
     concept = plan.eval_scene(scene).concept
     runner = EvalRunner(bus, f"{tag}-loop", episode_timeout=episode_timeout,
-                        progress=False)
+                        progress=False, robots=robots)
     asks = loop_inputs(scene, seed, train + test)
-    users = []
-    index = 0
-    for favourite in favourites:
-        user = LoopUser(f"loop-{favourite}-{tag}", favourite, scene=scene)
-        users.append(user)
+    users = [LoopUser(f"loop-{favourite}-{tag}", favourite, scene=scene)
+             for favourite in favourites]
+    todo = iter(enumerate(users))
+    lock = threading.Lock()
+    failed: list[BaseException] = []
+
+    def run_user(position: int, user: LoopUser, robot: str) -> None:
         for k, (phrasing_id, phrasing, scene_seed) in enumerate(asks):
             phase = "train" if k < train else "test"
-            spec = plan.RunSpec(index=index, experiment="loop", condition=phase,
-                                user_id=user.user_id, instruction=phrasing, phrasing=phrasing,
-                                phrasing_id=phrasing_id, scene_seed=scene_seed, repeat=k,
-                                alpha_override=None, target=favourite, scene=scene)
-            index += 1
-            result = runner._one(spec)
+            spec = plan.RunSpec(index=position * len(asks) + k, experiment="loop",
+                                condition=phase, user_id=user.user_id, instruction=phrasing,
+                                phrasing=phrasing, phrasing_id=phrasing_id,
+                                scene_seed=scene_seed, repeat=k, alpha_override=None,
+                                target=user.favourite, scene=scene)
+            result = runner.run_one(spec, robot)
             closed = result.closed
             step = LoopStep(phase, result.episode_id, phrasing, scene_seed,
                             closed.chosen_object if closed else None,
@@ -131,7 +140,7 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
             user.steps.append(step)
             if phase == "train" and closed is not None:
                 # what the user got: the receptacle the bottle went into, or the object
-                liked = closed.chosen_object == favourite
+                liked = closed.chosen_object == user.favourite
                 rating = RatingSubmitted(source="eval", user_id=user.user_id,
                                          episode_id=result.episode_id, score=1.0 if liked else -1.0,
                                          query=phrasing,
@@ -147,11 +156,42 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
                     step.out_of_reach = list(after.out_of_reach)
                     step.all_disliked = list(after.all_disliked)
             if progress:
-                say(f"loop {scene} {favourite}-lover {phase} {k + 1}: chose {step.chosen} at alpha "
+                say(f"loop {scene} {user.favourite}-lover {phase} {k + 1}: chose {step.chosen} "
+                    f"at alpha "
                     f"{step.alpha_before if step.alpha_before is not None else float('nan'):+.2f}"
                     + (f", {step.rating} -> alpha {step.alpha_after:+.2f}"
                        if step.rating and step.alpha_after is not None else ""))
-    return users
+
+    def robot_loop(robot: str) -> None:
+        while True:
+            with lock:
+                item = None if failed or runner.stopped else next(todo, None)
+            if item is None:
+                return
+            try:
+                run_user(*item, robot)
+            except RunStopped:
+                return
+            except BaseException as e:     # the main thread raises it once all are back
+                with lock:
+                    failed.append(e)
+                return
+
+    threads = [threading.Thread(target=robot_loop, args=(robot,), daemon=True,
+                                name=f"loop-{robot}") for robot in runner.robots]
+    for t in threads:
+        t.start()
+    stopped = None
+    try:
+        for t in threads:
+            while t.is_alive():
+                t.join(timeout=0.5)
+    except KeyboardInterrupt:
+        runner.stop()
+        stopped = "interrupted (Ctrl-C) during the loop experiment"
+    if failed:
+        raise failed[0]
+    return users, stopped
 
 
 def _what_happened(closed) -> str:

@@ -14,7 +14,6 @@ exactly what ``steerposer query`` shows. The live events only say when an episod
 from __future__ import annotations
 
 import json
-import queue
 import secrets
 import threading
 import time
@@ -26,6 +25,7 @@ from typing import cast
 from tqdm import tqdm
 
 from schemas.events import (
+    DEFAULT_ROBOT,
     EpisodeClosed,
     ErrorRaised,
     LmpCodeGenerated,
@@ -65,29 +65,42 @@ class EpisodeResult:
 
 
 class _Collector:
-    """Live events of this run's episodes (by episode id), filled on the bus's thread."""
+    """Live events of this run's episodes (by episode id), filled on the bus's thread;
+    :meth:`wait` is what each robot's runner thread blocks on."""
 
     def __init__(self, prefix: str):
         self.prefix = prefix
         self.closed: dict[str, EpisodeClosed | ErrorRaised] = {}
-        self.done: queue.Queue[str] = queue.Queue()
-        self.lock = threading.Lock()
+        self.changed = threading.Condition()
 
     def __call__(self, event) -> None:
         eid = getattr(event, "episode_id", None) or ""
         if not eid.startswith(self.prefix):
             return
         if isinstance(event, (EpisodeClosed, ErrorRaised)):
-            with self.lock:
+            with self.changed:
                 if eid in self.closed:
                     return            # a durable publisher may deliver twice
                 self.closed[eid] = event
-            self.done.put(eid)
+                self.changed.notify_all()
+
+    def wait(self, eid: str, timeout: float) -> EpisodeClosed | ErrorRaised | None:
+        with self.changed:
+            self.changed.wait_for(lambda: eid in self.closed, timeout=timeout)
+            return self.closed.get(eid)
+
+
+class RunStopped(Exception):
+    """A runner thread's episode was given up: the run was interrupted (Ctrl-C)."""
 
 
 class EvalRunner:
+    """Runs specs as episodes, one at a time per robot. With several robots (``robots``:
+    the robot ids whose planner and sim run) their episodes run side by side, each on
+    its own thread; the results come back in the specs' order either way."""
+
     def __init__(self, bus, tag: str, *, episode_timeout: float = 900.0, progress: bool = True,
-                 max_consecutive_timeouts: int = 2):
+                 max_consecutive_timeouts: int = 2, robots: list[str] | None = None):
         if episode_timeout <= 0:
             raise ValueError("episode_timeout must be positive")
         self.bus = bus
@@ -95,52 +108,98 @@ class EvalRunner:
         self.episode_timeout = episode_timeout
         self.progress = progress
         self.max_consecutive_timeouts = max_consecutive_timeouts
+        self.robots = list(robots) if robots else [DEFAULT_ROBOT]
         self.collector = _Collector(f"ev-{tag}-")
         self.aborted: str | None = None
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
         # Subscribe before the first publish: pub/sub reaches live subscribers only.
         bus.subscribe([EpisodeClosed, ErrorRaised], self.collector)
         time.sleep(0.3)
 
     def run(self, specs: list[RunSpec], desc: str) -> list[EpisodeResult]:
-        results: list[EpisodeResult] = []
-        timeouts = 0
-        ok = 0
-        bar = tqdm(specs, desc=desc, unit="episode", disable=not self.progress, dynamic_ncols=True)
-        for spec in bar:
-            if self.aborted:
-                break
-            try:
-                result = self._one(spec)
-            except KeyboardInterrupt:
-                # keep what ran: the caller reads it back and writes a partial report
-                self.aborted = f"interrupted (Ctrl-C) after {len(results)} of {len(specs)} {desc} episodes"
-                break
-            results.append(result)
-            if result.error == "timeout":
-                timeouts += 1
-                if not self.bus.is_alive("planner", timeout=1.0):
-                    self.aborted = "the planner is not alive any more"
-                elif timeouts >= self.max_consecutive_timeouts:
-                    self.aborted = (f"{timeouts} episodes in a row did not close within "
-                                    f"{self.episode_timeout:g} s")
-            else:
-                timeouts = 0
-            closed = result.closed
-            if (closed and closed.failure_mode == "error" and spec.scene not in plan.SCENES
-                    and "scene" in (closed.reason or "").lower()):
-                self.aborted = (f"the sim could not load scene {spec.scene!r} ({closed.reason}); "
-                                "it reads user scenes from its own <data_dir>/scenes/: run the "
-                                "eval with the services' STEERPOSER_DATA_DIR, or --scene-order fixed")
-            ok += bool(closed and closed.success)
-            bar.set_postfix_str(f"ok {ok}/{len(results)}, last "
-                                f"{(closed.grasped_object if closed else None) or '-'} "
-                                f"({result.wall_seconds:.0f}s)")
-        bar.close()
-        return results
+        done: dict[int, EpisodeResult] = {}     # position in specs -> result
+        todo = iter(enumerate(specs))
+        tally = {"timeouts": 0, "ok": 0}
+        bar = tqdm(total=len(specs), desc=desc, unit="episode", disable=not self.progress,
+                   dynamic_ncols=True)
 
-    def _one(self, spec: RunSpec) -> EpisodeResult:
+        def take() -> tuple[int, RunSpec] | None:
+            with self._lock:
+                if self.aborted or self._stop.is_set():
+                    return None
+                return next(todo, None)
+
+        def robot_loop(robot: str) -> None:
+            while (item := take()) is not None:
+                position, spec = item
+                try:
+                    result = self.run_one(spec, robot)
+                except RunStopped:
+                    return
+                with self._lock:
+                    done[position] = result
+                    self._tally(result, spec, tally)
+                    closed = result.closed
+                    bar.update(1)
+                    bar.set_postfix_str(
+                        f"ok {tally['ok']}/{len(done)}, last "
+                        f"{(closed.grasped_object if closed else None) or '-'} "
+                        f"({result.wall_seconds:.0f}s)")
+
+        threads = [threading.Thread(target=robot_loop, args=(robot,), daemon=True,
+                                    name=f"eval-{robot}") for robot in self.robots]
+        for t in threads:
+            t.start()
+        try:
+            for t in threads:
+                while t.is_alive():
+                    t.join(timeout=0.5)
+        except KeyboardInterrupt:
+            # keep what ran: the caller reads it back and writes a partial report; the
+            # episodes in flight are not waited for
+            self.stop()
+            with self._lock:
+                self.aborted = (f"interrupted (Ctrl-C) after {len(done)} of {len(specs)} "
+                                f"{desc} episodes")
+        bar.close()
+        with self._lock:
+            return [done[k] for k in sorted(done)]
+
+    @property
+    def stopped(self) -> bool:
+        return self._stop.is_set()
+
+    def stop(self) -> None:
+        """Give up the episodes in flight (their threads raise :class:`RunStopped`) and
+        start no more."""
+        self._stop.set()
+
+    def _tally(self, result: EpisodeResult, spec: RunSpec, tally: dict[str, int]) -> None:
+        """Count the finished episode; set :attr:`aborted` when the run cannot go on."""
+        if result.error == "timeout":
+            tally["timeouts"] += 1
+            if not self.bus.is_alive("planner", timeout=1.0):
+                self.aborted = "the planner is not alive any more"
+            elif tally["timeouts"] >= self.max_consecutive_timeouts:
+                self.aborted = (f"{tally['timeouts']} episodes in a row did not close within "
+                                f"{self.episode_timeout:g} s")
+        else:
+            tally["timeouts"] = 0
+        closed = result.closed
+        if (closed and closed.failure_mode == "error" and spec.scene not in plan.SCENES
+                and "scene" in (closed.reason or "").lower()):
+            self.aborted = (f"the sim could not load scene {spec.scene!r} ({closed.reason}); "
+                            "it reads user scenes from its own <data_dir>/scenes/: run the "
+                            "eval with the services' STEERPOSER_DATA_DIR, or --scene-order fixed")
+        tally["ok"] += bool(closed and closed.success)
+
+    def run_one(self, spec: RunSpec, robot: str | None = None) -> EpisodeResult:
+        """Run ``spec`` on ``robot`` (the first of :attr:`robots` by default) and wait for
+        it to close (or time out)."""
         eid = episode_id(self.tag, spec.index)
         task = TaskRequested(source=SOURCE, episode_id=eid, user_id=spec.user_id,
+                             robot_id=robot or self.robots[0],
                              instruction=spec.instruction, alpha_override=spec.alpha_override,
                              scene_seed=spec.scene_seed, scene=spec.scene)
         result = EpisodeResult(spec=spec, episode_id=eid)
@@ -152,17 +211,16 @@ class EvalRunner:
             if left <= 0:
                 result.error = "timeout"
                 break
-            try:
-                done = self.collector.done.get(timeout=min(left, 1.0))
-            except queue.Empty:
+            if self._stop.is_set():
+                raise RunStopped(eid)
+            event = self.collector.wait(eid, timeout=min(left, 0.5))
+            if event is None:
                 continue
-            if done == eid:
-                event = self.collector.closed[eid]
-                if isinstance(event, EpisodeClosed):
-                    result.closed = event
-                else:
-                    result.error = f"{event.code}: {event.message}"
-                break
+            if isinstance(event, EpisodeClosed):
+                result.closed = event
+            else:
+                result.error = f"{event.code}: {event.message}"
+            break
         result.wall_seconds = time.monotonic() - started
         return result
 
@@ -319,6 +377,7 @@ def to_row(result: EpisodeResult, tag: str, where: plan.EvalScene,
         "failure_class": failure_class,
         "planner_failure_mode": closed.failure_mode if closed else None,
         "reason": (closed.reason if closed else result.error),
+        "robot_id": closed.robot_id if closed else None,
         "seconds": closed.seconds if closed else None,
         "wall_seconds": result.wall_seconds,
         "n_lmp_calls": len(result.calls),

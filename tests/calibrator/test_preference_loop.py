@@ -34,8 +34,9 @@ def test_five_rated_episodes_bring_an_apple_lover_the_apple(bus, service, data_d
     service("services.calibrator", alive="calibrator", bus=bus, timeout=300)
 
     tag = new_tag()
-    users = run_loop(bus, tag, favourites=("apple",), train=4, test=2,
-                     episode_timeout=600, progress=False)
+    users, stopped = run_loop(bus, tag, favourites=("apple",), train=4, test=2,
+                              episode_timeout=600, progress=False)
+    assert stopped is None
     doc = to_json(users, 4, 2)["users"][0]
     steps = doc["steps"]
     train = [s for s in steps if s["phase"] == "train"]
@@ -61,6 +62,6 @@ def test_five_rated_episodes_bring_an_apple_lover_the_apple(bus, service, data_d
     assert hana.reference_object == "apple" and hana.text_level > 0.8, hana
     assert hana.alpha >= 1.5 > hana.text_alpha, hana
     spec = plan.users_plan(1, 0, users=("hana",), conditions=("steered",))[0]
-    closed = EvalRunner(bus, f"{tag}-texts", episode_timeout=600, progress=False)._one(spec).closed
+    closed = EvalRunner(bus, f"{tag}-texts", episode_timeout=600, progress=False).run_one(spec).closed
     assert closed is not None and closed.success, closed
     assert closed.chosen_object == "apple" and closed.alpha[plan.CONCEPT] == hana.alpha, closed

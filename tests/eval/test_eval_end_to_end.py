@@ -53,6 +53,12 @@ def test_tiny_evaluation_end_to_end_report_matches_runs(system_env, tmp_path, ca
     assert all(r["chosen_object"] in {"apple", "granola", "pasta", "chocolate"} for r in runs)
 
     meta = json.loads((out / "meta.json").read_text())
+    # the eval started its default robots (two on 2 cores) and ran episodes on each
+    from steerposer.eval.experiments import default_robots
+
+    robots = [f"r{k}" for k in range(1, default_robots() + 1)]
+    assert meta["robots"] == robots, meta.get("robots")
+    assert sorted({r["robot_id"] for r in runs}) == robots
     assert meta["model_id"].startswith("SmolLM2-135M-Instruct")
     assert meta["heldout_violations"] == [] and meta["phrasing_set"] == "heldout-v1"
     steered = next(r for r in runs if r["experiment"] == "users" and r["condition"] == "steered")

@@ -127,3 +127,95 @@ def test_a_results_folder_is_rebuilt_from_the_event_log(stack, tmp_path):
     again = report.read_runs(out / "runs.parquet")
     assert again == rows
     assert (out / "episodes.jsonl").is_file() and (out / "report.md").is_file()
+
+
+class RobotPlanner:
+    """One robot's stand-in planner: takes the tasks for ``robot_id`` only and runs them one
+    at a time, each ``seconds`` long (as the real planner does), on its own thread."""
+
+    def __init__(self, bus, robot_id: str, seconds: float):
+        import queue
+        import threading
+
+        self.bus, self.robot_id, self.seconds = bus, robot_id, seconds
+        self.ran: list[tuple[str, float, float]] = []      # (episode, start, end)
+        self.tasks: queue.Queue = queue.Queue()
+        threading.Thread(target=self._work, daemon=True).start()
+        bus.subscribe([TaskRequested], self.on_task)
+
+    def on_task(self, task: TaskRequested) -> None:
+        if task.robot_id == self.robot_id:
+            self.tasks.put(task)
+
+    def _work(self) -> None:
+        while True:
+            task = self.tasks.get()
+            start = time.monotonic()
+            if task.instruction == IGNORED:
+                continue
+            time.sleep(self.seconds)
+            self.ran.append((task.episode_id, start, time.monotonic()))
+            self.bus.publish(EpisodeClosed(
+                source="planner", episode_id=task.episode_id, user_id=task.user_id,
+                robot_id=task.robot_id, instruction=task.instruction, chosen_object="apple",
+                grasped_object="apple", success=True, alpha=dict(task.alpha_override or {}),
+                seconds=self.seconds))
+
+
+@pytest.fixture
+def two_robots(bus, service):
+    from spine.bus import Bus
+
+    service("event_log", alive="event_log", bus=bus)
+    buses = [Bus.open(f"planner-{r}") for r in ("r1", "r2")]
+    planners = [RobotPlanner(b, r, 0.4) for b, r in zip(buses, ("r1", "r2"))]
+    buses[0].declare_alive("planner")
+    yield bus, planners
+    for b in buses:
+        b.close(flush_timeout=2)
+
+
+def test_two_robots_run_episodes_side_by_side_and_results_keep_the_specs_order(two_robots):
+    bus, planners = two_robots
+    tag = new_tag()
+    specs = plan.sweep_plan(runs=4, seed=0, alphas=(-1.0, 1.0))       # 8 episodes
+    runner = EvalRunner(bus, tag, episode_timeout=20, progress=False, robots=["r1", "r2"])
+    started = time.monotonic()
+    results = runner.run(specs, "sweep")
+    elapsed = time.monotonic() - started
+    assert runner.aborted is None
+    assert [r.spec.index for r in results] == [s.index for s in specs]
+    assert all(r.closed is not None and r.closed.success for r in results)
+    # each robot ran its share, one episode at a time, and the two overlapped
+    ran = {p.robot_id: p.ran for p in planners}
+    assert sorted(len(v) for v in ran.values()) == [4, 4], ran
+    by_episode = {eid: robot for robot, v in ran.items() for eid, _, _ in v}
+    assert {r.closed.robot_id for r in results} == {"r1", "r2"}
+    assert all(by_episode[r.episode_id] == r.closed.robot_id for r in results)
+    for v in ran.values():
+        assert all(a[2] <= b[1] + 0.05 for a, b in zip(v, v[1:]))       # one at a time
+    (s1, e1), (s2, e2) = [(v[0][1], v[-1][2]) for v in ran.values()]
+    assert min(e1, e2) - max(s1, s2) > 1.0                                # side by side
+    assert elapsed < 8 * 0.4 * 0.75, elapsed                              # not one by one
+
+
+def test_a_ctrl_c_keeps_the_episodes_that_closed(two_robots):
+    import _thread
+    import threading
+
+    bus, planners = two_robots
+    tag = new_tag()
+    specs = plan.sweep_plan(runs=10, seed=0, alphas=(1.0,))
+    runner = EvalRunner(bus, tag, episode_timeout=20, progress=False, robots=["r1", "r2"])
+    threading.Timer(1.0, _thread.interrupt_main).start()                 # Ctrl-C after 1 s
+    started = time.monotonic()
+    results = runner.run(specs, "sweep")
+    assert time.monotonic() - started < 3.0       # the episodes in flight are not waited for
+    assert runner.aborted and runner.aborted.startswith("interrupted (Ctrl-C) after")
+    assert 2 <= len(results) < 10
+    assert f"after {len(results)} of 10 sweep episodes" in runner.aborted
+    assert [r.spec.index for r in results] == sorted(r.spec.index for r in results)
+    assert all(r.closed is not None for r in results)
+    time.sleep(1.0)
+    closed_after = sum(len(p.ran) for p in planners)
+    assert closed_after <= len(results) + 2       # no new task went out after the Ctrl-C
