@@ -11,8 +11,10 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 
@@ -42,6 +44,7 @@ class ServiceStack:
         self.robots = robots
         self.started: list[str] = []
         self.proc: subprocess.Popen | None = None
+        self._sigterm_before: Any = None
 
     def say(self, message: str) -> None:
         self.console.print(f"{self.label}: {message}", highlight=False)
@@ -82,10 +85,14 @@ class ServiceStack:
                                       "--only", *missing], env=env, stdout=out, stderr=subprocess.STDOUT,
                                      start_new_session=True, cwd=REPO)
         self.started = missing
+        self._take_sigterm()
         try:
             self._wait(missing)
         except BaseException:
-            self.stop(force=True)
+            try:
+                self.stop(force=True)
+            finally:
+                self._give_back_sigterm()
             raise
         return self
 
@@ -144,5 +151,25 @@ class ServiceStack:
             os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait(timeout=10)
 
+    def _take_sigterm(self) -> None:
+        """A SIGTERM (``kill``, ``timeout``) goes the way of a Ctrl-C while this stack
+        runs what it started: the command keeps what it has and stops the services, rather
+        than dying and leaving them running in their own session."""
+        if threading.current_thread() is not threading.main_thread():
+            return
+
+        def as_ctrl_c(signum, frame):
+            raise KeyboardInterrupt
+
+        self._sigterm_before = signal.signal(signal.SIGTERM, as_ctrl_c)
+
+    def _give_back_sigterm(self) -> None:
+        before, self._sigterm_before = self._sigterm_before, None
+        if before is not None:
+            signal.signal(signal.SIGTERM, before)
+
     def __exit__(self, *exc) -> None:
-        self.stop()
+        try:
+            self.stop()
+        finally:
+            self._give_back_sigterm()

@@ -193,3 +193,41 @@ def test_supervisor_leaves_a_service_down_that_keeps_exiting_at_once():
     assert "leaving it down" in out.getvalue()
     sup.stop()
     assert steady.proc.poll() is not None
+
+
+def test_a_sigterm_stops_what_a_command_started(data_dir, tmp_path):
+    """`kill` or `timeout` of a command that started services (eval, demo) stops them,
+    as a Ctrl-C does, rather than leaving them running in their own session."""
+    import signal
+
+    from tests.conftest import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "STEERPOSER_ZENOH_ROUTER": endpoint}
+    script = tmp_path / "holds_a_stack.py"
+    script.write_text(
+        "import time\n"
+        "from steerposer.stack import ServiceStack\n"
+        "try:\n"
+        "    with ServiceStack(['event_log']) as stack:\n"
+        "        print('up', stack.proc.pid, flush=True)\n"
+        "        time.sleep(120)\n"
+        "except KeyboardInterrupt:\n"
+        "    print('interrupted', flush=True)\n")
+    holder = subprocess.Popen([sys.executable, str(script)], env=env, cwd=Path(__file__).parents[2],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = holder.stdout.readline()
+        while line and not line.startswith("up "):
+            line = holder.stdout.readline()
+        assert line.startswith("up "), "the stack never came up"
+        up_pid = int(line.split()[1])
+        os.kill(up_pid, 0)                       # `steerposer up` runs
+        holder.send_signal(signal.SIGTERM)
+        out, _ = holder.communicate(timeout=60)
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+    assert holder.returncode == 0 and "interrupted" in out, out
+    with pytest.raises(ProcessLookupError):      # and was stopped, with its group
+        os.killpg(up_pid, 0)
