@@ -17,7 +17,7 @@ import queue
 import random
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from typing import NamedTuple
 
 import numpy as np
@@ -115,8 +115,10 @@ class CalibratorService:
         #: closed episodes whose curves are still to be computed ahead of a rating, the
         #: newest last: computed one at a time while no episode runs and nothing is
         #: queued, newest first (the likeliest to be rated next). A rating computes its
-        #: own episode's curve at once, so it never waits behind these.
-        self._eager: list[EpisodeClosed] = []
+        #: own episode's curve at once, so it never waits behind these. Bounded: the
+        #: oldest drop out first.
+        self._eager: deque[EpisodeClosed] = deque(
+            maxlen=self.settings.eager_curves_max)
         #: alphas and ratings that backlog batches changed, published at most every
         #: ``publish_interval`` seconds (each alpha is a pass over the user's ratings)
         self._dirty: set[tuple[str, str]] = set()

@@ -48,6 +48,10 @@ class CalibratorSettings(BaseSettings):
     #: Ask for a closed episode's decision curve right away, before anyone rates it, so
     #: a rating steers the next ask within a second or two.
     eager_curves: bool = True
+    #: At most this many closed episodes wait for such a curve, the newest kept: a fleet
+    #: that is never idle would grow the list without end. An older episode's curve is
+    #: still computed when it is rated.
+    eager_curves_max: int = Field(default=1000, ge=1)
 
     #: Where the concepts' reference scales are (``<concept>.reference.json``); empty:
     #: the checkout's datasets/concepts (services/calibrator/reference.py).

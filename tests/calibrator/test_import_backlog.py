@@ -408,3 +408,63 @@ def test_a_rating_does_not_wait_behind_the_curves_of_episodes_nobody_rated(bus, 
         calib_bus.close(flush_timeout=5)
         planner_bus.close()
         llm_bus.close()
+
+
+def test_only_the_newest_closed_episodes_wait_for_their_curve(bus, service, zenoh_router):
+    """While the robot is never idle the closed episodes waiting for their curve are
+    bounded (``eager_curves_max``): the newest are kept, and an older one's curve is
+    still computed when it is rated."""
+    service("event_log", alive="event_log", bus=bus)
+    llm_bus, planner_bus = Bus.open("stand-in-llm"), Bus.open("stand-in-planner")
+    StandInLlm(llm_bus)
+    planner = SlowPlanner(planner_bus, delay=0.1)
+    calib_bus = Bus.open("calibrator")
+    calib = CalibratorService(calib_bus, CalibratorSettings(
+        publish_interval=0.2, planner_wait_seconds=0, eager_curves_max=3)).start()
+
+    def closed_of(task: TaskRequested) -> EpisodeClosed:
+        return EpisodeClosed(source="test", episode_id=task.episode_id, user_id="una",
+                             instruction=task.instruction, chosen_object="apple",
+                             grasped_object="apple", success=True, seconds=1.0,
+                             objects=["apple", "chocolate"], attributes=["healthiness"])
+
+    def episode_curves() -> list[str]:
+        return [i for i in planner.instructions if i.startswith("a snack")]
+
+    try:
+        assert calib.ready.wait(30)
+        running = TaskRequested(source="test", user_id="una", instruction="a snack, running")
+        bus.publish(running)             # an episode runs: no curve is computed ahead
+        assert bus.flush(10)
+        time.sleep(0.5)
+        closed = []
+        for i in range(5):
+            ask = TaskRequested(source="test", user_id="una", instruction=f"a snack, take {i}")
+            bus.publish(ask)
+            closed.append(closed_of(ask))
+            bus.publish(closed[-1])
+        assert bus.flush(10)
+        time.sleep(1.0)
+        assert episode_curves() == [], planner.instructions
+        bus.publish(closed_of(running))  # idle now: the newest three, newest first
+        assert bus.flush(10)
+        deadline = time.monotonic() + 10
+        while len(episode_curves()) < 3 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.0)
+        assert episode_curves() == ["a snack, running", "a snack, take 4", "a snack, take 3"]
+        rating = RatingSubmitted(source="test", user_id="una", episode_id=closed[0].episode_id,
+                                 score=1.0, query=closed[0].instruction,
+                                 continuation="The robot brought the apple. healthy",
+                                 origin="episode")
+        bus.publish(rating)
+        t0 = time.monotonic()
+        while not alpha_reply(bus, "una", rating.event_id).rating_applied:
+            assert time.monotonic() - t0 < 20
+            time.sleep(0.05)
+        assert episode_curves()[-1] == "a snack, take 0"
+    finally:
+        calib.stop()
+        calib_bus.close(flush_timeout=5)
+        planner_bus.close()
+        llm_bus.close()
