@@ -210,9 +210,10 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
         meta.update(model_id=vreply.model_id, vector_id=vector.vector_id,
                     steering_layers=list(vector.steering_layers))
         if "users" in config.experiments:
+            learned = stack.ensure_user_alphas(bus, list(config.users), concept,
+                                               vector.vector_id)
             meta["user_alphas"] = {
-                u: json.loads(stack.ensure_user_alpha(bus, u, concept,
-                                                      vector.vector_id).model_dump_json(
+                u: json.loads(learned[u].model_dump_json(
                     include={"alpha", "n_ratings", "relevant", "vector_id", "method", "text_alpha",
                              "text_level", "reference_object"}))
                 for u in config.users}

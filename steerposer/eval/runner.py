@@ -3,9 +3,10 @@
 
 Each :class:`~steerposer.eval.plan.RunSpec` becomes a ``TaskRequested`` on the bus (the
 same event ``steerposer ask`` publishes) with an episode id ``ev-<tag>-<nnnn>``; the
-planner runs it and closes it with ``EpisodeClosed``. Episodes run one at a time (the
-planner runs one at a time anyway, and a per-episode timeout needs a clock that starts
-when the episode does).
+planner runs it and closes it with ``EpisodeClosed``. Each robot runs one episode at a
+time (its planner does anyway, and a per-episode timeout needs a clock that starts when
+the episode does); with several robots, each has a thread of its own and their episodes
+run side by side.
 
 What goes into runs.parquet is read back from the event log afterwards (``episode_id
 like 'ev-<tag>-%'``), not from what this process happened to receive, so the table is

@@ -93,38 +93,58 @@ def ensure_user_alpha(bus, user: str, concept: str, vector_id: str, timeout: flo
     """Import the reference user's rated history (idempotent: the import's event ids are
     content hashes) and wait until the calibrator's alpha covers all of it with the
     current vector. Returns the AlphaUpdated."""
+    return ensure_user_alphas(bus, [user], concept, vector_id, timeout)[user]
+
+
+def ensure_user_alphas(bus, users: list[str], concept: str, vector_id: str,
+                       timeout: float = 900.0) -> dict:
+    """:func:`ensure_user_alpha` for several users: every history that is not in yet is
+    published first, then each user is waited for (the calibrator projects them in
+    batches meanwhile). Returns user -> AlphaUpdated."""
     from steerposer.eval.plan import history_file
 
-    path = history_file(user)
-    pairs = load_rated_pairs(path)
-    # a history about several concepts (nora: food and disposal) teaches each one only
-    # from the pairs about it (or about no concept in particular)
-    want = 2 * sum(1 for p in pairs if p.get("concept") in (None, concept))
-    def learned(a, waited: float) -> bool:
+    reference_wait = 120.0
+
+    def learned(a, want: int, waited: float) -> bool:
         # relevant texts steer by the user's level once the concept's reference curve is
         # in (services/calibrator/reference.py); give the planner a while to compute it
         return (a is not None and a.n_ratings >= want and a.vector_id == vector_id
                 and (a.method != "texts" or not a.relevant or waited > reference_wait))
 
-    reference_wait = 120.0
-    current = calibrator_alpha(bus, user, concept, settled=True)
-    if learned(current, 0.0):
-        return current
-    shown = path.relative_to(REPO) if path.is_relative_to(REPO) else path
-    say(f"importing {user}'s rated history ({shown}, {want} ratings)")
-    for event in import_events(user, pairs, source="eval"):
-        bus.publish(event)
-    if not bus.flush(timeout=30):
-        raise CliError(f"{bus.pending} rating(s) of {user} not acknowledged by event_log", 1)
+    wanted: dict[str, int] = {}
+    done: dict = {}
+    for user in users:
+        path = history_file(user)
+        pairs = load_rated_pairs(path)
+        # a history about several concepts (nora: food and disposal) teaches each one only
+        # from the pairs about it (or about no concept in particular)
+        want = 2 * sum(1 for p in pairs if p.get("concept") in (None, concept))
+        current = calibrator_alpha(bus, user, concept, settled=True)
+        if learned(current, want, 0.0):
+            done[user] = current
+            continue
+        wanted[user] = want
+        shown = path.relative_to(REPO) if path.is_relative_to(REPO) else path
+        say(f"importing {user}'s rated history ({shown}, {want} ratings)")
+        for event in import_events(user, pairs, source="eval"):
+            bus.publish(event)
+    if wanted and not bus.flush(timeout=30):
+        raise CliError(f"{bus.pending} rating(s) of {', '.join(wanted)} not acknowledged by "
+                       "event_log", 1)
     started = time.monotonic()
     deadline = started + timeout
-    with console.status(f"the calibrator is learning {user}'s alpha"):
-        while time.monotonic() < deadline:
-            current = calibrator_alpha(bus, user, concept, settled=True)
-            if learned(current, time.monotonic() - started):
-                return current
-            time.sleep(2.0)
-    raise CliError(f"the calibrator did not learn {user}'s {concept} alpha from {want} ratings "
-                   f"in {timeout:.0f} s (last: "
-                   f"{json.dumps(current.model_dump(mode='json')) if current else None})",
-                   1)
+    for user, want in wanted.items():
+        current = None
+        with console.status(f"the calibrator is learning {user}'s alpha"):
+            while time.monotonic() < deadline:
+                current = calibrator_alpha(bus, user, concept, settled=True)
+                if learned(current, want, time.monotonic() - started):
+                    done[user] = current
+                    break
+                time.sleep(0.5)
+        if user not in done:
+            raise CliError(f"the calibrator did not learn {user}'s {concept} alpha from {want} "
+                           f"ratings in {timeout:.0f} s (last: "
+                           f"{json.dumps(current.model_dump(mode='json')) if current else None})",
+                           1)
+    return {user: done[user] for user in users}

@@ -109,9 +109,7 @@ def collect(bus, users: list[str], concept: str) -> Table2Data:
     from steerposer.eval import stack
 
     reply, vector = stack.ensure_vector(bus, concept)
-    alphas = {}
-    for user in users:
-        alphas[user] = stack.ensure_user_alpha(bus, user, concept, vector.vector_id)
+    alphas = stack.ensure_user_alphas(bus, users, concept, vector.vector_id)
     return Table2Data(
         concept=concept, model_id=reply.model_id, vector_id=vector.vector_id,
         explained_variance={v.concept: list(v.explained_variance) for v in reply.vectors},

@@ -199,23 +199,50 @@ def test_two_robots_run_episodes_side_by_side_and_results_keep_the_specs_order(t
     assert elapsed < 8 * 0.4 * 0.75, elapsed                              # not one by one
 
 
-def test_a_ctrl_c_keeps_the_episodes_that_closed(two_robots):
-    import _thread
-    import threading
+def test_a_ctrl_c_keeps_the_episodes_that_closed(two_robots, tmp_path):
+    """A Ctrl-C (a real SIGINT to a process whose main thread runs the eval's runner, as
+    in a terminal) keeps the episodes that closed and sends no new task."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
 
     bus, planners = two_robots
     tag = new_tag()
-    specs = plan.sweep_plan(runs=10, seed=0, alphas=(1.0,))
-    runner = EvalRunner(bus, tag, episode_timeout=20, progress=False, robots=["r1", "r2"])
-    threading.Timer(1.0, _thread.interrupt_main).start()                 # Ctrl-C after 1 s
-    started = time.monotonic()
-    results = runner.run(specs, "sweep")
-    assert time.monotonic() - started < 3.0       # the episodes in flight are not waited for
-    assert runner.aborted and runner.aborted.startswith("interrupted (Ctrl-C) after")
-    assert 2 <= len(results) < 10
-    assert f"after {len(results)} of 10 sweep episodes" in runner.aborted
-    assert [r.spec.index for r in results] == sorted(r.spec.index for r in results)
-    assert all(r.closed is not None for r in results)
+    script = tmp_path / "runs_ten.py"
+    script.write_text(
+        "import json, sys, time\n"
+        "from spine.bus import Bus\n"
+        "from steerposer.eval import plan\n"
+        "from steerposer.eval.runner import EvalRunner\n"
+        "bus = Bus.open('eval')\n"
+        "runner = EvalRunner(bus, sys.argv[1], episode_timeout=20, progress=False,\n"
+        "                    robots=['r1', 'r2'])\n"
+        "print('running', flush=True)\n"
+        "started = time.monotonic()\n"
+        "results = runner.run(plan.sweep_plan(runs=10, seed=0, alphas=(1.0,)), 'sweep')\n"
+        "print(json.dumps({'aborted': runner.aborted, 'seconds': time.monotonic() - started,\n"
+        "                  'indices': [r.spec.index for r in results],\n"
+        "                  'closed': [r.closed is not None for r in results]}), flush=True)\n"
+        "bus.close()\n")
+    proc = subprocess.Popen([sys.executable, str(script), tag], env=os.environ.copy(),
+                            cwd=Path(__file__).parents[2], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "running", proc.stderr.read()
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)                                   # Ctrl-C after 1 s
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    doc = json.loads(out.strip().splitlines()[-1])
+    assert doc["seconds"] < 3.0, doc           # the episodes in flight are not waited for
+    n = len(doc["indices"])
+    assert doc["aborted"] == f"interrupted (Ctrl-C) after {n} of 10 sweep episodes", doc
+    assert 1 <= n < 10 and doc["indices"] == sorted(doc["indices"]) and all(doc["closed"])
     time.sleep(1.0)
-    closed_after = sum(len(p.ran) for p in planners)
-    assert closed_after <= len(results) + 2       # no new task went out after the Ctrl-C
+    ran = sum(len(p.ran) for p in planners)
+    assert ran <= n + 2, (ran, n)              # no new task went out after the Ctrl-C
