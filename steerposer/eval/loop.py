@@ -177,18 +177,8 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
                     failed.append(e)
                 return
 
-    threads = [threading.Thread(target=robot_loop, args=(robot,), daemon=True,
-                                name=f"loop-{robot}") for robot in runner.robots]
-    for t in threads:
-        t.start()
-    stopped = None
-    try:
-        for t in threads:
-            while t.is_alive():
-                t.join(timeout=0.5)
-    except KeyboardInterrupt:
-        runner.stop()
-        stopped = "interrupted (Ctrl-C) during the loop experiment"
+    stopped = (None if runner.on_each_robot(robot_loop, "loop")
+               else "interrupted (Ctrl-C) during the loop experiment")
     if failed:
         raise failed[0]
     return users, stopped

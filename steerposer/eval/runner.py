@@ -18,6 +18,7 @@ import json
 import secrets
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -148,24 +149,32 @@ class EvalRunner:
                         f"{(closed.grasped_object if closed else None) or '-'} "
                         f"({result.wall_seconds:.0f}s)")
 
-        threads = [threading.Thread(target=robot_loop, args=(robot,), daemon=True,
-                                    name=f"eval-{robot}") for robot in self.robots]
-        for t in threads:
-            t.start()
-        try:
-            for t in threads:
-                while t.is_alive():
-                    t.join(timeout=0.5)
-        except KeyboardInterrupt:
+        if not self.on_each_robot(robot_loop, "eval"):
             # keep what ran: the caller reads it back and writes a partial report; the
             # episodes in flight are not waited for
-            self.stop()
             with self._lock:
                 self.aborted = (f"interrupted (Ctrl-C) after {len(done)} of {len(specs)} "
                                 f"{desc} episodes")
         bar.close()
         with self._lock:
             return [done[k] for k in sorted(done)]
+
+    def on_each_robot(self, work: Callable[[str], None], name: str) -> bool:
+        """Run ``work(robot)`` for every robot, each on its own thread, until all return.
+        False: a Ctrl-C came first; the threads are told to stop (:meth:`stop`) and not
+        waited for."""
+        threads = [threading.Thread(target=work, args=(robot,), daemon=True,
+                                    name=f"{name}-{robot}") for robot in self.robots]
+        for t in threads:
+            t.start()
+        try:
+            for t in threads:
+                while t.is_alive():
+                    t.join(timeout=0.5)   # a timed join lets the Ctrl-C in
+        except KeyboardInterrupt:
+            self.stop()
+            return False
+        return True
 
     @property
     def stopped(self) -> bool:

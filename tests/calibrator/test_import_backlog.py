@@ -6,6 +6,7 @@ The real model's version of this is tests/calibrator/test_calibrator_service.py 
 bench bench/bench_import.py."""
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 import zlib
@@ -352,6 +353,26 @@ class SlowPlanner(StandInPlanner):
         return super().curve(req)
 
 
+@contextlib.contextmanager
+def calibrator_beside_stand_ins(curve_seconds: float, **settings):
+    """A started calibrator with a stand-in llm_steer and a planner whose curves take
+    ``curve_seconds``: (calibrator, planner)."""
+    llm_bus, planner_bus = Bus.open("stand-in-llm"), Bus.open("stand-in-planner")
+    StandInLlm(llm_bus)
+    planner = SlowPlanner(planner_bus, delay=curve_seconds)
+    calib_bus = Bus.open("calibrator")
+    calib = CalibratorService(calib_bus, CalibratorSettings(
+        publish_interval=0.2, planner_wait_seconds=0, **settings)).start()
+    try:
+        assert calib.ready.wait(30)
+        yield calib, planner
+    finally:
+        calib.stop()
+        calib_bus.close(flush_timeout=5)
+        planner_bus.close()
+        llm_bus.close()
+
+
 def test_a_rating_does_not_wait_behind_the_curves_of_episodes_nobody_rated(bus, service,
                                                                           zenoh_router):
     """Each closed episode's curve is computed ahead of its rating, but one at a time
@@ -359,14 +380,7 @@ def test_a_rating_does_not_wait_behind_the_curves_of_episodes_nobody_rated(bus, 
     waiting for those of every episode that closed before it (the eval's loop waited
     26 s behind ten of them)."""
     service("event_log", alive="event_log", bus=bus)
-    llm_bus, planner_bus = Bus.open("stand-in-llm"), Bus.open("stand-in-planner")
-    StandInLlm(llm_bus)
-    planner = SlowPlanner(planner_bus, delay=1.0)
-    calib_bus = Bus.open("calibrator")
-    calib = CalibratorService(calib_bus, CalibratorSettings(
-        publish_interval=0.2, planner_wait_seconds=0)).start()
-    try:
-        assert calib.ready.wait(30)
+    with calibrator_beside_stand_ins(curve_seconds=1.0) as (calib, planner):
         closed = []
         for i in range(6):
             ask = TaskRequested(source="test", user_id="una", instruction=f"a snack, take {i}")
@@ -403,11 +417,6 @@ def test_a_rating_does_not_wait_behind_the_curves_of_episodes_nobody_rated(bus, 
             time.sleep(0.2)
         assert sorted(episode_curves()) == sorted(c.instruction for c in closed)
         assert episode_curves()[-1] != closed[-1].instruction, planner.instructions
-    finally:
-        calib.stop()
-        calib_bus.close(flush_timeout=5)
-        planner_bus.close()
-        llm_bus.close()
 
 
 def test_only_the_newest_closed_episodes_wait_for_their_curve(bus, service, zenoh_router):
@@ -415,12 +424,6 @@ def test_only_the_newest_closed_episodes_wait_for_their_curve(bus, service, zeno
     bounded (``eager_curves_max``): the newest are kept, and an older one's curve is
     still computed when it is rated."""
     service("event_log", alive="event_log", bus=bus)
-    llm_bus, planner_bus = Bus.open("stand-in-llm"), Bus.open("stand-in-planner")
-    StandInLlm(llm_bus)
-    planner = SlowPlanner(planner_bus, delay=0.1)
-    calib_bus = Bus.open("calibrator")
-    calib = CalibratorService(calib_bus, CalibratorSettings(
-        publish_interval=0.2, planner_wait_seconds=0, eager_curves_max=3)).start()
 
     def closed_of(task: TaskRequested) -> EpisodeClosed:
         return EpisodeClosed(source="test", episode_id=task.episode_id, user_id="una",
@@ -431,8 +434,7 @@ def test_only_the_newest_closed_episodes_wait_for_their_curve(bus, service, zeno
     def episode_curves() -> list[str]:
         return [i for i in planner.instructions if i.startswith("a snack")]
 
-    try:
-        assert calib.ready.wait(30)
+    with calibrator_beside_stand_ins(curve_seconds=0.1, eager_curves_max=3) as (calib, planner):
         running = TaskRequested(source="test", user_id="una", instruction="a snack, running")
         bus.publish(running)             # an episode runs: no curve is computed ahead
         assert bus.flush(10)
@@ -463,8 +465,3 @@ def test_only_the_newest_closed_episodes_wait_for_their_curve(bus, service, zeno
             assert time.monotonic() - t0 < 20
             time.sleep(0.05)
         assert episode_curves()[-1] == "a snack, take 0"
-    finally:
-        calib.stop()
-        calib_bus.close(flush_timeout=5)
-        planner_bus.close()
-        llm_bus.close()
