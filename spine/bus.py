@@ -248,6 +248,9 @@ class Bus:
         self._closing = threading.Event()
         self._resources: list[Any] = []
         self._threads: list[threading.Thread] = []
+        #: the workers' inboxes: close() puts a wake-up (None) in each, so they end at
+        #: once instead of at their next poll
+        self._inboxes: list[queue.Queue] = []
         self._queriers: dict[str, zenoh.Querier] = {}
         self._tokens: list[Any] = []
         #: requests in flight: (key, cancellation token), for cancel_requests
@@ -360,6 +363,7 @@ class Bus:
         Malformed samples are logged and skipped (the event log records them as errors).
         """
         inbox: queue.Queue = queue.Queue()
+        self._inboxes.append(inbox)
         names = [t.model_fields["type"].default for t in types] if types else [None]
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -374,6 +378,8 @@ class Bus:
                 try:
                     raw = inbox.get(timeout=0.2)
                 except queue.Empty:
+                    continue
+                if raw is None:       # close()'s wake-up
                     continue
                 try:
                     event = parse_event(raw)
@@ -425,6 +431,7 @@ class Bus:
         sent to one such server only (several planners serve the decision curve).
         """
         inbox: queue.Queue = queue.Queue()
+        self._inboxes.append(inbox)
         self._resources.append(self.session.declare_queryable(key, inbox.put,
                                                               complete=complete))
 
@@ -468,6 +475,8 @@ class Bus:
                 try:
                     query = inbox.get(timeout=0.2)
                 except queue.Empty:
+                    continue
+                if query is None:     # close()'s wake-up
                     continue
                 try:
                     answer(query)
@@ -737,6 +746,8 @@ class Bus:
                 log.warning("%s: closing with %d event(s) not acknowledged (%s): they are not "
                             "in the log", self.service, self.pending, why)
         self._closing.set()
+        for inbox in self._inboxes:
+            inbox.put(None)
         for t in self._threads:
             t.join(timeout=1.0)
         for tok in self._tokens:

@@ -61,20 +61,22 @@ def cmd_ask(args: argparse.Namespace) -> int:
 
     bus = open_bus("cli")
     try:
-        if override:
-            check_concepts(bus, override)
-        robot = args.robot or pick_robot(bus)
-        require_robot(bus, robot, "planner")
-        task = task.model_copy(update={"robot_id": robot})
         results: queue.Queue = queue.Queue()
 
         def on_event(event) -> None:
             if getattr(event, "episode_id", None) == task.episode_id:
                 results.put(event)
 
-        # Subscribe before publishing: pub/sub delivers only to live subscribers.
+        # Subscribe before publishing: pub/sub delivers only to live subscribers. The
+        # subscription gets 0.2 s to reach the router, while the robot is picked.
         bus.subscribe([EpisodeClosed, ErrorRaised], on_event)
-        time.sleep(0.2)
+        subscribed = time.monotonic()
+        if override:
+            check_concepts(bus, override)
+        robot = args.robot or pick_robot(bus)
+        require_robot(bus, robot, "planner")
+        task = task.model_copy(update={"robot_id": robot})
+        time.sleep(max(0.0, subscribed + 0.2 - time.monotonic()))
         bus.publish(task)
         event = wait_for_episode(bus, results, task.episode_id, args.timeout, robot)
         bus.flush(timeout=float(os.environ.get("STEERPOSER_CLI_FLUSH", "5")))
@@ -128,6 +130,8 @@ def pick_robot(bus) -> str:
     if not robots:
         raise CliError("the planner is not running: no robot is on the bus (start them: "
                        "`steerposer up`)", 1)
+    if len(robots) == 1:
+        return robots[0]       # nothing to choose, so nothing to reserve against others
     states = robot_states(bus, robots)
     answering = {r: s for r, s in states.items() if s is not None}
     if not answering:

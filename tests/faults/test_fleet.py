@@ -105,6 +105,9 @@ def test_ask_picks_the_first_free_robot_else_the_least_busy():
                              "r2": busy.model_copy(update={"robot_id": "r2"})})) == "r2"
     with pytest.raises(CliError, match="planner is not running"):
         pick_robot(Fleet({}))
+    # one robot: nothing to choose, so no reservation (and its 0.2 s settle) is taken
+    alone = Fleet({"r1": busy})
+    assert pick_robot(alone) == "r1" and alone.reserved == {}
 
 
 def test_two_asks_at_the_same_moment_pick_two_free_robots(zenoh_router):
