@@ -20,6 +20,10 @@ os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
 # processes it starts let torch's threads sleep between kernels (steerposer up --robots N
 # does the same; tests/llm_steer/test_omp_settings.py tests the default's path).
 os.environ.setdefault("STEERPOSER_LLM_OMP_SPIN_COUNT", "0")
+# The planners the tests start do not warm llm_steer's prefix cache on their own: it would
+# add model work beside every test that starts one, and make the model calls a test counts
+# depend on when it began (tests/planner/test_warm_up.py turns it on).
+os.environ.setdefault("STEERPOSER_PLANNER_WARM_UP", "false")
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATASETS = REPO.parent / "shared" / "datasets" / "steerposer"
 

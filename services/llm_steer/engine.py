@@ -294,21 +294,54 @@ class ChoiceCache(_Lru):
         self._put(key, result)
 
 
-class PrefixCache(_Lru):
+#: the second item of a PrefixCache key: every row steered alike, or not
+ONE_STEERING, ROWS_STEERED_APART = "one steering", "rows steered apart"
+
+
+class PrefixCache:
     """Prefix KV states keyed on (prefix token ids, steering of each row).
 
     Steering changes the keys and values a prefix leaves in the cache, so the same text
     under another alpha is another entry. Entries are never handed out: callers get a
     private copy (:func:`_private_copy`), because decoding extends a cache.
+
+    States of one steering for every row (the code LMPs' few-shot prefixes, a generate)
+    and states of rows steered differently (a decision, a piece of a decision curve)
+    are kept apart, each with its own capacity: a curve is cut in pieces of a dozen
+    rows, each an entry, and one curve's pieces would otherwise push every code prefix
+    out (the next new request then computes its 1-2k tokens of examples again).
     """
 
+    def __init__(self, capacity: int, mixed_capacity: int | None = None):
+        self.uniform = _Lru(capacity)
+        self.mixed = _Lru(capacity if mixed_capacity is None else mixed_capacity)
+
+    def _part(self, key: tuple) -> _Lru:
+        return self.mixed if key[1] == ROWS_STEERED_APART else self.uniform
+
     def get(self, key: tuple):
-        entry = self._get(key)
+        entry = self._part(key)._get(key)
         return None if entry is None else _private_copy(entry)
 
     def put(self, key: tuple, cache) -> None:
-        if self.capacity > 0:
-            self._put(key, _private_copy(cache))
+        part = self._part(key)
+        if part.capacity > 0:
+            part._put(key, _private_copy(cache))
+
+    @property
+    def hits(self) -> int:
+        return self.uniform.hits + self.mixed.hits
+
+    @property
+    def misses(self) -> int:
+        return self.uniform.misses + self.mixed.misses
+
+    def clear(self) -> None:
+        self.uniform.clear()
+        self.mixed.clear()
+
+    def __len__(self) -> int:
+        return len(self.uniform) + len(self.mixed)
 
 
 class _FloatSteps:
@@ -375,7 +408,8 @@ class SteerEngine:
         #: Set when the service stops: the next forward pass raises LlmError("stopping"),
         #: so a generation in progress ends within one step (llm_steer's stop waits for it).
         self.stopping = threading.Event()
-        self.prefix_cache = PrefixCache(self.settings.prefix_cache_entries)
+        self.prefix_cache = PrefixCache(self.settings.prefix_cache_entries,
+                                        self.settings.prefix_cache_mixed_entries)
         self.choice_cache = ChoiceCache(self.settings.choose_cache_rows)
         #: forward passes of the float32 model so far (prefill, options, prefix): what
         #: the fleet's batching saves is counted here (tests, bench/bench_fleet.py)
@@ -661,7 +695,8 @@ class SteerEngine:
             return None, 0
         n = len(row_keys)
         uniform = all(k == row_keys[0] for k in row_keys)
-        key = (tuple(prefix_ids), row_keys[0] if uniform else tuple(row_keys))
+        key = ((tuple(prefix_ids), ONE_STEERING, row_keys[0]) if uniform
+               else (tuple(prefix_ids), ROWS_STEERED_APART, tuple(row_keys)))
         cache = self.prefix_cache.get(key) if use_cache else None
         if cache is None:
             # One prefix row per distinct steering: rows that share one (a decision's

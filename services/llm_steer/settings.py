@@ -83,8 +83,12 @@ class LlmSteerSettings(BaseSettings):
     batch_wait_ms: float = Field(default=0.0, ge=0.0, le=1000.0)
     #: choose requests accepted at once (each waits for its batch).
     choose_workers: int = Field(default=16, ge=1, le=256)
-    #: Prefix KV-cache entries kept (least recently used evicted).
+    #: Prefix KV-cache entries kept of one steering for all rows (the code LMPs'
+    #: few-shot prefixes; least recently used evicted).
     prefix_cache_entries: int = Field(default=16, ge=0)
+    #: ... and of rows steered differently (decisions, pieces of decision curves), kept
+    #: apart so that curves do not push the code prefixes out.
+    prefix_cache_mixed_entries: int = Field(default=8, ge=0)
     #: Extraction batch size (rows of text per forward pass).
     extraction_batch_size: int = Field(default=16, ge=1)
     #: Train the built-in concept vectors on first start when none exist.

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
 
-from schemas.llm import ChooseRequest, Steering
+from schemas.llm import ChooseRequest, GenerateRequest, Steering
 from services.planner.code_check import CheckPolicy, parse_checked
 from services.planner.decision import DEFAULT_SCORING, DecisionScorer, DecisionScoring, spoken
 from services.planner.decoding import ConstrainedDecoder, Decoded, DecoderLimits
@@ -38,6 +38,18 @@ from services.planner.program_store import ProgramStore
 from services.planner.value_maps import MAP_KINDS
 
 PROMPTS_DIR = Path(__file__).with_name("prompts")
+#: The calls a first episode makes, by the prompts' own examples (the planner LMP
+#: copies them): their prefixes are computed when the planner starts
+#: (:meth:`LmpRuntime.warm_prefix`), so the user's first ask does not wait ~5 s for them.
+WARM_CALLS = (("planner", "grab me a snack"),
+              ("composer", "pick up the apple"),
+              ("composer", "drop it into the tub"),
+              ("get_affordance_map", "the center of the apple"),
+              ("get_affordance_map", "a point 15cm above the apple"),
+              ("get_gripper_map", "open everywhere except 1cm around the apple"))
+#: the object of the warm-up's prompt line (any scene object: names are not part of the
+#: examples' order)
+WARM_OBJECT = "apple"
 MAP_LMPS = tuple(f"get_{kind}_map" for kind in MAP_KINDS)
 CODE_LMPS = ("planner", "composer", "parse_query_obj") + MAP_LMPS
 DECISION_LMP = "decision"
@@ -328,6 +340,17 @@ class LmpRuntime:
         if self.store is None or self.identity is None or not steering.is_zero():
             return None      # a steered program also depends on the vector: memory only
         return self.store, f"{self.identity}|{PROGRAM_LOGIC_ID}"
+
+    def warm_prefix(self, lmp: str, query: str) -> float:
+        """Have llm_steer compute (and keep in its prefix cache) the prefix that a call of
+        ``lmp`` for ``query`` is sent with: one unsteered 1-token generate. Seconds taken.
+        An object name in ``query`` does not change the prefix (examples are ordered by
+        their other words)."""
+        ordered = self.order_examples and lmp != "planner"
+        prefix = ordered_prefix(lmp, query) if ordered else load_prompt(lmp)[0]
+        reply = self.llm.generate(GenerateRequest(
+            prefix=prefix, prompt=lmp_prompt(lmp, query, [WARM_OBJECT]), max_new_tokens=1))
+        return reply.seconds
 
     def code(self, lmp: str, query: str, objects: list[str], steering: Steering,
              decision: str | None = None, slot_sequence: list[str] | None = None) -> LmpCall:

@@ -57,7 +57,7 @@ from services.planner.alpha_book import AlphaBook
 from services.planner.decision import DecisionScoring
 from services.planner.episode import STOPPING_REASON, EpisodeOptions, EpisodeRunner
 from services.planner.llm_client import BusLanguageModel
-from services.planner.lmps import LmpRuntime
+from services.planner.lmps import WARM_CALLS, LmpRuntime
 from services.planner.program_store import ProgramStore
 from services.planner.recording import recorder_factory
 from services.planner.sandbox import SandboxLimits
@@ -143,6 +143,27 @@ class PlannerService:
         self.close_orphans()
         self._worker = threading.Thread(target=self._work, name="planner-episodes", daemon=True)
         self._worker.start()
+        if self.settings.warm_up:
+            threading.Thread(target=self.warm_up, name="planner-warm-up", daemon=True).start()
+
+    def warm_up(self, wait: float = 600.0) -> int:
+        """Compute the prefixes a first episode needs in llm_steer (once it is up), beside
+        whatever runs meanwhile; how many were. Failures only cost the first ask's speed."""
+        if not self.bus.wait_alive("llm_steer", timeout=wait):
+            return 0
+        started, done = time.monotonic(), 0
+        for lmp, query in WARM_CALLS:
+            if self._stopping.is_set():
+                break
+            try:
+                self.runtime.warm_prefix(lmp, query)
+                done += 1
+            except Exception as e:       # llm_steer went away, a stop cancelled it
+                log.info("planner: warm-up of %s stopped: %s", lmp, e)
+                break
+        log.info("planner: %d of %d few-shot prefixes computed in llm_steer in %.1f s",
+                 done, len(WARM_CALLS), time.monotonic() - started)
+        return done
 
     def stop(self, timeout: float | None = None) -> None:
         """Stop taking work; end the running episode (at most ``timeout`` s, default

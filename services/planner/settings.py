@@ -72,6 +72,9 @@ class PlannerSettings(BaseSettings):
     stop_seconds: float = Field(default=5.0, gt=0, le=60)
     #: Write <data_dir>/recordings/<episode_id>.planner.rrd for every episode.
     record: bool = True
+    #: On start, have llm_steer compute the few-shot prefixes a first episode needs
+    #: (lmps.WARM_CALLS, ~5 s of the model), so the first ask is not the slow one.
+    warm_up: bool = True
     #: Port of the Rerun web viewer that ``--serve`` starts on 127.0.0.1 (the sim's
     #: uses 9090).
     web_port: int = Field(default=9091, ge=1, le=65535)
