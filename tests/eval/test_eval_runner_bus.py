@@ -213,7 +213,10 @@ def test_a_ctrl_c_keeps_the_episodes_that_closed(two_robots, tmp_path):
     tag = new_tag()
     script = tmp_path / "runs_ten.py"
     script.write_text(
-        "import json, sys, time\n"
+        "import json, signal, sys, time\n"
+        # a terminal's Python: SIGINT raises KeyboardInterrupt (a job started in the
+        # background by a shell inherits SIGINT ignored, and Python keeps it so)
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "from spine.bus import Bus\n"
         "from steerposer.eval import plan\n"
         "from steerposer.eval.runner import EvalRunner\n"
