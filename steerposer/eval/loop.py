@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
 from schemas.events import RatingSubmitted
 from steerposer.eval import heldout, plan
-from steerposer.eval.runner import EvalRunner, RunStopped
+from steerposer.eval.runner import EvalRunner
 
 #: per scene: favourite -> the simulated user's taste
 LOOP_TASTES: dict[str, dict[str, str]] = {
@@ -121,7 +121,6 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
              for favourite in favourites]
     todo = iter(enumerate(users))
     lock = threading.Lock()
-    failed: list[BaseException] = []
 
     def run_user(position: int, user: LoopUser, robot: str) -> None:
         for k, (phrasing_id, phrasing, scene_seed) in enumerate(asks):
@@ -165,22 +164,13 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
     def robot_loop(robot: str) -> None:
         while True:
             with lock:
-                item = None if failed or runner.stopped else next(todo, None)
+                item = None if runner.stopped else next(todo, None)
             if item is None:
                 return
-            try:
-                run_user(*item, robot)
-            except RunStopped:
-                return
-            except BaseException as e:     # the main thread raises it once all are back
-                with lock:
-                    failed.append(e)
-                return
+            run_user(*item, robot)
 
     stopped = (None if runner.on_each_robot(robot_loop, "loop")
                else "interrupted (Ctrl-C) during the loop experiment")
-    if failed:
-        raise failed[0]
     return users, stopped
 
 

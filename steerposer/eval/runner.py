@@ -135,10 +135,7 @@ class EvalRunner:
         def robot_loop(robot: str) -> None:
             while (item := take()) is not None:
                 position, spec = item
-                try:
-                    result = self.run_one(spec, robot)
-                except RunStopped:
-                    return
+                result = self.run_one(spec, robot)
                 with self._lock:
                     done[position] = result
                     self._tally(result, spec, tally)
@@ -162,8 +159,19 @@ class EvalRunner:
     def on_each_robot(self, work: Callable[[str], None], name: str) -> bool:
         """Run ``work(robot)`` for every robot, each on its own thread, until all return.
         False: a Ctrl-C came first; the threads are told to stop (:meth:`stop`) and not
-        waited for."""
-        threads = [threading.Thread(target=work, args=(robot,), daemon=True,
+        waited for. An error in one thread stops the others too and is raised here."""
+        errors: list[BaseException] = []
+
+        def guarded(robot: str) -> None:
+            try:
+                work(robot)
+            except RunStopped:
+                pass
+            except BaseException as e:   # raised in the caller's thread, below
+                errors.append(e)
+                self.stop()
+
+        threads = [threading.Thread(target=guarded, args=(robot,), daemon=True,
                                     name=f"{name}-{robot}") for robot in self.robots]
         for t in threads:
             t.start()
@@ -174,6 +182,8 @@ class EvalRunner:
         except KeyboardInterrupt:
             self.stop()
             return False
+        if errors:
+            raise errors[0]
         return True
 
     @property

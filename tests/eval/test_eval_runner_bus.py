@@ -249,3 +249,17 @@ def test_a_ctrl_c_keeps_the_episodes_that_closed(two_robots, tmp_path):
     time.sleep(1.0)
     ran = sum(len(p.ran) for p in planners)
     assert ran <= n + 2, (ran, n)              # no new task went out after the Ctrl-C
+
+
+def test_an_error_on_one_robots_thread_stops_the_run_and_is_raised(two_robots):
+    from pydantic import ValidationError
+
+    bus, planners = two_robots
+    specs = plan.sweep_plan(runs=6, seed=0, alphas=(1.0,))
+    bad = specs[2].__class__(**{**specs[2].__dict__, "instruction": ""})   # not a task
+    runner = EvalRunner(bus, new_tag(), episode_timeout=20, progress=False,
+                        robots=["r1", "r2"])
+    with pytest.raises(ValidationError):
+        runner.run(specs[:2] + [bad] + specs[3:], "sweep")
+    time.sleep(1.0)
+    assert sum(len(p.ran) for p in planners) <= 4     # the rest was not sent
