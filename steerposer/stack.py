@@ -25,6 +25,11 @@ from steerposer.cli_errors import CliError
 REPO = Path(__file__).resolve().parents[1]
 
 
+def ready_robots(bus, timeout: float = 2.0) -> list[str]:
+    """The robots whose sim and planner both run, by id."""
+    return [r for r, roles in bus.robots(timeout=timeout).items() if {"sim", "planner"} <= roles]
+
+
 class ServiceStack:
     """Context manager: the services in ``needed`` are alive inside it."""
 
@@ -113,8 +118,7 @@ class ServiceStack:
                 waiting = [s for s in services if s not in alive]
                 if not waiting and self._fleet_started(services):
                     # every robot started, not only the first to come up
-                    ready = [r for r, roles in bus.robots().items()
-                             if {"sim", "planner"} <= roles]
+                    ready = ready_robots(bus)
                     if len(ready) < self.robots:
                         waiting = [f"robots ({len(ready)} of {self.robots} ready)"]
                 if not waiting:

@@ -341,15 +341,21 @@ class LmpRuntime:
             return None      # a steered program also depends on the vector: memory only
         return self.store, f"{self.identity}|{PROGRAM_LOGIC_ID}"
 
+    def prefix_for(self, lmp: str, query: str) -> str:
+        """The few-shot prefix a call of ``lmp`` for ``query`` is sent with. The planner's
+        stays fixed: its requests vary with every user, so a fixed prefix keeps
+        llm_steer's prefix cache warm; its object comes from slots anyway."""
+        ordered = self.order_examples and lmp != "planner"
+        return ordered_prefix(lmp, query) if ordered else load_prompt(lmp)[0]
+
     def warm_prefix(self, lmp: str, query: str) -> float:
         """Have llm_steer compute (and keep in its prefix cache) the prefix that a call of
         ``lmp`` for ``query`` is sent with: one unsteered 1-token generate. Seconds taken.
         An object name in ``query`` does not change the prefix (examples are ordered by
         their other words)."""
-        ordered = self.order_examples and lmp != "planner"
-        prefix = ordered_prefix(lmp, query) if ordered else load_prompt(lmp)[0]
         reply = self.llm.generate(GenerateRequest(
-            prefix=prefix, prompt=lmp_prompt(lmp, query, [WARM_OBJECT]), max_new_tokens=1))
+            prefix=self.prefix_for(lmp, query), prompt=lmp_prompt(lmp, query, [WARM_OBJECT]),
+            max_new_tokens=1))
         return reply.seconds
 
     def code(self, lmp: str, query: str, objects: list[str], steering: Steering,
@@ -360,10 +366,7 @@ class LmpRuntime:
         if lmp not in CODE_LMPS:
             raise ValueError(f"unknown code LMP {lmp!r}; expected one of {CODE_LMPS}")
         _, prompt_id = load_prompt(lmp)
-        # The planner's prompt stays fixed: its requests vary with every user, so a fixed
-        # prefix keeps llm_steer's prefix cache warm; its object comes from slots anyway.
-        ordered = self.order_examples and lmp != "planner"
-        prefix = ordered_prefix(lmp, query) if ordered else load_prompt(lmp)[0]
+        prefix = self.prefix_for(lmp, query)
         # Greedy decoding is a function of (prompt, steering): the same call gives the same
         # code, so a repeat is answered from the cache (VoxPoser caches LMP calls too).
         key = (lmp, prefix, query, tuple(objects), decision, tuple(slot_sequence or ()),

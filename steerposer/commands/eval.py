@@ -129,8 +129,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         scene_order=args.scene_order, loop_train=args.loop_train, loop_test=args.loop_test,
         loop_favourites=args.loop_favourites or tuple(LOOP_TASTES[scene]),
         episode_timeout=args.episode_timeout, startup_timeout=args.startup_timeout,
-        progress=not args.no_progress,
-        robots=args.robots if args.robots is not None else experiments.default_robots())
+        progress=not args.no_progress, robots=args.robots)
     out, summary = experiments.run(config)
     return _finish(args, out, summary)
 

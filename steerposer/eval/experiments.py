@@ -26,6 +26,7 @@ from steerposer.eval.runner import (
     to_row,
     write_episodes,
 )
+from steerposer.stack import ready_robots
 
 REPO = Path(__file__).resolve().parents[2]
 KINDS = ("sweep", "users", "loop", "table2")
@@ -55,8 +56,9 @@ class EvalConfig:
     startup_timeout: float = 1800.0
     progress: bool = True
     #: robots the eval starts when it starts the sim and planner (episodes run side by
-    #: side, one per robot); a stack already running is used with the robots it has
-    robots: int = field(default_factory=lambda: default_robots())
+    #: side, one per robot; None: :func:`default_robots`); a stack already running is
+    #: used with the robots it has
+    robots: int | None = None
 
     def command(self) -> str:
         """The command that reproduces this run (its results go to a new folder)."""
@@ -93,11 +95,6 @@ def default_robots() -> int:
     robot nearly doubles what the eval gets done (docs/benchmarks.md, "eval on two
     robots")."""
     return 2 if (os.cpu_count() or 1) >= 2 else 1
-
-
-def robots_on(bus) -> list[str]:
-    """The robots whose sim and planner both run, by id."""
-    return [r for r, roles in bus.robots(timeout=2.0).items() if {"sim", "planner"} <= roles]
 
 
 QUICK_RUNS = 2          # 7 alphas x 2 + 3 users x 3 conditions x 2 = 32 episodes
@@ -196,9 +193,10 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
         from spine.settings import CommonSettings
         plan.write_scene_variants(CommonSettings().data_dir, config.scene)
     with stack.ServiceStack(needed, start=config.start, steering_mode=config.steering_mode,
-                            log_path=out / "services.log", robots=config.robots,
+                            log_path=out / "services.log",
+                            robots=config.robots or default_robots(),
                             startup_timeout=config.startup_timeout), connect("eval") as bus:
-        robots = robots_on(bus) if "planner" in needed else []
+        robots = ready_robots(bus) if "planner" in needed else []
         if "planner" in needed:
             if not robots:
                 raise CliError("no robot has both its sim and its planner running "

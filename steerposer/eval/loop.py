@@ -12,7 +12,6 @@ to the log, the calibrator's alpha (the episode search) back to the planner.
 """
 from __future__ import annotations
 
-import threading
 import time
 from dataclasses import dataclass, field
 
@@ -119,8 +118,6 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
     asks = loop_inputs(scene, seed, train + test)
     users = [LoopUser(f"loop-{favourite}-{tag}", favourite, scene=scene)
              for favourite in favourites]
-    todo = iter(enumerate(users))
-    lock = threading.Lock()
 
     def run_user(position: int, user: LoopUser, robot: str) -> None:
         for k, (phrasing_id, phrasing, scene_seed) in enumerate(asks):
@@ -161,15 +158,8 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
                     + (f", {step.rating} -> alpha {step.alpha_after:+.2f}"
                        if step.rating and step.alpha_after is not None else ""))
 
-    def robot_loop(robot: str) -> None:
-        while True:
-            with lock:
-                item = None if runner.stopped else next(todo, None)
-            if item is None:
-                return
-            run_user(*item, robot)
-
-    stopped = (None if runner.on_each_robot(robot_loop, "loop")
+    stopped = (None if runner.on_each_robot(enumerate(users),
+                                            lambda item, robot: run_user(*item, robot), "loop")
                else "interrupted (Ctrl-C) during the loop experiment")
     return users, stopped
 

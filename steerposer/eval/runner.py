@@ -18,11 +18,11 @@ import json
 import secrets
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import cast
+from typing import TypeVar, cast
 
 from tqdm import tqdm
 
@@ -40,6 +40,7 @@ from steerposer.eval import failures, plan
 from steerposer.eval.plan import RunSpec
 
 SOURCE = "eval"
+T = TypeVar("T")
 
 
 def new_tag(now: datetime | None = None) -> str:
@@ -121,32 +122,24 @@ class EvalRunner:
 
     def run(self, specs: list[RunSpec], desc: str) -> list[EpisodeResult]:
         done: dict[int, EpisodeResult] = {}     # position in specs -> result
-        todo = iter(enumerate(specs))
         tally = {"timeouts": 0, "ok": 0}
         bar = tqdm(total=len(specs), desc=desc, unit="episode", disable=not self.progress,
                    dynamic_ncols=True)
 
-        def take() -> tuple[int, RunSpec] | None:
+        def one(item: tuple[int, RunSpec], robot: str) -> None:
+            position, spec = item
+            result = self.run_one(spec, robot)
             with self._lock:
-                if self.aborted or self._stop.is_set():
-                    return None
-                return next(todo, None)
+                done[position] = result
+                self._tally(result, spec, tally)
+                closed = result.closed
+                bar.update(1)
+                bar.set_postfix_str(
+                    f"ok {tally['ok']}/{len(done)}, last "
+                    f"{(closed.grasped_object if closed else None) or '-'} "
+                    f"({result.wall_seconds:.0f}s)")
 
-        def robot_loop(robot: str) -> None:
-            while (item := take()) is not None:
-                position, spec = item
-                result = self.run_one(spec, robot)
-                with self._lock:
-                    done[position] = result
-                    self._tally(result, spec, tally)
-                    closed = result.closed
-                    bar.update(1)
-                    bar.set_postfix_str(
-                        f"ok {tally['ok']}/{len(done)}, last "
-                        f"{(closed.grasped_object if closed else None) or '-'} "
-                        f"({result.wall_seconds:.0f}s)")
-
-        if not self.on_each_robot(robot_loop, "eval"):
+        if not self.on_each_robot(enumerate(specs), one, "eval"):
             # keep what ran: the caller reads it back and writes a partial report; the
             # episodes in flight are not waited for
             with self._lock:
@@ -156,22 +149,34 @@ class EvalRunner:
         with self._lock:
             return [done[k] for k in sorted(done)]
 
-    def on_each_robot(self, work: Callable[[str], None], name: str) -> bool:
-        """Run ``work(robot)`` for every robot, each on its own thread, until all return.
-        False: a Ctrl-C came first; the threads are told to stop (:meth:`stop`) and not
-        waited for. An error in one thread stops the others too and is raised here."""
+    def on_each_robot(self, items: Iterable[T], work: Callable[[T, str], None],
+                      name: str) -> bool:
+        """``work(item, robot)`` for each of ``items``: every robot has a thread that takes
+        the next item when it is done with one, until none are left or the run is aborted
+        or stopped. False: a Ctrl-C came first; the threads are told to stop
+        (:meth:`stop`) and not waited for. An error in one thread stops the others too and
+        is raised here."""
+        todo = iter(items)
         errors: list[BaseException] = []
+        none_left = object()
 
-        def guarded(robot: str) -> None:
+        def take() -> object:
+            with self._lock:
+                if self.aborted or self._stop.is_set():
+                    return none_left
+                return next(todo, none_left)
+
+        def robot_loop(robot: str) -> None:
             try:
-                work(robot)
+                while (item := take()) is not none_left:
+                    work(cast(T, item), robot)
             except RunStopped:
                 pass
             except BaseException as e:   # raised in the caller's thread, below
                 errors.append(e)
                 self.stop()
 
-        threads = [threading.Thread(target=guarded, args=(robot,), daemon=True,
+        threads = [threading.Thread(target=robot_loop, args=(robot,), daemon=True,
                                     name=f"{name}-{robot}") for robot in self.robots]
         for t in threads:
             t.start()

@@ -1,7 +1,7 @@
 """The planner's warm-up: the few-shot prefixes a first episode needs are computed in
 llm_steer when the planner starts, on the real default model."""
 from schemas.llm import GenerateRequest
-from services.planner.lmps import WARM_CALLS, LmpRuntime, lmp_prompt, load_prompt, ordered_prefix
+from services.planner.lmps import WARM_CALLS, LmpRuntime, lmp_prompt
 
 
 def test_warming_a_call_caches_the_prefix_a_later_call_of_another_object_is_sent_with(
@@ -13,9 +13,9 @@ def test_warming_a_call_caches_the_prefix_a_later_call_of_another_object_is_sent
     steer_engine.prefix_cache.clear()
 
     def cached_tokens(lmp: str, query: str, objects: list[str]) -> int:
-        prefix = ordered_prefix(lmp, query) if lmp != "planner" else load_prompt(lmp)[0]
         reply = model.generate(GenerateRequest(
-            prefix=prefix, prompt=lmp_prompt(lmp, query, objects), max_new_tokens=1))
+            prefix=runtime.prefix_for(lmp, query), prompt=lmp_prompt(lmp, query, objects),
+            max_new_tokens=1))
         return reply.generations[0].cached_tokens
 
     # cold: nothing of the composer's prefix is cached yet
@@ -70,8 +70,7 @@ def test_decision_curves_do_not_push_the_code_prefixes_out_of_the_cache(steer_en
     for request in ("fetch me a treat", "I could eat something", "what is there to nibble"):
         scorer.curve(request, ["apple", "chocolate", "granola", "pasta"], "healthiness", alphas)
     assert len(steer_engine.prefix_cache.mixed) == steer_engine.settings.prefix_cache_mixed_entries
-    prefix = ordered_prefix("composer", "pick up the pasta")
     reply = model.generate(GenerateRequest(
-        prefix=prefix, prompt=lmp_prompt("composer", "pick up the pasta", ["pasta"]),
-        max_new_tokens=1))
+        prefix=runtime.prefix_for("composer", "pick up the pasta"),
+        prompt=lmp_prompt("composer", "pick up the pasta", ["pasta"]), max_new_tokens=1))
     assert reply.generations[0].cached_tokens > 100
