@@ -129,7 +129,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         scene_order=args.scene_order, loop_train=args.loop_train, loop_test=args.loop_test,
         loop_favourites=args.loop_favourites or tuple(LOOP_TASTES[scene]),
         episode_timeout=args.episode_timeout, startup_timeout=args.startup_timeout,
-        progress=not args.no_progress, robots=args.robots)
+        progress=not args.no_progress, robots=args.robots,
+        share_episodes=not args.no_shared_episodes)
     out, summary = experiments.run(config)
     return _finish(args, out, summary)
 
@@ -252,6 +253,10 @@ def register(subparsers) -> None:
                    help="robots to start when the eval starts the sim and planner; their "
                         "episodes run side by side (default: 2 on a machine of 2 cores or "
                         "more, else 1). A running stack is used with the robots it has")
+    p.add_argument("--no-shared-episodes", action="store_true",
+                   help="run every user's unsteered (and identical prompt-only) request as an "
+                        "episode of its own; by default one episode serves every user who "
+                        "asks the same request on the same table with the same alpha")
     p.add_argument("--episode-timeout", type=positive_seconds, default=900.0,
                    help="seconds one episode may take (default 900: the first ones are cold)")
     p.add_argument("--startup-timeout", type=positive_seconds, default=1800.0)

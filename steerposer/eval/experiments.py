@@ -59,6 +59,8 @@ class EvalConfig:
     #: side, one per robot; None: :func:`default_robots`); a stack already running is
     #: used with the robots it has
     robots: int | None = None
+    #: one episode for the runs that only differ by who asks (runner.episode_key)
+    share_episodes: bool = True
 
     def command(self) -> str:
         """The command that reproduces this run (its results go to a new folder)."""
@@ -86,6 +88,8 @@ class EvalConfig:
             parts += ["--loop-favourites", ",".join(self.loop_favourites)]
         if self.scene_order != "fixed":
             parts += ["--scene-order", self.scene_order]
+        if not self.share_episodes:
+            parts.append("--no-shared-episodes")
         return " ".join(shlex.quote(p) for p in parts)
 
 
@@ -217,11 +221,16 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
                 for u in config.users}
         if specs:
             runner = EvalRunner(bus, tag, episode_timeout=config.episode_timeout,
-                                progress=config.progress, robots=robots)
+                                progress=config.progress, robots=robots,
+                                share_episodes=config.share_episodes)
             for kind in ("sweep", "users"):
                 batch = [s for s in specs if s.experiment == kind]
                 if batch and not runner.aborted:
-                    stack.say(f"{kind}: {len(batch)} episodes")
+                    todo, copies = runner.shared(batch)
+                    stack.say(f"{kind}: {len(batch)} runs" + (
+                        f", {len(todo)} episodes ({len(copies)} runs are another user's "
+                        "episode: the same request, table and alpha override)"
+                        if copies else ""))
                     results += runner.run(batch, kind)
             runner.read_back(results)
         if "loop" in config.experiments and not (runner and runner.aborted):

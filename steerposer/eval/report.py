@@ -38,11 +38,15 @@ PEER_ROWS = [("VoxPoser (peer, published)", "90%", "28%"),
 
 # ------------------------------------------------------------------------------ files
 def paths_doc(results) -> dict:
-    """trajectories.json: the planned paths of the users experiment's episodes."""
-    return {r.episode_id: {"user": r.spec.user_id, "condition": r.spec.condition,
-                           "repeat": r.spec.repeat, "scene_seed": r.spec.scene_seed,
-                           "grasped": r.closed.grasped_object if r.closed else None,
-                           "paths": [[t, pts] for t, pts in r.paths]}
+    """trajectories.json: the planned paths of the users experiment's runs (keyed by
+    episode id, and by user too where one episode served several users)."""
+    def key(r) -> str:
+        return r.episode_id if r.copy_of is None else f"{r.episode_id}@{r.spec.user_id}"
+
+    return {key(r): {"user": r.spec.user_id, "condition": r.spec.condition,
+                     "repeat": r.spec.repeat, "scene_seed": r.spec.scene_seed,
+                     "grasped": r.closed.grasped_object if r.closed else None,
+                     "paths": [[t, pts] for t, pts in r.paths]}
             for r in results if r.spec.experiment == "users" and r.paths}
 
 
@@ -394,7 +398,9 @@ def _users(rows: list[dict], meta: dict, objects: list[str], img_prefix: str,
                     p["execution"].cell(), p["alignment"].cell()] for p in pooled]
     pooled_body += [[name, "—", e, a] for name, e, a in PEER_ROWS]
     plots.users(summary, pooled, out_img / FIGURES["users"],
-                f"{len(users)} episodes: {len(names)} users x {len(conditions)} conditions")
+                f"{len(users)} runs: {len(names)} users x {len(conditions)} conditions"
+                + (f" ({len({r['episode_id'] for r in users})} episodes)"
+                   if any(r.get("copy_of") is not None for r in users) else ""))
     mismatch = [f"{r['episode_id']} ({r['user_id']}: used {r['alpha_used']}, learned "
                 f"{learned.get(r['user_id'], {}).get('alpha')})" for r in users
                 if r["condition"] == "steered" and r["user_id"] in learned
@@ -409,6 +415,14 @@ def _users(rows: list[dict], meta: dict, objects: list[str], img_prefix: str,
              + "; ".join(f"{u}: \"{s}\"" for u, s in plan.heldout.PREFERENCE_SENTENCES.items()
                          if u in names) + "). *Execution* = success; *alignment* = succeeded "
              "and delivered what the user prefers, over all runs.", ""]
+    shared = sum(1 for r in users if r.get("copy_of") is not None)
+    if shared:
+        lines += [f"{shared} of the {len(users)} runs are the episode of another user's run: "
+                  "the same request on the same table with the same alpha override (the "
+                  "unsteered condition, and a prompt-only request two users word alike). Who "
+                  "asks plays no part in such an episode, so it ran once and counts for "
+                  "each of them (`copy_of` in runs.parquet; `--no-shared-episodes` runs "
+                  "each one).", ""]
     if learned:
         def level(a):
             lv = a.get("text_level")

@@ -19,7 +19,7 @@ import secrets
 import threading
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import TypeVar, cast
@@ -65,6 +65,23 @@ class EpisodeResult:
     wall_seconds: float = 0.0
     in_log: bool = False
     error: str | None = None          # "timeout", or the planner's ErrorRaised message
+    #: the index of the spec whose episode this run is (:func:`episode_key`): the same
+    #: request, table and alpha override asked for another user; None: its own episode
+    copy_of: int | None = None
+
+
+def episode_key(spec: RunSpec) -> tuple | None:
+    """What decides an episode that the asking user has no part in, or None.
+
+    With an alpha override (the sweep, the users' unsteered and prompt-only conditions)
+    the planner steers with the override alone, so two specs with the same request,
+    scene, scene seed and override are one episode whoever asks: the users' unsteered
+    condition is ten episodes for six users. Without one (steered), the user's own
+    learned alpha decides, and the episode is theirs."""
+    if spec.alpha_override is None:
+        return None
+    return (spec.instruction, spec.scene, spec.scene_seed,
+            json.dumps(spec.alpha_override, sort_keys=True))
 
 
 class _Collector:
@@ -103,7 +120,8 @@ class EvalRunner:
     its own thread; the results come back in the specs' order either way."""
 
     def __init__(self, bus, tag: str, *, episode_timeout: float = 900.0, progress: bool = True,
-                 max_consecutive_timeouts: int = 2, robots: list[str] | None = None):
+                 max_consecutive_timeouts: int = 2, robots: list[str] | None = None,
+                 share_episodes: bool = True):
         if episode_timeout <= 0:
             raise ValueError("episode_timeout must be positive")
         self.bus = bus
@@ -112,6 +130,8 @@ class EvalRunner:
         self.progress = progress
         self.max_consecutive_timeouts = max_consecutive_timeouts
         self.robots = list(robots) if robots else [DEFAULT_ROBOT]
+        #: run the specs of one :func:`episode_key` once (each gets the episode's result)
+        self.share_episodes = share_episodes
         self.collector = _Collector(f"ev-{tag}-")
         self.aborted: str | None = None
         self._stop = threading.Event()
@@ -120,10 +140,29 @@ class EvalRunner:
         bus.subscribe([EpisodeClosed, ErrorRaised], self.collector)
         time.sleep(0.3)
 
+    def shared(self, specs: list[RunSpec]) -> tuple[list[tuple[int, RunSpec]], dict[int, int]]:
+        """(the specs to run, with their positions; position -> position of the run whose
+        episode it shares). Without ``share_episodes`` every spec runs."""
+        first: dict[tuple, int] = {}
+        todo: list[tuple[int, RunSpec]] = []
+        copies: dict[int, int] = {}
+        for position, spec in enumerate(specs):
+            key = episode_key(spec) if self.share_episodes else None
+            if key is not None and key in first:
+                copies[position] = first[key]
+                continue
+            if key is not None:
+                first[key] = position
+            todo.append((position, spec))
+        return todo, copies
+
     def run(self, specs: list[RunSpec], desc: str) -> list[EpisodeResult]:
+        """Run ``specs`` and return a result for each (in their order) that ran, or that
+        shares the episode of one that ran (:func:`episode_key`)."""
         done: dict[int, EpisodeResult] = {}     # position in specs -> result
         tally = {"timeouts": 0, "ok": 0}
-        bar = tqdm(total=len(specs), desc=desc, unit="episode", disable=not self.progress,
+        todo, copies = self.shared(specs)
+        bar = tqdm(total=len(todo), desc=desc, unit="episode", disable=not self.progress,
                    dynamic_ncols=True)
 
         def one(item: tuple[int, RunSpec], robot: str) -> None:
@@ -139,14 +178,18 @@ class EvalRunner:
                     f"{(closed.grasped_object if closed else None) or '-'} "
                     f"({result.wall_seconds:.0f}s)")
 
-        if not self.on_each_robot(enumerate(specs), one, "eval"):
+        if not self.on_each_robot(todo, one, "eval"):
             # keep what ran: the caller reads it back and writes a partial report; the
             # episodes in flight are not waited for
             with self._lock:
-                self.aborted = (f"interrupted (Ctrl-C) after {len(done)} of {len(specs)} "
+                self.aborted = (f"interrupted (Ctrl-C) after {len(done)} of {len(todo)} "
                                 f"{desc} episodes")
         bar.close()
         with self._lock:
+            for position, source in copies.items():
+                if source in done:
+                    done[position] = replace(done[source], spec=specs[position],
+                                             copy_of=specs[source].index)
             return [done[k] for k in sorted(done)]
 
     def on_each_robot(self, items: Iterable[T], work: Callable[[T, str], None],
@@ -312,7 +355,7 @@ def write_episodes(results: list[EpisodeResult], path: Path) -> Path:
                 "closed": json.loads(r.closed.model_dump_json()) if r.closed else None,
                 "calls": [json.loads(c.model_dump_json()) for c in r.calls],
                 "paths": [[t, pts] for t, pts in r.paths], "wall_seconds": r.wall_seconds,
-                "in_log": r.in_log, "error": r.error}) + "\n")
+                "in_log": r.in_log, "error": r.error, "copy_of": r.copy_of}) + "\n")
     tmp.replace(path)
     return path
 
@@ -331,7 +374,7 @@ def read_episodes(path: Path) -> list[EpisodeResult]:
                                  closed=closed, calls=calls,
                                  trajectories=len(paths), paths=paths,
                                  wall_seconds=d["wall_seconds"], in_log=d["in_log"],
-                                 error=d["error"]))
+                                 error=d["error"], copy_of=d.get("copy_of")))
     return out
 
 
@@ -346,7 +389,8 @@ def results_from_rows(rows: list[dict]) -> list[EpisodeResult]:
             spec["alpha_override"] = json.loads(spec["alpha_override"])
         out.append(EpisodeResult(spec=RunSpec(**spec), episode_id=row["episode_id"],
                                  wall_seconds=row["wall_seconds"],
-                                 error="timeout" if row["failure_class"] == "timeout" else None))
+                                 error="timeout" if row["failure_class"] == "timeout" else None,
+                                 copy_of=row.get("copy_of")))
     return out
 
 
@@ -415,6 +459,7 @@ def to_row(result: EpisodeResult, tag: str, where: plan.EvalScene,
         **{f"repairs_{k}": (repairs or {}).get(k) if repairs is not None else None
            for k in failures.REPAIR_KINDS},
         "in_log": result.in_log,
+        "copy_of": result.copy_of,
         "closed_at": closed.ts.isoformat() if closed else None,
         "recording": closed.recording if closed else None,
     })

@@ -88,7 +88,8 @@ def test_a_task_that_never_closes_times_out_and_two_in_a_row_abort(stack):
     bus, planner = stack
     tag = new_tag()
     base = plan.sweep_plan(runs=1, seed=0, alphas=(0.0,))[0]
-    ignored = [base.__class__(**{**base.__dict__, "index": i, "instruction": IGNORED})
+    ignored = [base.__class__(**{**base.__dict__, "index": i, "instruction": IGNORED,
+                                 "scene_seed": base.scene_seed + i})   # three episodes
                for i in range(3)]
     runner = EvalRunner(bus, tag, episode_timeout=1.5, progress=False)
     started = time.monotonic()
@@ -127,6 +128,53 @@ def test_a_results_folder_is_rebuilt_from_the_event_log(stack, tmp_path):
     again = report.read_runs(out / "runs.parquet")
     assert again == rows
     assert (out / "episodes.jsonl").is_file() and (out / "report.md").is_file()
+
+
+def test_runs_that_only_differ_by_who_asks_share_one_episode(stack, tmp_path):
+    """The users' unsteered requests are one episode per table, whoever asks; their own
+    steered ones and differently worded prompt-only ones are not."""
+    import json
+
+    from steerposer.eval import experiments
+
+    bus, planner = stack
+    tag = new_tag()
+    specs = plan.users_plan(runs=2, seed=0, users=("hana", "otto"))
+    runner = EvalRunner(bus, tag, episode_timeout=20, progress=False)
+    results = runner.run(specs, "users")
+    runner.read_back(results)
+    assert [r.spec for r in results] == specs
+    # 2 users x 3 conditions x 2 runs; otto's 2 unsteered runs are hana's episodes
+    assert len(planner.seen) == 10
+    by = {(r.spec.user_id, r.spec.condition, r.spec.repeat): r for r in results}
+    for repeat in (0, 1):
+        hana, otto = by["hana", "unsteered", repeat], by["otto", "unsteered", repeat]
+        assert otto.copy_of == hana.spec.index and hana.copy_of is None
+        assert otto.episode_id == hana.episode_id and otto.closed == hana.closed
+        assert otto.in_log and otto.calls == hana.calls
+        for condition in ("steered", "prompt_only"):
+            assert by["otto", condition, repeat].copy_of is None
+            assert by["otto", condition, repeat].episode_id != by["hana", condition, repeat].episode_id
+    rows = [to_row(r, tag, plan.eval_scene(), failures.object_lexicon()) for r in results]
+    assert [r["user_id"] for r in rows] == [s.user_id for s in specs]
+    assert sum(r["copy_of"] is not None for r in rows) == 2
+    # the report says so, and a folder rebuilt from the log keeps the sharing
+    from steerposer.eval import report
+
+    folder = tmp_path / "results"
+    report.write_runs(rows, folder / "runs.parquet")
+    (folder / "meta.json").write_text(json.dumps({"tag": tag, "command": "x"}))
+    out, _ = experiments.rebuild(folder, tmp_path / "again", from_log=True)
+    assert report.read_runs(out / "runs.parquet") == rows
+    assert "2 of the 12 runs are the episode of another user's run" in (
+        out / "report.md").read_text()
+
+    # --no-shared-episodes: every run is an episode of its own
+    planner.seen.clear()
+    alone = EvalRunner(bus, new_tag(), episode_timeout=20, progress=False, share_episodes=False)
+    results = alone.run(specs, "users")
+    assert len(planner.seen) == 12 and all(r.copy_of is None for r in results)
+    assert len({r.episode_id for r in results}) == 12
 
 
 class RobotPlanner:
