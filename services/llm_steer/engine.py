@@ -26,6 +26,7 @@ import inspect
 import json
 import logging
 import math
+import os
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Hashable, Iterator, Sequence
@@ -45,6 +46,8 @@ from schemas.llm import (
     Steering,
     VectorInfo,
 )
+from services.llm_steer import extraction as extraction_module
+from services.llm_steer import vectors as vectors_module
 from services.llm_steer.compute_thread import computes
 from services.llm_steer.drafts import Reference, renamed_reference
 from services.llm_steer.drafts import lookup_draft as _lookup_draft
@@ -71,8 +74,10 @@ from services.llm_steer.vectors import (
     ContrastPair,
     DatasetError,
     SteeringVector,
+    VectorError,
     load_all,
     load_dataset,
+    load_vector,
     save_vector,
     train_vector,
     vector_paths,
@@ -567,12 +572,17 @@ class SteerEngine:
                                   pairing=pairing, batch_size=self.settings.extraction_batch_size,
                                   dataset_hash=dataset_hash, dataset_path=dataset_path,
                                   progress=progress)
+            self._install(vector)
+        return vector
+
+    def _install(self, vector: SteeringVector) -> None:
+        """Make ``vector`` its concept's: saved in the data dir, steering from now on."""
+        with self.lock:
             save_vector(vector, self.vectors_dir)
-            self.vectors[concept] = vector
-            self.vector_errors.pop(concept, None)
+            self.vectors[vector.concept] = vector
+            self.vector_errors.pop(vector.concept, None)
             self.prefix_cache.clear()
             self.choice_cache.clear()
-        return vector
 
     def missing_builtin_concepts(self) -> list[str]:
         """Built-in concepts without a vector, or whose vector was trained on another
@@ -582,15 +592,73 @@ class SteerEngine:
                 if c not in self.vectors
                 or _stale_builtin(self.vectors[c], self.settings.builtin_token_position)]
 
-    def train_builtin(self, concepts: Sequence[str] | None = None, progress: bool = True) -> list[SteeringVector]:
+    def train_builtin(self, concepts: Sequence[str] | None = None, progress: bool = True,
+                      *, cached: bool = True) -> list[SteeringVector]:
+        """Train the built-in concepts' vectors (all of them by default). ``cached``: take
+        one that this model already gave on this dataset, in this way, in another data
+        dir (:meth:`builtin_cache_path`) instead of training it again."""
         out = []
         for concept in concepts if concepts is not None else BUILTIN_CONCEPTS:
             pairs, digest, paths = builtin_dataset(concept)
-            out.append(self.train(concept, pairs, dataset_hash=digest,
-                                  position=self.settings.builtin_token_position,
-                                  dataset_path=",".join(str(p) for p in paths),
-                                  progress=progress))
+            dataset_path = ",".join(str(p) for p in paths)
+            cache = self.builtin_cache_path(concept, digest)
+            vector = self._from_cache(cache, dataset_path) if cached and cache else None
+            if vector is None:
+                vector = self.train(concept, pairs, dataset_hash=digest,
+                                    position=self.settings.builtin_token_position,
+                                    dataset_path=dataset_path, progress=progress)
+                if cache:
+                    self._to_cache(vector, cache)
+            out.append(vector)
         return out
+
+    def builtin_cache_path(self, concept: str, digest: str) -> Path | None:
+        """Where a built-in vector of this model is kept across data dirs: beside the
+        model's cached norms, named by what decides its numbers (the dataset's digest, the
+        token position, the extraction batch, the extraction code and torch's version).
+        None when ``vector_cache`` is off."""
+        if not self.settings.vector_cache:
+            return None
+        code = hashlib.sha256()
+        for module in (extraction_module, vectors_module):
+            code.update(Path(str(module.__file__)).read_bytes())
+        key = hashlib.sha256(json.dumps({
+            "dataset": digest, "position": self.settings.builtin_token_position,
+            "method": "pca", "pairing": "matched",
+            "batch": self.settings.extraction_batch_size, "code": code.hexdigest(),
+            "torch": torch.__version__}, sort_keys=True).encode()).hexdigest()[:16]
+        return self._model_cache_dir() / "vectors" / f"{concept}-{key}.safetensors"
+
+    def _from_cache(self, path: Path, dataset_path: str) -> SteeringVector | None:
+        if not path.is_file():
+            return None
+        try:
+            vector = load_vector(path)
+        except VectorError as e:   # a torn or foreign file: train instead, and replace it
+            log.warning("built-in vector cache %s unreadable (%s); training instead", path, e)
+            return None
+        if vector.meta.get("model_id") != self.lm.model_id:
+            return None
+        vector.meta.update(dataset_path=dataset_path, cached_from=str(path))
+        self._install(vector)
+        log.info("%s vector %s from the cache %s (trained %s)", vector.concept,
+                 vector.vector_id, path.parent, vector.meta.get("created_at"))
+        return vector
+
+    def _to_cache(self, vector: SteeringVector, path: Path) -> None:
+        """Best effort: a cache that cannot be written only costs the next data dir a
+        training."""
+        try:
+            # save_vector names the files by concept, the cache by concept and key: write
+            # them apart, then rename (the sidecar first: a reader checks both anyway)
+            tmp = path.parent / f".{path.stem}.{os.getpid()}.tmp"
+            save_vector(vector, tmp)
+            tensors, sidecar = vector_paths(tmp, vector.concept)
+            os.replace(sidecar, path.with_suffix(".json"))
+            os.replace(tensors, path)
+            tmp.rmdir()
+        except OSError as e:
+            log.warning("could not cache the %s vector in %s: %s", vector.concept, path.parent, e)
 
     # ------------------------------------------------------------------ checks
     def check_steering(self, steering: Steering | None) -> None:

@@ -231,6 +231,7 @@ class LlmSteerService:
         missing = self.engine.missing_builtin_concepts()
         if not missing or not self.engine.settings.train_on_start:
             return
-        log.info("training built-in concept vectors %s (first start, or their dataset changed)", missing)
+        log.info("built-in concept vectors %s missing (first start, or their dataset changed): "
+                 "from the vector cache where it has them, else trained", missing)
         for vector in self.engine.train_builtin(missing, progress=True):
             self.bus.publish(trained_event(self.engine, vector))

@@ -93,6 +93,11 @@ class LlmSteerSettings(BaseSettings):
     extraction_batch_size: int = Field(default=16, ge=1)
     #: Train the built-in concept vectors on first start when none exist.
     train_on_start: bool = True
+    #: Keep the built-in vectors beside the model cache too, so that a new data dir
+    #: sharing ``model_cache_dir`` takes them instead of training them again (~40 s on
+    #: the default model): keyed by the model, the dataset's digest and what else decides
+    #: their numbers. False: every data dir trains its own.
+    vector_cache: bool = True
     #: Token position the built-in vectors are trained at. The mean over the continuation
     #: orders the eco pairs far better than the last token (0.94 vs 0.63 of the pairs over
     #: layers 12-23) and is as good for healthiness (docs/steering.md).

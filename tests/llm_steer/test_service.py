@@ -126,7 +126,10 @@ def test_service_process_trains_builtin_vectors_on_first_start(service, zenoh_ro
     cache = os.environ.get("STEERPOSER_LLM_MODEL_CACHE_DIR") or str(REPO / "data" / "models")
     client = Bus.open("test-client", durable=False)
     try:
-        proc = service("services.llm_steer", env={"STEERPOSER_LLM_MODEL_CACHE_DIR": cache},
+        # the vector cache off: this start trains all three (test_vector_files.py has the
+        # start that takes them from the cache)
+        proc = service("services.llm_steer", env={"STEERPOSER_LLM_MODEL_CACHE_DIR": cache,
+                                                  "STEERPOSER_LLM_VECTOR_CACHE": "false"},
                        alive="llm_steer", bus=client, timeout=300)
         v = client.request(KEY_VECTORS, VectorsRequest(), VectorsReply, timeout=30)
         assert {x.concept for x in v.vectors} >= {"healthiness", "eco", "safety"}
@@ -134,6 +137,6 @@ def test_service_process_trains_builtin_vectors_on_first_start(service, zenoh_ro
             prompt="Grab me a snack.", chat=True, steering=Steering(alpha={"eco": 1.0}),
             max_new_tokens=4), GenerateReply, timeout=60)
         assert g.generations[0].steered
-        assert "training" in proc.output() or "healthiness" in proc.output()
+        assert "training healthiness" in proc.output() and "training safety" in proc.output()
     finally:
         client.close()

@@ -56,3 +56,71 @@ def test_llama_cpp_control_vector_export(engine, tmp_path):
         data = np.asarray(names[f"direction.{layer}"].data, dtype=np.float32)
         expected = (v.directions[layer] * engine.scales[layer]).numpy()
         assert np.allclose(data, expected, atol=1e-5)
+
+
+def _engine_in(data_dir, steer_engine, engine, cache_root, **settings):
+    """A second engine on the session's model with its own data dir; its built-in vector
+    cache is under ``cache_root`` (the scales stay the session's cached ones)."""
+    from services.llm_steer.engine import SteerEngine
+    from spine.settings import CommonSettings
+
+    eng = SteerEngine(settings=engine.settings.model_copy(update=settings),
+                      common=CommonSettings(data_dir=data_dir), lm=steer_engine.lm)
+    eng._model_cache_dir = lambda: cache_root   # type: ignore[method-assign]
+    return eng
+
+
+def test_a_new_data_dir_takes_the_builtin_vector_from_the_cache(engine, steer_engine, tmp_path,
+                                                                 monkeypatch):
+    from services.llm_steer import engine as engine_module
+    from services.llm_steer.engine import builtin_dataset
+
+    cache = tmp_path / "model-stats"
+    first = _engine_in(tmp_path / "a", steer_engine, engine, cache)
+    trained = first.train_builtin(["safety"], progress=False)[0]
+    digest = builtin_dataset("safety")[1]
+    cached = first.builtin_cache_path("safety", digest)
+    assert cached is not None and cached.is_file() and cached.parent == cache / "vectors"
+
+    # another data dir: the same vector, and no training
+    def no_training(*a, **kw):
+        raise AssertionError("trained although the cache has the vector")
+
+    monkeypatch.setattr(engine_module, "train_vector", no_training)
+    second = _engine_in(tmp_path / "b", steer_engine, engine, cache)
+    assert "safety" in second.missing_builtin_concepts()
+    got = second.train_builtin(["safety"], progress=False)[0]
+    assert got.vector_id == trained.vector_id
+    assert torch.equal(got.directions, trained.directions)
+    assert second.vectors["safety"].vector_id == trained.vector_id
+    assert "safety" not in second.missing_builtin_concepts()
+    # it is the data dir's own now: a restart loads it from there
+    assert load_vector(tmp_path / "b" / "vectors" / "safety.safetensors").vector_id == \
+        trained.vector_id
+
+    # what decides the numbers is in the key: another dataset, batch or position misses
+    assert first.builtin_cache_path("safety", "0" * 64) != cached
+    other_batch = _engine_in(tmp_path / "c", steer_engine, engine, cache, extraction_batch_size=8)
+    assert other_batch.builtin_cache_path("safety", digest) != cached
+    other_position = _engine_in(tmp_path / "d", steer_engine, engine, cache,
+                                builtin_token_position="last")
+    assert other_position.builtin_cache_path("safety", digest) != cached
+    # off: no cache at all; cached=False (an explicit retrain) trains
+    off = _engine_in(tmp_path / "e", steer_engine, engine, cache, vector_cache=False)
+    assert off.builtin_cache_path("safety", digest) is None
+    with pytest.raises(AssertionError, match="trained although"):
+        second.train_builtin(["safety"], progress=False, cached=False)
+
+
+def test_a_torn_cache_file_is_trained_over(engine, steer_engine, tmp_path):
+    from services.llm_steer.engine import builtin_dataset
+
+    cache = tmp_path / "model-stats"
+    eng = _engine_in(tmp_path / "a", steer_engine, engine, cache)
+    path = eng.builtin_cache_path("safety", builtin_dataset("safety")[1])
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"not a safetensors file")
+    path.with_suffix(".json").write_text("{}")
+    vector = eng.train_builtin(["safety"], progress=False)[0]
+    assert eng.vectors["safety"].vector_id == vector.vector_id
+    assert load_vector(path).vector_id == vector.vector_id     # replaced by the new one
