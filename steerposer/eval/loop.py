@@ -12,6 +12,7 @@ to the log, the calibrator's alpha (the episode search) back to the planner.
 """
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -102,15 +103,54 @@ def _alpha(bus, user: str, concept: str, rating_id: str | None = None, timeout: 
         time.sleep(0.1)
 
 
+class _LoopWork:
+    """The loop's work as robots take it: each user's rated asks, one chain that must run
+    in order (a rating is in before the next ask), then that user's counted asks, which
+    do not depend on each other and go to whichever robot is free. Chains are taken
+    first, so no robot idles while a chain could run; a robot that finds nothing to take
+    while a chain is still running waits for that chain's counted asks."""
+
+    def __init__(self, users: list[LoopUser], test: int, runner: EvalRunner):
+        self.chains = list(enumerate(users))
+        self.tests: list[tuple[int, LoopUser, int]] = []
+        self.test = test
+        self.running = 0
+        self.runner = runner
+        self.changed = threading.Condition()
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        with self.changed:
+            while True:
+                if self.runner.stopped:
+                    raise StopIteration
+                if self.chains:
+                    self.running += 1
+                    return ("train", *self.chains.pop(0))
+                if self.tests:
+                    return ("test", *self.tests.pop(0))
+                if not self.running:
+                    raise StopIteration
+                self.changed.wait(timeout=0.5)
+
+    def chain_done(self, position: int, user: LoopUser, first_test: int) -> None:
+        with self.changed:
+            self.running -= 1
+            self.tests += [(position, user, k) for k in range(first_test, first_test + self.test)]
+            self.changed.notify_all()
+
+
 def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, test: int = 10,
              seed: int = 0, episode_timeout: float = 900.0, progress: bool = True,
              say=print, scene: str = plan.SCENE, robots: list[str] | None = None
              ) -> tuple[list[LoopUser], str | None]:
     """(the loop users in ``favourites``' order, why the loop stopped early or None).
 
-    Each user asks on one robot, one ask after the other (a rating must be in before the
-    next ask); with several ``robots`` the users run side by side, one per robot at a
-    time. A Ctrl-C keeps what ran."""
+    A user's rated asks run on one robot, one after the other (a rating must be in before
+    the next ask); their counted asks then run on whichever robot is free. With several
+    ``robots``, users' chains run side by side. A Ctrl-C keeps what ran."""
     check_favourites(scene, favourites)
     concept = plan.eval_scene(scene).concept
     runner = EvalRunner(bus, f"{tag}-loop", episode_timeout=episode_timeout,
@@ -118,50 +158,63 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
     asks = loop_inputs(scene, seed, train + test)
     users = [LoopUser(f"loop-{favourite}-{tag}", favourite, scene=scene)
              for favourite in favourites]
+    steps: dict[tuple[int, int], LoopStep] = {}
+    work = _LoopWork(users, test, runner)
 
-    def run_user(position: int, user: LoopUser, robot: str) -> None:
-        for k, (phrasing_id, phrasing, scene_seed) in enumerate(asks):
-            phase = "train" if k < train else "test"
-            spec = plan.RunSpec(index=position * len(asks) + k, experiment="loop",
-                                condition=phase, user_id=user.user_id, instruction=phrasing,
-                                phrasing=phrasing, phrasing_id=phrasing_id,
-                                scene_seed=scene_seed, repeat=k, alpha_override=None,
-                                target=user.favourite, scene=scene)
-            result = runner.run_one(spec, robot)
-            closed = result.closed
-            step = LoopStep(phase, result.episode_id, phrasing, scene_seed,
-                            closed.chosen_object if closed else None,
-                            bool(closed and closed.success),
-                            (closed.alpha or {}).get(concept, 0.0) if closed else None)
-            user.steps.append(step)
-            if phase == "train" and closed is not None:
-                # what the user got: the receptacle the bottle went into, or the object
-                liked = closed.chosen_object == user.favourite
-                rating = RatingSubmitted(source="eval", user_id=user.user_id,
-                                         episode_id=result.episode_id, score=1.0 if liked else -1.0,
-                                         query=phrasing,
-                                         continuation=_what_happened(closed),
-                                         origin="episode")
-                started = time.monotonic()
-                bus.publish(rating)
-                after, done = _alpha(bus, user.user_id, concept, rating.event_id)
-                step.rating = "like" if liked else "dislike"
-                step.rate_to_alpha_s = time.monotonic() - started if done else None
-                step.alpha_after = after.alpha if after else None
-                if after is not None:
-                    step.out_of_reach = list(after.out_of_reach)
-                    step.all_disliked = list(after.all_disliked)
-            if progress:
-                say(f"loop {scene} {user.favourite}-lover {phase} {k + 1}: chose {step.chosen} "
-                    f"at alpha "
-                    f"{step.alpha_before if step.alpha_before is not None else float('nan'):+.2f}"
-                    + (f", {step.rating} -> alpha {step.alpha_after:+.2f}"
-                       if step.rating and step.alpha_after is not None else ""))
+    def ask(position: int, user: LoopUser, k: int, robot: str) -> None:
+        phrasing_id, phrasing, scene_seed = asks[k]
+        phase = "train" if k < train else "test"
+        spec = plan.RunSpec(index=position * len(asks) + k, experiment="loop",
+                            condition=phase, user_id=user.user_id, instruction=phrasing,
+                            phrasing=phrasing, phrasing_id=phrasing_id,
+                            scene_seed=scene_seed, repeat=k, alpha_override=None,
+                            target=user.favourite, scene=scene)
+        result = runner.run_one(spec, robot)
+        closed = result.closed
+        step = LoopStep(phase, result.episode_id, phrasing, scene_seed,
+                        closed.chosen_object if closed else None,
+                        bool(closed and closed.success),
+                        (closed.alpha or {}).get(concept, 0.0) if closed else None)
+        steps[position, k] = step
+        if phase == "train" and closed is not None:
+            # what the user got: the receptacle the bottle went into, or the object
+            liked = closed.chosen_object == user.favourite
+            rating = RatingSubmitted(source="eval", user_id=user.user_id,
+                                     episode_id=result.episode_id, score=1.0 if liked else -1.0,
+                                     query=phrasing,
+                                     continuation=_what_happened(closed),
+                                     origin="episode")
+            started = time.monotonic()
+            bus.publish(rating)
+            after, done = _alpha(bus, user.user_id, concept, rating.event_id)
+            step.rating = "like" if liked else "dislike"
+            step.rate_to_alpha_s = time.monotonic() - started if done else None
+            step.alpha_after = after.alpha if after else None
+            if after is not None:
+                step.out_of_reach = list(after.out_of_reach)
+                step.all_disliked = list(after.all_disliked)
+        if progress:
+            say(f"loop {scene} {user.favourite}-lover {phase} {k + 1}: chose {step.chosen} "
+                f"at alpha "
+                f"{step.alpha_before if step.alpha_before is not None else float('nan'):+.2f}"
+                + (f", {step.rating} -> alpha {step.alpha_after:+.2f}"
+                   if step.rating and step.alpha_after is not None else ""))
 
-    stopped = (None if runner.on_each_robot(enumerate(users),
-                                            lambda item, robot: run_user(*item, robot), "loop")
-               else "interrupted (Ctrl-C) during the loop experiment")
-    return users, stopped
+    def take(item: tuple, robot: str) -> None:
+        kind, position, user, *k = item
+        if kind == "test":
+            ask(position, user, k[0], robot)
+            return
+        try:
+            for k_train in range(train):
+                ask(position, user, k_train, robot)
+        finally:
+            work.chain_done(position, user, train)
+
+    finished = runner.on_each_robot(work, take, "loop")
+    for position, user in enumerate(users):
+        user.steps = [steps[position, k] for k in range(len(asks)) if (position, k) in steps]
+    return users, (None if finished else "interrupted (Ctrl-C) during the loop experiment")
 
 
 def _what_happened(closed) -> str:

@@ -311,3 +311,49 @@ def test_an_error_on_one_robots_thread_stops_the_run_and_is_raised(two_robots):
         runner.run(specs[:2] + [bad] + specs[3:], "sweep")
     time.sleep(1.0)
     assert sum(len(p.ran) for p in planners) <= 4     # the rest was not sent
+
+
+def test_the_loop_runs_a_users_counted_asks_on_whichever_robot_is_free(two_robots):
+    """Three loop users on two robots: each user's rated asks run in order on one robot
+    (a rating is in before the next ask), and their counted asks spread over both, so
+    the third user's chain does not leave a robot idle."""
+    from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
+    from schemas.events import RatingSubmitted
+    from spine.bus import Bus
+    from steerposer.eval.loop import run_loop, to_json
+
+    bus, planners = two_robots
+    rated: list[tuple[str, float]] = []        # (episode, when its rating arrived)
+    calibrator = Bus.open("calibrator")
+    calibrator.subscribe([RatingSubmitted],
+                         lambda r: rated.append((r.episode_id, time.monotonic())))
+    calibrator.serve(KEY_ALPHA, AlphaRequest,
+                     lambda req: AlphaReply(user_id=req.user_id, alphas=[], rating_applied=True))
+    try:
+        time.sleep(0.3)
+        started = time.monotonic()
+        users, stopped = run_loop(bus, new_tag(), favourites=("apple", "granola", "chocolate"),
+                                  train=2, test=4, episode_timeout=20, progress=False,
+                                  robots=["r1", "r2"])
+        elapsed = time.monotonic() - started
+    finally:
+        calibrator.close(flush_timeout=2)
+    assert stopped is None
+    doc = to_json(users, 2, 4)
+    assert [len(u["steps"]) for u in doc["users"]] == [6, 6, 6]
+    assert all([s["phase"] for s in u["steps"]] == ["train"] * 2 + ["test"] * 4
+               for u in doc["users"])
+    assert [u["test_hits"] for u in doc["users"]] == [4, 0, 0]   # the stand-ins bring apples
+    ran = {eid: (p.robot_id, start, end) for p in planners for eid, start, end in p.ran}
+    assert len(ran) == 18
+    rated_at = dict(rated)
+    for u in doc["users"]:
+        train = [ran[s["episode_id"]] for s in u["steps"][:2]]
+        assert len({robot for robot, _, _ in train}) == 1          # one robot, in order
+        assert rated_at[u["steps"][0]["episode_id"]] <= train[1][1]  # rated before the next
+    # the counted asks of one user went to both robots, and nobody waited for a free one
+    robots_of_tests = {ran[s["episode_id"]][0] for u in doc["users"] for s in u["steps"][2:]}
+    assert robots_of_tests == {"r1", "r2"}
+    busy = {r: sum(e - s for rr, s, e in ran.values() if rr == r) for r in ("r1", "r2")}
+    assert abs(busy["r1"] - busy["r2"]) <= 2 * 0.4 + 0.1, busy     # an even split
+    assert elapsed < 18 * 0.4 * 0.75, elapsed
