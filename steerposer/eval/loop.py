@@ -104,42 +104,60 @@ def _alpha(bus, user: str, concept: str, rating_id: str | None = None, timeout: 
 
 
 class _LoopWork:
-    """The loop's work as robots take it: each user's rated asks, one chain that must run
-    in order (a rating is in before the next ask), then that user's counted asks, which
-    do not depend on each other and go to whichever robot is free. Chains are taken
-    first, so no robot idles while a chain could run; a robot that finds nothing to take
-    while a chain is still running waits for that chain's counted asks."""
+    """The loop's asks as robots take them. A user's rated asks are a chain: the next one
+    is ready only once the calibrator has taken the rating of the one before. Their
+    counted asks depend on nothing but the last rating, and are ready all at once. A
+    robot takes any user's ready ask, rated ones first, so while one user's rating is
+    being learned the robots serve the other users.
 
-    def __init__(self, users: list[LoopUser], test: int, runner: EvalRunner):
-        self.chains = list(enumerate(users))
-        self.tests: list[tuple[int, LoopUser, int]] = []
-        self.test = test
-        self.running = 0
-        self.runner = runner
+    :meth:`__next__` waits while nothing is ready but a rating is still being learned;
+    ``EvalRunner.on_each_robot`` calls it under its lock, which nothing else here takes."""
+
+    def __init__(self, users: list[LoopUser], train: int, test: int, runner: EvalRunner):
+        self.train, self.test, self.runner = train, test, runner
+        self.ready: list[tuple[int, LoopUser, int]] = []
+        self.chains = 0            # users whose rated asks are not all rated yet
+        self.error: BaseException | None = None
         self.changed = threading.Condition()
+        for position, user in enumerate(users):
+            if train:
+                self.ready.append((position, user, 0))
+                self.chains += 1
+            else:
+                self.ready += self._tests(position, user)
+
+    def _tests(self, position: int, user: LoopUser) -> list[tuple[int, LoopUser, int]]:
+        return [(position, user, k) for k in range(self.train, self.train + self.test)]
 
     def __iter__(self):
         return self
 
-    def __next__(self):
+    def __next__(self) -> tuple[int, LoopUser, int]:
         with self.changed:
             while True:
-                if self.runner.stopped:
+                if self.runner.stopped or self.error is not None:
                     raise StopIteration
-                if self.chains:
-                    self.running += 1
-                    return ("train", *self.chains.pop(0))
-                if self.tests:
-                    return ("test", *self.tests.pop(0))
-                if not self.running:
+                if self.ready:
+                    return self.ready.pop(0)
+                if not self.chains:
                     raise StopIteration
                 self.changed.wait(timeout=0.5)
 
-    def chain_done(self, position: int, user: LoopUser, first_test: int) -> None:
+    def rated(self, position: int, user: LoopUser, k: int) -> None:
+        """Rated ask ``k`` is taken in (or closed without an episode to rate)."""
         with self.changed:
-            self.running -= 1
-            self.tests += [(position, user, k) for k in range(first_test, first_test + self.test)]
+            if k + 1 < self.train:
+                self.ready.insert(0, (position, user, k + 1))    # before counted asks
+            else:
+                self.chains -= 1
+                self.ready += self._tests(position, user)
             self.changed.notify_all()
+
+    def failed(self, error: BaseException) -> None:
+        with self.changed:
+            self.error = self.error or error
+            self.changed.notify_all()
+        self.runner.stop()
 
 
 def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, test: int = 10,
@@ -148,9 +166,11 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
              ) -> tuple[list[LoopUser], str | None]:
     """(the loop users in ``favourites``' order, why the loop stopped early or None).
 
-    A user's rated asks run on one robot, one after the other (a rating must be in before
-    the next ask); their counted asks then run on whichever robot is free. With several
-    ``robots``, users' chains run side by side. A Ctrl-C keeps what ran."""
+    A user asks their rated asks one after the other: the next only once the calibrator
+    has their rating of the one before. Their counted asks come after the last rating.
+    Every ask runs on whichever robot is free, so with several ``robots`` the users' asks
+    run side by side, and a robot does not wait on one user's rating while another user
+    has an ask ready. A Ctrl-C keeps what ran; a calibrator that does not answer raises."""
     check_favourites(scene, favourites)
     concept = plan.eval_scene(scene).concept
     runner = EvalRunner(bus, f"{tag}-loop", episode_timeout=episode_timeout,
@@ -159,9 +179,35 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
     users = [LoopUser(f"loop-{favourite}-{tag}", favourite, scene=scene)
              for favourite in favourites]
     steps: dict[tuple[int, int], LoopStep] = {}
-    work = _LoopWork(users, test, runner)
+    work = _LoopWork(users, train, test, runner)
 
-    def ask(position: int, user: LoopUser, k: int, robot: str) -> None:
+    def tell(user: LoopUser, k: int, step: LoopStep) -> None:
+        if progress:
+            say(f"loop {scene} {user.favourite}-lover {step.phase} {k + 1}: chose {step.chosen} "
+                f"at alpha "
+                f"{step.alpha_before if step.alpha_before is not None else float('nan'):+.2f}"
+                + (f", {step.rating} -> alpha {step.alpha_after:+.2f}"
+                   if step.rating and step.alpha_after is not None else ""))
+
+    def learn(position: int, user: LoopUser, k: int, step: LoopStep,
+              rating: RatingSubmitted, started: float) -> None:
+        """On its own thread: wait until the calibrator has the rating, then make the
+        user's next ask ready (the robot meanwhile serves others)."""
+        try:
+            after, done = _alpha(bus, user.user_id, concept, rating.event_id)
+        except BaseException as e:     # raised by run_loop, on the caller's thread
+            work.failed(e)
+            return
+        step.rate_to_alpha_s = time.monotonic() - started if done else None
+        step.alpha_after = after.alpha if after else None
+        if after is not None:
+            step.out_of_reach = list(after.out_of_reach)
+            step.all_disliked = list(after.all_disliked)
+        tell(user, k, step)
+        work.rated(position, user, k)
+
+    def ask(item: tuple[int, LoopUser, int], robot: str) -> None:
+        position, user, k = item
         phrasing_id, phrasing, scene_seed = asks[k]
         phase = "train" if k < train else "test"
         spec = plan.RunSpec(index=position * len(asks) + k, experiment="loop",
@@ -169,49 +215,38 @@ def run_loop(bus, tag: str, *, favourites=tuple(LOOP_USERS), train: int = 5, tes
                             phrasing=phrasing, phrasing_id=phrasing_id,
                             scene_seed=scene_seed, repeat=k, alpha_override=None,
                             target=user.favourite, scene=scene)
-        result = runner.run_one(spec, robot)
+        try:
+            result = runner.run_one(spec, robot)
+        except BaseException:
+            if phase == "train":
+                work.rated(position, user, k)    # no rating will come: do not wait for one
+            raise
         closed = result.closed
         step = LoopStep(phase, result.episode_id, phrasing, scene_seed,
                         closed.chosen_object if closed else None,
                         bool(closed and closed.success),
                         (closed.alpha or {}).get(concept, 0.0) if closed else None)
         steps[position, k] = step
-        if phase == "train" and closed is not None:
-            # what the user got: the receptacle the bottle went into, or the object
-            liked = closed.chosen_object == user.favourite
-            rating = RatingSubmitted(source="eval", user_id=user.user_id,
-                                     episode_id=result.episode_id, score=1.0 if liked else -1.0,
-                                     query=phrasing,
-                                     continuation=_what_happened(closed),
-                                     origin="episode")
-            started = time.monotonic()
-            bus.publish(rating)
-            after, done = _alpha(bus, user.user_id, concept, rating.event_id)
-            step.rating = "like" if liked else "dislike"
-            step.rate_to_alpha_s = time.monotonic() - started if done else None
-            step.alpha_after = after.alpha if after else None
-            if after is not None:
-                step.out_of_reach = list(after.out_of_reach)
-                step.all_disliked = list(after.all_disliked)
-        if progress:
-            say(f"loop {scene} {user.favourite}-lover {phase} {k + 1}: chose {step.chosen} "
-                f"at alpha "
-                f"{step.alpha_before if step.alpha_before is not None else float('nan'):+.2f}"
-                + (f", {step.rating} -> alpha {step.alpha_after:+.2f}"
-                   if step.rating and step.alpha_after is not None else ""))
-
-    def take(item: tuple, robot: str) -> None:
-        kind, position, user, *k = item
-        if kind == "test":
-            ask(position, user, k[0], robot)
+        if phase == "test" or closed is None:
+            tell(user, k, step)
+            if phase == "train":
+                work.rated(position, user, k)
             return
-        try:
-            for k_train in range(train):
-                ask(position, user, k_train, robot)
-        finally:
-            work.chain_done(position, user, train)
+        # what the user got: the receptacle the bottle went into, or the object
+        liked = closed.chosen_object == user.favourite
+        rating = RatingSubmitted(source="eval", user_id=user.user_id,
+                                 episode_id=result.episode_id, score=1.0 if liked else -1.0,
+                                 query=phrasing, continuation=_what_happened(closed),
+                                 origin="episode")
+        step.rating = "like" if liked else "dislike"
+        started = time.monotonic()
+        bus.publish(rating)
+        threading.Thread(target=learn, args=(position, user, k, step, rating, started),
+                         daemon=True, name=f"loop-rating-{user.favourite}-{k}").start()
 
-    finished = runner.on_each_robot(work, take, "loop")
+    finished = runner.on_each_robot(work, ask, "loop")
+    if work.error is not None:
+        raise work.error
     for position, user in enumerate(users):
         user.steps = [steps[position, k] for k in range(len(asks)) if (position, k) in steps]
     return users, (None if finished else "interrupted (Ctrl-C) during the loop experiment")

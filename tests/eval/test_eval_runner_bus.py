@@ -313,22 +313,29 @@ def test_an_error_on_one_robots_thread_stops_the_run_and_is_raised(two_robots):
     assert sum(len(p.ran) for p in planners) <= 4     # the rest was not sent
 
 
-def test_the_loop_runs_a_users_counted_asks_on_whichever_robot_is_free(two_robots):
-    """Three loop users on two robots: each user's rated asks run in order on one robot
-    (a rating is in before the next ask), and their counted asks spread over both, so
-    the third user's chain does not leave a robot idle."""
+def test_the_loop_serves_other_users_while_a_rating_is_being_learned(two_robots):
+    """Three loop users on two robots, and a calibrator that takes 2 s to learn from a
+    rating: each user's asks still come one after the other (the next only once their
+    rating is in), but the robots serve the other users meanwhile, and a user's counted
+    asks go to whichever robot is free."""
     from schemas.calibrator import KEY_ALPHA, AlphaReply, AlphaRequest
     from schemas.events import RatingSubmitted
     from spine.bus import Bus
     from steerposer.eval.loop import run_loop, to_json
 
     bus, planners = two_robots
-    rated: list[tuple[str, float]] = []        # (episode, when its rating arrived)
+    learn_s = 2.0
+    rated: dict[str, tuple[str, float]] = {}        # rating id -> (episode, arrival)
     calibrator = Bus.open("calibrator")
-    calibrator.subscribe([RatingSubmitted],
-                         lambda r: rated.append((r.episode_id, time.monotonic())))
-    calibrator.serve(KEY_ALPHA, AlphaRequest,
-                     lambda req: AlphaReply(user_id=req.user_id, alphas=[], rating_applied=True))
+    calibrator.subscribe([RatingSubmitted], lambda r: rated.setdefault(
+        r.event_id, (r.episode_id, time.monotonic())))
+
+    def alpha(req: AlphaRequest) -> AlphaReply:
+        arrived = rated.get(req.rating_event_id or "")
+        return AlphaReply(user_id=req.user_id, alphas=[], rating_applied=bool(
+            arrived and time.monotonic() - arrived[1] >= learn_s))
+
+    calibrator.serve(KEY_ALPHA, AlphaRequest, alpha, workers=4)
     try:
         time.sleep(0.3)
         started = time.monotonic()
@@ -344,16 +351,20 @@ def test_the_loop_runs_a_users_counted_asks_on_whichever_robot_is_free(two_robot
     assert all([s["phase"] for s in u["steps"]] == ["train"] * 2 + ["test"] * 4
                for u in doc["users"])
     assert [u["test_hits"] for u in doc["users"]] == [4, 0, 0]   # the stand-ins bring apples
+    assert all(s["rate_to_alpha_s"] >= learn_s for u in doc["users"] for s in u["steps"][:2])
     ran = {eid: (p.robot_id, start, end) for p in planners for eid, start, end in p.ran}
     assert len(ran) == 18
-    rated_at = dict(rated)
+    learned_at = {eid: t + learn_s for eid, t in rated.values()}
+    spans = []
     for u in doc["users"]:
-        train = [ran[s["episode_id"]] for s in u["steps"][:2]]
-        assert len({robot for robot, _, _ in train}) == 1          # one robot, in order
-        assert rated_at[u["steps"][0]["episode_id"]] <= train[1][1]  # rated before the next
-    # the counted asks of one user went to both robots, and nobody waited for a free one
+        eids = [s["episode_id"] for s in u["steps"]]
+        # one ask after the other, each only once the rating before it was learned
+        assert ran[eids[1]][1] >= learned_at[eids[0]] - 0.05
+        assert all(ran[e][1] >= learned_at[eids[1]] - 0.05 for e in eids[2:])
+        spans.append((ran[eids[0]][1], ran[eids[1]][2]))
+    # the three users' rated asks overlap in time: nobody waited for another's chain
+    assert max(s for s, _ in spans) < min(e for _, e in spans), spans
     robots_of_tests = {ran[s["episode_id"]][0] for u in doc["users"] for s in u["steps"][2:]}
     assert robots_of_tests == {"r1", "r2"}
-    busy = {r: sum(e - s for rr, s, e in ran.values() if rr == r) for r in ("r1", "r2")}
-    assert abs(busy["r1"] - busy["r2"]) <= 2 * 0.4 + 0.1, busy     # an even split
-    assert elapsed < 18 * 0.4 * 0.75, elapsed
+    # one chain after another would take 2 x 2 x (0.4 + 2) s on one robot alone
+    assert elapsed < 9.0, elapsed
