@@ -119,6 +119,9 @@ class Generation(StrictModel):
     new_tokens: int
     cached_tokens: int = 0
     steered: bool = False           # False when a condition switched steering off
+    #: computed once for this request and the same one sent while it was being computed
+    #: (the other fields are that computation's)
+    shared: bool = False
 
 
 class GenerateReply(StrictModel):

@@ -60,6 +60,12 @@ def on_compute_thread(fn: Callable[..., R], /, *args: Any, **kwargs: Any) -> R:
     return future.result()
 
 
+def on_it() -> bool:
+    """Whether the calling thread is the compute thread (a computation that waits for
+    another one from there would wait forever)."""
+    return threading.current_thread() is _thread
+
+
 def computes(method: Callable[P, R]) -> Callable[P, R]:
     """A method whose body runs on the compute thread (see :func:`on_compute_thread`)."""
     @functools.wraps(method)

@@ -30,6 +30,7 @@ import os
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Hashable, Iterator, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,6 +47,7 @@ from schemas.llm import (
     Steering,
     VectorInfo,
 )
+from services.llm_steer import compute_thread
 from services.llm_steer import extraction as extraction_module
 from services.llm_steer import vectors as vectors_module
 from services.llm_steer.compute_thread import computes
@@ -299,6 +301,31 @@ class ChoiceCache(_Lru):
         self._put(key, result)
 
 
+def _generation_key(prompts: Sequence[str], steering, kw: dict) -> tuple | None:
+    """Everything a generate call says, or None for one that shares no answer: sampled,
+    with logits processors (code, not data), or asking for a fresh computation
+    (``use_prefix_cache`` false). What the engine holds (vectors, settings) is the same
+    for calls that overlap in time."""
+    if (kw.get("temperature", 0.0) >= GREEDY_BELOW_TEMPERATURE or kw.get("logits_processors")
+            or not kw.get("use_prefix_cache", True)):
+        return None
+
+    def plain(value):
+        if isinstance(value, (Steering, ChatMessage)):
+            return value.model_dump_json()
+        if isinstance(value, (list, tuple)):
+            return tuple(plain(v) for v in value)
+        return value
+
+    try:
+        key = (plain(list(prompts)), plain(steering),
+               tuple(sorted((k, plain(v)) for k, v in kw.items())))
+        hash(key)
+    except TypeError:            # an argument of a kind this does not know: compute it
+        return None
+    return key
+
+
 #: the second item of a PrefixCache key: every row steered alike, or not
 ONE_STEERING, ROWS_STEERED_APART = "one steering", "rows steered apart"
 
@@ -416,6 +443,9 @@ class SteerEngine:
         self.prefix_cache = PrefixCache(self.settings.prefix_cache_entries,
                                         self.settings.prefix_cache_mixed_entries)
         self.choice_cache = ChoiceCache(self.settings.choose_cache_rows)
+        #: greedy generate requests being computed (or queued), by what they ask
+        self._in_flight: dict[tuple, Future] = {}
+        self._in_flight_lock = threading.Lock()
         #: forward passes of the float32 model so far (prefill, options, prefix): what
         #: the fleet's batching saves is counted here (tests, bench/bench_fleet.py)
         self.forward_passes = 0
@@ -810,17 +840,47 @@ class SteerEngine:
         return extract_hidden(self.lm, [text], position="mean_continuation", layers=[layer])[0, 0]
 
     # ------------------------------------------------------------------ generation
-    @computes
     def generate(self, prompts: Sequence[str], steering: Steering | Sequence[Steering] | None = None,
-                 *, max_new_tokens: int = 64, temperature: float = 0.0, top_p: float = 1.0,
-                 top_k: int = 0, seed: int | None = None, stop: Sequence[str] = (),
-                 chat: bool = False, system: str | None = None,
-                 history: Sequence[ChatMessage] = (), prefix: str | None = None,
-                 options: Sequence[str] | None = None,
-                 logits_processors: Sequence[LogitsProcessor] = (),
-                 use_prefix_cache: bool = True,
-                 stop_from_prompt: bool = False) -> list[Generation]:
-        """Steered generation for a batch of prompts (see schemas.llm.GenerateRequest)."""
+                 **kw) -> list[Generation]:
+        """Steered generation for a batch of prompts (see schemas.llm.GenerateRequest;
+        the keywords are :meth:`_generate`'s).
+
+        A greedy request that comes while the same request is being computed or waits its
+        turn takes that one's answer (``shared``): two robots that meet the same new
+        object ask for the same composer and value-map code at about the same time, and
+        the second waited for the model to write it again. A request that comes after the
+        first one's answer is computed anew (the planner keeps the answers it got)."""
+        key = None if compute_thread.on_it() else _generation_key(prompts, steering, kw)
+        if key is None:
+            return self._generate(prompts, steering, **kw)
+        with self._in_flight_lock:
+            flight = self._in_flight.get(key)
+            leader = flight is None
+            if flight is None:
+                flight = self._in_flight[key] = Future()
+        if not leader:
+            return [g.model_copy(update={"shared": True}) for g in flight.result()]
+        try:
+            out = self._generate(prompts, steering, **kw)
+            flight.set_result([g.model_copy() for g in out])
+            return out
+        except BaseException as e:
+            flight.set_exception(e)
+            raise
+        finally:
+            with self._in_flight_lock:
+                del self._in_flight[key]
+
+    @computes
+    def _generate(self, prompts: Sequence[str], steering: Steering | Sequence[Steering] | None = None,
+                  *, max_new_tokens: int = 64, temperature: float = 0.0, top_p: float = 1.0,
+                  top_k: int = 0, seed: int | None = None, stop: Sequence[str] = (),
+                  chat: bool = False, system: str | None = None,
+                  history: Sequence[ChatMessage] = (), prefix: str | None = None,
+                  options: Sequence[str] | None = None,
+                  logits_processors: Sequence[LogitsProcessor] = (),
+                  use_prefix_cache: bool = True,
+                  stop_from_prompt: bool = False) -> list[Generation]:
         prompts = list(prompts)
         if not prompts:
             raise LlmError("empty_prompt", "no prompts given")

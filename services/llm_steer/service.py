@@ -52,6 +52,11 @@ log = logging.getLogger("steerposer.llm_steer.service")
 SERVICE = "llm_steer"
 
 
+#: generate requests taken at once (each waits for the compute thread): enough for a
+#: fleet's planners to each have one in, and the CLI beside them
+GENERATE_WORKERS = 8
+
+
 def trained_event(engine: SteerEngine, vector: SteeringVector,
                   source: str = SERVICE) -> SteeringVectorTrained:
     m = vector.meta
@@ -93,7 +98,10 @@ class LlmSteerService:
             return self._idle.wait_for(lambda: self._busy == 0, timeout)
 
     def start(self) -> None:
-        self.bus.serve(KEY_GENERATE, GenerateRequest, self._guard(self.generate))
+        # several workers: a request that comes while the same one is being computed
+        # takes its answer (SteerEngine.generate); the model still runs one at a time
+        self.bus.serve(KEY_GENERATE, GenerateRequest, self._guard(self.generate),
+                       workers=GENERATE_WORKERS)
         # several workers: concurrent requests wait together, and share a batch
         workers = self.engine.settings.choose_workers
         self.bus.serve(KEY_CHOOSE, ChooseRequest, self._guard(self.choose), workers=workers)

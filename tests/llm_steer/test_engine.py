@@ -542,3 +542,66 @@ def test_layer_norms_are_measured_again_when_the_concept_files_change(engine):
     finally:
         path.write_text(saved_file)
         engine.layer_norms = saved_norms
+
+
+def test_generate_requests_that_overlap_share_one_computation_only_when_identical(engine):
+    import threading
+    import time
+
+    computed = []
+    real = engine._generate_locked
+
+    def slow(job):
+        computed.append((job.prompts, job.rows_steering, job.use_prefix_cache))
+        time.sleep(0.3)        # the others come while this one computes
+        return real(job)
+
+    engine._generate_locked = slow
+    try:
+        def at_once(calls):
+            out = [None] * len(calls)
+
+            def run(k):
+                out[k] = engine.generate(*calls[k][0], **calls[k][1])[0]
+
+            threads = [threading.Thread(target=run, args=(k,)) for k in range(len(calls))]
+            for t in threads:
+                t.start()
+                time.sleep(0.02)
+            for t in threads:
+                t.join(60)
+            return out
+
+        same = ((["The snack was"],), {"max_new_tokens": 4})
+        a, b, c = at_once([same, same, same])
+        assert len(computed) == 1 and a.text == b.text == c.text
+        assert [a.shared, b.shared, c.shared] == [False, True, True]
+        computed.clear()
+        # another steering, a fresh computation asked for, sampling: each its own
+        steered = ((["The snack was"], Steering(alpha={H: 1.0})), {"max_new_tokens": 4})
+        fresh = ((["The snack was"],), {"max_new_tokens": 4, "use_prefix_cache": False})
+        sampled = ((["The snack was"],), {"max_new_tokens": 4, "temperature": 0.7, "seed": 1})
+        out = at_once([same, steered, fresh, sampled, sampled])
+        assert len(computed) == 5 and not any(g.shared for g in out)
+        # an error reaches every caller of the computation that failed
+        errors = []
+
+        def bad():
+            try:
+                engine.generate(["The snack was"], max_new_tokens=10**6)
+            except LlmError as e:
+                errors.append(e.code)
+
+        def slow_ahead():
+            engine.generate(["The kitchen robot"], max_new_tokens=8)
+
+        threads = [threading.Thread(target=f) for f in (slow_ahead, bad, bad)]
+        for t in threads:
+            t.start()
+            time.sleep(0.02)
+        for t in threads:
+            t.join(60)
+        assert errors == ["bad_request", "bad_request"]
+        assert engine._in_flight == {}
+    finally:
+        engine._generate_locked = real

@@ -140,3 +140,54 @@ def test_service_process_trains_builtin_vectors_on_first_start(service, zenoh_ro
         assert "training healthiness" in proc.output() and "training safety" in proc.output()
     finally:
         client.close()
+
+
+def test_the_same_request_from_two_clients_at_once_is_computed_once(served, engine):
+    """Two planners asking for the same code at the same moment: the model writes it once
+    and both get it; the same request afterwards is computed again, and so is another."""
+    import threading
+
+    computed: list[list[str]] = []
+    real = engine._generate_locked
+
+    def counting(job):
+        computed.append(job.prompts)
+        return real(job)
+
+    engine._generate_locked = counting
+    try:
+        request = GenerateRequest(prompt="composer('pick up the", max_new_tokens=12)
+        clients = [Bus.open(f"planner-{k}", durable=False) for k in range(2)]
+        replies: list = [None, None]
+        ready = threading.Barrier(2)
+
+        def ask(k: int) -> None:
+            ready.wait()
+            replies[k] = clients[k].request(KEY_GENERATE, request, GenerateReply, timeout=60)
+
+        threads = [threading.Thread(target=ask, args=(k,)) for k in range(2)]
+        try:
+            # a slow request ahead makes both wait their turn together
+            slow = threading.Thread(target=served.request, args=(KEY_GENERATE, GenerateRequest(
+                prompt="The kitchen robot", max_new_tokens=48), GenerateReply), kwargs={
+                "timeout": 60})
+            slow.start()
+            for t in threads:
+                t.start()
+            for t in (slow, *threads):
+                t.join(60)
+        finally:
+            for c in clients:
+                c.close()
+        a, b = (r.generations[0] for r in replies)
+        assert a.text == b.text and a.new_tokens == b.new_tokens
+        assert sorted([a.shared, b.shared]) == [False, True]
+        assert computed.count(["composer('pick up the"]) == 1, computed
+        again = served.request(KEY_GENERATE, request, GenerateReply, timeout=60).generations[0]
+        assert not again.shared and again.text == a.text
+        assert computed.count(["composer('pick up the"]) == 2
+        other = served.request(KEY_GENERATE, GenerateRequest(
+            prompt="composer('pick up the", max_new_tokens=11), GenerateReply, timeout=60)
+        assert not other.generations[0].shared and len(computed) == 4
+    finally:
+        engine._generate_locked = real
