@@ -121,13 +121,18 @@ def test_malformed_request_is_rejected(served):
 
 
 @pytest.mark.slow
-def test_service_process_trains_builtin_vectors_on_first_start(service, zenoh_router, data_dir):
+def test_service_process_trains_builtin_vectors_on_first_start(service, zenoh_router, data_dir,
+                                                               steer_engine):
+    import shutil
+
     from tests.llm_steer.conftest import REPO
     cache = os.environ.get("STEERPOSER_LLM_MODEL_CACHE_DIR") or str(REPO / "data" / "models")
+    # the data dir has the session's healthiness vector: the start trains the other two
+    shutil.copytree(steer_engine.vectors_dir, data_dir / "vectors")
     client = Bus.open("test-client", durable=False)
     try:
-        # the vector cache off: this start trains all three (test_vector_files.py has the
-        # start that takes them from the cache)
+        # the vector cache off: this start trains what is missing (test_vector_files.py
+        # has the start that takes it from the cache)
         proc = service("services.llm_steer", env={"STEERPOSER_LLM_MODEL_CACHE_DIR": cache,
                                                   "STEERPOSER_LLM_VECTOR_CACHE": "false"},
                        alive="llm_steer", bus=client, timeout=300)
@@ -137,7 +142,9 @@ def test_service_process_trains_builtin_vectors_on_first_start(service, zenoh_ro
             prompt="Grab me a snack.", chat=True, steering=Steering(alpha={"eco": 1.0}),
             max_new_tokens=4), GenerateReply, timeout=60)
         assert g.generations[0].steered
-        assert "training healthiness" in proc.output() and "training safety" in proc.output()
+        out = proc.output()
+        assert "training eco" in out and "training safety" in out, out[-2000:]
+        assert "training healthiness" not in out
     finally:
         client.close()
 

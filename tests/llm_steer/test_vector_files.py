@@ -70,11 +70,29 @@ def _engine_in(data_dir, steer_engine, engine, cache_root, **settings):
     return eng
 
 
-def test_a_new_data_dir_takes_the_builtin_vector_from_the_cache(engine, steer_engine, tmp_path,
-                                                                 monkeypatch):
+@pytest.fixture
+def small_safety(monkeypatch):
+    """The built-in safety dataset cut to its first 6 pairs (a training of a second, not
+    of 90 texts): what the cache keeps and finds does not depend on the dataset's size."""
     from services.llm_steer import engine as engine_module
-    from services.llm_steer.engine import builtin_dataset
 
+    real = engine_module.builtin_dataset
+
+    def small(concept):
+        pairs, _digest, paths = real(concept)
+        from services.llm_steer.vectors import pairs_hash
+
+        return pairs[:6], pairs_hash(pairs[:6]), paths
+
+    monkeypatch.setattr(engine_module, "builtin_dataset", small)
+    return small
+
+
+def test_a_new_data_dir_takes_the_builtin_vector_from_the_cache(engine, steer_engine, tmp_path,
+                                                                 monkeypatch, small_safety):
+    from services.llm_steer import engine as engine_module
+
+    builtin_dataset = small_safety
     cache = tmp_path / "model-stats"
     first = _engine_in(tmp_path / "a", steer_engine, engine, cache)
     trained = first.train_builtin(["safety"], progress=False)[0]
@@ -100,21 +118,21 @@ def test_a_new_data_dir_takes_the_builtin_vector_from_the_cache(engine, steer_en
 
     # what decides the numbers is in the key: another dataset, batch or position misses
     assert first.builtin_cache_path("safety", "0" * 64) != cached
-    other_batch = _engine_in(tmp_path / "c", steer_engine, engine, cache, extraction_batch_size=8)
-    assert other_batch.builtin_cache_path("safety", digest) != cached
-    other_position = _engine_in(tmp_path / "d", steer_engine, engine, cache,
-                                builtin_token_position="last")
-    assert other_position.builtin_cache_path("safety", digest) != cached
-    # off: no cache at all; cached=False (an explicit retrain) trains
-    off = _engine_in(tmp_path / "e", steer_engine, engine, cache, vector_cache=False)
-    assert off.builtin_cache_path("safety", digest) is None
+    settings = first.settings
+    for other in ({"extraction_batch_size": 8}, {"builtin_token_position": "last"}):
+        first.settings = settings.model_copy(update=other)
+        assert first.builtin_cache_path("safety", digest) not in (cached, None), other
+    # off: no cache at all
+    first.settings = settings.model_copy(update={"vector_cache": False})
+    assert first.builtin_cache_path("safety", digest) is None
+    first.settings = settings
+    # cached=False (an explicit retrain) trains
     with pytest.raises(AssertionError, match="trained although"):
         second.train_builtin(["safety"], progress=False, cached=False)
 
 
-def test_a_torn_cache_file_is_trained_over(engine, steer_engine, tmp_path):
-    from services.llm_steer.engine import builtin_dataset
-
+def test_a_torn_cache_file_is_trained_over(engine, steer_engine, tmp_path, small_safety):
+    builtin_dataset = small_safety
     cache = tmp_path / "model-stats"
     eng = _engine_in(tmp_path / "a", steer_engine, engine, cache)
     path = eng.builtin_cache_path("safety", builtin_dataset("safety")[1])
