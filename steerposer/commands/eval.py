@@ -255,8 +255,9 @@ def register(subparsers) -> None:
                         "more, else 1). A running stack is used with the robots it has")
     p.add_argument("--no-shared-episodes", action="store_true",
                    help="run every user's unsteered (and identical prompt-only) request as an "
-                        "episode of its own; by default one episode serves every user who "
-                        "asks the same request on the same table with the same alpha")
+                        "episode of its own; by default one episode serves every run of the "
+                        "same request on the same table with the same alpha override (who "
+                        "asks plays no part in such an episode)")
     p.add_argument("--episode-timeout", type=positive_seconds, default=900.0,
                    help="seconds one episode may take (default 900: the first ones are cold)")
     p.add_argument("--startup-timeout", type=positive_seconds, default=1800.0)
