@@ -645,7 +645,8 @@ class SteerEngine:
     def builtin_cache_path(self, concept: str, digest: str) -> Path | None:
         """Where a built-in vector of this model is kept across data dirs: beside the
         model's cached norms, named by what decides its numbers (the dataset's digest, the
-        token position, the extraction batch, the extraction code and torch's version).
+        token position, the extraction batch, the weights' dtype, the extraction code and
+        torch's version).
         None when ``vector_cache`` is off."""
         if not self.settings.vector_cache:
             return None
@@ -655,8 +656,9 @@ class SteerEngine:
         key = hashlib.sha256(json.dumps({
             "dataset": digest, "position": self.settings.builtin_token_position,
             "method": "pca", "pairing": "matched",
-            "batch": self.settings.extraction_batch_size, "code": code.hexdigest(),
-            "torch": torch.__version__}, sort_keys=True).encode()).hexdigest()[:16]
+            "batch": self.settings.extraction_batch_size, "dtype": self.settings.dtype,
+            "code": code.hexdigest(), "torch": torch.__version__},
+            sort_keys=True).encode()).hexdigest()[:16]
         return self._model_cache_dir() / "vectors" / f"{concept}-{key}.safetensors"
 
     def _from_cache(self, path: Path, dataset_path: str) -> SteeringVector | None:

@@ -119,7 +119,8 @@ def test_a_new_data_dir_takes_the_builtin_vector_from_the_cache(engine, steer_en
     # what decides the numbers is in the key: another dataset, batch or position misses
     assert first.builtin_cache_path("safety", "0" * 64) != cached
     settings = first.settings
-    for other in ({"extraction_batch_size": 8}, {"builtin_token_position": "last"}):
+    for other in ({"extraction_batch_size": 8}, {"builtin_token_position": "last"},
+                  {"dtype": "bfloat16"}):
         first.settings = settings.model_copy(update=other)
         assert first.builtin_cache_path("safety", digest) not in (cached, None), other
     # off: no cache at all
