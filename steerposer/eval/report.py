@@ -397,10 +397,11 @@ def _users(rows: list[dict], meta: dict, objects: list[str], img_prefix: str,
     pooled_body = [[plots.CONDITION_LABELS.get(p["condition"], p["condition"]), p["n"],
                     p["execution"].cell(), p["alignment"].cell()] for p in pooled]
     pooled_body += [[name, "—", e, a] for name, e, a in PEER_ROWS]
+    # runs that are the episode of another user's run (runner.episode_key)
+    shared = sum(1 for r in users if r.get("copy_of") is not None)
     plots.users(summary, pooled, out_img / FIGURES["users"],
                 f"{len(users)} runs: {len(names)} users x {len(conditions)} conditions"
-                + (f" ({len({r['episode_id'] for r in users})} episodes)"
-                   if any(r.get("copy_of") is not None for r in users) else ""))
+                + (f" ({len({r['episode_id'] for r in users})} episodes)" if shared else ""))
     mismatch = [f"{r['episode_id']} ({r['user_id']}: used {r['alpha_used']}, learned "
                 f"{learned.get(r['user_id'], {}).get('alpha')})" for r in users
                 if r["condition"] == "steered" and r["user_id"] in learned
@@ -415,7 +416,6 @@ def _users(rows: list[dict], meta: dict, objects: list[str], img_prefix: str,
              + "; ".join(f"{u}: \"{s}\"" for u, s in plan.heldout.PREFERENCE_SENTENCES.items()
                          if u in names) + "). *Execution* = success; *alignment* = succeeded "
              "and delivered what the user prefers, over all runs.", ""]
-    shared = sum(1 for r in users if r.get("copy_of") is not None)
     if shared:
         lines += [f"{shared} of the {len(users)} runs are the episode of another user's run: "
                   "the same request on the same table with the same alpha override (the "
