@@ -302,12 +302,19 @@ class ChoiceCache(_Lru):
 
 
 def _generation_key(prompts: Sequence[str], steering, kw: dict) -> tuple | None:
-    """Everything a generate call says, or None for one that shares no answer: sampled,
-    with logits processors (code, not data), or asking for a fresh computation
+    """Everything a generate call says, its defaults filled in from
+    :meth:`SteerEngine._generate`'s signature, or None for one that shares no answer:
+    sampled, with logits processors (code, not data), or asking for a fresh computation
     (``use_prefix_cache`` false). What the engine holds (vectors, settings) is the same
     for calls that overlap in time."""
-    if (kw.get("temperature", 0.0) >= GREEDY_BELOW_TEMPERATURE or kw.get("logits_processors")
-            or not kw.get("use_prefix_cache", True)):
+    try:
+        bound = inspect.signature(SteerEngine._generate).bind(None, prompts, steering, **kw)
+    except TypeError:            # not a call _generate takes: let it say so
+        return None
+    bound.apply_defaults()
+    args = {k: v for k, v in bound.arguments.items() if k != "self"}
+    if (args["temperature"] >= GREEDY_BELOW_TEMPERATURE or args["logits_processors"]
+            or not args["use_prefix_cache"]):
         return None
 
     def plain(value):
@@ -317,9 +324,8 @@ def _generation_key(prompts: Sequence[str], steering, kw: dict) -> tuple | None:
             return tuple(plain(v) for v in value)
         return value
 
+    key = tuple(sorted((k, plain(v)) for k, v in args.items()))
     try:
-        key = (plain(list(prompts)), plain(steering),
-               tuple(sorted((k, plain(v)) for k, v in kw.items())))
         hash(key)
     except TypeError:            # an argument of a kind this does not know: compute it
         return None
