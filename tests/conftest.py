@@ -28,6 +28,15 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATASETS = REPO.parent / "shared" / "datasets" / "steerposer"
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Files with slow tests first (a stable sort: the rest keep their order). With the
+    Makefile's ``--no-loadscope-reorder``, pytest-xdist hands files out in this order, so
+    the few one-test files of a minute or two no longer start last, when the other
+    worker has nothing left to run (xdist's own order puts files with many tests first)."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
