@@ -52,6 +52,9 @@ import tempfile
 import time
 from pathlib import Path
 
+# time the model, not the choose rows an earlier run kept on disk
+os.environ.setdefault("STEERPOSER_LLM_CHOICE_STORE", "false")
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")

@@ -24,12 +24,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+# time the model, not the choose rows an earlier run kept on disk
+os.environ.setdefault("STEERPOSER_LLM_CHOICE_STORE", "false")
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))

@@ -33,6 +33,9 @@ sys.path.insert(0, str(REPO / "bench"))
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
 from services.llm_steer.settings import omp_environment  # noqa: E402
 
+# time the model, not the choose rows an earlier run kept on disk
+os.environ.setdefault("STEERPOSER_LLM_CHOICE_STORE", "false")
+
 omp_environment()   # as the service sets it, before torch loads
 
 #: (scene, request, alpha): requests from bench_planner/bench_scenes' development sets

@@ -14,10 +14,14 @@ timestamps). Prints medians and writes nothing.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
 from pathlib import Path
+
+# time the model, not the choose rows an earlier run kept on disk
+os.environ.setdefault("STEERPOSER_LLM_CHOICE_STORE", "false")
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))

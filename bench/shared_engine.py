@@ -7,6 +7,9 @@ import os
 import tempfile
 from pathlib import Path
 
+# time the model, not the choose rows an earlier run kept on disk
+os.environ.setdefault("STEERPOSER_LLM_CHOICE_STORE", "false")
+
 REPO = Path(__file__).resolve().parents[1]
 
 

@@ -49,7 +49,10 @@ from schemas.llm import (
 )
 from services.llm_steer import compute_thread
 from services.llm_steer import extraction as extraction_module
+from services.llm_steer import model_loading as model_loading_module
+from services.llm_steer import steering as steering_module
 from services.llm_steer import vectors as vectors_module
+from services.llm_steer.choice_store import ChoiceStore
 from services.llm_steer.compute_thread import computes
 from services.llm_steer.drafts import Reference, renamed_reference
 from services.llm_steer.drafts import lookup_draft as _lookup_draft
@@ -87,6 +90,11 @@ from services.llm_steer.vectors import (
 from spine.settings import CommonSettings
 
 log = logging.getLogger("steerposer.llm_steer.engine")
+#: The code a stored choose row's numbers come from (services/llm_steer/choice_store.py):
+#: an edit of any of these files makes the rows stored before it another code's.
+_CHOOSE_CODE_DIGEST = hashlib.sha256(b"".join(
+    Path(str(path)).read_bytes()
+    for path in (__file__, steering_module.__file__, model_loading_module.__file__))).hexdigest()
 
 #: Temperatures below this decode greedily: that is sampling's limit as the temperature
 #: goes to 0, and logits divided by 1e-308 overflow to inf (softmax gives NaN).
@@ -292,13 +300,50 @@ class _Lru:
 
 class ChoiceCache(_Lru):
     """choose rows' results, keyed on everything that decides them (see
-    ``LlmSteerSettings.choose_cache_rows``). Results are immutable once made."""
+    ``LlmSteerSettings.choose_cache_rows``). Results are immutable once made. With a
+    ``store``, what memory lacks is looked up on disk and what is made is kept there too
+    (``LlmSteerSettings.choice_store``); capacity 0 turns both off."""
+
+    def __init__(self, capacity: int, store: ChoiceStore | None = None):
+        super().__init__(capacity)
+        self.store = store
 
     def get(self, key: tuple) -> ChoiceResult | None:
         return self._get(key)
 
     def put(self, key: tuple, result: ChoiceResult) -> None:
         self._put(key, result)
+
+    def get_many(self, keys: Sequence[tuple]) -> list[ChoiceResult | None]:
+        known = [self._get(key) for key in keys]
+        missing = [i for i, result in enumerate(known) if result is None]
+        if missing and self.store is not None and self.capacity > 0:
+            for i, stored in zip(missing, self.store.get_many([keys[i] for i in missing])):
+                result = _choice_from_json(stored) if stored is not None else None
+                if result is not None:
+                    known[i] = result
+                    self._put(keys[i], result)
+        return known
+
+    def put_many(self, items: Sequence[tuple[tuple, ChoiceResult]]) -> None:
+        for key, result in items:
+            self._put(key, result)
+        if self.store is not None and self.capacity > 0:
+            self.store.put_many([(key, _choice_to_json(result)) for key, result in items])
+
+
+def _choice_to_json(result: ChoiceResult) -> dict:
+    return {"options": result.options, "scores": [s.model_dump() for s in result.scores],
+            "steered": result.steered}
+
+
+def _choice_from_json(data) -> ChoiceResult | None:
+    try:
+        return ChoiceResult(options={str(k): float(v) for k, v in data["options"].items()},
+                            scores=[OptionScore.model_validate(s) for s in data["scores"]],
+                            steered=bool(data["steered"]))
+    except (KeyError, TypeError, AttributeError, ValueError):   # a row of another shape
+        return None
 
 
 def _generation_key(prompts: Sequence[str], steering, kw: dict) -> tuple | None:
@@ -460,6 +505,9 @@ class SteerEngine:
         self._cache_kw = "cache" if "cache" in forward_params else "past_key_values"
         self._eos_ids = self._eos_token_ids()
         self.scales = self._layer_scales()
+        if self.settings.choice_store:
+            self.choice_cache.store = ChoiceStore(
+                self._model_cache_dir() / "choices.sqlite3", self._choice_identity())
         self.fast: FastDecoder | None = None
         #: Why decode steps run on the float32 model ("" when the fast decoder serves).
         self.fast_reason = "STEERPOSER_LLM_DECODER=float32"
@@ -527,6 +575,14 @@ class SteerEngine:
         safe = self.lm.model_id.replace("@", "-").replace("/", "_")
         # Beside the model cache: the norms are a property of the model, not of a run.
         return self.models_dir / "stats" / safe
+
+    def _choice_identity(self) -> str:
+        """What decides a choose row's numbers besides its key: the model, its weights'
+        dtype, the layer scales, torch's version and the code that computes them."""
+        return json.dumps({"model": self.lm.model_id, "dtype": str(self.lm.dtype),
+                           "layers": self.lm.num_layers, "scales": self.scales,
+                           "torch": torch.__version__, "code": _CHOOSE_CODE_DIGEST},
+                          sort_keys=True)
 
     def _layer_scales(self) -> list[float]:
         """s_L = scale_factor * mean |h_L|, the norms measured once per model and cached.
@@ -1274,7 +1330,7 @@ class SteerEngine:
                      steering.model_dump_json() if steering is not None else "",
                      steering_key(steering, self.layers, self.vectors))
                     for r, (prompt, _, steering) in enumerate(rows)]
-            known = [self.choice_cache.get(key) for key in keys]
+            known = self.choice_cache.get_many(keys)
             todo = [r for r, result in enumerate(known) if result is None]
             if todo:
                 fresh = self._choose_rows(
@@ -1283,7 +1339,8 @@ class SteerEngine:
                     [row_prefixes[r] for r in todo] if row_prefixes is not None else None)
                 for r, result in zip(todo, fresh):
                     known[r] = result
-                    self.choice_cache.put(keys[r], result)
+                self.choice_cache.put_many([(keys[r], result)
+                                            for r, result in zip(todo, fresh)])
         # copies: a caller may change what it gets, never what the cache holds
         return [ChoiceResult(dict(r.options), list(r.scores), r.steered)
                 for r in known if r is not None]

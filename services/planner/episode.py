@@ -272,7 +272,9 @@ class EpisodeRunner:
                 chosen = planner_call.slot_choices[0]
             self.check_stopping()
             with Sandbox(self.runtime.policies, self.options.sandbox) as box:
+                t = time.perf_counter()
                 box.start(state.scene)
+                record.timings["sandbox_start"] = time.perf_counter() - t
                 result = box.run("planner", planner_call.code or "pass", host)
             record.timings["sandbox"] = result.child_seconds
             _mark_calls(record.calls, result)
@@ -325,12 +327,14 @@ class EpisodeRunner:
             scene=scene_name, objects=options if options is not None else listed,
             attributes=attributes, decision={o: round(p, 6) for o, p in decision_probs.items()},
             task_kind=task_kind, placed_in=placed_in)
+        t = time.perf_counter()
         if record.recorder is not None and hasattr(record.recorder, "log_outcome"):
             record.recorder.log_outcome(closed, state.observation if state else None)
         recording = record.recorder.close() if record.recorder else None
         # The sim's file is finished before the episode closes: `ask` prints both.
         sim_recording = (self._close_world_episode(episode)
                          if scene_name is not None and not lost else None)
+        record.timings["recordings"] = time.perf_counter() - t
         closed = closed.model_copy(update={
             "seconds": time.perf_counter() - started, "recording": recording,
             "recordings": [r for r in (recording, sim_recording) if r]})

@@ -336,9 +336,13 @@ class PlannerService:
             try:
                 report = self.runner.run(task, self.alpha_for(task))
                 closed = report.closed
-                log.info("episode %s: %s, chose %s, grasped %s (%s) in %.1f s", closed.episode_id,
-                         "success" if closed.success else "failure", closed.chosen_object,
-                         closed.grasped_object, closed.failure_mode or "-", closed.seconds)
+                # where its seconds went: model calls, the sandbox child, path search, sim
+                parts = ", ".join(f"{k} {v:.2f}" for k, v in report.timings.items()
+                                  if k != "total")
+                log.info("episode %s: %s, chose %s, grasped %s (%s) in %.1f s (%s)",
+                         closed.episode_id, "success" if closed.success else "failure",
+                         closed.chosen_object, closed.grasped_object,
+                         closed.failure_mode or "-", closed.seconds, parts)
             except Exception as e:  # the runner closes episodes itself; this is a bug path
                 log.exception("episode %s could not run", task.episode_id)
                 self.bus.publish(ErrorRaised(source=SERVICE, code="episode_failed",
