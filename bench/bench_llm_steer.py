@@ -50,7 +50,7 @@ omp_environment()   # as the service sets it, before torch loads
 from schemas.llm import Steering  # noqa: E402
 
 # time the model, not the choose rows an earlier run kept on disk
-os.environ.setdefault("STEERPOSER_LLM_CHOICE_STORE", "false")
+os.environ.setdefault("STEERPOSER_LLM_RESULT_STORE", "false")
 
 #: (query, code) templates of a planner-style few-shot prompt; {0}/{1} are objects.
 EXAMPLES = [

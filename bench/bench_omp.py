@@ -48,7 +48,7 @@ from services.llm_steer.settings import LlmSteerSettings
 from spine.settings import CommonSettings
 
 # time the model, not the choose rows an earlier run kept on disk
-os.environ.setdefault("STEERPOSER_LLM_CHOICE_STORE", "false")
+os.environ.setdefault("STEERPOSER_LLM_RESULT_STORE", "false")
 cache = os.environ.get("STEERPOSER_LLM_MODEL_CACHE_DIR") or str(Path(sys.argv[1]) / "data" / "models")
 engine = SteerEngine(LlmSteerSettings(model_cache_dir=cache),
                      CommonSettings(data_dir=Path(tempfile.mkdtemp())))

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 # time the model, not the choose rows an earlier run kept on disk
-os.environ.setdefault("STEERPOSER_LLM_CHOICE_STORE", "false")
+os.environ.setdefault("STEERPOSER_LLM_RESULT_STORE", "false")
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent

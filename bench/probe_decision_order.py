@@ -30,7 +30,7 @@ os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
 from services.llm_steer.settings import omp_environment  # noqa: E402
 
 # time the model, not the choose rows an earlier run kept on disk
-os.environ.setdefault("STEERPOSER_LLM_CHOICE_STORE", "false")
+os.environ.setdefault("STEERPOSER_LLM_RESULT_STORE", "false")
 
 omp_environment()   # as the service sets it, before torch loads
 

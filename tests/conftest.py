@@ -157,8 +157,8 @@ def steer_engine(tmp_path_factory, model_cache_dir):
     from spine.settings import CommonSettings
 
     data = tmp_path_factory.mktemp("engine_data")
-    # (no choice store: what a test computes does not depend on what ran before it)
-    settings = LlmSteerSettings(model_cache_dir=str(model_cache_dir), choice_store=False)
+    # (no result store: what a test computes does not depend on what ran before it)
+    settings = LlmSteerSettings(model_cache_dir=str(model_cache_dir), result_store=False)
     # pytest-xdist workers share the parent of their basetemp: the first one to get here
     # trains the vector and the others copy it (training is ~20 s of CPU per worker)
     shared = tmp_path_factory.getbasetemp().parent / "session_vectors"

@@ -52,7 +52,6 @@ from services.llm_steer import extraction as extraction_module
 from services.llm_steer import model_loading as model_loading_module
 from services.llm_steer import steering as steering_module
 from services.llm_steer import vectors as vectors_module
-from services.llm_steer.choice_store import ChoiceStore
 from services.llm_steer.compute_thread import computes
 from services.llm_steer.drafts import Reference, renamed_reference
 from services.llm_steer.drafts import lookup_draft as _lookup_draft
@@ -69,6 +68,7 @@ from services.llm_steer.extraction import (
 from services.llm_steer.fast_decode import FastDecoder, FastKV, build_fast_decoder
 from services.llm_steer.generation_job import GenerationJob
 from services.llm_steer.model_loading import LoadedModel, load_model
+from services.llm_steer.result_store import ResultStore
 from services.llm_steer.settings import BUILTIN_CONCEPTS, BUILTIN_DATASETS, LlmSteerSettings
 from services.llm_steer.steering import (
     SteeringPlan,
@@ -90,11 +90,15 @@ from services.llm_steer.vectors import (
 from spine.settings import CommonSettings
 
 log = logging.getLogger("steerposer.llm_steer.engine")
-#: The code a stored choose row's numbers come from (services/llm_steer/choice_store.py):
+#: The code a stored choose row's numbers come from (services/llm_steer/result_store.py):
 #: an edit of any of these files makes the rows stored before it another code's.
 _CHOOSE_CODE_DIGEST = hashlib.sha256(b"".join(
     Path(str(path)).read_bytes()
     for path in (__file__, steering_module.__file__, model_loading_module.__file__))).hexdigest()
+#: ... and a stored projection's (the hidden states are extraction's).
+_PROJECT_CODE_DIGEST = hashlib.sha256(b"".join(
+    Path(str(path)).read_bytes()
+    for path in (__file__, extraction_module.__file__, model_loading_module.__file__))).hexdigest()
 
 #: Temperatures below this decode greedily: that is sampling's limit as the temperature
 #: goes to 0, and logits divided by 1e-308 overflow to inf (softmax gives NaN).
@@ -302,9 +306,9 @@ class ChoiceCache(_Lru):
     """choose rows' results, keyed on everything that decides them (see
     ``LlmSteerSettings.choose_cache_rows``). Results are immutable once made. With a
     ``store``, what memory lacks is looked up on disk and what is made is kept there too
-    (``LlmSteerSettings.choice_store``); capacity 0 turns both off."""
+    (``LlmSteerSettings.result_store``); capacity 0 turns both off."""
 
-    def __init__(self, capacity: int, store: ChoiceStore | None = None):
+    def __init__(self, capacity: int, store: ResultStore | None = None):
         super().__init__(capacity)
         self.store = store
 
@@ -330,6 +334,15 @@ class ChoiceCache(_Lru):
             self._put(key, result)
         if self.store is not None and self.capacity > 0:
             self.store.put_many([(key, _choice_to_json(result)) for key, result in items])
+
+
+def _projection_from_json(data) -> ConceptProjection | None:
+    if data is None:
+        return None
+    try:
+        return ConceptProjection.model_validate(data)
+    except ValueError:                  # a row of another shape: computed again
+        return None
 
 
 def _choice_to_json(result: ChoiceResult) -> dict:
@@ -505,9 +518,13 @@ class SteerEngine:
         self._cache_kw = "cache" if "cache" in forward_params else "past_key_values"
         self._eos_ids = self._eos_token_ids()
         self.scales = self._layer_scales()
-        if self.settings.choice_store:
-            self.choice_cache.store = ChoiceStore(
+        #: project's results on disk (None: off); the choose rows' store is the cache's
+        self.projection_store: ResultStore | None = None
+        if self.settings.result_store:
+            self.choice_cache.store = ResultStore(
                 self._model_cache_dir() / "choices.sqlite3", self._choice_identity())
+            self.projection_store = ResultStore(
+                self._model_cache_dir() / "projections.sqlite3", self._projection_identity())
         self.fast: FastDecoder | None = None
         #: Why decode steps run on the float32 model ("" when the fast decoder serves).
         self.fast_reason = "STEERPOSER_LLM_DECODER=float32"
@@ -583,6 +600,12 @@ class SteerEngine:
                            "layers": self.lm.num_layers, "scales": self.scales,
                            "torch": torch.__version__, "code": _CHOOSE_CODE_DIGEST},
                           sort_keys=True)
+
+    def _projection_identity(self) -> str:
+        """What decides a projection besides its key (the vector id names the vector)."""
+        return json.dumps({"model": self.lm.model_id, "dtype": str(self.lm.dtype),
+                           "layers": self.lm.num_layers, "torch": torch.__version__,
+                           "code": _PROJECT_CODE_DIGEST}, sort_keys=True)
 
     def _layer_scales(self) -> list[float]:
         """s_L = scale_factor * mean |h_L|, the norms measured once per model and cached.
@@ -1438,25 +1461,42 @@ class SteerEngine:
         if any(p == "mean_continuation" for p in positions.values()) and any(
                 not t.continuation_ids for t in texts):
             raise LlmError("bad_request", "mean_continuation needs a continuation in every item")
-        with self.lock:  # one forward pass per batch, whatever the concepts' positions
-            hidden_by_pos = extract_hidden_at(self.lm, texts, sorted(set(positions.values())),
-                                              batch_size=self.settings.extraction_batch_size,
-                                              layers=layer_list, by_length=True)
-        results = []
-        for i in range(len(texts)):
-            projections = []
-            for c in concepts:
-                v = self.vectors[c]
-                h = hidden_by_pos[positions[c]][i]           # [len(layers), H]
-                idx = torch.tensor(layer_list)
-                first = (h * v.directions[idx]).sum(-1)
-                second = (h * v.second[idx]).sum(-1)
-                projections.append(ConceptProjection(
-                    concept=c, vector_id=v.vector_id, token_position=positions[c],
-                    layers=[LayerProjection(layer=layer, first=float(a), second=float(b))
-                            for layer, a, b in zip(layer_list, first, second)]))
-            results.append(ProjectedItem(projections=projections))
-        return results
+        store = self.projection_store
+        keys = [[(item.query, item.continuation, c, self.vectors[c].vector_id, positions[c],
+                  layer_list) for c in concepts] for item in items]
+        known: list[list[ConceptProjection | None]] = [[None] * len(concepts) for _ in items]
+        if store is not None:
+            flat = store.get_many([k for row in keys for k in row])
+            for i in range(len(items)):
+                for j in range(len(concepts)):
+                    known[i][j] = _projection_from_json(flat[i * len(concepts) + j])
+        # only the texts with a projection to compute go through the model
+        todo = [i for i, row in enumerate(known) if any(p is None for p in row)]
+        if todo:
+            with self.lock:  # one forward pass per batch, whatever the concepts' positions
+                hidden_by_pos = extract_hidden_at(
+                    self.lm, [texts[i] for i in todo], sorted(set(positions.values())),
+                    batch_size=self.settings.extraction_batch_size, layers=layer_list,
+                    by_length=True)
+            idx = torch.tensor(layer_list)
+            fresh = []
+            for k, i in enumerate(todo):
+                for j, c in enumerate(concepts):
+                    if known[i][j] is not None:
+                        continue
+                    v = self.vectors[c]
+                    h = hidden_by_pos[positions[c]][k]           # [len(layers), H]
+                    first = (h * v.directions[idx]).sum(-1)
+                    second = (h * v.second[idx]).sum(-1)
+                    made = ConceptProjection(
+                        concept=c, vector_id=v.vector_id, token_position=positions[c],
+                        layers=[LayerProjection(layer=layer, first=float(a), second=float(b))
+                                for layer, a, b in zip(layer_list, first, second)])
+                    known[i][j] = made
+                    fresh.append((keys[i][j], made.model_dump()))
+            if store is not None:
+                store.put_many(fresh)
+        return [ProjectedItem(projections=[p for p in row if p is not None]) for row in known]
 
     def vector_ids(self, steering: Steering | Sequence[Steering] | None) -> dict[str, str]:
         rows = [steering] if steering is None or isinstance(steering, Steering) else list(steering)

@@ -145,12 +145,13 @@ class LlmSteerSettings(BaseSettings):
     #: float32 model is deterministic, so a hit is the row's result (up to the 1e-5 that
     #: ``share_rows`` already allows between batches). 0 turns it off.
     choose_cache_rows: int = Field(default=4096, ge=0)
-    #: Keep those rows on disk too, beside the model cache
-    #: (``<model_cache_dir>/stats/<model>/choices.sqlite3``), so a restarted llm_steer or
-    #: a new data dir sharing the model cache (an eval, the suite, a fleet's other
-    #: llm_steer) takes a decision or reference curve it has computed before. Keyed on
-    #: the model, its dtype, the layer scales, torch and the choose code too.
-    choice_store: bool = True
+    #: Keep those rows, and project's projections, on disk too, beside the model cache
+    #: (``<model_cache_dir>/stats/<model>/choices.sqlite3``, ``projections.sqlite3``), so a
+    #: restarted llm_steer or a new data dir sharing the model cache (an eval, the suite,
+    #: a fleet's other llm_steer) takes a curve or an imported text's projection it has
+    #: computed before. Keyed on the model, its dtype, the layer scales, torch and the
+    #: code too (services/llm_steer/result_store.py).
+    result_store: bool = True
 
     @field_validator("builtin_token_position")
     @classmethod

@@ -29,10 +29,10 @@ def engine(llm_data_dir, steer_engine):
     cache = Path(os.environ.get("STEERPOSER_LLM_MODEL_CACHE_DIR") or REPO / "data" / "models")
     # One torch thread: on a shared 2-core machine it is faster than two (no OpenMP
     # spin-waiting against other processes), and the suite runs other services alongside.
-    # No choice store: tests count forward passes, and rows another run kept on disk
-    # would answer them (tests/llm_steer/test_choice_store.py gives one its own file).
+    # No result store: tests count forward passes, and results another run kept on disk
+    # would answer them (tests/llm_steer/test_result_store.py gives one its own file).
     settings = LlmSteerSettings(model_cache_dir=str(cache), max_prompt_tokens=512, threads=1,
-                                choice_store=False)
+                                result_store=False)
     # Healthiness only (the tests that need a vector use it; the others train their own),
     # the session's copy: training it again here cost ~20 s of the suite.
     shutil.copytree(steer_engine.vectors_dir, llm_data_dir / "vectors")

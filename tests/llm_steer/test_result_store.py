@@ -1,5 +1,6 @@
-"""choose rows kept on disk (services/llm_steer/choice_store.py): the file on its own, and
-the real model's rows taken from it by a later engine instead of computed again."""
+"""Results kept on disk (services/llm_steer/result_store.py): the file on its own, and
+the real model's choose rows and projections taken from it by a later engine instead of
+computed again."""
 from __future__ import annotations
 
 import logging
@@ -8,43 +9,43 @@ import sqlite3
 import pytest
 
 from schemas.llm import Steering
-from services.llm_steer import choice_store as cs
-from services.llm_steer.choice_store import ChoiceStore
+from services.llm_steer import result_store as cs
+from services.llm_steer.result_store import ResultStore
 
 H = "healthiness"
 
 
 def test_a_row_is_found_under_its_key_and_identity_only(tmp_path):
     path = tmp_path / "choices.sqlite3"
-    first = ChoiceStore(path, identity="model-a")
+    first = ResultStore(path, identity="model-a")
     first.put_many([(("frame", "prompt", (" apple", " pasta"), 1.5), {"apple": 0.7}),
                     (("frame", "prompt", (" apple", " pasta"), -1.5), {"apple": 0.2})])
     # another process on the same file
-    again = ChoiceStore(path, identity="model-a")
+    again = ResultStore(path, identity="model-a")
     got = again.get_many([("frame", "prompt", (" apple", " pasta"), 1.5),
                           ("frame", "prompt", (" apple", " pasta"), 0.5),
                           ("frame", "prompt", (" apple", " pasta"), -1.5)])
     assert got == [{"apple": 0.7}, None, {"apple": 0.2}]
     assert (again.hits, again.misses) == (2, 1)
     # the same key computed by another model (or code, or scales) is not this row
-    other = ChoiceStore(path, identity="model-b")
+    other = ResultStore(path, identity="model-b")
     assert other.get_many([("frame", "prompt", (" apple", " pasta"), 1.5)]) == [None]
     assert len(again) == 2
 
 
 def test_a_damaged_row_is_a_miss_and_an_unusable_file_costs_no_error(tmp_path, caplog):
     path = tmp_path / "choices.sqlite3"
-    store = ChoiceStore(path, identity="m")
+    store = ResultStore(path, identity="m")
     store.put_many([(("k",), {"x": 1})])
     with sqlite3.connect(path) as db:
-        db.execute("UPDATE choices SET result = '{not json'")
-    assert ChoiceStore(path, identity="m").get_many([("k",)]) == [None]
+        db.execute("UPDATE results SET result = '{not json'")
+    assert ResultStore(path, identity="m").get_many([("k",)]) == [None]
 
     # a path that cannot be a database: a warning once, then every call is a plain miss
     blocker = tmp_path / "not_a_dir"
     blocker.write_text("x")
-    broken = ChoiceStore(blocker / "choices.sqlite3", identity="m")
-    with caplog.at_level(logging.WARNING, logger="steerposer.llm_steer.choice_store"):
+    broken = ResultStore(blocker / "choices.sqlite3", identity="m")
+    with caplog.at_level(logging.WARNING, logger="steerposer.llm_steer.result_store"):
         broken.put_many([(("k",), {"x": 1})])
         assert broken.get_many([("k",)]) == [None]
         broken.put_many([(("k",), {"x": 1})])
@@ -53,7 +54,7 @@ def test_a_damaged_row_is_a_miss_and_an_unusable_file_costs_no_error(tmp_path, c
 
 def test_the_file_keeps_at_most_its_rows(tmp_path, monkeypatch):
     monkeypatch.setattr(cs, "_PRUNE_EVERY", 10)
-    store = ChoiceStore(tmp_path / "choices.sqlite3", identity="m", max_rows=20)
+    store = ResultStore(tmp_path / "choices.sqlite3", identity="m", max_rows=20)
     for i in range(50):
         store.put_many([((i,), {"i": i})])
     assert len(store) <= 20
@@ -73,14 +74,14 @@ def test_a_later_engine_takes_the_real_models_rows_from_the_file(engine, tmp_pat
     rows = [(prompt, names, Steering(alpha={H: a})) for a in (-1.0, 1.0)]
     path = tmp_path / "choices.sqlite3"
     identity = engine._choice_identity()
-    monkeypatch.setattr(engine.choice_cache, "store", ChoiceStore(path, identity))
+    monkeypatch.setattr(engine.choice_cache, "store", ResultStore(path, identity))
     engine.choice_cache.clear()
     computed = engine.choose_batch(rows, prefix=prefix)
-    assert len(ChoiceStore(path, identity)) == 2
+    assert len(ResultStore(path, identity)) == 2
 
     # a new process: its memory is empty, its store another connection to the file
     engine.choice_cache.clear()
-    monkeypatch.setattr(engine.choice_cache, "store", ChoiceStore(path, identity))
+    monkeypatch.setattr(engine.choice_cache, "store", ResultStore(path, identity))
     passes = engine.forward_passes
     stored = engine.choose_batch(rows, prefix=prefix)
     assert engine.forward_passes == passes
@@ -94,14 +95,59 @@ def test_a_later_engine_takes_the_real_models_rows_from_the_file(engine, tmp_pat
     assert engine.forward_passes > passes
     engine.choice_cache.clear()
     monkeypatch.setattr(engine.choice_cache, "store",
-                        ChoiceStore(path, identity.replace('"torch"', '"other torch"')))
+                        ResultStore(path, identity.replace('"torch"', '"other torch"')))
     passes = engine.forward_passes
     again = engine.choose_batch(rows[:1], prefix=prefix)
     assert engine.forward_passes > passes
     assert again[0].options == pytest.approx(computed[0].options, abs=1e-4)
 
 
-def test_the_identity_names_what_decides_the_numbers(engine):
+def test_the_identities_name_what_decides_the_numbers(engine):
     identity = engine._choice_identity()
     for part in (engine.lm.model_id, "float32", '"scales"', '"code"', '"torch"'):
         assert part in identity, part
+    projection = engine._projection_identity()
+    for part in (engine.lm.model_id, "float32", '"code"', '"torch"'):
+        assert part in projection, part
+    assert projection != identity
+
+
+def test_a_later_engine_takes_projections_from_the_file_and_computes_only_new_texts(
+        engine, tmp_path, monkeypatch):
+    from schemas.llm import ProjectItem
+    from services.llm_steer import engine as engine_module
+
+    computed_texts: list[int] = []
+    real = engine_module.extract_hidden_at
+
+    def counting(lm, texts, *args, **kwargs):
+        computed_texts.append(len(texts))
+        return real(lm, texts, *args, **kwargs)
+
+    monkeypatch.setattr(engine_module, "extract_hidden_at", counting)
+    path = tmp_path / "projections.sqlite3"
+    identity = engine._projection_identity()
+    items = [ProjectItem(query="Pick a snack for me.", continuation="I took the apple."),
+             ProjectItem(query="Pick a snack for me.", continuation="I took the chocolate.")]
+    monkeypatch.setattr(engine, "projection_store", ResultStore(path, identity))
+    first = engine.project(items, [H])
+    assert computed_texts == [2]
+
+    monkeypatch.setattr(engine, "projection_store", ResultStore(path, identity))  # a new process
+    again = engine.project(items, [H])
+    assert computed_texts == [2]                           # no forward pass
+    assert again == first
+    # the two texts project apart on the concept (not one stored answer for both)
+    assert first[0].projections[0].layers[-1].first != first[1].projections[0].layers[-1].first
+    # a batch with one new text computes that text only, and gives the same for the old
+    new = ProjectItem(query="Pick a snack for me.", continuation="I took the granola.")
+    mixed = engine.project([items[1], new], [H])
+    assert computed_texts == [2, 1]
+    assert mixed[0] == first[1]
+    # other layers are another projection
+    engine.project(items[:1], [H], layers=[12, 13])
+    assert computed_texts == [2, 1, 1]
+    # and without a store every call computes
+    monkeypatch.setattr(engine, "projection_store", None)
+    assert engine.project(items[:1], [H]) == first[:1]
+    assert computed_texts == [2, 1, 1, 1]

@@ -1,18 +1,20 @@
-"""choose rows' results kept on disk beside the model, for every data dir and restart.
+"""The model's results kept on disk beside it, for every data dir and restart.
 
-The engine's :class:`~services.llm_steer.engine.ChoiceCache` keeps a row's result for as
-long as the process lives; a decision curve, a reference curve or an episode's decision
-rows are the same computation in the next process that asks them (the float32 model is
-deterministic). This store keeps them in one SQLite file per model
-(``<model_cache_dir>/stats/<model>/choices.sqlite3``), so a restarted llm_steer, a fresh
-data dir sharing the model cache (an eval, the test suite) or a fleet's other llm_steer
-finds them without a forward pass.
+The engine keeps a choose row's result for as long as its process lives
+(:class:`~services.llm_steer.engine.ChoiceCache`); a decision curve, a reference curve, an
+episode's decision rows or an imported rating's projections are the same computation in
+the next process that asks them (the float32 model is deterministic). A store keeps such
+results in one SQLite file per kind and model (``<model_cache_dir>/stats/<model>/
+choices.sqlite3`` and ``projections.sqlite3``), so a restarted llm_steer, a fresh data dir
+sharing the model cache (an eval, the test suite) or a fleet's other llm_steer finds them
+without a forward pass.
 
-A row is found only under the exact text it was written with: the engine's row key (the
-frame, prefix, prompt, options, steering and vector ids) and an identity of everything
-else that decides the numbers (the model, its weights' dtype, the layer scales, torch's
-version and the bytes of the code that computes them). The store is best effort: a file
-that cannot be opened or written costs a computation, never a choose.
+A result is found only under the exact text it was written with: the engine's key (for a
+choose row: the frame, prefix, prompt, options, steering and vector ids; for a
+projection: the text, concept, vector id, token position and layers) and an identity of
+everything else that decides the numbers (the model, its weights' dtype, the layer
+scales, torch's version and the bytes of the code that computes them). The store is best
+effort: a file that cannot be opened or written costs a computation, never a request.
 """
 from __future__ import annotations
 
@@ -26,16 +28,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-log = logging.getLogger("steerposer.llm_steer.choice_store")
+log = logging.getLogger("steerposer.llm_steer.result_store")
 
-#: Rows the file keeps; past it, the oldest tenth goes (a row is ~0.5 KB).
+#: Rows a file keeps; past it, the oldest tenth goes (a row is 0.5-2 KB).
 DEFAULT_MAX_ROWS = 200_000
 #: Writes between two counts of the rows.
 _PRUNE_EVERY = 1000
 
 
-class ChoiceStore:
-    """``get_many``/``put_many`` of JSON-able results under hashable keys."""
+class ResultStore:
+    """``get_many``/``put_many`` of JSON-able results under JSON-able keys."""
 
     def __init__(self, path: Path, identity: str, max_rows: int = DEFAULT_MAX_ROWS):
         self.path = Path(path)
@@ -68,7 +70,7 @@ class ChoiceStore:
                                  isolation_level=None)
             db.execute("PRAGMA journal_mode=WAL")
             db.execute("PRAGMA synchronous=NORMAL")
-            db.execute("CREATE TABLE IF NOT EXISTS choices (digest TEXT PRIMARY KEY, "
+            db.execute("CREATE TABLE IF NOT EXISTS results (digest TEXT PRIMARY KEY, "
                        "key TEXT NOT NULL, result TEXT NOT NULL)")
         except (sqlite3.Error, OSError) as e:
             self._fail("open", e)
@@ -78,7 +80,7 @@ class ChoiceStore:
 
     def _fail(self, what: str, error: Exception) -> None:
         # once: a store that failed is left alone for the rest of the process
-        log.warning("choice store %s: could not %s (%s); choose rows are computed instead",
+        log.warning("result store %s: could not %s (%s); its results are computed instead",
                     self.path, what, error)
         self._broken = True
         if self._db is not None:
@@ -100,7 +102,7 @@ class ChoiceStore:
                 return found
             try:
                 marks = ",".join("?" * len(digests))
-                rows = db.execute(f"SELECT digest, key, result FROM choices "   # noqa: S608
+                rows = db.execute(f"SELECT digest, key, result FROM results "   # noqa: S608
                                   f"WHERE digest IN ({marks})", digests).fetchall()
             except sqlite3.Error as e:
                 self._fail("read", e)
@@ -132,7 +134,7 @@ class ChoiceStore:
             if db is None:
                 return
             try:
-                db.executemany("INSERT OR REPLACE INTO choices VALUES (?, ?, ?)", rows)
+                db.executemany("INSERT OR REPLACE INTO results VALUES (?, ?, ?)", rows)
                 self._writes += len(rows)
                 if self._writes >= _PRUNE_EVERY:
                     self._writes = 0
@@ -141,11 +143,11 @@ class ChoiceStore:
                 self._fail("write", e)
 
     def _prune(self, db: sqlite3.Connection) -> None:
-        (count,) = db.execute("SELECT count(*) FROM choices").fetchone()
+        (count,) = db.execute("SELECT count(*) FROM results").fetchone()
         if count > self.max_rows:
             drop = count - self.max_rows + self.max_rows // 10
-            db.execute("DELETE FROM choices WHERE rowid IN "
-                       "(SELECT rowid FROM choices ORDER BY rowid LIMIT ?)", (drop,))
+            db.execute("DELETE FROM results WHERE rowid IN "
+                       "(SELECT rowid FROM results ORDER BY rowid LIMIT ?)", (drop,))
 
     def __len__(self) -> int:
         with self._lock:
@@ -153,7 +155,7 @@ class ChoiceStore:
             if db is None:
                 return 0
             try:
-                return int(db.execute("SELECT count(*) FROM choices").fetchone()[0])
+                return int(db.execute("SELECT count(*) FROM results").fetchone()[0])
             except sqlite3.Error:
                 return 0
 
