@@ -1439,9 +1439,13 @@ class SteerEngine:
                 token_position: str | None = None, layers: Sequence[int] | None = None
                 ) -> list[ProjectedItem]:
         """Per-layer h_l . v_l/|v_l| (first and second component) for each item and concept."""
-        unknown = [c for c in concepts if c not in self.vectors]
+        # one set of vectors for the whole call: a reload meanwhile must not store one
+        # vector's projection under another's id
+        known_vectors = dict(self.vectors)
+        unknown = [c for c in concepts if c not in known_vectors]
         if unknown:
-            raise LlmError("unknown_concept", f"no steering vector for {unknown}; known: {sorted(self.vectors)}")
+            raise LlmError("unknown_concept", f"no steering vector for {unknown}; known: {sorted(known_vectors)}")
+        vectors = {c: known_vectors[c] for c in concepts}
         if token_position is not None and token_position not in TOKEN_POSITIONS:
             raise LlmError("bad_request", f"token_position must be one of {TOKEN_POSITIONS}")
         layer_list = list(range(self.lm.num_layers)) if layers is None else sorted(set(layers))
@@ -1456,13 +1460,13 @@ class SteerEngine:
             if len(t.ids) > self._token_limit():
                 raise LlmError("prompt_too_long", f"item {i} is {len(t.ids)} tokens; limit {self._token_limit()}")
             texts.append(t)
-        positions = {c: token_position or self.vectors[c].meta.get("token_position", "last")
+        positions = {c: token_position or vectors[c].meta.get("token_position", "last")
                      for c in concepts}
         if any(p == "mean_continuation" for p in positions.values()) and any(
                 not t.continuation_ids for t in texts):
             raise LlmError("bad_request", "mean_continuation needs a continuation in every item")
         store = self.projection_store
-        keys = [[(item.query, item.continuation, c, self.vectors[c].vector_id, positions[c],
+        keys = [[(item.query, item.continuation, c, vectors[c].vector_id, positions[c],
                   layer_list) for c in concepts] for item in items]
         known: list[list[ConceptProjection | None]] = [[None] * len(concepts) for _ in items]
         if store is not None:
@@ -1484,7 +1488,7 @@ class SteerEngine:
                 for j, c in enumerate(concepts):
                     if known[i][j] is not None:
                         continue
-                    v = self.vectors[c]
+                    v = vectors[c]
                     h = hidden_by_pos[positions[c]][k]           # [len(layers), H]
                     first = (h * v.directions[idx]).sum(-1)
                     second = (h * v.second[idx]).sum(-1)

@@ -9,7 +9,8 @@ choices.sqlite3`` and ``projections.sqlite3``), so a restarted llm_steer, a fres
 sharing the model cache (an eval, the test suite) or a fleet's other llm_steer finds them
 without a forward pass.
 
-A result is found only under the exact text it was written with: the engine's key (for a
+A result is found only under the exact text it was written with (by its SHA-256): the
+engine's key (for a
 choose row: the frame, prefix, prompt, options, steering and vector ids; for a
 projection: the text, concept, vector id, token position and layers) and an identity of
 everything else that decides the numbers (the model, its weights' dtype, the layer
@@ -30,8 +31,9 @@ from typing import Any
 
 log = logging.getLogger("steerposer.llm_steer.result_store")
 
-#: Rows a file keeps; past it, the oldest tenth goes (a row is 0.5-2 KB).
-DEFAULT_MAX_ROWS = 200_000
+#: Rows a file keeps; past it, the oldest tenth goes (a choose row is ~0.6 KB, a
+#: projection ~2 KB: a file stays under ~200 MB).
+DEFAULT_MAX_ROWS = 100_000
 #: Writes between two counts of the rows.
 _PRUNE_EVERY = 1000
 
@@ -70,8 +72,10 @@ class ResultStore:
                                  isolation_level=None)
             db.execute("PRAGMA journal_mode=WAL")
             db.execute("PRAGMA synchronous=NORMAL")
+            # a row is found by the SHA-256 of its key's text (a prefix of a few KB is not
+            # kept once per row)
             db.execute("CREATE TABLE IF NOT EXISTS results (digest TEXT PRIMARY KEY, "
-                       "key TEXT NOT NULL, result TEXT NOT NULL)")
+                       "result TEXT NOT NULL)")
         except (sqlite3.Error, OSError) as e:
             self._fail("open", e)
             return None
@@ -94,26 +98,25 @@ class ResultStore:
         found: list[Any | None] = [None] * len(keys)
         if not keys:
             return found
-        texts = [self.key_text(k) for k in keys]
-        digests = [self._digest(t) for t in texts]
+        digests = [self._digest(self.key_text(k)) for k in keys]
         with self._lock:
             db = self._connect()
             if db is None:
                 return found
             try:
                 marks = ",".join("?" * len(digests))
-                rows = db.execute(f"SELECT digest, key, result FROM results "   # noqa: S608
+                rows = db.execute(f"SELECT digest, result FROM results "   # noqa: S608
                                   f"WHERE digest IN ({marks})", digests).fetchall()
             except sqlite3.Error as e:
                 self._fail("read", e)
                 return found
-        stored = {d: (k, r) for d, k, r in rows}
-        for i, (text, digest) in enumerate(zip(texts, digests)):
+        stored = dict(rows)
+        for i, digest in enumerate(digests):
             hit = stored.get(digest)
-            if hit is None or hit[0] != text:
+            if hit is None:
                 continue
             try:
-                found[i] = json.loads(hit[1])
+                found[i] = json.loads(hit)
             except ValueError:           # a damaged row is a miss
                 continue
         n = sum(r is not None for r in found)
@@ -125,16 +128,14 @@ class ResultStore:
         """Keep each (key, JSON-able result)."""
         if not items:
             return
-        rows = []
-        for key, result in items:
-            text = self.key_text(key)
-            rows.append((self._digest(text), text, json.dumps(result, separators=(",", ":"))))
+        rows = [(self._digest(self.key_text(key)), json.dumps(result, separators=(",", ":")))
+                for key, result in items]
         with self._lock:
             db = self._connect()
             if db is None:
                 return
             try:
-                db.executemany("INSERT OR REPLACE INTO results VALUES (?, ?, ?)", rows)
+                db.executemany("INSERT OR REPLACE INTO results VALUES (?, ?)", rows)
                 self._writes += len(rows)
                 if self._writes >= _PRUNE_EVERY:
                     self._writes = 0
