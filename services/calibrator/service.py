@@ -193,11 +193,23 @@ class CalibratorService:
             return 0
         req = ReplayRequest(types=[t.model_fields["type"].default for t in REPLAYED_TYPES])
         n = 0
+        # The log's order is the order events reached it, which is not always the order
+        # they happened: publishers that retransmit to a restarted event_log send what it
+        # missed in any order, so a rating can be stored before its episode's events.
+        # Such a rating is applied again once the whole log is in (live, it is parked).
+        before_episode: list[EventBase] = []
         for chunk in self.bus.request_stream(REPLAY_KEY, req, ReplayChunk, timeout=300):
             with self.lock:
                 for raw in chunk.events:
-                    self.state.apply(parse_event(raw))
+                    event = parse_event(raw)
+                    _, rejected = self.state.apply(event)
+                    if rejected is not None and rejected.code == "unknown_episode":
+                        self.state.seen.discard(event.event_id)
+                        before_episode.append(event)
                     n += 1
+        with self.lock:
+            for event in before_episode:
+                self.state.apply(event)
         log.info("calibrator: replayed %d events", n)
         return n
 

@@ -76,6 +76,45 @@ def test_ratings_that_overtake_their_episode_still_count_and_match_a_replay(bus,
     assert wait_all(bus, EPISODES_PER_USER) == live
 
 
+def test_a_rating_the_log_stored_before_its_episode_counts_on_replay(bus, service):
+    """After an event_log outage, publishers retransmit what it missed in any order, so
+    the log can hold a rating before the TaskRequested of its episode (seen in the
+    kill -9 rotation's CI run: one rating of 54 never counted). A calibrator that
+    starts on such a log counts it."""
+    service("event_log", alive="event_log", bus=bus)
+    bus.publish(SteeringVectorTrained(source="llm_steer", concept="healthiness",
+                                      vector_id="v1", path="-", method="pca", model_id="m",
+                                      num_layers=30, hidden_size=576, token_position="last",
+                                      dataset_hash="-", n_pairs=1), wait=10)
+    users = USERS[:2]
+    for i in range(3):
+        for k, user in enumerate(users):
+            task = TaskRequested(source="test", user_id=user, instruction="grab me a snack")
+            liked = (i + k) % 2 == 0
+            rating = RatingSubmitted(source="test", user_id=user, episode_id=task.episode_id,
+                                     score=1 if liked else -1, query=task.instruction,
+                                     continuation="apple" if liked else "chocolate")
+            proj = ProjectionsComputed(
+                source="calibrator", user_id=user, rating_event_id=rating.event_id,
+                concept="healthiness", vector_id="v1", layer_ids=list(range(30)),
+                first=[(1.0 if liked else -1.0) * (1 + k) + 0.01 * i] * 30)
+            for ev in (rating, proj, task):   # each stored before the next is sent
+                bus.publish(ev, wait=10)
+    order = bus.request(QUERY_KEY, QueryRequest(sql=(
+        "select type from events where type in ('rating_submitted', 'task_requested') "
+        "order by seq")), QueryReply, timeout=10).rows
+    assert [r[0] for r in order[:2]] == ["rating_submitted", "task_requested"]
+    service("services.calibrator", alive="calibrator", bus=bus,
+            env={"STEERPOSER_CALIBRATOR_LLM_WAIT_SECONDS": "0"})
+    for user in users:
+        deadline = time.monotonic() + 30
+        got = alpha_of(bus, user)
+        while (got is None or got["n_ratings"] != 3) and time.monotonic() < deadline:
+            time.sleep(0.3)
+            got = alpha_of(bus, user)
+        assert got is not None and got["n_ratings"] == 3, (user, got)
+
+
 def test_a_rating_of_an_episode_that_never_comes_is_still_rejected(bus, service):
     service("event_log", alive="event_log", bus=bus)
     service("services.calibrator", alive="calibrator", bus=bus,
