@@ -42,6 +42,21 @@ def wait_all(bus, n, timeout=60):
     raise AssertionError(f"not every rating counted: {got}")
 
 
+def rated_episode(user: str, i: int, k: int):
+    """The i-th episode of the k-th user, its rating (liked every other time) and the
+    projections llm_steer would give it on vector v1."""
+    task = TaskRequested(source="test", user_id=user, instruction="grab me a snack")
+    liked = (i + k) % 2 == 0
+    rating = RatingSubmitted(source="test", user_id=user, episode_id=task.episode_id,
+                             score=1 if liked else -1, query=task.instruction,
+                             continuation="apple" if liked else "chocolate")
+    proj = ProjectionsComputed(
+        source="calibrator", user_id=user, rating_event_id=rating.event_id,
+        concept="healthiness", vector_id="v1", layer_ids=list(range(30)),
+        first=[(1.0 if liked else -1.0) * (1 + k) + 0.01 * i] * 30)
+    return task, rating, proj
+
+
 def test_ratings_that_overtake_their_episode_still_count_and_match_a_replay(bus, service):
     service("event_log", alive="event_log", bus=bus)
     bus.publish(SteeringVectorTrained(source="llm_steer", concept="healthiness",
@@ -52,15 +67,7 @@ def test_ratings_that_overtake_their_episode_still_count_and_match_a_replay(bus,
                     env={"STEERPOSER_CALIBRATOR_LLM_WAIT_SECONDS": "0"})
     for i in range(EPISODES_PER_USER):
         for k, user in enumerate(USERS):
-            task = TaskRequested(source="test", user_id=user, instruction="grab me a snack")
-            liked = (i + k) % 2 == 0
-            rating = RatingSubmitted(source="test", user_id=user, episode_id=task.episode_id,
-                                     score=1 if liked else -1, query=task.instruction,
-                                     continuation="apple" if liked else "chocolate")
-            proj = ProjectionsComputed(
-                source="calibrator", user_id=user, rating_event_id=rating.event_id,
-                concept="healthiness", vector_id="v1", layer_ids=list(range(30)),
-                first=[(1.0 if liked else -1.0) * (1 + k) + 0.01 * i] * 30)
+            task, rating, proj = rated_episode(user, i, k)
             for ev in (task, proj, rating):  # as fast as they go
                 bus.publish(ev)
     assert bus.flush(60)
@@ -89,15 +96,7 @@ def test_a_rating_the_log_stored_before_its_episode_counts_on_replay(bus, servic
     users = USERS[:2]
     for i in range(3):
         for k, user in enumerate(users):
-            task = TaskRequested(source="test", user_id=user, instruction="grab me a snack")
-            liked = (i + k) % 2 == 0
-            rating = RatingSubmitted(source="test", user_id=user, episode_id=task.episode_id,
-                                     score=1 if liked else -1, query=task.instruction,
-                                     continuation="apple" if liked else "chocolate")
-            proj = ProjectionsComputed(
-                source="calibrator", user_id=user, rating_event_id=rating.event_id,
-                concept="healthiness", vector_id="v1", layer_ids=list(range(30)),
-                first=[(1.0 if liked else -1.0) * (1 + k) + 0.01 * i] * 30)
+            task, rating, proj = rated_episode(user, i, k)
             for ev in (rating, proj, task):   # each stored before the next is sent
                 bus.publish(ev, wait=10)
     order = bus.request(QUERY_KEY, QueryRequest(sql=(
