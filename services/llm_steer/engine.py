@@ -90,15 +90,23 @@ from services.llm_steer.vectors import (
 from spine.settings import CommonSettings
 
 log = logging.getLogger("steerposer.llm_steer.engine")
-#: The code a stored choose row's numbers come from (services/llm_steer/result_store.py):
-#: an edit of any of these files makes the rows stored before it another code's.
-_CHOOSE_CODE_DIGEST = hashlib.sha256(b"".join(
-    Path(str(path)).read_bytes()
-    for path in (__file__, steering_module.__file__, model_loading_module.__file__))).hexdigest()
-#: ... and a stored projection's (the hidden states are extraction's).
-_PROJECT_CODE_DIGEST = hashlib.sha256(b"".join(
-    Path(str(path)).read_bytes()
-    for path in (__file__, extraction_module.__file__, model_loading_module.__file__))).hexdigest()
+
+
+def _source_digest(*paths: str | None) -> str:
+    """SHA-256 of these source files' bytes, in order: what a cached result was computed
+    with (an edit of any of them makes the results kept before it another code's)."""
+    digest = hashlib.sha256()
+    for path in paths:
+        digest.update(Path(str(path)).read_bytes())
+    return digest.hexdigest()
+
+
+#: The code a stored choose row's numbers come from (services/llm_steer/result_store.py),
+#: and a stored projection's (the hidden states are extraction's).
+_CHOOSE_CODE_DIGEST = _source_digest(__file__, steering_module.__file__,
+                                     model_loading_module.__file__)
+_PROJECT_CODE_DIGEST = _source_digest(__file__, extraction_module.__file__,
+                                      model_loading_module.__file__)
 
 #: Temperatures below this decode greedily: that is sampling's limit as the temperature
 #: goes to 0, and logits divided by 1e-308 overflow to inf (softmax gives NaN).
@@ -593,19 +601,20 @@ class SteerEngine:
         # Beside the model cache: the norms are a property of the model, not of a run.
         return self.models_dir / "stats" / safe
 
-    def _choice_identity(self) -> str:
-        """What decides a choose row's numbers besides its key: the model, its weights'
-        dtype, the layer scales, torch's version and the code that computes them."""
-        return json.dumps({"model": self.lm.model_id, "dtype": str(self.lm.dtype),
-                           "layers": self.lm.num_layers, "scales": self.scales,
-                           "torch": torch.__version__, "code": _CHOOSE_CODE_DIGEST},
-                          sort_keys=True)
-
-    def _projection_identity(self) -> str:
-        """What decides a projection besides its key (the vector id names the vector)."""
+    def _store_identity(self, code: str, **more) -> str:
+        """What decides a stored result's numbers besides its key: the model, its weights'
+        dtype, torch's version, the code that computes it, and ``more``."""
         return json.dumps({"model": self.lm.model_id, "dtype": str(self.lm.dtype),
                            "layers": self.lm.num_layers, "torch": torch.__version__,
-                           "code": _PROJECT_CODE_DIGEST}, sort_keys=True)
+                           "code": code, **more}, sort_keys=True)
+
+    def _choice_identity(self) -> str:
+        """A choose row's: its steering is scaled by the layer scales too."""
+        return self._store_identity(_CHOOSE_CODE_DIGEST, scales=self.scales)
+
+    def _projection_identity(self) -> str:
+        """A projection's (the vector id in its key names the vector)."""
+        return self._store_identity(_PROJECT_CODE_DIGEST)
 
     def _layer_scales(self) -> list[float]:
         """s_L = scale_factor * mean |h_L|, the norms measured once per model and cached.
@@ -735,14 +744,12 @@ class SteerEngine:
         None when ``vector_cache`` is off."""
         if not self.settings.vector_cache:
             return None
-        code = hashlib.sha256()
-        for module in (extraction_module, vectors_module):
-            code.update(Path(str(module.__file__)).read_bytes())
+        code = _source_digest(extraction_module.__file__, vectors_module.__file__)
         key = hashlib.sha256(json.dumps({
             "dataset": digest, "position": self.settings.builtin_token_position,
             "method": "pca", "pairing": "matched",
             "batch": self.settings.extraction_batch_size, "dtype": self.settings.dtype,
-            "code": code.hexdigest(), "torch": torch.__version__},
+            "code": code, "torch": torch.__version__},
             sort_keys=True).encode()).hexdigest()[:16]
         return self._model_cache_dir() / "vectors" / f"{concept}-{key}.safetensors"
 

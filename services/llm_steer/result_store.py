@@ -10,10 +10,9 @@ sharing the model cache (an eval, the test suite) or a fleet's other llm_steer f
 without a forward pass.
 
 A result is found only under the exact text it was written with (by its SHA-256): the
-engine's key (for a
-choose row: the frame, prefix, prompt, options, steering and vector ids; for a
-projection: the text, concept, vector id, token position and layers) and an identity of
-everything else that decides the numbers (the model, its weights' dtype, the layer
+engine's key (for a choose row: the frame, prefix, prompt, options, steering and vector
+ids; for a projection: the text, concept, vector id, token position and layers) and an
+identity of everything else that decides the numbers (the model, its weights' dtype, the layer
 scales, torch's version and the bytes of the code that computes them). The store is best
 effort: a file that cannot be opened or written costs a computation, never a request.
 """
@@ -159,9 +158,3 @@ class ResultStore:
                 return int(db.execute("SELECT count(*) FROM results").fetchone()[0])
             except sqlite3.Error:
                 return 0
-
-    def close(self) -> None:
-        with self._lock:
-            if self._db is not None:
-                self._db.close()
-                self._db = None
