@@ -10,6 +10,7 @@ Keys and what they take:
   mode of generate: its reply has a different shape and it never decodes.
 - ``steerposer/llm/project``   ProjectRequest  -> ProjectReply    per-layer projections
 - ``steerposer/llm/vectors``   VectorsRequest  -> VectorsReply    list / train
+- ``steerposer/llm/status``    LlmStatusRequest -> LlmStatus      what it serves and has done
 
 Steering everywhere is a :class:`Steering`: alpha per concept (summed over concepts),
 optional per-concept per-layer alphas, optional layer override, optional CAST-style
@@ -28,6 +29,7 @@ KEY_CHOOSE = "steerposer/llm/choose"
 KEY_CHOOSE_BATCH = "steerposer/llm/choose_batch"
 KEY_PROJECT = "steerposer/llm/project"
 KEY_VECTORS = "steerposer/llm/vectors"
+KEY_STATUS = "steerposer/llm/status"
 
 
 
@@ -287,3 +289,39 @@ class VectorsReply(StrictModel):
     model_id: str
     #: As in :class:`GenerateReply` (a cheap way to ask which model and decoder serve).
     decoder: str = Field(default="", max_length=200)
+
+
+class LlmStatusRequest(StrictModel):
+    pass
+
+
+class ResultCounts(StrictModel):
+    """Where the results of one kind came from since llm_steer started."""
+
+    #: found in memory (the choice cache; projections have none)
+    memory: int = 0
+    #: read from the result store on disk (``STEERPOSER_LLM_RESULT_STORE``)
+    store: int = 0
+    #: computed by the model
+    computed: int = 0
+
+
+class LlmStatus(StrictModel):
+    """What llm_steer serves and what it has done since it started (``steerposer status``;
+    ``steerposer eval`` keeps it in its report: a repeat run reads most of its rows)."""
+
+    model_id: str
+    decoder: str = Field(default="", max_length=200)
+    #: concept -> vector id of the vectors it steers with
+    vectors: dict[str, str] = Field(default_factory=dict)
+    steering_layers: list[int] = Field(default_factory=list)
+    up_seconds: float = Field(ge=0)
+    #: requests answered (or failed) per key: generate, choose, choose_batch, project, vectors
+    requests: dict[str, int] = Field(default_factory=dict)
+    #: choose rows (a decision is one row per listing order and steering)
+    choice_rows: ResultCounts = Field(default_factory=ResultCounts)
+    #: per-layer projections of a text onto a concept (one per text and concept)
+    projections: ResultCounts = Field(default_factory=ResultCounts)
+    #: where the result stores are (None: off)
+    result_store: str | None = None
+    forward_passes: int = 0

@@ -24,6 +24,8 @@ from pydantic import ValidationError
 
 import steerposer.commands as commands
 from schemas.events import EVENT_TYPES, describe_validation_error, parse_event
+from schemas.llm import KEY_STATUS as LLM_STATUS_KEY
+from schemas.llm import LlmStatus, LlmStatusRequest
 from schemas.log import (
     QUERY_KEY,
     REPLAY_KEY,
@@ -165,6 +167,10 @@ def cmd_status(args: argparse.Namespace) -> int:
         if "event_log" in alive:
             with suppress(CliError):
                 log_status = call(bus, STATUS_KEY, StatusRequest(), LogStatus, timeout=5)
+        llm_status = None
+        if "llm_steer" in alive:
+            with suppress(CliError):
+                llm_status = call(bus, LLM_STATUS_KEY, LlmStatusRequest(), LlmStatus, timeout=5)
         supervised = _up_status(bus)
     finally:
         bus.close()
@@ -183,6 +189,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     if args.json:
         print_json({"services": {r[0]: r[1] for r in rows}, "robots": robot_rows,
                     "event_log": log_status.model_dump() if log_status else None,
+                    "llm_steer": llm_status.model_dump() if llm_status else None,
                     "up": supervised.model_dump() if supervised else None})
     else:
         def restarts(name: str) -> str:
@@ -208,7 +215,20 @@ def cmd_status(args: argparse.Namespace) -> int:
             print(f"event log: {log_status.events} events ({log_status.wal_events} in the "
                   f"WAL), {log_status.parquet_files} Parquet files, under "
                   f"{log_status.data_dir}")
+        if llm_status:
+            print(llm_status_line(llm_status))
     return 0
+
+
+def llm_status_line(s: LlmStatus) -> str:
+    """llm_steer's model, vectors and where its results came from, for people."""
+    rows, proj = s.choice_rows, s.projections
+    store = (f"result store {s.result_store}" if s.result_store
+             else "no result store (STEERPOSER_LLM_RESULT_STORE=false)")
+    return (f"llm_steer: {s.model_id}, vectors {', '.join(sorted(s.vectors)) or 'none'}, up "
+            f"{s.up_seconds:.0f} s; choose rows {rows.computed} computed, {rows.memory} from "
+            f"memory, {rows.store} from the result store; projections {proj.computed} "
+            f"computed, {proj.store} from the result store; {store}")
 
 
 def _doing(state, planner_alive: bool) -> str:

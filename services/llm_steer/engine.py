@@ -319,6 +319,10 @@ class ChoiceCache(_Lru):
     def __init__(self, capacity: int, store: ResultStore | None = None):
         super().__init__(capacity)
         self.store = store
+        #: rows read from the store, and rows computed (put here): with ``hits`` (memory),
+        #: where every row came from (``steerposer status``)
+        self.store_hits = 0
+        self.computed = 0
 
     def get(self, key: tuple) -> ChoiceResult | None:
         return self._get(key)
@@ -335,9 +339,11 @@ class ChoiceCache(_Lru):
                 if result is not None:
                     known[i] = result
                     self._put(keys[i], result)
+                    self.store_hits += 1
         return known
 
     def put_many(self, items: Sequence[tuple[tuple, ChoiceResult]]) -> None:
+        self.computed += len(items)
         for key, result in items:
             self._put(key, result)
         if self.store is not None and self.capacity > 0:
@@ -528,6 +534,9 @@ class SteerEngine:
         self.scales = self._layer_scales()
         #: project's results on disk (None: off); the choose rows' store is the cache's
         self.projection_store: ResultStore | None = None
+        #: projections read from that store, and computed (``steerposer status``)
+        self.projections_from_store = 0
+        self.projections_computed = 0
         if self.settings.result_store:
             self.choice_cache.store = ResultStore(
                 self._model_cache_dir() / "choices.sqlite3", self._choice_identity())
@@ -600,6 +609,11 @@ class SteerEngine:
         safe = self.lm.model_id.replace("@", "-").replace("/", "_")
         # Beside the model cache: the norms are a property of the model, not of a run.
         return self.models_dir / "stats" / safe
+
+    @property
+    def result_store_dir(self) -> Path | None:
+        """The folder of the result stores (None: they are off)."""
+        return self._model_cache_dir() if self.projection_store is not None else None
 
     def _store_identity(self, code: str, **more) -> str:
         """What decides a stored result's numbers besides its key: the model, its weights'
@@ -1481,6 +1495,8 @@ class SteerEngine:
             for i in range(len(items)):
                 for j in range(len(concepts)):
                     known[i][j] = _projection_from_json(flat[i * len(concepts) + j])
+            with self.lock:
+                self.projections_from_store += sum(p is not None for row in known for p in row)
         # only the texts with a projection to compute go through the model
         todo = [i for i, row in enumerate(known) if any(p is None for p in row)]
         if todo:
@@ -1505,6 +1521,8 @@ class SteerEngine:
                                 for layer, a, b in zip(layer_list, first, second)])
                     known[i][j] = made
                     fresh.append((keys[i][j], made.model_dump()))
+            with self.lock:
+                self.projections_computed += len(fresh)
             if store is not None:
                 store.put_many(fresh)
         return [ProjectedItem(projections=[p for p in row if p is not None]) for row in known]

@@ -1,4 +1,4 @@
-"""llm_steer on the bus: ``steerposer/llm/{generate,choose,project,vectors}``.
+"""llm_steer on the bus: ``steerposer/llm/{generate,choose,project,vectors,status}``.
 
 The handlers only translate: request model -> :class:`SteerEngine` call -> reply model.
 ``choose`` and ``choose_batch`` requests from the fleet (each robot's decision, the
@@ -22,6 +22,7 @@ from schemas.llm import (
     KEY_CHOOSE_BATCH,
     KEY_GENERATE,
     KEY_PROJECT,
+    KEY_STATUS,
     KEY_VECTORS,
     ChooseBatchReply,
     ChooseBatchRequest,
@@ -29,8 +30,11 @@ from schemas.llm import (
     ChooseRequest,
     GenerateReply,
     GenerateRequest,
+    LlmStatus,
+    LlmStatusRequest,
     ProjectReply,
     ProjectRequest,
+    ResultCounts,
     VectorsReply,
     VectorsRequest,
 )
@@ -79,6 +83,9 @@ class LlmSteerService:
         settings = engine.settings
         self.batcher = ChooseBatcher(engine.choose_batch, max_rows=settings.batch_rows,
                                      wait_seconds=settings.batch_wait_ms / 1000.0)
+        self.started = time.monotonic()
+        #: requests taken per key (answered or failed), for ``status``
+        self.requests: dict[str, int] = {}
 
     def stop(self, timeout: float = 10.0) -> bool:
         """Refuse new requests, end the ones in progress at their next forward pass, and
@@ -109,14 +116,17 @@ class LlmSteerService:
                        workers=workers)
         self.bus.serve(KEY_PROJECT, ProjectRequest, self._guard(self.project))
         self.bus.serve(KEY_VECTORS, VectorsRequest, self._guard(self.vectors))
+        self.bus.serve(KEY_STATUS, LlmStatusRequest, self.status)
         self.bus.declare_alive(SERVICE)
 
     def _guard(self, handler):
+        name = handler.__name__
         def run(request):
             with self._idle:
                 if self._stopping:
                     raise ServiceError("stopping", "llm_steer is stopping")
                 self._busy += 1
+                self.requests[name] = self.requests.get(name, 0) + 1
             try:
                 return handler(request)
             except LlmError as e:
@@ -132,6 +142,23 @@ class LlmSteerService:
         return run
 
     # ------------------------------------------------------------------ handlers
+    def status(self, _req: LlmStatusRequest) -> LlmStatus:
+        """Answered beside the model (no compute lock): what serves and what was done."""
+        engine, cache = self.engine, self.engine.choice_cache
+        with self._idle:
+            requests = dict(self.requests)
+        return LlmStatus(
+            model_id=engine.lm.model_id, decoder=engine.decoder_id,
+            vectors={c: v.vector_id for c, v in dict(engine.vectors).items()},
+            steering_layers=list(engine.layers), up_seconds=time.monotonic() - self.started,
+            requests=requests,
+            choice_rows=ResultCounts(memory=cache.hits, store=cache.store_hits,
+                                     computed=cache.computed),
+            projections=ResultCounts(store=engine.projections_from_store,
+                                     computed=engine.projections_computed),
+            result_store=str(engine.result_store_dir) if engine.result_store_dir else None,
+            forward_passes=engine.forward_passes)
+
     def generate(self, req: GenerateRequest) -> GenerateReply:
         t0 = time.perf_counter()
         prompts = req.rows()

@@ -208,6 +208,7 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
             stack.say(f"episodes run on {len(robots)} robot{'s' if len(robots) > 1 else ''} "
                       f"({', '.join(robots)})")
         meta["robots"] = robots
+        work_before = stack.llm_work(bus)
         vreply, vector = stack.ensure_vector(bus, concept)
         meta.update(model_id=vreply.model_id, vector_id=vector.vector_id,
                     steering_layers=list(vector.steering_layers))
@@ -254,6 +255,7 @@ def run(config: EvalConfig) -> tuple[Path, dict]:
             stack.say("Table II / Fig. 7 / Fig. 8: reading the calibrator, the vectors "
                       "and the projections in the log")
             doc = table2.to_json(table2.collect(bus, list(config.users), concept))
+        meta["llm_work"] = stack.llm_work_between(work_before, stack.llm_work(bus))
     meta["aborted"] = (runner.aborted if runner else None) or loop_failed
     meta["finished"] = datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S")
     meta["wall_seconds"] = time.monotonic() - t0

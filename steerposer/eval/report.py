@@ -159,6 +159,8 @@ def _header(meta: dict, rows: list[dict]) -> str:
         ("machine", meta.get("machine") or "unknown"),
         ("wall time", f"{meta.get('wall_seconds', 0) / 60:.1f} min"),
     ]
+    if meta.get("llm_work"):
+        info.append(("model work", _llm_work(meta["llm_work"])))
     lines.append(md_table(["", ""], [[k, v] for k, v in info]))
     if meta.get("aborted"):
         lines += ["", f"**Aborted early:** {meta['aborted']}. The tables cover the runs that ran."]
@@ -169,6 +171,16 @@ def _header(meta: dict, rows: list[dict]) -> str:
     lines += ["", "Reproduce (same seeds, phrasings and alphas):", "", "```",
               meta.get("command", ""), "```", ""]
     return "\n".join(lines)
+
+
+def _llm_work(work: dict) -> str:
+    """What llm_steer computed for this run and what it read (a repeat run on the same
+    model cache reads most of it from the result store, and takes less time)."""
+    rows, proj = work["choice_rows"], work["projections"]
+    store = "" if work.get("result_store") else " (result store off)"
+    return (f"choose rows: {rows['computed']:,} computed, {rows['store']:,} from the result "
+            f"store, {rows['memory']:,} from memory; projections: {proj['computed']:,} "
+            f"computed, {proj['store']:,} from the result store{store}")
 
 
 def _layers(layers: list[int]) -> str:

@@ -47,6 +47,30 @@ def vectors(bus):
     return call(bus, KEY_VECTORS, VectorsRequest(action="list"), VectorsReply, timeout=60)
 
 
+def llm_work(bus) -> dict | None:
+    """llm_steer's counts of choose rows and projections so far, by where they came from
+    (computed, memory, result store), or None when it does not answer (an older
+    llm_steer): the report says what the model computed and what it read."""
+    from schemas.llm import KEY_STATUS, LlmStatus, LlmStatusRequest
+
+    try:
+        status = call(bus, KEY_STATUS, LlmStatusRequest(), LlmStatus, timeout=10)
+    except CliError:
+        return None
+    return {"choice_rows": status.choice_rows.model_dump(),
+            "projections": status.projections.model_dump(),
+            "result_store": status.result_store}
+
+
+def llm_work_between(before: dict | None, after: dict | None) -> dict | None:
+    """What llm_steer did between two :func:`llm_work` readings (a stack the eval did not
+    start has counted other work before it)."""
+    if before is None or after is None:
+        return None
+    return {kind: {k: after[kind][k] - before[kind].get(k, 0) for k in after[kind]}
+            for kind in ("choice_rows", "projections")} | {"result_store": after["result_store"]}
+
+
 def ensure_vector(bus, concept: str):
     """The concept's vector info; trains it from the built-in dataset when missing."""
     from schemas.llm import KEY_VECTORS, VectorsReply, VectorsRequest

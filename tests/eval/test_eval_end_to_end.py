@@ -65,6 +65,12 @@ def test_tiny_evaluation_end_to_end_report_matches_runs(system_env, tmp_path, ca
     # the planner steered hana with the alpha the calibrator learned from her ratings
     assert steered["alpha_used"] == pytest.approx(meta["user_alphas"]["hana"]["alpha"])
     assert meta["user_alphas"]["hana"]["n_ratings"] == 72
+    # what llm_steer computed for this run and what it read: every decision is rows, and
+    # hana's 72 rated texts were projected (or read back from the result store)
+    work = meta["llm_work"]
+    assert sum(work["choice_rows"].values()) >= len({r["episode_id"] for r in runs}), work
+    assert work["projections"]["computed"] + work["projections"]["store"] >= 72, work
+    assert "| model work | choose rows: " in md
     unsteered = [r for r in runs if r["condition"] in ("unsteered", "prompt_only")]
     assert all(r["alpha_used"] is None for r in unsteered)
 

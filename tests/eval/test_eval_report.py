@@ -75,7 +75,10 @@ def folder(tmp_path_factory):
             "phrasing_set": "heldout-v1", "phrasings": ["a", "b", "c"], "scene_seeds": [1, 2, 3],
             "seed_range": [1_000_000, 2_000_000], "model_id": "m@1", "vector_id": "v1",
             "steering_layers": list(range(12, 24)), "wall_seconds": 60,
-            "user_alphas": {"hana": {"alpha": 1.0, "n_ratings": 72, "relevant": True}}}
+            "user_alphas": {"hana": {"alpha": 1.0, "n_ratings": 72, "relevant": True}},
+            "llm_work": {"choice_rows": {"memory": 30, "store": 1200, "computed": 4},
+                         "projections": {"memory": 0, "store": 72, "computed": 0},
+                         "result_store": "/models/stats/m-1"}}
     (out / "meta.json").write_text(json.dumps(meta))
     doc = table2_doc()
     (out / "table2.json").write_text(json.dumps(doc))
@@ -88,6 +91,12 @@ def test_report_numbers_agree_with_runs_parquet(folder):
     runs = read_rows(folder / "runs.parquet")
     assert len(runs) == 7 * 3 + 3 * 3 * 2
     assert check(md, runs) == []
+
+
+def test_the_report_says_what_the_model_computed_and_what_it_read(folder):
+    md = (folder / "report.md").read_text()
+    assert ("| model work | choose rows: 4 computed, 1,200 from the result store, 30 from "
+            "memory; projections: 0 computed, 72 from the result store |") in md
 
 
 def test_the_check_catches_a_report_that_disagrees(folder):

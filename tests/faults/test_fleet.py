@@ -232,6 +232,16 @@ def test_two_robots_share_one_stack_and_one_users_alpha(bus, service, data_dir, 
     assert all(row[2] == by_episode[row[0]] for row in rows), rows
     both_at = time.monotonic()
 
+    # status says what llm_steer serves and what it did: the two decisions' rows
+    served = json.loads(_cli("status", "--json").stdout)["llm_steer"]
+    assert served["model_id"].startswith("SmolLM2-135M-Instruct"), served
+    assert "healthiness" in served["vectors"], served       # the vector it was given
+    rows_seen = served["choice_rows"]
+    assert rows_seen["computed"] + rows_seen["store"] + rows_seen["memory"] > 0, served
+    assert served["requests"].get("choose", 0) + served["requests"].get("choose_batch", 0) > 0
+    text = _cli("status")
+    assert text.returncode == 0 and "llm_steer: SmolLM2-135M-Instruct" in text.stdout, text
+
     # the user dislikes what robot r2 brought: robot r1 is steered by it next
     rated = _cli("rate", first["r2"]["episode_id"], "--user", user, "--score", "dislike",
                  "--json", "--wait", "120")

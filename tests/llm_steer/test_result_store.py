@@ -76,15 +76,20 @@ def test_a_later_engine_takes_the_real_models_rows_from_the_file(engine, tmp_pat
     identity = engine._choice_identity()
     monkeypatch.setattr(engine.choice_cache, "store", ResultStore(path, identity))
     engine.choice_cache.clear()
+    cache = engine.choice_cache
+    made, read = cache.computed, cache.store_hits
     computed = engine.choose_batch(rows, prefix=prefix)
     assert len(ResultStore(path, identity)) == 2
+    assert (cache.computed - made, cache.store_hits - read) == (2, 0)   # what status counts
 
     # a new process: its memory is empty, its store another connection to the file
     engine.choice_cache.clear()
     monkeypatch.setattr(engine.choice_cache, "store", ResultStore(path, identity))
     passes = engine.forward_passes
+    made, read = cache.computed, cache.store_hits
     stored = engine.choose_batch(rows, prefix=prefix)
     assert engine.forward_passes == passes
+    assert (cache.computed - made, cache.store_hits - read) == (0, 2)
     assert [s.options for s in stored] == [c.options for c in computed]
     assert [s.scores for s in stored] == [c.scores for c in computed]
     assert [s.steered for s in stored] == [c.steered for c in computed] == [True, True]
@@ -130,12 +135,15 @@ def test_a_later_engine_takes_projections_from_the_file_and_computes_only_new_te
     items = [ProjectItem(query="Pick a snack for me.", continuation="I took the apple."),
              ProjectItem(query="Pick a snack for me.", continuation="I took the chocolate.")]
     monkeypatch.setattr(engine, "projection_store", ResultStore(path, identity))
+    made, read = engine.projections_computed, engine.projections_from_store
     first = engine.project(items, [H])
     assert computed_texts == [2]
+    assert (engine.projections_computed - made, engine.projections_from_store - read) == (2, 0)
 
     monkeypatch.setattr(engine, "projection_store", ResultStore(path, identity))  # a new process
     again = engine.project(items, [H])
     assert computed_texts == [2]                           # no forward pass
+    assert (engine.projections_computed - made, engine.projections_from_store - read) == (2, 2)
     assert again == first
     # the two texts project apart on the concept (not one stored answer for both)
     assert first[0].projections[0].layers[-1].first != first[1].projections[0].layers[-1].first

@@ -198,3 +198,33 @@ def test_the_same_request_from_two_clients_at_once_is_computed_once(served, engi
         assert not other.generations[0].shared and len(computed) == 4
     finally:
         engine._generate_locked = real
+
+
+def test_status_says_what_serves_and_where_each_result_came_from(served, engine):
+    from schemas.llm import KEY_CHOOSE_BATCH, KEY_STATUS, ChooseBatchReply, ChooseBatchRequest
+    from schemas.llm import ChooseRow, LlmStatus, LlmStatusRequest
+
+    before = served.request(KEY_STATUS, LlmStatusRequest(), LlmStatus, timeout=10)
+    assert before.model_id == engine.lm.model_id and before.decoder == engine.decoder_id
+    assert before.vectors["healthiness"] == engine.vectors["healthiness"].vector_id
+    assert before.steering_layers == engine.layers and before.up_seconds > 0
+    assert before.result_store is None          # the tests' engine keeps nothing on disk
+    # a batch no other test asks: two new rows computed, then the same two from memory
+    rows = [ChooseRow(prompt="The status test's robot brought the", options=[" pear", " cake"],
+                      steering=Steering(alpha={"healthiness": a})) for a in (-0.75, 0.75)]
+    for _ in range(2):
+        served.request(KEY_CHOOSE_BATCH, ChooseBatchRequest(rows=rows), ChooseBatchReply,
+                       timeout=60)
+    after = served.request(KEY_STATUS, LlmStatusRequest(), LlmStatus, timeout=10)
+    assert after.choice_rows.computed - before.choice_rows.computed == 2
+    assert after.choice_rows.memory - before.choice_rows.memory == 2
+    assert after.choice_rows.store == before.choice_rows.store == 0
+    assert after.requests["choose_batch"] - before.requests.get("choose_batch", 0) == 2
+    assert after.forward_passes > before.forward_passes
+    # a bad request is answered with an error and counted; status still answers
+    with pytest.raises(RequestFailed):
+        served.request(KEY_CHOOSE_BATCH, ChooseBatchRequest(rows=[ChooseRow(
+            prompt="x", options=[" a"], steering=Steering(alpha={"weather": 1.0}))]),
+            ChooseBatchReply, timeout=30)
+    last = served.request(KEY_STATUS, LlmStatusRequest(), LlmStatus, timeout=10)
+    assert last.requests["choose_batch"] == after.requests["choose_batch"] + 1
