@@ -201,8 +201,15 @@ def test_the_same_request_from_two_clients_at_once_is_computed_once(served, engi
 
 
 def test_status_says_what_serves_and_where_each_result_came_from(served, engine):
-    from schemas.llm import KEY_CHOOSE_BATCH, KEY_STATUS, ChooseBatchReply, ChooseBatchRequest
-    from schemas.llm import ChooseRow, LlmStatus, LlmStatusRequest
+    from schemas.llm import (
+        KEY_CHOOSE_BATCH,
+        KEY_STATUS,
+        ChooseBatchReply,
+        ChooseBatchRequest,
+        ChooseRow,
+        LlmStatus,
+        LlmStatusRequest,
+    )
 
     before = served.request(KEY_STATUS, LlmStatusRequest(), LlmStatus, timeout=10)
     assert before.model_id == engine.lm.model_id and before.decoder == engine.decoder_id
