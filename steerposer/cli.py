@@ -223,12 +223,13 @@ def cmd_status(args: argparse.Namespace) -> int:
 def llm_status_line(s: LlmStatus) -> str:
     """llm_steer's model, vectors and where its results came from, for people."""
     rows, proj = s.choice_rows, s.projections
-    store = (f"result store {s.result_store}" if s.result_store
+    store = (f"the result store is {s.result_store}" if s.result_store
              else "no result store (STEERPOSER_LLM_RESULT_STORE=false)")
-    return (f"llm_steer: {s.model_id}, vectors {', '.join(sorted(s.vectors)) or 'none'}, up "
-            f"{s.up_seconds:.0f} s; choose rows {rows.computed} computed, {rows.memory} from "
-            f"memory, {rows.store} from the result store; projections {proj.computed} "
-            f"computed, {proj.store} from the result store; {store}")
+    return (f"llm_steer: {s.model_id} (vectors {', '.join(sorted(s.vectors)) or 'none'}), up "
+            f"{s.up_seconds:.0f} s\n"
+            f"  choose rows: {rows.computed:,} computed, {rows.memory:,} from memory, "
+            f"{rows.store:,} from the result store; projections: {proj.computed:,} computed, "
+            f"{proj.store:,} from the result store\n  {store}")
 
 
 def _doing(state, planner_alive: bool) -> str:

@@ -84,3 +84,19 @@ def test_cli_uses_the_running_service(engine, zenoh_router, llm_data_dir):
         assert out["remote"] is True and out["alpha"] == {"healthiness": 1.0}
     finally:
         bus.close()
+
+
+def test_status_line_says_what_was_computed_and_what_was_read():
+    from schemas.llm import LlmStatus, ResultCounts
+    from steerposer.cli import llm_status_line
+
+    line = llm_status_line(LlmStatus(
+        model_id="SmolLM2-135M-Instruct-Q4_1@abc", vectors={"safety": "s", "eco": "e"},
+        up_seconds=61.2, choice_rows=ResultCounts(memory=1140, store=20, computed=504),
+        projections=ResultCounts(store=3, computed=156), result_store="/m/stats/x"))
+    assert line.splitlines()[0] == "llm_steer: SmolLM2-135M-Instruct-Q4_1@abc (vectors eco, safety), up 61 s"
+    assert "choose rows: 504 computed, 1,140 from memory, 20 from the result store" in line
+    assert "projections: 156 computed, 3 from the result store" in line
+    assert line.endswith("the result store is /m/stats/x")
+    off = llm_status_line(LlmStatus(model_id="m", up_seconds=1))
+    assert off.endswith("no result store (STEERPOSER_LLM_RESULT_STORE=false)")
