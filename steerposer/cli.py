@@ -156,8 +156,8 @@ def cmd_status(args: argparse.Namespace) -> int:
             raise
         # scripts parse stdout: the same shape, with every service down
         print_json({"services": {s: "down" if service_exists(s) else "not built"
-                                 for s in SERVICES}, "event_log": None, "up": None,
-                    "error": str(e)})
+                                 for s in SERVICES}, "robots": {}, "event_log": None,
+                    "llm_steer": None, "up": None, "error": str(e)})
         return 1
     try:
         alive = bus.alive_services(timeout=args.timeout)

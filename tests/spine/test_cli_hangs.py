@@ -68,6 +68,8 @@ def test_every_verb_gives_up_when_the_router_does_not_answer(data_dir):
     assert status_json.returncode == 1
     out = json.loads(status_json.stdout)
     assert set(out["services"].values()) == {"down"} and out["event_log"] is None
+    # the same keys as when the router answers, so `jq .llm_steer` works either way
+    assert out["robots"] == {} and out["llm_steer"] is None and out["up"] is None
     assert "cannot reach the Zenoh router" in out["error"]
 
 
