@@ -72,12 +72,50 @@ def target_mask(affordance: np.ndarray) -> np.ndarray:
     return affordance >= 0.5 * peak
 
 
+#: scipy's default ``truncate`` for gaussian_filter: the kernel reaches this many sigmas.
+_GAUSSIAN_TRUNCATE = 4.0
+
+
+def _support_box(values: np.ndarray, margin: int) -> tuple[slice, ...] | None:
+    """The nonzero voxels' bounding box grown by ``margin`` (clipped to the grid); None
+    when every voxel is zero."""
+    box = []
+    for axis in range(values.ndim):
+        others = tuple(a for a in range(values.ndim) if a != axis)
+        hits = np.flatnonzero(values.any(axis=others))
+        if hits.size == 0:
+            return None
+        box.append(slice(max(0, int(hits[0]) - margin),
+                         min(values.shape[axis], int(hits[-1]) + 1 + margin)))
+    return tuple(box)
+
+
+def gaussian_on_support(values: np.ndarray, sigma: float) -> np.ndarray:
+    """``ndimage.gaussian_filter(values, sigma)``, computed only around the nonzero voxels.
+
+    A scene's obstacles fill a few percent of the grid, and the filter is zero beyond the
+    kernel's reach of them, so filtering their bounding box grown by that reach gives
+    the same numbers, bit for bit, for a fraction of the work: the box's margin is all
+    zeros, so what its edges mirror in is zeros too, as beyond them in the whole grid.
+    """
+    radius = int(_GAUSSIAN_TRUNCATE * float(sigma) + 0.5)
+    box = _support_box(values, radius)
+    out = np.zeros_like(values)
+    if box is not None:
+        out[box] = ndimage.gaussian_filter(values[box], sigma=sigma,
+                                           truncate=_GAUSSIAN_TRUNCATE)
+    return out
+
+
 def obstacle_mask(occupancy: np.ndarray | None, dilation: int) -> np.ndarray:
     if occupancy is None:
         return np.zeros(MAP_SHAPE, dtype=bool)
     mask = occupancy.astype(bool)
-    if dilation > 0 and mask.any():
-        mask = ndimage.binary_dilation(mask, iterations=dilation)
+    if dilation > 0 and (box := _support_box(mask, dilation)) is not None:
+        # the dilation reaches `dilation` voxels: the grown box holds all of it
+        grown = np.zeros_like(mask)
+        grown[box] = ndimage.binary_dilation(mask[box], iterations=dilation)
+        mask = grown
     return mask
 
 
@@ -85,7 +123,7 @@ def _soft(mask_or_values: np.ndarray, sigma: float) -> np.ndarray:
     values = mask_or_values.astype(np.float32)
     if not values.any():
         return values
-    smooth = ndimage.gaussian_filter(values, sigma=sigma) if sigma > 0 else values
+    smooth = gaussian_on_support(values, sigma) if sigma > 0 else values
     peak = float(smooth.max())
     return smooth / peak if peak > 0 else smooth
 

@@ -114,3 +114,26 @@ def test_gripper_rotation_and_speed_are_read_from_the_maps():
     waypoints = pp.to_world_waypoints(result, ws)
     assert waypoints[-1].gripper_open is False
     assert np.allclose(waypoints[-1].position, ws.to_world((50, 50, 10)))
+
+
+@pytest.mark.parametrize("where", ["interior", "at the grid's edges", "empty", "everywhere"])
+def test_smoothing_and_dilation_on_the_support_equal_the_whole_grid(where):
+    """The cost map's Gaussian and the obstacles' dilation run on the nonzero voxels'
+    box only; the numbers must be the whole grid's, bit for bit."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(7)
+    mask = np.zeros(vm.MAP_SHAPE, dtype=bool)
+    if where == "interior":
+        mask[30:38, 55:61, 0:9] = True            # a snack-sized block on the table
+        mask[70, 20, 40] = True                   # and a lone voxel
+    elif where == "at the grid's edges":
+        mask[0:3, 97:100, 40:45] = True
+        mask[99, 0, 99] = True
+    elif where == "everywhere":
+        mask = rng.random(vm.MAP_SHAPE) < 0.01
+    values = mask.astype(np.float32) * rng.random(vm.MAP_SHAPE, dtype=np.float32)
+    assert np.array_equal(pp.gaussian_on_support(values, 3.0),
+                          ndimage.gaussian_filter(values, sigma=3.0))
+    expected = ndimage.binary_dilation(mask, iterations=2) if mask.any() else mask
+    assert np.array_equal(pp.obstacle_mask(mask, 2), expected)
