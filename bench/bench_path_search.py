@@ -1,13 +1,14 @@
-"""The planner's path search on real scenes: smoothing the whole grid against the
-obstacles' support box (services/planner/path_planning.py, ``gaussian_on_support``).
+"""The planner's path search on real scenes: the cost map over the whole grid (as it was)
+against the obstacles' support box and the target's separable distance
+(services/planner/path_planning.py, ``gaussian_on_support``, ``distance_to_target``).
 
     python bench/bench_path_search.py [--seeds 5] [--repeats 3]
 
 For each scene (snacks, safety, eco) and seed, the sim (in process, no recording) resets
 and observes every object with its occupancy, as an episode's planner does; then each
 object in turn is the target and ``plan()`` runs from the gripper to it with the other
-objects as obstacles, once with the whole grid smoothed and dilated (how it was done
-before) and once on the support box, in turn, ``--repeats`` times. Prints the median
+objects as obstacles, once with scipy's smoothing, dilation and distance transform of the
+whole grid (how it was done before) and once as now, in turn, ``--repeats`` times. Prints the median
 milliseconds a plan and their ratio, and checks that both give the same path, cost map
 and expansions (exit 1 when not).
 """
@@ -38,6 +39,10 @@ def _whole_grid_gaussian(values, sigma):
     return ndimage.gaussian_filter(values, sigma=sigma)
 
 
+def _whole_grid_distance(target):
+    return ndimage.distance_transform_edt(~target).astype(np.float32)
+
+
 def _whole_grid_obstacles(occupancy, dilation):
     mask = occupancy.astype(bool)
     if dilation > 0 and mask.any():
@@ -47,13 +52,14 @@ def _whole_grid_obstacles(occupancy, dilation):
 
 @contextmanager
 def whole_grid():
-    """plan() as it was: every voxel of the grid smoothed and dilated."""
-    saved = pp.gaussian_on_support, pp.obstacle_mask
-    pp.gaussian_on_support, pp.obstacle_mask = _whole_grid_gaussian, _whole_grid_obstacles
+    """plan() as it was: scipy over every voxel of the grid."""
+    saved = pp.gaussian_on_support, pp.obstacle_mask, pp.distance_to_target
+    pp.gaussian_on_support, pp.obstacle_mask, pp.distance_to_target = (
+        _whole_grid_gaussian, _whole_grid_obstacles, _whole_grid_distance)
     try:
         yield
     finally:
-        pp.gaussian_on_support, pp.obstacle_mask = saved
+        pp.gaussian_on_support, pp.obstacle_mask, pp.distance_to_target = saved
 
 
 def problems(seeds: int):
@@ -93,7 +99,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
     cases = problems(args.seeds)
-    times: dict[str, list[float]] = {"whole grid": [], "support box": []}
+    times: dict[str, list[float]] = {"whole grid": [], "boxes": []}
     mismatches = []
     for _ in tqdm(range(args.repeats), desc="repeats", unit="round"):
         for label, start, maps, keep_clear in cases:
@@ -107,7 +113,7 @@ def main(argv=None) -> int:
                     t = time.perf_counter()
                     results[side] = pp.plan(start, maps, keep_clear)
                 times[side].append(time.perf_counter() - t)
-            a, b = results["whole grid"], results["support box"]
+            a, b = results["whole grid"], results["boxes"]
             if not (np.array_equal(a.path_voxels, b.path_voxels)
                     and np.array_equal(a.cost_map, b.cost_map)
                     and a.expansions == b.expansions):
@@ -115,7 +121,7 @@ def main(argv=None) -> int:
     ms = {side: 1000 * statistics.median(v) for side, v in times.items()}
     print(f"{len(cases)} plans ({', '.join(SCENES)}; {args.seeds} seeds; every object the "
           f"target) x {args.repeats} repeats\n")
-    print("| smoothing and dilation | ms a plan (median) | ratio to the whole grid |")
+    print("| cost map | ms a plan (median) | ratio to the whole grid |")
     print("|---|---|---|")
     for side, value in ms.items():
         print(f"| {side} | {value:.1f} | {value / ms['whole grid']:.2f} |")

@@ -107,6 +107,52 @@ def gaussian_on_support(values: np.ndarray, sigma: float) -> np.ndarray:
     return out
 
 
+#: Targets whose bounding box holds more voxels than this get scipy's distance transform;
+#: smaller ones (a grasp point, a ball at a bin's centre) the separable one below.
+SMALL_TARGET_BOX = 4096
+
+
+def distance_to_target(target: np.ndarray) -> np.ndarray:
+    """Euclidean distance (voxels) from every voxel to the nearest ``target`` voxel, float32:
+    ``ndimage.distance_transform_edt(~target)`` with the same numbers, bit for bit.
+
+    An affordance's target is usually a few voxels, and the squared distance separates by
+    axis: the nearest target voxel along z within each of the target's (x, y) columns,
+    then along y over its rows, then along x over the whole grid, each a minimum over
+    the target box's few planes instead of a pass over the grid per axis. The squared
+    distances are integers (exact), and the square root is taken in float64, as scipy
+    does, before the float32 the cost map keeps.
+    """
+    where = np.nonzero(target)
+    if where[0].size == 0:
+        raise PlanningError("the affordance map is empty: no voxel says where to go")
+    lo = [int(a.min()) for a in where]
+    hi = [int(a.max()) + 1 for a in where]
+    if math.prod(h - low for low, h in zip(lo, hi)) > SMALL_TARGET_BOX:
+        return ndimage.distance_transform_edt(~target).astype(np.float32)
+    nx, ny, nz = target.shape
+    far = np.int32(3 * max(target.shape) ** 2 + 1)   # above any squared distance in the grid
+    box = target[lo[0]:hi[0], lo[1]:hi[1], :]
+    axis = np.arange(nz, dtype=np.int32)
+    # along z: per (x, y) column of the box, squared distance to its nearest target voxel
+    column = np.full((hi[0] - lo[0], hi[1] - lo[1], nz), far, dtype=np.int32)
+    for k in range(lo[2], hi[2]):
+        np.minimum(column, np.where(box[:, :, k, None], (axis - k) ** 2, far), out=column)
+    # along y: per x-plane of the box, over every y
+    axis = np.arange(ny, dtype=np.int32)
+    plane = np.full((hi[0] - lo[0], ny, nz), far, dtype=np.int32)
+    for j in range(hi[1] - lo[1]):
+        np.minimum(plane, column[:, j, None, :] + ((axis - (lo[1] + j)) ** 2)[None, :, None],
+                   out=plane)
+    # along x: the whole grid
+    axis = np.arange(nx, dtype=np.int32)
+    squared = np.full(target.shape, far, dtype=np.int32)
+    for i in range(hi[0] - lo[0]):
+        np.minimum(squared, plane[i][None, :, :] + ((axis - (lo[0] + i)) ** 2)[:, None, None],
+                   out=squared)
+    return np.sqrt(squared.astype(np.float64)).astype(np.float32)
+
+
 def obstacle_mask(occupancy: np.ndarray | None, dilation: int) -> np.ndarray:
     if occupancy is None:
         return np.zeros(MAP_SHAPE, dtype=bool)
@@ -132,7 +178,7 @@ def build_cost_map(affordance: np.ndarray, avoidance: np.ndarray | None,
                    obstacles: np.ndarray, weights: PlannerWeights):
     """(cost map normalised to [0, 1], per-voxel step penalty, distance-to-target, target mask)."""
     target = target_mask(affordance)
-    distance = ndimage.distance_transform_edt(~target).astype(np.float32)
+    distance = distance_to_target(target)
     avoid = (_soft(np.clip(avoidance, 0, None), weights.smoothing_sigma)
              if avoidance is not None else np.zeros(MAP_SHAPE, np.float32))
     obstacle = _soft(obstacles, weights.smoothing_sigma)

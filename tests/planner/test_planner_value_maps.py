@@ -137,3 +137,22 @@ def test_smoothing_and_dilation_on_the_support_equal_the_whole_grid(where):
                           ndimage.gaussian_filter(values, sigma=3.0))
     expected = ndimage.binary_dilation(mask, iterations=2) if mask.any() else mask
     assert np.array_equal(pp.obstacle_mask(mask, 2), expected)
+
+
+@pytest.mark.parametrize("target", ["one voxel", "a ball at a corner", "scattered in a box",
+                                    "a slab (scipy's path)"])
+def test_distance_to_the_target_equals_scipys_transform(target):
+    from scipy import ndimage
+
+    rng = np.random.default_rng(3)
+    mask = np.zeros(vm.MAP_SHAPE, dtype=bool)
+    if target == "one voxel":
+        mask[40, 61, 7] = True
+    elif target == "a ball at a corner":
+        mask = vm.set_voxel_by_radius(vm.empty_map("affordance"), (99, 0, 98), 3, 1.0) > 0
+    elif target == "scattered in a box":
+        mask[20:31, 50:58, 10:22] = rng.random((11, 8, 12)) < 0.2
+    else:
+        mask[:, :, 30:33] = True      # more than SMALL_TARGET_BOX voxels in its box
+    assert np.array_equal(pp.distance_to_target(mask),
+                          ndimage.distance_transform_edt(~mask).astype(np.float32))
