@@ -31,6 +31,7 @@ from services.planner import path_planning as pp  # noqa: E402
 from services.planner.value_maps import GRID, Workspace, empty_map  # noqa: E402
 from services.sim.settings import SimSettings  # noqa: E402
 from services.sim.world import SimWorld  # noqa: E402
+from steerposer.cli_args import between  # noqa: E402
 
 SCENES = ("snacks", "safety", "eco")
 
@@ -93,20 +94,10 @@ def problems(seeds: int):
     return out
 
 
-def _at_least_one(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be 1 or more, got {value}")
-    return value
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=_at_least_one, default=5, help="scene seeds per scene")
-    ap.add_argument("--repeats", type=_at_least_one, default=3, help="rounds over every plan")
+    ap.add_argument("--seeds", type=between(1, kind=int), default=5, help="scene seeds per scene")
+    ap.add_argument("--repeats", type=between(1, kind=int), default=3, help="rounds over every plan")
     args = ap.parse_args(argv)
     cases = problems(args.seeds)
     times: dict[str, list[float]] = {"whole grid": [], "boxes": []}
